@@ -1,0 +1,257 @@
+"""Batched Panda impedance environment: one step = one 10 Hz model transition.
+
+One ``step`` applies a stiffness K (3,) for ``env_dt`` seconds: ``env_dt / control_dt`` VIC updates
+(100 Hz), each holding its torque for ``control_dt / physics_dt`` physics steps. The state the model
+sees is ``obs = [x, y, z, xd, yd, zd]`` of the TCP relative to its home position (m, m/s); the
+model's extra inputs are the external force on the TCP ``force`` (3,) N and the target ``target``
+(3,) m relative to home. In the model-learning scenario (``excitation=True``, the paper's) a new
+uniform force in [-force_range, force_range] N and target in [-target_range, target_range] m per
+axis are drawn after every step, for the next one.
+
+All functions act on one robot; batch them with ``jax.vmap`` (``reset_batch``/``step_batch`` do) and
+loop over time with ``rollout`` (a ``lax.scan``). A robot whose state becomes non-finite or leaves
+its joint limits is reset, flagged in the transition and counted in ``EnvState.diverged``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any, NamedTuple
+
+import flax.struct
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from mpvic_jax import physics as physics_lib
+from mpvic_jax import robot
+from mpvic_jax.controller import ArmState, VICParams, vic_torque
+
+# A state counts as diverged beyond these margins (joint limits are soft constraints in MuJoCo).
+JOINT_LIMIT_MARGIN = 0.1  # rad
+VELOCITY_LIMIT_FACTOR = 3.0  # x the Panda's qd_max
+
+
+def _is_positive_int(value: Any) -> bool:
+  return isinstance(value, (int, np.integer)) and not isinstance(value, bool) and value > 0
+
+
+@dataclasses.dataclass(frozen=True)
+class EnvConfig:
+  """Static configuration of the impedance environment (validated on construction).
+
+  Attributes:
+    scene: a key of ``robot.SCENES``.
+    num_envs: number of parallel robots for ``reset_batch``.
+    physics_dt: MuJoCo timestep, s (<= 0.002 as the design asks).
+    control_dt: VIC update period, s (100 Hz); a multiple of physics_dt.
+    env_dt: model transition period, s (10 Hz); a multiple of control_dt.
+    stiffness_min, stiffness_max: per-axis translational stiffness bounds, N/m.
+    force_range: excitation force bound, N (force ~ U[-r, r]^3).
+    target_range: excitation target bound around home, m.
+    excitation: resample force and target after every step (model learning).
+    backend: 'auto' (C engine on CPU, MJX elsewhere), 'mjx' or 'c'.
+  """
+  scene: str = "free_space"
+  num_envs: int = 1
+  physics_dt: float = 0.002
+  control_dt: float = 0.01
+  env_dt: float = 0.1
+  stiffness_min: float = 0.0
+  stiffness_max: float = 3000.0
+  force_range: float = 20.0
+  target_range: float = 0.1
+  excitation: bool = True
+  backend: str = "auto"
+
+  def __post_init__(self):
+    robot.check_scene_name(self.scene)
+    if not _is_positive_int(self.num_envs):
+      raise ValueError(f"num_envs={self.num_envs!r} must be an integer >= 1")
+    for name in ("physics_dt", "control_dt", "env_dt"):
+      value = getattr(self, name)
+      if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+        raise ValueError(f"{name}={value!r} must be a finite number > 0 (seconds)")
+    if self.physics_dt > 0.002 + 1e-12:
+      raise ValueError(f"physics_dt={self.physics_dt} must be <= 0.002 s")
+    _ratio("control_dt", self.control_dt, "physics_dt", self.physics_dt)
+    _ratio("env_dt", self.env_dt, "control_dt", self.control_dt)
+    for name in ("stiffness_min", "stiffness_max", "force_range", "target_range"):
+      value = getattr(self, name)
+      if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
+        raise ValueError(f"{name}={value!r} must be a finite number >= 0")
+    if self.stiffness_min > self.stiffness_max:
+      raise ValueError(f"stiffness_min={self.stiffness_min} must be <= "
+                       f"stiffness_max={self.stiffness_max}")
+    if self.stiffness_max <= 0:
+      raise ValueError(f"stiffness_max={self.stiffness_max} must be > 0 N/m")
+    physics_lib.resolve_backend(self.backend)
+
+  @property
+  def substeps(self) -> int:
+    """Physics steps per VIC update."""
+    return round(self.control_dt / self.physics_dt)
+
+  @property
+  def control_steps(self) -> int:
+    """VIC updates per env step."""
+    return round(self.env_dt / self.control_dt)
+
+
+def _ratio(name: str, value: float, base_name: str, base: float) -> None:
+  ratio = value / base
+  if round(ratio) < 1 or abs(ratio - round(ratio)) > 1e-6:
+    raise ValueError(f"{name}={value} must be a whole multiple (>= 1) of {base_name}={base}")
+
+
+@flax.struct.dataclass
+class EnvState:
+  """State of one robot (leading axes added by vmap for a batch).
+
+  Attributes:
+    physics: backend state (``mjx.Data`` or ``physics.CState``).
+    arm: ``ArmState`` sensed at the current physics state.
+    obs: (6,) TCP position (m) relative to home and TCP linear velocity (m/s).
+    force: (3,) external force applied to the TCP during the next step, N (environment on robot).
+    target: (3,) VIC target during the next step, m relative to home.
+    key: PRNG key for the excitation and resets.
+    steps: number of steps since the last reset.
+    diverged: number of resets caused by divergence since ``reset``.
+    nonfinite_stiffness: number of steps whose stiffness was not finite (replaced by K_min).
+  """
+  physics: Any
+  arm: ArmState
+  obs: jax.Array
+  force: jax.Array
+  target: jax.Array
+  key: jax.Array
+  steps: jax.Array
+  diverged: jax.Array
+  nonfinite_stiffness: jax.Array
+
+
+class Transition(NamedTuple):
+  """One model transition (s, K, f, s_r) -> s' of one robot.
+
+  ``valid`` is False when the robot diverged during the step (``next_obs`` is then the reset
+  state's and must not be learnt from). ``saturation`` is the largest |tau_raw| / tau_max seen.
+  """
+  obs: jax.Array
+  stiffness: jax.Array
+  force: jax.Array
+  target: jax.Array
+  next_obs: jax.Array
+  valid: jax.Array
+  saturation: jax.Array
+
+
+class ImpedanceEnv:
+  """The VIC-controlled Panda as pure functions. Construct once per config (compiles nothing)."""
+
+  def __init__(self, config: EnvConfig = EnvConfig(), vic_params: VICParams | None = None):
+    self.config = config
+    self.backend = physics_lib.resolve_backend(config.backend)
+    self.mj_model = robot.load_model(config.scene, physics_dt=config.physics_dt)
+    self.physics = physics_lib.make_physics(self.mj_model, self.backend, config.substeps)
+    self.vic_params = vic_params or VICParams.default()
+    qpos0 = robot.home_qpos(self.mj_model)
+    home_pos, home_rot = robot.tcp_pose(self.mj_model, qpos0)
+    self.home_qpos = jnp.asarray(qpos0, jnp.float32)
+    self.home_tcp_pos = jnp.asarray(home_pos, jnp.float32)
+    self.home_tcp_rot = jnp.asarray(home_rot, jnp.float32)
+    self._q_lo = jnp.asarray(robot.Q_MIN - JOINT_LIMIT_MARGIN, jnp.float32)
+    self._q_hi = jnp.asarray(robot.Q_MAX + JOINT_LIMIT_MARGIN, jnp.float32)
+    self._qd_max = jnp.asarray(robot.QD_MAX * VELOCITY_LIMIT_FACTOR, jnp.float32)
+
+  # ----------------------------------------------------------------------------------------------
+  def clip_stiffness(self, stiffness: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Clips K to the bounds; non-finite entries become K_min. Returns (K, any_nonfinite)."""
+    cfg = self.config
+    finite = jnp.isfinite(stiffness)
+    clean = jnp.where(finite, stiffness, cfg.stiffness_min)
+    return jnp.clip(clean, cfg.stiffness_min, cfg.stiffness_max), ~jnp.all(finite)
+
+  def _sample_command(self, key: jax.Array) -> tuple[jax.Array, jax.Array]:
+    cfg = self.config
+    k_force, k_target = jax.random.split(key)
+    force = jax.random.uniform(k_force, (3,), minval=-cfg.force_range, maxval=cfg.force_range)
+    target = jax.random.uniform(k_target, (3,), minval=-cfg.target_range,
+                                maxval=cfg.target_range)
+    return force, target
+
+  def _observe(self, arm: ArmState) -> jax.Array:
+    lin_vel = jnp.matmul(arm.jacobian[:3], arm.qd, precision=jax.lax.Precision.HIGHEST)
+    return jnp.concatenate([arm.tcp_pos - self.home_tcp_pos, lin_vel])
+
+  def reset(self, key: jax.Array) -> EnvState:
+    """A robot at rest at the home pose, with a fresh force/target (zeros without excitation)."""
+    key, k_cmd = jax.random.split(key)
+    phys = self.physics.init(self.home_qpos, jnp.zeros(self.mj_model.nv, jnp.float32))
+    arm = self.physics.sense(phys)
+    if self.config.excitation:
+      force, target = self._sample_command(k_cmd)
+    else:
+      force, target = jnp.zeros(3), jnp.zeros(3)
+    zero = jnp.zeros((), jnp.int32)
+    return EnvState(physics=phys, arm=arm, obs=self._observe(arm), force=force, target=target,
+                    key=key, steps=zero, diverged=zero, nonfinite_stiffness=zero)
+
+  def step(self, state: EnvState, stiffness: jax.Array) -> tuple[EnvState, Transition]:
+    """Applies stiffness (3,) N/m for env_dt with the state's force and target."""
+    stiffness, nonfinite = self.clip_stiffness(jnp.asarray(stiffness, jnp.float32))
+    target_world = self.home_tcp_pos + state.target
+    force = state.force
+    nv = self.mj_model.nv
+
+    def control_update(carry, _):
+      phys, arm = carry
+      tau, info = vic_torque(arm, stiffness, target_world, self.home_tcp_rot, force,
+                             self.vic_params)
+      qfrc = jnp.zeros(nv).at[:robot.N_JOINTS].set(
+          jnp.matmul(arm.jacobian[:3].T, force, precision=jax.lax.Precision.HIGHEST))
+      phys = self.physics.advance(phys, tau, qfrc)
+      return (phys, self.physics.sense(phys)), info["saturation"]
+
+    (phys, arm), saturation = jax.lax.scan(
+        control_update, (state.physics, state.arm), None, length=self.config.control_steps)
+
+    qpos, qvel = self.physics.qpos(phys), self.physics.qvel(phys)
+    q = qpos[:robot.N_JOINTS]
+    healthy = (jnp.all(jnp.isfinite(qpos)) & jnp.all(jnp.isfinite(qvel))
+               & jnp.all((q >= self._q_lo) & (q <= self._q_hi))
+               & jnp.all(jnp.abs(qvel[:robot.N_JOINTS]) <= self._qd_max))
+
+    key, k_cmd, k_reset = jax.random.split(state.key, 3)
+    stepped = state.replace(physics=phys, arm=arm, obs=self._observe(arm), key=key,
+                            steps=state.steps + 1)
+    if self.config.excitation:
+      force_next, target_next = self._sample_command(k_cmd)
+      stepped = stepped.replace(force=force_next, target=target_next)
+    fresh = self.reset(k_reset)
+    fresh = fresh.replace(key=key, diverged=state.diverged + 1)
+    new_state = jax.tree.map(lambda a, b: jnp.where(healthy, a, b), stepped, fresh)
+    new_state = new_state.replace(
+        nonfinite_stiffness=state.nonfinite_stiffness + nonfinite.astype(jnp.int32))
+    transition = Transition(obs=state.obs, stiffness=stiffness, force=force,
+                            target=state.target, next_obs=new_state.obs, valid=healthy,
+                            saturation=jnp.max(saturation))
+    return new_state, transition
+
+  # --- batched helpers --------------------------------------------------------------------------
+  def reset_batch(self, key: jax.Array, num_envs: int | None = None) -> EnvState:
+    """``num_envs`` (default config.num_envs) independent robots."""
+    num = self.config.num_envs if num_envs is None else num_envs
+    if not _is_positive_int(num):
+      raise ValueError(f"num_envs={num!r} must be an integer >= 1")
+    return jax.vmap(self.reset)(jax.random.split(key, num))
+
+  def step_batch(self, state: EnvState, stiffness: jax.Array) -> tuple[EnvState, Transition]:
+    """``step`` over a leading env axis: stiffness (N, 3)."""
+    return jax.vmap(self.step)(state, stiffness)
+
+  def rollout(self, state: EnvState, stiffness: jax.Array) -> tuple[EnvState, Transition]:
+    """Batched open-loop rollout: stiffness (T, N, 3) -> transitions with leading (T, N)."""
+    if stiffness.ndim != 3 or stiffness.shape[0] < 1 or stiffness.shape[2] != 3:
+      raise ValueError(f"stiffness shape {stiffness.shape} must be (T >= 1, N, 3)")
+    return jax.lax.scan(self.step_batch, state, stiffness)

@@ -1,0 +1,203 @@
+"""Physics backends behind one interface: MJX (any JAX device) and MuJoCo's C engine (CPU).
+
+Both expose pure, jittable, vmappable functions of one robot's physics state:
+  init(qpos, qvel) -> phys            a fresh state at rest configuration qpos, velocity qvel
+  sense(phys) -> ArmState             what the VIC needs at the current state
+  advance(phys, ctrl, qfrc) -> phys   ``substeps`` physics steps with ctrl (nu,) and
+                                      qfrc_applied (nv,) held constant
+  qpos(phys), qvel(phys)              (nq,), (nv,)
+
+MJX is the default on accelerators. On the CPU, batched MJX runs far below MuJoCo's C engine (see
+README "CPU speed"), so ``backend="auto"`` picks the C engine there: its ``advance`` calls
+``mujoco.rollout`` on all cores and ``sense`` calls mj_fwdPosition / mj_fwdVelocity / mj_fullM /
+mj_jacSite, both through ``jax.pure_callback`` so the env stays one jitted function.
+"""
+
+from __future__ import annotations
+
+import os
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import mujoco.rollout
+import numpy as np
+from mujoco import mjx
+
+from mpvic_jax import robot
+from mpvic_jax.controller import ArmState
+
+BACKENDS = ("auto", "mjx", "c")
+
+
+def resolve_backend(name: str) -> str:
+  """'auto' -> 'c' on a CPU-only JAX, 'mjx' otherwise."""
+  if name not in BACKENDS:
+    raise ValueError(f"backend={name!r} is unknown; allowed: {list(BACKENDS)}")
+  if name == "auto":
+    return "c" if jax.default_backend() == "cpu" else "mjx"
+  return name
+
+
+def make_physics(model: mujoco.MjModel, backend: str, substeps: int):
+  backend = resolve_backend(backend)
+  return MjxPhysics(model, substeps) if backend == "mjx" else CPhysics(model, substeps)
+
+
+class MjxPhysics:
+  """MJX backend: the state is an ``mjx.Data``."""
+
+  name = "mjx"
+
+  def __init__(self, model: mujoco.MjModel, substeps: int):
+    self.mj_model = model
+    self.model = mjx.put_model(model)
+    self.substeps = substeps
+    self._tcp_site = model.site(robot.TCP_SITE).id
+    self._tcp_body = int(model.site_bodyid[self._tcp_site])
+    self._template = mjx.make_data(model)
+
+  def init(self, qpos: jax.Array, qvel: jax.Array) -> mjx.Data:
+    return self._template.replace(qpos=jnp.asarray(qpos, jnp.float32),
+                                  qvel=jnp.asarray(qvel, jnp.float32))
+
+  def sense(self, data: mjx.Data) -> ArmState:
+    data = mjx.fwd_velocity(self.model, mjx.fwd_position(self.model, data))
+    n = robot.N_JOINTS
+    jacp, jacr = mjx.jac(self.model, data, data.site_xpos[self._tcp_site], self._tcp_body)
+    return ArmState(
+        q=data.qpos[:n], qd=data.qvel[:n],
+        mass_matrix=mjx.full_m(self.model, data)[:n, :n],
+        jacobian=jnp.concatenate([jacp.T, jacr.T])[:, :n],
+        bias=data.qfrc_bias[:n],
+        tcp_pos=data.site_xpos[self._tcp_site],
+        tcp_rot=data.site_xmat[self._tcp_site].reshape(3, 3))
+
+  def advance(self, data: mjx.Data, ctrl: jax.Array, qfrc: jax.Array) -> mjx.Data:
+    data = data.replace(ctrl=ctrl, qfrc_applied=qfrc)
+    return jax.lax.fori_loop(0, self.substeps, lambda _, d: mjx.step(self.model, d), data)
+
+  @staticmethod
+  def qpos(data: mjx.Data) -> jax.Array:
+    return data.qpos
+
+  @staticmethod
+  def qvel(data: mjx.Data) -> jax.Array:
+    return data.qvel
+
+
+class CState(NamedTuple):
+  """C-engine state of one robot: MuJoCo's mjSTATE_FULLPHYSICS vector (nstate,), float32.
+
+  Its time entry is restarted at every ``advance`` (time does not enter the dynamics); use the
+  env's step counter for time.
+  """
+  state: jax.Array
+
+
+_FULLPHYSICS = mujoco.mjtState.mjSTATE_FULLPHYSICS.value
+_CONTROL_SPEC = mujoco.mjtState.mjSTATE_CTRL.value | mujoco.mjtState.mjSTATE_QFRC_APPLIED.value
+
+
+class CPhysics:
+  """MuJoCo C-engine backend (CPU only), called from JAX through ``pure_callback``."""
+
+  name = "c"
+
+  def __init__(self, model: mujoco.MjModel, substeps: int, num_threads: int | None = None):
+    self.mj_model = model
+    self.substeps = substeps
+    self.nstate = mujoco.mj_stateSize(model, _FULLPHYSICS)
+    self._tcp_site = model.site(robot.TCP_SITE).id
+    self._num_threads = num_threads or os.cpu_count() or 1
+    self._datas = [mujoco.MjData(model) for _ in range(self._num_threads)]
+    self._sense_data = mujoco.MjData(model)
+    self._roller = mujoco.rollout.Rollout(nthread=self._num_threads)
+    data = mujoco.MjData(model)
+    self._qpos_slice = slice(1, 1 + model.nq)  # FULLPHYSICS = [time, qpos, qvel, act, ...]
+    self._qvel_slice = slice(1 + model.nq, 1 + model.nq + model.nv)
+    template = np.empty(self.nstate)
+    mujoco.mj_getState(model, data, template, _FULLPHYSICS)
+    self._template = template
+
+  # --- pure functions ---------------------------------------------------------------------------
+  def init(self, qpos: jax.Array, qvel: jax.Array) -> CState:
+    state = jnp.asarray(self._template, jnp.float32)
+    state = state.at[self._qpos_slice].set(qpos).at[self._qvel_slice].set(qvel)
+    return CState(state)
+
+  def qpos(self, phys: CState) -> jax.Array:
+    return phys.state[..., self._qpos_slice]
+
+  def qvel(self, phys: CState) -> jax.Array:
+    return phys.state[..., self._qvel_slice]
+
+  def sense(self, phys: CState) -> ArmState:
+    n = robot.N_JOINTS
+    shapes = ArmState(
+        q=jax.ShapeDtypeStruct((n,), jnp.float32), qd=jax.ShapeDtypeStruct((n,), jnp.float32),
+        mass_matrix=jax.ShapeDtypeStruct((n, n), jnp.float32),
+        jacobian=jax.ShapeDtypeStruct((6, n), jnp.float32),
+        bias=jax.ShapeDtypeStruct((n,), jnp.float32),
+        tcp_pos=jax.ShapeDtypeStruct((3,), jnp.float32),
+        tcp_rot=jax.ShapeDtypeStruct((3, 3), jnp.float32))
+    batch = phys.state.shape[:-1]
+    out_shapes = jax.tree.map(lambda s: jax.ShapeDtypeStruct(batch + s.shape, s.dtype), shapes)
+    return jax.pure_callback(self._sense_host, out_shapes, phys.state,
+                             vmap_method="broadcast_all")
+
+  def advance(self, phys: CState, ctrl: jax.Array, qfrc: jax.Array) -> CState:
+    out = jax.ShapeDtypeStruct(phys.state.shape, jnp.float32)
+    state = jax.pure_callback(self._advance_host, out, phys.state, ctrl, qfrc,
+                              vmap_method="broadcast_all")
+    return CState(state)
+
+  # --- host side --------------------------------------------------------------------------------
+  def _sense_host(self, states: np.ndarray) -> ArmState:
+    batch = states.shape[:-1]
+    flat = np.asarray(states, np.float64).reshape(-1, self.nstate)
+    m, d, n = self.mj_model, self._sense_data, robot.N_JOINTS
+    count = flat.shape[0]
+    out = {k: np.empty((count,) + s, np.float32) for k, s in (
+        ("q", (n,)), ("qd", (n,)), ("mass_matrix", (n, n)), ("jacobian", (6, n)), ("bias", (n,)),
+        ("tcp_pos", (3,)), ("tcp_rot", (3, 3)))}
+    full_m = np.empty((m.nv, m.nv))
+    jac = np.empty((6, m.nv))
+    for i in range(count):
+      mujoco.mj_setState(m, d, flat[i], _FULLPHYSICS)
+      mujoco.mj_fwdPosition(m, d)
+      mujoco.mj_fwdVelocity(m, d)
+      mujoco.mj_fullM(m, d, full_m)
+      mujoco.mj_jacSite(m, d, jac[:3], jac[3:], self._tcp_site)
+      out["q"][i] = d.qpos[:n]
+      out["qd"][i] = d.qvel[:n]
+      out["mass_matrix"][i] = full_m[:n, :n]
+      out["jacobian"][i] = jac[:, :n]
+      out["bias"][i] = d.qfrc_bias[:n]
+      out["tcp_pos"][i] = d.site_xpos[self._tcp_site]
+      out["tcp_rot"][i] = d.site_xmat[self._tcp_site].reshape(3, 3)
+    return ArmState(**{k: v.reshape(batch + v.shape[1:]) for k, v in out.items()})
+
+  def _advance_host(self, states: np.ndarray, ctrl: np.ndarray, qfrc: np.ndarray) -> np.ndarray:
+    batch = states.shape[:-1]
+    m = self.mj_model
+    flat = np.asarray(states, np.float64).reshape(-1, self.nstate)
+    control = np.concatenate([np.asarray(ctrl, np.float64).reshape(-1, m.nu),
+                              np.asarray(qfrc, np.float64).reshape(-1, m.nv)], axis=-1)
+    control = np.repeat(control[:, None, :], self.substeps, axis=1)
+    bad_input = ~(np.isfinite(flat).all(axis=1) & np.isfinite(control[:, 0]).all(axis=1))
+    flat[bad_input] = self._template  # simulate something harmless; the result is NaN below
+    control[bad_input] = 0.0
+    flat[:, 0] = 0.0  # time does not enter the dynamics; restarting it keeps float32 exact
+    traj, _ = self._roller.rollout([m], self._datas, flat, control, control_spec=_CONTROL_SPEC,
+                                   nstep=self.substeps)
+    out = traj[:, -1, :]
+    # MuJoCo resets a diverged mjData to qpos0 with a warning (time restarts at 0). Turn that and
+    # non-finite input into NaN, so the env's divergence check sees it instead of a silent reset.
+    diverged = bad_input | (out[:, 0] < (self.substeps - 0.5) * m.opt.timestep)
+    out[diverged] = np.nan
+    return out.astype(np.float32).reshape(batch + (self.nstate,))
+
+
+Physics = Any  # MjxPhysics | CPhysics

@@ -1,0 +1,55 @@
+"""Rendering rollouts to MP4 with MuJoCo's renderer (EGL by default; MUJOCO_GL=osmesa also works).
+
+``record_qpos`` steps one robot of an env and keeps its joint positions after every env step;
+``write_mp4`` renders such a sequence of qpos from a scene camera.
+"""
+
+from __future__ import annotations
+
+import os
+import pathlib
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import imageio.v2 as imageio  # noqa: E402
+import jax  # noqa: E402
+import mujoco  # noqa: E402
+import numpy as np  # noqa: E402
+
+from mpvic_jax.env import EnvState, ImpedanceEnv  # noqa: E402
+
+
+def record_qpos(env: ImpedanceEnv, state: EnvState, stiffness: np.ndarray) -> np.ndarray:
+  """Rolls one (unbatched) robot with stiffness (T, 3); returns qpos (T + 1, nq), the start first."""
+  stiffness = np.asarray(stiffness, np.float32)
+  if stiffness.ndim != 2 or stiffness.shape[1] != 3 or len(stiffness) < 1:
+    raise ValueError(f"stiffness shape {stiffness.shape} must be (T >= 1, 3)")
+
+  def body(s, k):
+    s, _ = env.step(s, k)
+    return s, env.physics.qpos(s.physics)
+
+  _, qpos = jax.jit(lambda s, ks: jax.lax.scan(body, s, ks))(state, stiffness)
+  start = np.asarray(env.physics.qpos(state.physics))[None]
+  return np.concatenate([start, np.asarray(qpos)], axis=0)
+
+
+def write_mp4(model: mujoco.MjModel, qpos: np.ndarray, path: str | os.PathLike, fps: float = 10.0,
+              width: int = 640, height: int = 480, camera: str = "scene/side") -> pathlib.Path:
+  """Renders qpos (T, nq) from ``camera`` into an H.264 MP4 at ``path``; returns the path."""
+  qpos = np.asarray(qpos, np.float64)
+  if qpos.ndim != 2 or qpos.shape[1] != model.nq:
+    raise ValueError(f"qpos shape {qpos.shape} must be (T, nq={model.nq})")
+  if not np.isfinite(qpos).all():
+    raise ValueError("qpos contains non-finite values; refusing to render a diverged rollout")
+  path = pathlib.Path(path)
+  path.parent.mkdir(parents=True, exist_ok=True)
+  data = mujoco.MjData(model)
+  with mujoco.Renderer(model, height, width) as renderer, imageio.get_writer(
+      path, fps=fps, codec="libx264", macro_block_size=1, ffmpeg_log_level="error") as writer:
+    for frame_qpos in qpos:
+      data.qpos[:] = frame_qpos
+      mujoco.mj_forward(model, data)
+      renderer.update_scene(data, camera=camera)
+      writer.append_data(renderer.render())
+  return path
