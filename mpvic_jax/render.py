@@ -1,4 +1,4 @@
-"""Rendering rollouts to MP4 with MuJoCo's renderer (EGL by default; MUJOCO_GL=osmesa also works).
+"""Rendering rollouts to MP4 with MuJoCo's renderer (``mpvic_jax`` sets MUJOCO_GL=egl by default).
 
 ``record_qpos`` steps one robot of an env and keeps its joint positions after every env step;
 ``write_mp4`` renders such a sequence of qpos from a scene camera.
@@ -9,14 +9,12 @@ from __future__ import annotations
 import os
 import pathlib
 
-os.environ.setdefault("MUJOCO_GL", "egl")
+import imageio.v2 as imageio
+import jax
+import mujoco
+import numpy as np
 
-import imageio.v2 as imageio  # noqa: E402
-import jax  # noqa: E402
-import mujoco  # noqa: E402
-import numpy as np  # noqa: E402
-
-from mpvic_jax.env import EnvState, ImpedanceEnv  # noqa: E402
+from mpvic_jax.env import EnvState, ImpedanceEnv
 
 
 def record_qpos(env: ImpedanceEnv, state: EnvState, stiffness: np.ndarray) -> np.ndarray:
