@@ -44,8 +44,9 @@ def time_calls(fn, args, repeats):
   return statistics.median(times), times
 
 
-def bench_env(backend, num_envs, steps, repeats, seed=0):
-  env = ImpedanceEnv(EnvConfig(backend=backend, num_envs=num_envs))
+def bench_env(backend, num_envs, steps, repeats, solver, seed=0):
+  env = ImpedanceEnv(EnvConfig(backend=backend, num_envs=num_envs, solver_iterations=solver[0],
+                               ls_iterations=solver[1]))
   key_reset, key_k = jax.random.split(jax.random.PRNGKey(seed))
   state = env.reset_batch(key_reset)
   stiffness = jax.random.uniform(key_k, (steps, num_envs, 3), minval=0.0, maxval=3000.0)
@@ -54,13 +55,14 @@ def bench_env(backend, num_envs, steps, repeats, seed=0):
   compile_s = time.perf_counter() - start
   median, _ = time_calls(compiled, (state, stiffness), repeats)
   physics_steps = num_envs * steps * env.config.control_steps * env.config.substeps
-  return dict(kind=f"env[{env.backend}]", num_envs=num_envs, compile_s=compile_s,
+  return dict(kind=f"env[{env.backend}] solver {solver[0]}/{solver[1]}", num_envs=num_envs,
+              compile_s=compile_s,
               median_s=median, physics_steps_per_s=physics_steps / median,
               env_steps_per_s=num_envs * steps / median)
 
 
-def bench_mjx_open_loop(num_envs, physics_steps, repeats):
-  model = robot.load_model()
+def bench_mjx_open_loop(num_envs, physics_steps, repeats, solver):
+  model = robot.load_model(solver_iterations=solver[0], ls_iterations=solver[1])
   mx = mjx.put_model(model)
   qpos = jnp.tile(jnp.asarray(robot.home_qpos(model), jnp.float32), (num_envs, 1))
   data = jax.vmap(lambda q: mjx.make_data(model).replace(qpos=q))(qpos)
@@ -69,7 +71,8 @@ def bench_mjx_open_loop(num_envs, physics_steps, repeats):
   compiled = jax.jit(jax.vmap(step)).lower(data).compile()
   compile_s = time.perf_counter() - start
   median, _ = time_calls(compiled, (data,), repeats)
-  return dict(kind="mjx open loop (no VIC)", num_envs=num_envs, compile_s=compile_s,
+  return dict(kind=f"mjx open loop (no VIC) solver {solver[0]}/{solver[1]}", num_envs=num_envs,
+              compile_s=compile_s,
               median_s=median, physics_steps_per_s=num_envs * physics_steps / median,
               env_steps_per_s=num_envs * physics_steps / 50 / median)
 
@@ -110,10 +113,13 @@ def main():
   parser.add_argument("--steps", type=int, default=5, help="env steps per timed call")
   parser.add_argument("--repeats", type=int, default=5)
   parser.add_argument("--open-loop", action="store_true", help="also time vmap(mjx.step)")
+  parser.add_argument("--solver-iterations", type=int, default=4)
+  parser.add_argument("--ls-iterations", type=int, default=8)
+  parser.add_argument("--no-peer", action="store_true", help="skip the C-engine peer")
   parser.add_argument("--peer-steps", type=int, default=200,
                       help="physics steps per env in the C-engine peer call")
   args = parser.parse_args()
-  for name in ("steps", "repeats", "peer_steps"):
+  for name in ("steps", "repeats", "peer_steps", "solver_iterations", "ls_iterations"):
     if getattr(args, name) < 1:
       parser.error(f"--{name.replace('_', '-')} must be >= 1")
   if min(args.sizes) < 1:
@@ -121,6 +127,7 @@ def main():
 
   on_cpu = jax.default_backend() == "cpu"
   threads = os.cpu_count() or 1
+  solver = (args.solver_iterations, args.ls_iterations)
   rows = []
   for n in args.sizes:
     for backend in args.backend:
@@ -128,22 +135,23 @@ def main():
       if resolved == "mjx" and on_cpu and n > args.mjx_max_envs_on_cpu:
         continue
       steps = 1 if (resolved == "mjx" and on_cpu) else args.steps
-      rows.append(bench_env(resolved, n, steps, args.repeats if steps > 1 else 2))
+      rows.append(bench_env(resolved, n, steps, args.repeats if steps > 1 else 2, solver))
       print(rows[-1], flush=True)
     if args.open_loop and not (on_cpu and n > args.mjx_max_envs_on_cpu):
-      rows.append(bench_mjx_open_loop(n, 50, args.repeats))
+      rows.append(bench_mjx_open_loop(n, 50, args.repeats, solver))
       print(rows[-1], flush=True)
-    rows.append(bench_c_peer(n, args.peer_steps, args.repeats, threads))
-    print(rows[-1], flush=True)
+    if not args.no_peer:
+      rows.append(bench_c_peer(n, args.peer_steps, args.repeats, threads))
+      print(rows[-1], flush=True)
 
   device = jax.devices()[0]
   print(f"\nDevice: {device.device_kind} ({jax.default_backend()}), {threads} CPU threads, "
         f"jax {jax.__version__}, mujoco {mujoco.__version__}, XLA_FLAGS={os.environ.get('XLA_FLAGS')}")
-  header = f"{'what':44s} {'N':>6s} {'compile s':>10s} {'physics steps/s':>16s} {'env steps/s':>12s}"
+  header = f"{'what':52s} {'N':>6s} {'compile s':>10s} {'physics steps/s':>16s} {'env steps/s':>12s}"
   print(header)
   print("-" * len(header))
   for r in rows:
-    print(f"{r['kind']:44s} {r['num_envs']:6d} {r['compile_s']:10.1f} "
+    print(f"{r['kind']:52s} {r['num_envs']:6d} {r['compile_s']:10.1f} "
           f"{r['physics_steps_per_s']:16,.0f} {r['env_steps_per_s']:12,.0f}")
   print(json.dumps({"benchmark": "env_throughput", "device": device.device_kind,
                     "platform": jax.default_backend(), "cpu_threads": threads,

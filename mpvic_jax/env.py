@@ -52,6 +52,7 @@ class EnvConfig:
     target_range: excitation target bound around home, m.
     excitation: resample force and target after every step (model learning).
     backend: 'auto' (C engine on CPU, MJX elsewhere), 'mjx' or 'c'.
+    solver_iterations, ls_iterations: MuJoCo constraint-solver / line-search iterations.
   """
   scene: str = "free_space"
   num_envs: int = 1
@@ -64,6 +65,8 @@ class EnvConfig:
   target_range: float = 0.1
   excitation: bool = True
   backend: str = "auto"
+  solver_iterations: int = 4
+  ls_iterations: int = 8
 
   def __post_init__(self):
     robot.check_scene_name(self.scene)
@@ -87,6 +90,9 @@ class EnvConfig:
     if self.stiffness_max <= 0:
       raise ValueError(f"stiffness_max={self.stiffness_max} must be > 0 N/m")
     physics_lib.resolve_backend(self.backend)
+    for name in ("solver_iterations", "ls_iterations"):
+      if not _is_positive_int(getattr(self, name)):
+        raise ValueError(f"{name}={getattr(self, name)!r} must be an integer >= 1")
 
   @property
   def substeps(self) -> int:
@@ -152,7 +158,9 @@ class ImpedanceEnv:
   def __init__(self, config: EnvConfig = EnvConfig(), vic_params: VICParams | None = None):
     self.config = config
     self.backend = physics_lib.resolve_backend(config.backend)
-    self.mj_model = robot.load_model(config.scene, physics_dt=config.physics_dt)
+    self.mj_model = robot.load_model(config.scene, physics_dt=config.physics_dt,
+                                     solver_iterations=config.solver_iterations,
+                                     ls_iterations=config.ls_iterations)
     self.physics = physics_lib.make_physics(self.mj_model, self.backend, config.substeps)
     self.vic_params = vic_params or VICParams.default()
     qpos0 = robot.home_qpos(self.mj_model)

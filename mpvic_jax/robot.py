@@ -67,13 +67,15 @@ def check_scene_name(scene: str) -> None:
 
 
 def build_spec(scene: str = "free_space", end_effector: str | None = None,
-               physics_dt: float = 0.002) -> mujoco.MjSpec:
+               physics_dt: float = 0.002, solver_iterations: int = 4,
+               ls_iterations: int = 8) -> mujoco.MjSpec:
   """Composes arm + end effector + world into one MjSpec (not yet compiled).
 
   Args:
     scene: a key of ``SCENES``.
     end_effector: overrides the scene's end effector (one of ``END_EFFECTORS``).
     physics_dt: MuJoCo timestep in seconds.
+    solver_iterations, ls_iterations: MuJoCo's constraint-solver and line-search iterations.
   """
   check_scene_name(scene)
   ee_name = end_effector or SCENES[scene].end_effector
@@ -81,6 +83,9 @@ def build_spec(scene: str = "free_space", end_effector: str | None = None,
     raise ValueError(f"end_effector={ee_name!r} is unknown; allowed: {list(END_EFFECTORS)}")
   if not (np.isfinite(physics_dt) and physics_dt > 0):
     raise ValueError(f"physics_dt={physics_dt} must be a finite number > 0 (seconds)")
+  for name, value in (("solver_iterations", solver_iterations), ("ls_iterations", ls_iterations)):
+    if not isinstance(value, (int, np.integer)) or isinstance(value, bool) or value < 1:
+      raise ValueError(f"{name}={value!r} must be an integer >= 1")
 
   arm = mujoco.MjSpec.from_file(str(MJCF_DIR / "panda.xml"))
   ee = mujoco.MjSpec.from_file(str(MJCF_DIR / f"ee_{ee_name}.xml"))
@@ -92,8 +97,8 @@ def build_spec(scene: str = "free_space", end_effector: str | None = None,
   arm.option.timestep = physics_dt
   # Few solver iterations suffice: free space has only joint limits, the task scenes a handful of
   # contacts. Euler damping is off (cheap in MJX; joint damping is small). See DESIGN.md section 5.
-  arm.option.iterations = 4
-  arm.option.ls_iterations = 8
+  arm.option.iterations = solver_iterations
+  arm.option.ls_iterations = ls_iterations
   arm.option.disableflags |= mujoco.mjtDisableBit.mjDSBL_EULERDAMP
   if scene == "drawer":
     eq = arm.add_equality()
@@ -107,9 +112,10 @@ def build_spec(scene: str = "free_space", end_effector: str | None = None,
 
 @functools.lru_cache(maxsize=32)
 def load_model(scene: str = "free_space", end_effector: str | None = None,
-               physics_dt: float = 0.002) -> mujoco.MjModel:
+               physics_dt: float = 0.002, solver_iterations: int = 4,
+               ls_iterations: int = 8) -> mujoco.MjModel:
   """Compiled MjModel of a scene (cached; treat it as read-only)."""
-  model = build_spec(scene, end_effector, physics_dt).compile()
+  model = build_spec(scene, end_effector, physics_dt, solver_iterations, ls_iterations).compile()
   _check_arm_layout(model)
   return model
 

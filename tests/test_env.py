@@ -162,7 +162,7 @@ def test_mjx_and_c_engine_agree():
     ("stiffness_min", -1.0), ("stiffness_max", float("nan")), ("stiffness_max", float("inf")),
     ("num_envs", 0), ("num_envs", -4), ("scene", "moon"), ("physics_dt", 0.0),
     ("physics_dt", 0.005), ("control_dt", -0.01), ("env_dt", 0.105), ("force_range", -1.0),
-    ("backend", "gpu-please"),
+    ("backend", "gpu-please"), ("solver_iterations", 0), ("ls_iterations", 2.5),
 ])
 def test_bad_config_names_the_field(field, value):
   with pytest.raises(ValueError, match=field):
