@@ -52,7 +52,9 @@ class EnvConfig:
     target_range: excitation target bound around home, m.
     excitation: resample force and target after every step (model learning).
     backend: 'auto' (C engine on CPU, MJX elsewhere), 'mjx' or 'c'.
-    solver_iterations, ls_iterations: MuJoCo constraint-solver / line-search iterations.
+    solver_iterations, ls_iterations: MuJoCo constraint-solver / line-search iterations. Free
+      space has only joint limits, for which 1 / 4 suffices (and is 30-45% faster in MJX on an
+      H100 than 4 / 8); raise them for contact-rich scenes.
   """
   scene: str = "free_space"
   num_envs: int = 1
@@ -65,8 +67,8 @@ class EnvConfig:
   target_range: float = 0.1
   excitation: bool = True
   backend: str = "auto"
-  solver_iterations: int = 4
-  ls_iterations: int = 8
+  solver_iterations: int = 1
+  ls_iterations: int = 4
 
   def __post_init__(self):
     robot.check_scene_name(self.scene)
