@@ -113,8 +113,10 @@ def main():
   parser.add_argument("--steps", type=int, default=5, help="env steps per timed call")
   parser.add_argument("--repeats", type=int, default=5)
   parser.add_argument("--open-loop", action="store_true", help="also time vmap(mjx.step)")
-  parser.add_argument("--solver-iterations", type=int, default=4)
-  parser.add_argument("--ls-iterations", type=int, default=8)
+  parser.add_argument("--solver-iterations", type=int, default=EnvConfig.solver_iterations,
+                      help="MuJoCo solver iterations (default: EnvConfig's)")
+  parser.add_argument("--ls-iterations", type=int, default=EnvConfig.ls_iterations,
+                      help="MuJoCo line-search iterations (default: EnvConfig's)")
   parser.add_argument("--no-peer", action="store_true", help="skip the C-engine peer")
   parser.add_argument("--peer-steps", type=int, default=200,
                       help="physics steps per env in the C-engine peer call")

@@ -173,6 +173,10 @@ class ImpedanceEnv:
     self._q_lo = jnp.asarray(robot.Q_MIN - JOINT_LIMIT_MARGIN, jnp.float32)
     self._q_hi = jnp.asarray(robot.Q_MAX + JOINT_LIMIT_MARGIN, jnp.float32)
     self._qd_max = jnp.asarray(robot.QD_MAX * VELOCITY_LIMIT_FACTOR, jnp.float32)
+    # The rest state at home is the same for every reset: simulate and sense it once.
+    self._home_physics = self.physics.init(self.home_qpos,
+                                           jnp.zeros(self.mj_model.nv, jnp.float32))
+    self._home_arm = self.physics.sense(self._home_physics)
 
   # ----------------------------------------------------------------------------------------------
   def clip_stiffness(self, stiffness: jax.Array) -> tuple[jax.Array, jax.Array]:
@@ -197,8 +201,7 @@ class ImpedanceEnv:
   def reset(self, key: jax.Array) -> EnvState:
     """A robot at rest at the home pose, with a fresh force/target (zeros without excitation)."""
     key, k_cmd = jax.random.split(key)
-    phys = self.physics.init(self.home_qpos, jnp.zeros(self.mj_model.nv, jnp.float32))
-    arm = self.physics.sense(phys)
+    phys, arm = self._home_physics, self._home_arm
     if self.config.excitation:
       force, target = self._sample_command(k_cmd)
     else:

@@ -16,7 +16,7 @@ mj_jacSite, both through ``jax.pure_callback`` so the env stays one jitted funct
 from __future__ import annotations
 
 import os
-from typing import Any, NamedTuple
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -199,5 +199,3 @@ class CPhysics:
     out[diverged] = np.nan
     return out.astype(np.float32).reshape(batch + (self.nstate,))
 
-
-Physics = Any  # MjxPhysics | CPhysics
