@@ -22,19 +22,15 @@ from typing import Any, NamedTuple
 import flax.struct
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from mpvic_jax import physics as physics_lib
 from mpvic_jax import robot
+from mpvic_jax._checks import require_positive_int
 from mpvic_jax.controller import ArmState, VICParams, vic_torque
 
 # A state counts as diverged beyond these margins (joint limits are soft constraints in MuJoCo).
 JOINT_LIMIT_MARGIN = 0.1  # rad
 VELOCITY_LIMIT_FACTOR = 3.0  # x the Panda's qd_max
-
-
-def _is_positive_int(value: Any) -> bool:
-  return isinstance(value, (int, np.integer)) and not isinstance(value, bool) and value > 0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -72,8 +68,7 @@ class EnvConfig:
 
   def __post_init__(self):
     robot.check_scene_name(self.scene)
-    if not _is_positive_int(self.num_envs):
-      raise ValueError(f"num_envs={self.num_envs!r} must be an integer >= 1")
+    require_positive_int("num_envs", self.num_envs)
     for name in ("physics_dt", "control_dt", "env_dt"):
       value = getattr(self, name)
       if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
@@ -92,9 +87,8 @@ class EnvConfig:
     if self.stiffness_max <= 0:
       raise ValueError(f"stiffness_max={self.stiffness_max} must be > 0 N/m")
     physics_lib.resolve_backend(self.backend)
-    for name in ("solver_iterations", "ls_iterations"):
-      if not _is_positive_int(getattr(self, name)):
-        raise ValueError(f"{name}={getattr(self, name)!r} must be an integer >= 1")
+    require_positive_int("solver_iterations", self.solver_iterations)
+    require_positive_int("ls_iterations", self.ls_iterations)
 
   @property
   def substeps(self) -> int:
@@ -255,8 +249,7 @@ class ImpedanceEnv:
   def reset_batch(self, key: jax.Array, num_envs: int | None = None) -> EnvState:
     """``num_envs`` (default config.num_envs) independent robots."""
     num = self.config.num_envs if num_envs is None else num_envs
-    if not _is_positive_int(num):
-      raise ValueError(f"num_envs={num!r} must be an integer >= 1")
+    require_positive_int("num_envs", num)
     return jax.vmap(self.reset)(jax.random.split(key, num))
 
   def step_batch(self, state: EnvState, stiffness: jax.Array) -> tuple[EnvState, Transition]:

@@ -25,10 +25,10 @@ import time
 import mpvic_jax  # noqa: F401  (XLA flags before JAX starts)
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 from tqdm import tqdm
 
+from mpvic_jax._checks import require_positive_int
 from mpvic_jax.env import EnvConfig, ImpedanceEnv
 
 
@@ -43,9 +43,7 @@ class CollectConfig:
 
   def __post_init__(self):
     for name in ("num_envs", "num_transitions", "chunk_steps"):
-      value = getattr(self, name)
-      if not isinstance(value, int) or isinstance(value, bool) or value < 1:
-        raise ValueError(f"{name}={value!r} must be an integer >= 1")
+      require_positive_int(name, getattr(self, name))
     if not isinstance(self.video_steps, int) or self.video_steps < 0:
       raise ValueError(f"video_steps={self.video_steps!r} must be an integer >= 0")
     if self.num_transitions < self.num_envs:

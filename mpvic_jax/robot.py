@@ -16,6 +16,8 @@ import pathlib
 import mujoco
 import numpy as np
 
+from mpvic_jax._checks import require_positive_int
+
 MJCF_DIR = pathlib.Path(__file__).resolve().parent.parent / "panda_mjcf"
 
 N_JOINTS = 7
@@ -83,9 +85,8 @@ def build_spec(scene: str = "free_space", end_effector: str | None = None,
     raise ValueError(f"end_effector={ee_name!r} is unknown; allowed: {list(END_EFFECTORS)}")
   if not (np.isfinite(physics_dt) and physics_dt > 0):
     raise ValueError(f"physics_dt={physics_dt} must be a finite number > 0 (seconds)")
-  for name, value in (("solver_iterations", solver_iterations), ("ls_iterations", ls_iterations)):
-    if not isinstance(value, (int, np.integer)) or isinstance(value, bool) or value < 1:
-      raise ValueError(f"{name}={value!r} must be an integer >= 1")
+  require_positive_int("solver_iterations", solver_iterations)
+  require_positive_int("ls_iterations", ls_iterations)
 
   arm = mujoco.MjSpec.from_file(str(MJCF_DIR / "panda.xml"))
   ee = mujoco.MjSpec.from_file(str(MJCF_DIR / f"ee_{ee_name}.xml"))
