@@ -31,17 +31,8 @@ import numpy as np
 from mujoco import mjx
 
 from mpvic_jax import robot
+from mpvic_jax.benchmarking import time_calls
 from mpvic_jax.env import EnvConfig, ImpedanceEnv
-
-
-def time_calls(fn, args, repeats):
-  jax.block_until_ready(fn(*args))  # warm-up
-  times = []
-  for _ in range(repeats):
-    start = time.perf_counter()
-    jax.block_until_ready(fn(*args))
-    times.append(time.perf_counter() - start)
-  return statistics.median(times), times
 
 
 def bench_env(backend, num_envs, steps, repeats, solver, seed=0):
@@ -53,7 +44,7 @@ def bench_env(backend, num_envs, steps, repeats, solver, seed=0):
   start = time.perf_counter()
   compiled = jax.jit(env.rollout).lower(state, stiffness).compile()
   compile_s = time.perf_counter() - start
-  median, _ = time_calls(compiled, (state, stiffness), repeats)
+  median = time_calls(compiled, (state, stiffness), repeats)["median_s"]
   physics_steps = num_envs * steps * env.config.control_steps * env.config.substeps
   return dict(kind=f"env[{env.backend}] solver {solver[0]}/{solver[1]}", num_envs=num_envs,
               compile_s=compile_s,
@@ -70,7 +61,7 @@ def bench_mjx_open_loop(num_envs, physics_steps, repeats, solver):
   start = time.perf_counter()
   compiled = jax.jit(jax.vmap(step)).lower(data).compile()
   compile_s = time.perf_counter() - start
-  median, _ = time_calls(compiled, (data,), repeats)
+  median = time_calls(compiled, (data,), repeats)["median_s"]
   return dict(kind=f"mjx open loop (no VIC) solver {solver[0]}/{solver[1]}", num_envs=num_envs,
               compile_s=compile_s,
               median_s=median, physics_steps_per_s=num_envs * physics_steps / median,

@@ -1,0 +1,125 @@
+"""Training speed of the PE model: time per epoch and samples/s against the device's FLOP floor.
+
+For each data size n (transitions; 10% held out as ``fit`` does) it compiles one
+``ProbabilisticEnsemble.train_epoch`` (compile time reported apart), runs a warm-up epoch, then
+times ``--repeats`` epochs (median, ``block_until_ready`` inside). One epoch = every member takes
+floor(0.9 n / batch) minibatches of ``batch`` rows from its bootstrap resample. Its FLOPs are
+3x the forward pass (forward + backward) of every member's rows; the floor is those FLOPs divided
+by the fastest matmul rate measured on the same device in the same run
+(``mpvic_jax.benchmarking.matmul_rate``). ``--fit`` also times a full ``fit`` to early stop on
+100 000 transitions of the ideal-impedance system with noise.
+
+Prints a table, then one JSON line.
+  python benchmarks/train_throughput.py                      # 10k, 100k, 1M; default model
+  python benchmarks/train_throughput.py --sizes 10000 100000 --fit
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+import mpvic_jax  # noqa: F401  (XLA flags first)
+
+import jax
+
+from mpvic_jax import analytic
+from mpvic_jax.benchmarking import (compile_timed, device_info, matmul_rate, print_table,
+                                    time_calls)
+from mpvic_jax.ensemble import (EnsembleConfig, Normaliser, ProbabilisticEnsemble,
+                                dataset_from_transitions)
+
+NOISE_STD = [1e-3] * 3 + [1e-2] * 3  # m, m/s
+
+
+def make_data(n, seed):
+  transitions = analytic.noisy_transitions(jax.random.PRNGKey(seed), n, NOISE_STD)
+  return dataset_from_transitions(*transitions)
+
+
+def bench_epoch(config, n, repeats, rate):
+  ensemble = ProbabilisticEnsemble(config)
+  data = make_data(n, seed=n)
+  train, _ = ensemble.split_holdout(data, jax.random.PRNGKey(0))
+  state = ensemble.init(jax.random.PRNGKey(1))
+  state = state.replace(normaliser=Normaliser.from_data(train))
+  bootstrap = ensemble.bootstrap_indices(jax.random.PRNGKey(2), len(train.inputs))
+  key = jax.random.PRNGKey(3)
+  compiled, compile_s = compile_timed(ensemble.train_epoch, state, train, bootstrap, key)
+  timing = time_calls(compiled, (state, train, bootstrap, key), repeats)
+  steps = len(train.inputs) // config.batch_size
+  rows_per_epoch = steps * config.batch_size  # per member
+  flops = 3 * config.forward_flops() * rows_per_epoch
+  floor_s = flops / rate
+  return {"n": n, "train_rows": len(train.inputs), "steps": steps, "compile_s": compile_s,
+          "epoch_s": timing["median_s"], "epoch_p90_s": timing["p90_s"],
+          "samples_per_s": rows_per_epoch / timing["median_s"],
+          "gflop_per_epoch": flops / 1e9, "floor_s": floor_s,
+          "x_floor": timing["median_s"] / floor_s,
+          "achieved_tflops": flops / timing["median_s"] / 1e12}
+
+
+def bench_fit(config, n):
+  ensemble = ProbabilisticEnsemble(config)
+  data = make_data(n, seed=7)
+  state = ensemble.init(jax.random.PRNGKey(0))
+  start = time.perf_counter()  # compiles train_epoch and evaluate for these shapes
+  ensemble.fit(state, data, jax.random.PRNGKey(1), max_epochs=1)
+  first_s = time.perf_counter() - start
+  start = time.perf_counter()
+  state, summary = ensemble.fit(state, data, jax.random.PRNGKey(1))
+  jax.block_until_ready(state.params)
+  wall = time.perf_counter() - start
+  return {"n": n, "fit_s": wall, "epochs": summary["epochs"],
+          "first_epoch_with_compile_s": first_s,
+          "holdout_mse": sum(summary["holdout_mse"]) / len(summary["holdout_mse"])}
+
+
+def main():
+  parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+  parser.add_argument("--sizes", nargs="+", type=int, default=[10_000, 100_000, 1_000_000])
+  parser.add_argument("--repeats", type=int, default=5, help="timed epochs per size")
+  parser.add_argument("--batch-size", type=int, default=EnsembleConfig.batch_size)
+  parser.add_argument("--precision", nargs="+", default=["highest"],
+                      choices=["highest", "tf32", "bf16"])
+  parser.add_argument("--fit", action="store_true", help="also time fit() to early stop on 100k")
+  args = parser.parse_args()
+  if args.repeats < 1 or args.batch_size < 1 or min(args.sizes) < 1:
+    parser.error("--repeats, --batch-size and --sizes must be >= 1")
+  if min(args.sizes) * 0.9 < args.batch_size:
+    parser.error(f"every size must leave >= --batch-size={args.batch_size} training rows")
+
+  rows, fits, rates = [], [], {}
+  for precision in args.precision:
+    rates[precision] = matmul_rate(precision)
+    print(f"matmul floor rate [{precision}]: {rates[precision]['flops_per_s'] / 1e12:.3f} TFLOP/s "
+          f"at shape {rates[precision]['shape']}", flush=True)
+    config = EnsembleConfig(batch_size=args.batch_size, matmul_precision=precision)
+    for n in args.sizes:
+      rows.append({"precision": precision, **bench_epoch(config, n, args.repeats,
+                                                         rates[precision]["flops_per_s"])})
+      print(rows[-1], flush=True)
+    if args.fit:
+      fits.append({"precision": precision, **bench_fit(config, 100_000)})
+      print(fits[-1], flush=True)
+
+  info = device_info()
+  print(f"\nDevice: {info['device']} ({info['platform']}), jax {info['jax']}; model "
+        f"{EnsembleConfig.num_members} x {EnsembleConfig.hidden_sizes}, batch {args.batch_size}")
+  print_table(rows, [("precision", "precision", "s"), ("n", "transitions", "d"),
+                     ("steps", "steps/epoch", "d"), ("compile_s", "compile s", ".1f"),
+                     ("epoch_s", "epoch s", ".4f"), ("samples_per_s", "samples/s", ",.0f"),
+                     ("floor_s", "floor s", ".4f"), ("x_floor", "x floor", ".2f"),
+                     ("achieved_tflops", "TFLOP/s", ".3f")])
+  if fits:
+    print()
+    print_table(fits, [("precision", "precision", "s"), ("n", "transitions", "d"),
+                       ("epochs", "epochs", "d"), ("fit_s", "fit s", ".1f"),
+                       ("holdout_mse", "holdout mse", ".4f")])
+  print(json.dumps({"benchmark": "train_throughput", **info, "matmul_rates": rates,
+                    "batch_size": args.batch_size, "rows": rows, "fits": fits}))
+
+
+if __name__ == "__main__":
+  main()

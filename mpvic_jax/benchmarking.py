@@ -1,0 +1,92 @@
+"""Timing helpers shared by ``benchmarks/``: warm-up excluded, ``block_until_ready`` inside the
+timed region, medians over repeats; and the measured matmul rate that the FLOP floors use."""
+
+from __future__ import annotations
+
+import os
+import platform
+import statistics
+import time
+from typing import Callable, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from mpvic_jax.ensemble import _dot_settings
+
+
+def compile_timed(fn: Callable, *args) -> tuple[Callable, float]:
+  """``jax.jit(fn)`` lowered and compiled for ``args``; returns (compiled, compile seconds)."""
+  start = time.perf_counter()
+  compiled = jax.jit(fn).lower(*args).compile()
+  return compiled, time.perf_counter() - start
+
+
+def time_calls(fn: Callable, args: Sequence, repeats: int, warmup: int = 1) -> dict:
+  """Calls ``fn(*args)`` ``warmup`` times untimed, then ``repeats`` times timed.
+
+  Returns median, p90, min (s) and the list of times.
+  """
+  for _ in range(warmup):
+    jax.block_until_ready(fn(*args))
+  times = []
+  for _ in range(repeats):
+    start = time.perf_counter()
+    jax.block_until_ready(fn(*args))
+    times.append(time.perf_counter() - start)
+  return {"median_s": statistics.median(times), "p90_s": float(np.percentile(times, 90)),
+          "min_s": min(times), "times_s": times}
+
+
+def matmul_rate(precision: str = "highest", repeats: int = 10) -> dict:
+  """The fastest float32-in/out matmul rate (FLOP/s) measured on the default device.
+
+  Tries square matmuls and the ensemble's own layer shape ([5, rows, 256] x [5, 256, 256]) at
+  ``precision`` ('highest', 'tf32' or 'bf16' as in ``EnsembleConfig``) and returns the best, with
+  the shape that reached it. This is the rate the benchmarks' FLOP floors divide by.
+  """
+  dot_precision, operand_dtype = _dot_settings(precision)
+  on_cpu = jax.default_backend() == "cpu"
+  shapes = [(1, 1024, 1024, 1024), (1, 2048, 2048, 2048), (5, 4096, 256, 256)]
+  if not on_cpu:
+    shapes += [(1, 8192, 8192, 8192), (5, 65536, 256, 256)]
+  best = {"flops_per_s": 0.0}
+  for batch, m, k, n in shapes:
+    key_a, key_b = jax.random.split(jax.random.PRNGKey(0))
+    a = jax.random.normal(key_a, (batch, m, k), jnp.float32)
+    b = jax.random.normal(key_b, (batch, k, n), jnp.float32)
+
+    def mm(a, b):
+      if operand_dtype is not None:
+        a, b = a.astype(operand_dtype), b.astype(operand_dtype)
+      return jnp.einsum("bmk,bkn->bmn", a, b, precision=dot_precision,
+                        preferred_element_type=jnp.float32)
+
+    compiled, _ = compile_timed(mm, a, b)
+    timing = time_calls(compiled, (a, b), repeats)
+    rate = 2.0 * batch * m * k * n / timing["median_s"]
+    if rate > best["flops_per_s"]:
+      best = {"flops_per_s": rate, "shape": [batch, m, k, n], "precision": precision}
+  return best
+
+
+def device_info() -> dict:
+  device = jax.devices()[0]
+  return {"device": device.device_kind, "platform": jax.default_backend(),
+          "device_count": jax.device_count(), "cpu_threads": os.cpu_count(),
+          "jax": jax.__version__, "host": platform.node(),
+          "xla_flags": os.environ.get("XLA_FLAGS", "")}
+
+
+def print_table(rows: list[dict], columns: list[tuple[str, str, str]]) -> None:
+  """Prints ``rows`` with ``columns`` = [(key, header, format spec), ...]."""
+  widths = [max(len(header), 10) for _, header, _ in columns]
+  print("  ".join(f"{header:>{w}s}" for (_, header, _), w in zip(columns, widths)))
+  print("  ".join("-" * w for w in widths))
+  for row in rows:
+    cells = []
+    for (key, _, spec), w in zip(columns, widths):
+      value = row.get(key, "")
+      cells.append(f"{value:>{w}{spec}}" if value != "" else " " * w)
+    print("  ".join(cells))

@@ -1,0 +1,470 @@
+"""Probabilistic ensemble (PE) model of the Cartesian impedance dynamics, and its training.
+
+The model maps one transition's inputs ``x = [s (6), K (3), f (3), s_r (3)]`` (``input_dim`` = 15:
+TCP position m and velocity m/s relative to home, stiffness N/m, sensed force N, target m) to a
+Gaussian over the state change ``Δs = s' - s`` (``output_dim`` = 6). It is an ensemble of B
+probabilistic MLPs (PETS, Chua et al. 2018) held as stacked ``[B, in, out]`` weights and evaluated
+in one batched matmul per layer. Each member outputs a mean and a log-variance, the latter
+soft-bounded between learnable per-member limits (init max 0.5, min -10).
+
+Inputs and targets are normalised with statistics of the training data (``Normaliser``, fixed
+during training, refitted by ``fit``); ``predict`` returns means and variances in physical units.
+
+Training (``train_epoch``): Gaussian NLL (PETS form, ``(μ - y)² e^{-log σ²} + log σ²`` averaged
+over samples and outputs, per member) + ``logvar_bound_weight · Σ(max_logvar - min_logvar)`` +
+``weight_decay · Σ‖W‖²``, minimised with optax Adam; each member draws minibatches from its own
+bootstrap resample; one epoch (shuffle + all minibatches) is one ``lax.scan``. A minibatch whose
+loss or gradient is not finite is skipped (parameters and optimiser state unchanged) and counted.
+``fit`` splits off a holdout set, refits the normaliser, and runs epochs until no member's holdout
+MSE improved by ``improvement_threshold`` (relative) for ``patience`` epochs, keeping each member's
+best parameters.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any, Callable, NamedTuple
+
+import flax.linen as nn
+import flax.struct
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from mpvic_jax._checks import require_positive_int
+
+PRECISIONS = ("highest", "tf32", "bf16")
+LOG_2PI = math.log(2.0 * math.pi)
+
+
+@dataclasses.dataclass(frozen=True)
+class EnsembleConfig:
+  """Static configuration of the PE model and its training (validated on construction).
+
+  Attributes:
+    num_members: B, ensemble members (>= 2 for an epistemic variance).
+    hidden_sizes: widths of the hidden layers (SiLU after each).
+    input_dim, output_dim: widths of x and Δs.
+    batch_size: minibatch per member and step. 256 keeps 390 Adam steps per epoch at 100 000
+      transitions (enough updates per epoch for early stopping to act on) while each layer's
+      matmul is B x 256 rows, large enough to keep a GPU busy.
+    learning_rate: Adam step size.
+    weight_decay: L2 coefficient on the weight matrices (not biases or log-variance limits).
+    logvar_bound_weight: weight of Σ(max_logvar - min_logvar) in the loss.
+    holdout_fraction: share of the data ``fit`` holds out for early stopping, in (0, 0.5].
+    max_epochs: most epochs ``fit`` runs.
+    patience: epochs without improvement before ``fit`` stops.
+    improvement_threshold: relative holdout-MSE decrease that counts as improvement.
+    matmul_precision: 'highest' (full float32), 'tf32' (XLA's default for float32 on GPU) or
+      'bf16' (bfloat16 operands, float32 accumulation). Training uses it too; 'highest' is exact
+      on every device.
+  """
+  num_members: int = 5
+  hidden_sizes: tuple[int, ...] = (256, 256, 256)
+  input_dim: int = 15
+  output_dim: int = 6
+  batch_size: int = 256
+  learning_rate: float = 1e-3
+  weight_decay: float = 5e-5
+  logvar_bound_weight: float = 0.01
+  holdout_fraction: float = 0.1
+  max_epochs: int = 200
+  patience: int = 5
+  improvement_threshold: float = 0.01
+  matmul_precision: str = "highest"
+
+  def __post_init__(self):
+    for name in ("num_members", "input_dim", "output_dim", "batch_size", "max_epochs", "patience"):
+      require_positive_int(name, getattr(self, name))
+    if self.num_members < 2:
+      raise ValueError(f"num_members={self.num_members} must be >= 2 (eq. (6) needs B - 1 > 0)")
+    if not isinstance(self.hidden_sizes, tuple) or not self.hidden_sizes:
+      raise ValueError(f"hidden_sizes={self.hidden_sizes!r} must be a non-empty tuple of ints >= 1")
+    for width in self.hidden_sizes:
+      require_positive_int("hidden_sizes[i]", width)
+    _require_float("learning_rate", self.learning_rate, 0.0, math.inf, low_open=True)
+    _require_float("weight_decay", self.weight_decay, 0.0, math.inf)
+    _require_float("logvar_bound_weight", self.logvar_bound_weight, 0.0, math.inf)
+    _require_float("holdout_fraction", self.holdout_fraction, 0.0, 0.5, low_open=True)
+    _require_float("improvement_threshold", self.improvement_threshold, 0.0, 1.0)
+    if self.matmul_precision not in PRECISIONS:
+      raise ValueError(f"matmul_precision={self.matmul_precision!r} must be one of {PRECISIONS}")
+
+  def forward_flops(self) -> int:
+    """Multiply-add FLOPs (2 per MAC) of one input through all members."""
+    widths = (self.input_dim, *self.hidden_sizes, 2 * self.output_dim)
+    return 2 * self.num_members * sum(a * b for a, b in zip(widths[:-1], widths[1:]))
+
+
+def _require_float(name, value, low, high, low_open=False):
+  ok = isinstance(value, (int, float, np.floating)) and not isinstance(value, bool)
+  ok = ok and math.isfinite(value) and (value > low if low_open else value >= low) and value <= high
+  if not ok:
+    bracket = "(" if low_open else "["
+    raise ValueError(f"{name}={value!r} must be a finite number in {bracket}{low}, {high}]")
+
+
+class Dataset(NamedTuple):
+  """Model-learning data. inputs: (n, input_dim); targets: (n, output_dim) state changes Δs."""
+  inputs: jax.Array
+  targets: jax.Array
+
+
+def model_inputs(obs, stiffness, force, target) -> jax.Array:
+  """Concatenates (..., 6), (..., 3), (..., 3), (..., 3) into the model input (..., 15)."""
+  return jnp.concatenate([obs, stiffness, force, target], axis=-1)
+
+
+def dataset_from_transitions(obs, stiffness, force, target, next_obs) -> Dataset:
+  """A ``Dataset`` from transition arrays of shape (n, ...) (e.g. ``env.Transition`` fields)."""
+  obs = jnp.asarray(obs, jnp.float32)
+  inputs = model_inputs(obs, jnp.asarray(stiffness, jnp.float32), jnp.asarray(force, jnp.float32),
+                        jnp.asarray(target, jnp.float32))
+  return Dataset(inputs, jnp.asarray(next_obs, jnp.float32) - obs)
+
+
+@flax.struct.dataclass
+class Normaliser:
+  """Per-feature statistics (training data): inputs (input_dim,), targets (output_dim,)."""
+  input_mean: jax.Array
+  input_std: jax.Array
+  target_mean: jax.Array
+  target_std: jax.Array
+
+  @classmethod
+  def identity(cls, input_dim: int, output_dim: int) -> "Normaliser":
+    return cls(jnp.zeros(input_dim), jnp.ones(input_dim), jnp.zeros(output_dim), jnp.ones(output_dim))
+
+  @classmethod
+  def from_data(cls, data: Dataset) -> "Normaliser":
+    """Mean and std of each feature; a (near-)constant feature gets std 1."""
+    def stats(a):
+      mean, std = jnp.mean(a, axis=0), jnp.std(a, axis=0)
+      return mean, jnp.where(std < 1e-6, 1.0, std)
+    return cls(*stats(data.inputs), *stats(data.targets))
+
+
+@flax.struct.dataclass
+class EnsembleState:
+  """Everything training changes.
+
+  Attributes:
+    params: flax parameters of ``EnsembleMLP`` (kernels (B, in, out), biases (B, out),
+      max_logvar / min_logvar (B, output_dim)).
+    normaliser: ``Normaliser`` used by ``predict``.
+    opt_state: optax Adam state.
+    steps: Adam updates applied (int32).
+    skipped_steps: minibatches skipped because loss or gradient was not finite (int32).
+    epochs: epochs trained (int32).
+  """
+  params: Any
+  normaliser: Normaliser
+  opt_state: Any
+  steps: jax.Array
+  skipped_steps: jax.Array
+  epochs: jax.Array
+
+
+def _dot_settings(precision: str):
+  if precision == "highest":
+    return jax.lax.Precision.HIGHEST, None
+  if precision == "tf32":
+    return jax.lax.Precision.DEFAULT, None
+  return jax.lax.Precision.DEFAULT, jnp.bfloat16
+
+
+class EnsembleDense(nn.Module):
+  """B independent dense layers: (B, n, in) -> (B, n, features) in one batched matmul."""
+  num_members: int
+  features: int
+  precision: str = "highest"
+
+  @nn.compact
+  def __call__(self, x):
+    init = nn.initializers.variance_scaling(1.0, "fan_in", "truncated_normal", in_axis=-2,
+                                            out_axis=-1, batch_axis=(0,))
+    kernel = self.param("kernel", init, (self.num_members, x.shape[-1], self.features))
+    bias = self.param("bias", nn.initializers.zeros, (self.num_members, self.features))
+    precision, operand_dtype = _dot_settings(self.precision)
+    if operand_dtype is not None:
+      x, kernel = x.astype(operand_dtype), kernel.astype(operand_dtype)
+    y = jnp.einsum("bni,bio->bno", x, kernel, precision=precision,
+                   preferred_element_type=jnp.float32)
+    return y + bias[:, None, :]
+
+
+class EnsembleMLP(nn.Module):
+  """Normalised inputs (B, n, in) -> normalised means (B, n, out) and log-variances (B, n, out)."""
+  num_members: int
+  hidden_sizes: tuple[int, ...]
+  output_dim: int
+  precision: str = "highest"
+
+  @nn.compact
+  def __call__(self, x):
+    for width in self.hidden_sizes:
+      x = nn.silu(EnsembleDense(self.num_members, width, self.precision)(x))
+    out = EnsembleDense(self.num_members, 2 * self.output_dim, self.precision)(x)
+    mean, raw_logvar = jnp.split(out, 2, axis=-1)
+    shape = (self.num_members, self.output_dim)
+    max_logvar = self.param("max_logvar", nn.initializers.constant(0.5), shape)[:, None, :]
+    min_logvar = self.param("min_logvar", nn.initializers.constant(-10.0), shape)[:, None, :]
+    logvar = max_logvar - nn.softplus(max_logvar - raw_logvar)
+    logvar = min_logvar + nn.softplus(logvar - min_logvar)
+    return mean, logvar
+
+
+class ProbabilisticEnsemble:
+  """The PE model: ``init``, ``predict``, ``train_epoch``, ``evaluate``, ``fit`` (see module doc).
+
+  The methods are pure functions of their array arguments; jit them (``fit`` does) with the
+  ensemble closed over: ``jax.jit(ensemble.predict)``.
+  """
+
+  def __init__(self, config: EnsembleConfig = EnsembleConfig()):
+    self.config = config
+    self.network = EnsembleMLP(config.num_members, config.hidden_sizes, config.output_dim,
+                               config.matmul_precision)
+    self.optimizer = optax.adam(config.learning_rate)
+    self._jit_train_epoch = jax.jit(self.train_epoch)
+    self._jit_evaluate = jax.jit(self.evaluate)
+    self._jit_keep_best = jax.jit(_keep_best)
+
+  # ---------------------------------------------------------------- model
+  def init(self, key: jax.Array) -> EnsembleState:
+    """Fresh parameters (identity normaliser) and optimiser state."""
+    c = self.config
+    params = self.network.init(key, jnp.zeros((c.num_members, 1, c.input_dim)))
+    zero = jnp.zeros((), jnp.int32)
+    return EnsembleState(params, Normaliser.identity(c.input_dim, c.output_dim),
+                         self.optimizer.init(params), zero, zero, zero)
+
+  def _check_width(self, x: jax.Array) -> None:
+    if x.ndim < 1 or x.shape[-1] != self.config.input_dim:
+      raise ValueError(f"model input has shape {x.shape}; its last axis must be input_dim="
+                       f"{self.config.input_dim} ([s (6), K (3), f (3), s_r (3)])")
+
+  def predict_normalised(self, params, normaliser: Normaliser, x: jax.Array):
+    """x (B, n, in) in physical units -> normalised means and log-variances (B, n, out)."""
+    xn = (x - normaliser.input_mean) / normaliser.input_std
+    return self.network.apply(params, xn)
+
+  def predict(self, state: EnsembleState, x: jax.Array,
+              per_member: bool = False) -> tuple[jax.Array, jax.Array]:
+    """Per-member Gaussian over Δs, physical units.
+
+    Args:
+      state: ``EnsembleState`` (only params and normaliser are read).
+      x: (..., input_dim), which every member sees; or, with ``per_member=True``,
+        (B, n, input_dim) where member b sees x[b] (trajectory sampling).
+      per_member: static; see ``x``.
+    Returns:
+      mean, var: (B, ..., output_dim) (B, n, output_dim with ``per_member``).
+    """
+    x = jnp.asarray(x, jnp.float32)
+    self._check_width(x)
+    b = self.config.num_members
+    if per_member:
+      if x.ndim != 3 or x.shape[0] != b:
+        raise ValueError(f"per_member input has shape {x.shape}; expected (num_members={b}, n, "
+                         f"{self.config.input_dim})")
+      xb, batch_shape = x, x.shape[1:2]
+    else:
+      batch_shape = x.shape[:-1]
+      flat = x.reshape(1, -1, x.shape[-1])
+      xb = jnp.broadcast_to(flat, (b, *flat.shape[1:]))
+    mean_n, logvar_n = self.predict_normalised(state.params, state.normaliser, xb)
+    nz = state.normaliser
+    mean = mean_n * nz.target_std + nz.target_mean
+    var = jnp.exp(logvar_n) * nz.target_std ** 2
+    shape = (b, *batch_shape, self.config.output_dim)
+    return mean.reshape(shape), var.reshape(shape)
+
+  # ---------------------------------------------------------------- training
+  def _loss(self, params, normaliser: Normaliser, x, y):
+    """x (B, m, in), y (B, m, out) physical. Returns (scalar loss, (per-member nll, mse))."""
+    mean_n, logvar_n = self.predict_normalised(params, normaliser, x)
+    yn = (y - normaliser.target_mean) / normaliser.target_std
+    sq = (mean_n - yn) ** 2
+    nll_member = jnp.mean(sq * jnp.exp(-logvar_n) + logvar_n, axis=(1, 2))  # (B,)
+    p = params["params"]
+    bound = jnp.sum(p["max_logvar"]) - jnp.sum(p["min_logvar"])
+    l2 = sum(jnp.sum(leaf ** 2) for path, leaf in jax.tree_util.tree_leaves_with_path(p)
+             if path[-1].key == "kernel")
+    loss = jnp.sum(nll_member) + self.config.logvar_bound_weight * bound
+    loss = loss + self.config.weight_decay * l2
+    return loss, (nll_member, jnp.mean(sq, axis=(1, 2)))
+
+  def train_epoch(self, state: EnsembleState, data: Dataset, bootstrap: jax.Array,
+                  key: jax.Array) -> tuple[EnsembleState, dict]:
+    """One epoch: every member shuffles its bootstrap indices and takes all full minibatches.
+
+    Args:
+      state: current ``EnsembleState`` (its normaliser is used, not changed).
+      data: training ``Dataset`` with n rows.
+      bootstrap: (B, n) int32 row indices of each member's resample (``bootstrap_indices``).
+      key: PRNG key of this epoch's shuffles.
+    Returns:
+      (new state, metrics): ``loss`` (mean over minibatches), ``train_nll``/``train_mse`` (B,)
+      (normalised units, means over minibatches), ``skipped`` (minibatches skipped this epoch).
+    """
+    c = self.config
+    n = bootstrap.shape[1]
+    steps = n // c.batch_size
+    shuffled = jax.vmap(jax.random.permutation)(jax.random.split(key, c.num_members), bootstrap)
+    batches = shuffled[:, :steps * c.batch_size].reshape(c.num_members, steps, c.batch_size)
+    batches = jnp.swapaxes(batches, 0, 1)  # (steps, B, batch)
+    grad_fn = jax.value_and_grad(self._loss, has_aux=True)
+
+    def minibatch(carry, idx):
+      params, opt_state, skipped = carry
+      (loss, (nll, mse)), grads = grad_fn(params, state.normaliser, data.inputs[idx],
+                                          data.targets[idx])
+      updates, new_opt_state = self.optimizer.update(grads, opt_state, params)
+      new_params = optax.apply_updates(params, updates)
+      finite = jnp.isfinite(loss) & _all_finite(grads)
+      keep = lambda new, old: jax.tree.map(lambda a, b: jnp.where(finite, a, b), new, old)
+      carry = (keep(new_params, params), keep(new_opt_state, opt_state),
+               skipped + (~finite).astype(jnp.int32))
+      return carry, (jnp.where(finite, loss, 0.0), jnp.where(finite, nll, 0.0),
+                     jnp.where(finite, mse, 0.0), finite)
+
+    (params, opt_state, skipped), (loss, nll, mse, finite) = jax.lax.scan(
+        minibatch, (state.params, state.opt_state, jnp.zeros((), jnp.int32)), batches)
+    used = jnp.maximum(jnp.sum(finite), 1)
+    metrics = {"loss": jnp.sum(loss) / used, "train_nll": jnp.sum(nll, 0) / used,
+               "train_mse": jnp.sum(mse, 0) / used, "skipped": skipped}
+    new_state = state.replace(params=params, opt_state=opt_state,
+                              steps=state.steps + steps - skipped,
+                              skipped_steps=state.skipped_steps + skipped, epochs=state.epochs + 1)
+    return new_state, metrics
+
+  def evaluate(self, state: EnsembleState, data: Dataset) -> dict:
+    """Per-member scores on ``data``: ``mse`` (normalised units), ``nll`` (full Gaussian NLL per
+    output, normalised units) and ``mse_physical`` (B, output_dim) in physical units²."""
+    b = self.config.num_members
+    x = jnp.broadcast_to(data.inputs, (b, *data.inputs.shape))
+    mean_n, logvar_n = self.predict_normalised(state.params, state.normaliser, x)
+    nz = state.normaliser
+    yn = (data.targets - nz.target_mean) / nz.target_std
+    sq = (mean_n - yn) ** 2
+    nll = 0.5 * jnp.mean(sq * jnp.exp(-logvar_n) + logvar_n + LOG_2PI, axis=(1, 2))
+    return {"mse": jnp.mean(sq, axis=(1, 2)), "nll": nll,
+            "mse_physical": jnp.mean(sq, axis=1) * nz.target_std ** 2}
+
+  def bootstrap_indices(self, key: jax.Array, n: int) -> jax.Array:
+    """(B, n) int32: each member's resample of n rows with replacement."""
+    return jax.random.randint(key, (self.config.num_members, n), 0, n, dtype=jnp.int32)
+
+  def check_data(self, data: Dataset, name: str = "data") -> None:
+    """Raises ValueError (before any compile) for data the model cannot train on."""
+    c = self.config
+    inputs, targets = np.asarray(data.inputs), np.asarray(data.targets)
+    if inputs.ndim != 2 or inputs.shape[1] != c.input_dim:
+      raise ValueError(f"{name}.inputs has shape {inputs.shape}; expected (n, {c.input_dim})")
+    if targets.ndim != 2 or targets.shape[1] != c.output_dim:
+      raise ValueError(f"{name}.targets has shape {targets.shape}; expected (n, {c.output_dim})")
+    if len(inputs) != len(targets):
+      raise ValueError(f"{name}: {len(inputs)} inputs but {len(targets)} targets")
+    if len(inputs) == 0:
+      raise ValueError(f"{name} is empty (0 transitions)")
+    for field, array in (("inputs", inputs), ("targets", targets)):
+      bad = ~np.isfinite(array)
+      if bad.any():
+        rows = np.unique(np.nonzero(bad)[0])
+        raise ValueError(f"{name}.{field} has {len(rows)} row(s) with non-finite values "
+                         f"(first: row {rows[0]}); drop them before training")
+
+  def split_holdout(self, data: Dataset, key: jax.Array) -> tuple[Dataset, Dataset]:
+    """Random (train, holdout) split; holdout has ceil(holdout_fraction * n) >= 1 rows."""
+    n = len(data.inputs)
+    n_hold = max(1, math.ceil(self.config.holdout_fraction * n))
+    perm = jax.random.permutation(key, n)
+    take = lambda idx: Dataset(data.inputs[idx], data.targets[idx])
+    return take(perm[n_hold:]), take(perm[:n_hold])
+
+  def fit(self, state: EnsembleState, data: Dataset, key: jax.Array,
+          progress: Callable[[int, dict], None] | None = None,
+          max_epochs: int | None = None) -> tuple[EnsembleState, dict]:
+    """Trains to early stop on a holdout split of ``data`` (see module doc).
+
+    Args:
+      state: starting ``EnsembleState`` (warm start: parameters and Adam moments are kept).
+      data: all transitions; ``holdout_fraction`` of them are held out.
+      key: PRNG key; same key and data give the same result.
+      progress: optional ``progress(epoch, metrics)`` called after every epoch (host floats).
+      max_epochs: overrides ``config.max_epochs`` for this call.
+    Returns:
+      (state with each member's best parameters, summary dict: epochs, best holdout mse/nll per
+      member, skipped minibatches, history of per-epoch means).
+    """
+    c = self.config
+    max_epochs = c.max_epochs if max_epochs is None else max_epochs
+    require_positive_int("max_epochs", max_epochs)
+    self.check_data(data)
+    data = Dataset(jnp.asarray(data.inputs, jnp.float32), jnp.asarray(data.targets, jnp.float32))
+    n = len(data.inputs)
+    n_train = n - max(1, math.ceil(c.holdout_fraction * n))
+    if n_train < c.batch_size:
+      raise ValueError(f"batch_size={c.batch_size} is larger than the {n_train} training "
+                       f"transitions left after holding out {c.holdout_fraction:.0%} of {n}")
+    key_split, key_boot, key_epochs = jax.random.split(key, 3)
+    train, hold = self.split_holdout(data, key_split)
+    state = state.replace(normaliser=Normaliser.from_data(train))
+    bootstrap = self.bootstrap_indices(key_boot, n_train)
+    best_params = state.params
+    best = self._jit_evaluate(state, hold)
+    best_mse = best["mse"]
+    history, since_improved, skipped = [], 0, 0
+    for epoch, epoch_key in enumerate(jax.random.split(key_epochs, max_epochs)):
+      state, train_metrics = self._jit_train_epoch(state, train, bootstrap, epoch_key)
+      scores = self._jit_evaluate(state, hold)
+      best_params, best_mse, improved = self._jit_keep_best(
+          state.params, best_params, scores["mse"], best_mse, c.improvement_threshold)
+      row = {"epoch": epoch + 1, "loss": float(train_metrics["loss"]),
+             "train_mse": float(jnp.mean(train_metrics["train_mse"])),
+             "holdout_mse": float(jnp.mean(scores["mse"])),
+             "holdout_nll": float(jnp.mean(scores["nll"])),
+             "skipped": int(train_metrics["skipped"])}
+      skipped += row["skipped"]
+      history.append(row)
+      if progress is not None:
+        progress(epoch + 1, row)
+      since_improved = 0 if bool(jnp.any(improved)) else since_improved + 1
+      if since_improved >= c.patience:
+        break
+    state = state.replace(params=best_params)
+    final = self._jit_evaluate(state, hold)
+    summary = {"epochs": len(history), "train_size": n_train, "holdout_size": n - n_train,
+               "holdout_mse": np.asarray(final["mse"]).tolist(),
+               "holdout_nll": np.asarray(final["nll"]).tolist(),
+               "skipped_minibatches": skipped, "history": history}
+    return state, summary
+
+
+def _keep_best(params, best_params, mse, best_mse, threshold):
+  """Per member: take ``params`` where its holdout mse improved by ``threshold`` (relative)."""
+  improved = (best_mse - mse) > threshold * jnp.abs(best_mse)
+  improved = improved | ~jnp.isfinite(best_mse) & jnp.isfinite(mse)
+
+  def select(new, old):  # every parameter has the member axis first
+    return jnp.where(improved.reshape((-1,) + (1,) * (new.ndim - 1)), new, old)
+
+  return jax.tree.map(select, params, best_params), jnp.where(improved, mse, best_mse), improved
+
+
+def _all_finite(tree) -> jax.Array:
+  return jnp.all(jnp.stack([jnp.all(jnp.isfinite(leaf)) for leaf in jax.tree.leaves(tree)]))
+
+
+def epistemic_variance(means: jax.Array) -> jax.Array:
+  """Eq. (6): unbiased variance over members (axis 0, B - 1 denominator) of the member means."""
+  return jnp.var(means, axis=0, ddof=1)
+
+
+def total_variance(means: jax.Array, variances: jax.Array) -> jax.Array:
+  """Predictive variance of the equal-weight mixture of the members' Gaussians (law of total
+  variance): mean aleatoric variance + (biased) spread of the means. Inputs (B, ..., d)."""
+  return jnp.mean(variances, axis=0) + jnp.var(means, axis=0)

@@ -1,0 +1,171 @@
+"""The PE model against a system with known dynamics and known noise.
+
+The known system is the ideal impedance (``analytic.ideal_impedance_step``, itself checked against
+a fine numerical integration below) with Gaussian noise of known standard deviation added to the
+next state. One small ensemble is fitted once per module.
+"""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from mpvic_jax import analytic
+from mpvic_jax.analytic import ideal_impedance_step
+from mpvic_jax.ensemble import (Dataset, EnsembleConfig, ProbabilisticEnsemble,
+                                dataset_from_transitions, epistemic_variance, model_inputs,
+                                total_variance)
+
+NOISE_STD = np.array([1e-2] * 3 + [1e-1] * 3, np.float32)  # m, m/s
+
+
+STIFFNESS_RANGE = (100.0, 400.0)  # N/m: a range a small model fits in seconds
+
+
+def sample_inputs(seed, n, scale=1.0):
+  """Random (obs, K, force, target); ``scale`` > 1 leaves the training distribution."""
+  return analytic.random_inputs(jax.random.PRNGKey(seed), n, STIFFNESS_RANGE, scale)
+
+
+def noisy_dataset(seed, n):
+  transitions = analytic.noisy_transitions(jax.random.PRNGKey(seed), n, NOISE_STD, STIFFNESS_RANGE)
+  return dataset_from_transitions(*transitions)
+
+
+def test_analytic_step_matches_numerical_integration():
+  obs, _, force, target = sample_inputs(3, 8)
+  stiffness = np.array([0.0, 1e-4, 1.0, 50.0, 400.0, 1000.0, 3000.0, 2.0], np.float32)[:, None]
+  stiffness = np.repeat(stiffness, 3, 1)
+  obs, force, target = (np.asarray(a, np.float64) for a in (obs, force, target))
+  x, v = obs[:, :3], obs[:, 3:]
+  dt, steps = 0.1, 20000
+  h = dt / steps
+  for _ in range(steps):  # semi-implicit Euler, M = 1, D = 2 sqrt(K)
+    v = v + h * (-stiffness * (x - target) - 2 * np.sqrt(stiffness) * v + force)
+    x = x + h * v
+  expected = np.concatenate([x, v], 1)
+  got = np.asarray(ideal_impedance_step(obs, stiffness, force, target, dt=dt))
+  np.testing.assert_allclose(got, expected, atol=2e-4, rtol=2e-3)
+
+
+@pytest.fixture(scope="module")
+def fitted():
+  config = EnsembleConfig(num_members=3, hidden_sizes=(64, 64), batch_size=256, max_epochs=60)
+  ensemble = ProbabilisticEnsemble(config)
+  data = noisy_dataset(0, 16000)
+  state, summary = ensemble.fit(ensemble.init(jax.random.PRNGKey(0)), data, jax.random.PRNGKey(1))
+  return ensemble, state, summary
+
+
+def test_fit_recovers_mean_dynamics_and_noise_variance(fitted):
+  ensemble, state, summary = fitted
+  assert summary["epochs"] >= 5 and summary["skipped_minibatches"] == 0
+  obs, stiffness, force, target = sample_inputs(5, 4000)
+  true_delta = np.asarray(ideal_impedance_step(obs, stiffness, force, target)) - obs
+  mean, var = ensemble.predict(state, model_inputs(obs, stiffness, force, target))
+  assert mean.shape == var.shape == (3, 4000, 6)
+  rms_error = np.sqrt(np.mean((np.asarray(mean).mean(0) - true_delta) ** 2, axis=0))
+  assert np.all(rms_error < 0.35 * NOISE_STD), rms_error / NOISE_STD
+  variance_ratio = np.asarray(var).mean(axis=(0, 1)) / NOISE_STD ** 2
+  assert np.all(np.abs(variance_ratio - 1.0) < 0.2), variance_ratio
+
+
+def test_epistemic_variance_small_inside_and_large_outside(fitted):
+  ensemble, state, _ = fitted
+  inside = model_inputs(*sample_inputs(6, 2000))
+  outside = model_inputs(*sample_inputs(6, 2000, scale=4.0))
+  epi_in = np.asarray(epistemic_variance(ensemble.predict(state, inside)[0])).mean(0)
+  epi_out = np.asarray(epistemic_variance(ensemble.predict(state, outside)[0])).mean(0)
+  assert np.all(epi_in < 0.25 * NOISE_STD ** 2), epi_in / NOISE_STD ** 2
+  assert np.all(epi_out > 10.0 * epi_in), epi_out / epi_in
+
+
+def test_predict_per_member_matches_shared_input(fitted):
+  ensemble, state, _ = fitted
+  x = model_inputs(*sample_inputs(7, 10)).reshape(2, 5, 15)
+  mean, var = ensemble.predict(state, x)
+  assert mean.shape == (3, 2, 5, 6)
+  stacked = jnp.broadcast_to(x.reshape(1, 10, 15), (3, 10, 15))
+  mean_pm, var_pm = ensemble.predict(state, stacked, per_member=True)
+  np.testing.assert_allclose(mean_pm, mean.reshape(3, 10, 6), rtol=1e-6, atol=1e-7)
+  np.testing.assert_allclose(var_pm, var.reshape(3, 10, 6), rtol=1e-6, atol=1e-10)
+  with pytest.raises(ValueError, match="input_dim=15"):
+    ensemble.predict(state, jnp.zeros((4, 14)))
+  with pytest.raises(ValueError, match="num_members=3"):
+    ensemble.predict(state, jnp.zeros((2, 4, 15)), per_member=True)
+
+
+def test_variance_formulas_against_direct_computation():
+  rng = np.random.default_rng(8)
+  means = rng.normal(size=(5, 7, 6))
+  variances = rng.uniform(0.1, 2.0, size=(5, 7, 6))
+  mean_bar = means.mean(0)
+  np.testing.assert_allclose(epistemic_variance(jnp.asarray(means)),
+                             ((means - mean_bar) ** 2).sum(0) / 4, rtol=1e-5)
+  # Total variance = variance of samples of the equal-weight mixture (Monte Carlo).
+  member = rng.integers(0, 5, size=200000)
+  samples = means[member, 0, 0] + np.sqrt(variances[member, 0, 0]) * rng.standard_normal(200000)
+  total = np.asarray(total_variance(jnp.asarray(means), jnp.asarray(variances)))[0, 0]
+  assert abs(samples.var() - total) < 0.02 * total
+
+
+@pytest.fixture(scope="module")
+def tiny():
+  config = EnsembleConfig(num_members=2, hidden_sizes=(16, 16), batch_size=64, max_epochs=3)
+  return ProbabilisticEnsemble(config), noisy_dataset(1, 1000)
+
+
+def test_same_seed_gives_bitwise_same_parameters(tiny):
+  ensemble, data = tiny
+  runs = [ensemble.fit(ensemble.init(jax.random.PRNGKey(4)), data, jax.random.PRNGKey(k))[0]
+          for k in (9, 9, 10)]
+  leaves = [jax.tree.leaves(r.params) for r in runs]
+  assert all(np.array_equal(a, b) for a, b in zip(leaves[0], leaves[1]))
+  assert not all(np.array_equal(a, b) for a, b in zip(leaves[0], leaves[2]))
+
+
+def test_nonfinite_minibatches_are_skipped_and_counted(tiny):
+  ensemble, data = tiny
+  state = ensemble.init(jax.random.PRNGKey(0))
+  bootstrap = ensemble.bootstrap_indices(jax.random.PRNGKey(1), 1000)
+  steps = 1000 // 64
+  all_bad = Dataset(data.inputs, jnp.full_like(data.targets, jnp.nan))
+  new, metrics = ensemble.train_epoch(state, all_bad, bootstrap, jax.random.PRNGKey(2))
+  assert int(metrics["skipped"]) == steps and int(new.skipped_steps) == steps and int(new.steps) == 0
+  for a, b in zip(jax.tree.leaves(new.params), jax.tree.leaves(state.params)):
+    np.testing.assert_array_equal(a, b)
+  one_bad = Dataset(data.inputs.at[17, 3].set(jnp.inf), data.targets)
+  new, metrics = ensemble.train_epoch(state, one_bad, bootstrap, jax.random.PRNGKey(2))
+  occurrences = int(np.sum(np.asarray(bootstrap) == 17))
+  assert 1 <= int(metrics["skipped"]) <= max(occurrences, 1) and int(new.steps) > 0
+  assert all(np.all(np.isfinite(leaf)) for leaf in jax.tree.leaves(new.params))
+
+
+@pytest.mark.parametrize("field, value, match", [
+    ("num_members", 0, "num_members"), ("num_members", 1, "num_members"),
+    ("hidden_sizes", (64, 0), "hidden_sizes"), ("hidden_sizes", (), "hidden_sizes"),
+    ("batch_size", -3, "batch_size"), ("learning_rate", float("nan"), "learning_rate"),
+    ("holdout_fraction", 0.0, "holdout_fraction"), ("matmul_precision", "fp8", "matmul_precision"),
+])
+def test_bad_config_rejected(field, value, match):
+  with pytest.raises(ValueError, match=match):
+    EnsembleConfig(**{field: value})
+
+
+def test_bad_data_rejected_before_compile():
+  ensemble = ProbabilisticEnsemble(EnsembleConfig(num_members=2, hidden_sizes=(8,), batch_size=64))
+  state = ensemble.init(jax.random.PRNGKey(0))
+  good = noisy_dataset(2, 200)
+  key = jax.random.PRNGKey(0)
+  cases = [
+      (Dataset(good.inputs[:, :14], good.targets), r"inputs has shape \(200, 14\)"),
+      (Dataset(good.inputs[:0], good.targets[:0]), "empty"),
+      (Dataset(good.inputs.at[5, 2].set(jnp.nan), good.targets), "non-finite"),
+      (Dataset(good.inputs, good.targets.at[7, 0].set(jnp.inf)), "targets has 1 row"),
+      (Dataset(good.inputs[:60], good.targets[:60]), "batch_size=64 is larger"),
+  ]
+  for data, match in cases:
+    with pytest.raises(ValueError, match=match):
+      ensemble.fit(state, data, key)
+  assert ensemble._jit_train_epoch._cache_size() == 0  # nothing was compiled
+  assert ensemble._jit_evaluate._cache_size() == 0
