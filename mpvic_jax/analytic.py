@@ -67,3 +67,26 @@ def noisy_transitions(key, n: int, noise_std, stiffness_range=(0.0, 3000.0), dt:
   next_obs = ideal_impedance_step(obs, stiffness, force, target, dt)
   next_obs = next_obs + jnp.asarray(noise_std, jnp.float32) * jax.random.normal(key_noise, (n, 6))
   return obs, stiffness, force, target, next_obs
+
+
+class IdealImpedanceModel:
+  """``ideal_impedance_step`` with the interface of ``ProbabilisticEnsemble`` (for the planner).
+
+  ``num_members`` identical members predict the exact Δs with variance ``noise_std²`` (default
+  0: deterministic). ``predict``'s first argument (model parameters) is ignored.
+  """
+
+  def __init__(self, dt: float = 0.1, noise_std=0.0, num_members: int = 1):
+    self.dt, self.noise_std, self.num_members = dt, noise_std, num_members
+
+  def predict(self, params, x, per_member: bool = False):
+    """x (..., 15) -> mean, var (B, ..., 6); with per_member, x is (B, n, 15)."""
+    del params
+    x = jnp.asarray(x, jnp.float32)
+    obs, stiffness, force, target = x[..., :6], x[..., 6:9], x[..., 9:12], x[..., 12:15]
+    delta = ideal_impedance_step(obs, stiffness, force, target, self.dt) - obs
+    var = jnp.broadcast_to(jnp.asarray(self.noise_std, jnp.float32) ** 2, delta.shape)
+    if not per_member:
+      shape = (self.num_members, *delta.shape)
+      delta, var = jnp.broadcast_to(delta, shape), jnp.broadcast_to(var, shape)
+    return delta, var

@@ -81,12 +81,12 @@ def device_info() -> dict:
 
 def print_table(rows: list[dict], columns: list[tuple[str, str, str]]) -> None:
   """Prints ``rows`` with ``columns`` = [(key, header, format spec), ...]."""
-  widths = [max(len(header), 10) for _, header, _ in columns]
+  def cell(row, key, spec):
+    value = row.get(key, "")
+    return "" if value == "" else format(value, spec)
+  widths = [max([len(header)] + [len(cell(r, key, spec)) for r in rows])
+            for key, header, spec in columns]
   print("  ".join(f"{header:>{w}s}" for (_, header, _), w in zip(columns, widths)))
   print("  ".join("-" * w for w in widths))
   for row in rows:
-    cells = []
-    for (key, _, spec), w in zip(columns, widths):
-      value = row.get(key, "")
-      cells.append(f"{value:>{w}{spec}}" if value != "" else " " * w)
-    print("  ".join(cells))
+    print("  ".join(f"{cell(row, key, spec):>{w}s}" for (key, _, spec), w in zip(columns, widths)))

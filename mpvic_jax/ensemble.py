@@ -232,6 +232,10 @@ class ProbabilisticEnsemble:
     self._jit_evaluate = jax.jit(self.evaluate)
     self._jit_keep_best = jax.jit(_keep_best)
 
+  @property
+  def num_members(self) -> int:
+    return self.config.num_members
+
   # ---------------------------------------------------------------- model
   def init(self, key: jax.Array) -> EnsembleState:
     """Fresh parameters (identity normaliser) and optimiser state."""

@@ -1,0 +1,171 @@
+"""Latency of one deep-MPVIC plan and throughput of batched exploration planning, vs the FLOP floor.
+
+Model: the default PE ensemble (5 x 3 x 256), briefly fitted on ideal-impedance data so its cost
+landscape is a real one. For each matmul precision (``--precision``):
+  * latency (median / p90 over ``--repeats`` calls after a warm-up; compile time apart) of one
+    ``MPVICPlanner.plan`` for the simulation preset with P = 20 and P = 1 (TS-inf) and the
+    real-robot preset with P = 20, tracking cost (eq. (7));
+  * throughput (plans/s) of ``plan_batch`` for the exploration planner (simulation preset, mean
+    propagation over all members, epistemic cost) for N robots (``--batch-sizes``).
+The floor of each row is its model FLOPs divided by the fastest matmul rate measured on the same
+device in the same run at that precision. For reduced precisions it also reports how far the
+chosen stiffness moves from full precision's (same states and keys) next to how far it moves
+between two keys at full precision (sampling noise), and the relative change of sequence costs.
+
+Prints a table, then one JSON line.
+  python benchmarks/cem_latency.py                                   # CPU: N in {1, 64}
+  python benchmarks/cem_latency.py --precision highest tf32 bf16 --batch-sizes 1 64 1024 4096
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+
+import mpvic_jax  # noqa: F401  (XLA flags first)
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from mpvic_jax import analytic, cem, mpc
+from mpvic_jax.benchmarking import (compile_timed, device_info, matmul_rate, print_table,
+                                    time_calls)
+from mpvic_jax.ensemble import EnsembleConfig, ProbabilisticEnsemble, dataset_from_transitions
+
+PRESETS = {
+    "simulation P=20": mpc.PlannerConfig(cem=cem.CEMConfig.simulation(), particles=20),
+    "simulation P=1": mpc.PlannerConfig(cem=cem.CEMConfig.simulation(), particles=1),
+    "real-robot P=20": mpc.PlannerConfig(cem=cem.CEMConfig.real_robot(), particles=20),
+}
+EXPLORATION = mpc.PlannerConfig(cem=cem.CEMConfig.simulation(), propagation="mean")
+
+
+def fitted_model(epochs):
+  ensemble = ProbabilisticEnsemble(EnsembleConfig())
+  data = dataset_from_transitions(*analytic.noisy_transitions(
+      jax.random.PRNGKey(0), 20_000, [1e-3] * 3 + [1e-2] * 3))
+  state, _ = ensemble.fit(ensemble.init(jax.random.PRNGKey(1)), data, jax.random.PRNGKey(2),
+                          max_epochs=epochs)
+  return state
+
+
+def random_situations(n, key):
+  """n (obs, force, target) triples like the excitation."""
+  obs, _, force, target = analytic.random_inputs(key, n)
+  return obs, force, target
+
+
+def latency_row(name, config, precision, model_state, repeats, rate):
+  ensemble = ProbabilisticEnsemble(EnsembleConfig(matmul_precision=precision))
+  planner = mpc.MPVICPlanner(ensemble, mpc.tracking_cost, config)
+  obs, force, target = random_situations(1, jax.random.PRNGKey(3))
+  args = (model_state, planner.init(), obs[0], force[0], target[0], mpc.TrackingCostParams(),
+          jax.random.PRNGKey(4))
+  compiled, compile_s = compile_timed(planner.plan, *args)
+  timing = time_calls(compiled, args, repeats)
+  flops = planner.flops_per_plan(ensemble.config.forward_flops())
+  floor_s = flops / rate
+  return {"what": name, "precision": precision, "n": 1, "compile_s": compile_s,
+          "median_ms": 1e3 * timing["median_s"], "p90_ms": 1e3 * timing["p90_s"],
+          "plans_per_s": 1.0 / timing["median_s"], "gflop_per_plan": flops / 1e9,
+          "floor_ms": 1e3 * floor_s, "x_floor": timing["median_s"] / floor_s}
+
+
+def exploration_row(n, precision, model_state, repeats, rate):
+  ensemble = ProbabilisticEnsemble(EnsembleConfig(matmul_precision=precision))
+  planner = mpc.MPVICPlanner(ensemble, mpc.exploration_cost, EXPLORATION)
+  obs, force, target = random_situations(n, jax.random.PRNGKey(5))
+  states = jax.tree.map(lambda a: jnp.broadcast_to(a, (n, *a.shape)), planner.init())
+  cost_params = mpc.ExplorationCostParams(output_scale=model_state.normaliser.target_std ** 2)
+  args = (model_state, states, obs, force, target, cost_params, jax.random.PRNGKey(6))
+  compiled, compile_s = compile_timed(planner.plan_batch, *args)
+  timing = time_calls(compiled, args, repeats)
+  flops = n * planner.flops_per_plan(ensemble.config.forward_flops())
+  floor_s = flops / rate
+  return {"what": "exploration (mean, all members)", "precision": precision, "n": n,
+          "compile_s": compile_s, "median_ms": 1e3 * timing["median_s"],
+          "p90_ms": 1e3 * timing["p90_s"], "plans_per_s": n / timing["median_s"],
+          "gflop_per_plan": flops / n / 1e9, "floor_ms": 1e3 * floor_s,
+          "x_floor": timing["median_s"] / floor_s}
+
+
+def precision_agreement(config, precision, model_state, situations=64):
+  """Mean |K(precision) - K(highest)| over situations with the same keys, vs the mean
+  |K(highest, key a) - K(highest, key b)| (sampling noise); and the relative cost change."""
+  obs, force, target = random_situations(situations, jax.random.PRNGKey(8))
+  params = mpc.TrackingCostParams()
+
+  def chosen(prec, key):
+    planner = mpc.MPVICPlanner(ProbabilisticEnsemble(EnsembleConfig(matmul_precision=prec)),
+                               mpc.tracking_cost, config)
+    states = jax.tree.map(lambda a: jnp.broadcast_to(a, (situations, *a.shape)), planner.init())
+    k, _, _ = jax.jit(planner.plan_batch)(model_state, states, obs, force, target, params, key)
+    actions = cem.sample(config.cem, cem.init(config.cem), jax.random.PRNGKey(9))
+    costs = jax.jit(planner.sequence_costs)(model_state, obs[0], force[0], target[0], params,
+                                            actions, jax.random.PRNGKey(10))
+    return np.asarray(k), np.asarray(costs)
+
+  k_full, cost_full = chosen("highest", jax.random.PRNGKey(11))
+  k_other_key, _ = chosen("highest", jax.random.PRNGKey(12))
+  k_reduced, cost_reduced = chosen(precision, jax.random.PRNGKey(11))
+  return {"precision": precision, "mean_abs_dK_vs_highest": float(np.mean(np.abs(k_reduced - k_full))),
+          "mean_abs_dK_between_keys": float(np.mean(np.abs(k_other_key - k_full))),
+          "max_rel_cost_change": float(np.max(np.abs(cost_reduced - cost_full) /
+                                              np.maximum(np.abs(cost_full), 1e-12)))}
+
+
+def main():
+  parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+  on_cpu = jax.default_backend() == "cpu"
+  parser.add_argument("--precision", nargs="+", default=["highest"],
+                      choices=["highest", "tf32", "bf16"])
+  parser.add_argument("--batch-sizes", nargs="+", type=int,
+                      default=[1, 64] if on_cpu else [1, 64, 1024, 4096])
+  parser.add_argument("--repeats", type=int, default=10 if on_cpu else 50)
+  parser.add_argument("--fit-epochs", type=int, default=3,
+                      help="epochs of the model fit before timing (0: random model)")
+  parser.add_argument("--no-agreement", action="store_true",
+                      help="skip the reduced-vs-full precision stiffness comparison")
+  args = parser.parse_args()
+  if args.repeats < 1 or min(args.batch_sizes) < 1 or args.fit_epochs < 0:
+    parser.error("--repeats and --batch-sizes must be >= 1, --fit-epochs >= 0")
+
+  model_state = (fitted_model(args.fit_epochs) if args.fit_epochs else
+                 ProbabilisticEnsemble(EnsembleConfig()).init(jax.random.PRNGKey(1)))
+  rows, agreement, rates = [], [], {}
+  for precision in args.precision:
+    rates[precision] = matmul_rate(precision)
+    rate = rates[precision]["flops_per_s"]
+    print(f"matmul floor rate [{precision}]: {rate / 1e12:.3f} TFLOP/s at shape "
+          f"{rates[precision]['shape']}", flush=True)
+    for name, config in PRESETS.items():
+      rows.append(latency_row(name, config, precision, model_state, args.repeats, rate))
+      print(rows[-1], flush=True)
+    for n in args.batch_sizes:
+      rows.append(exploration_row(n, precision, model_state, max(3, args.repeats // 5), rate))
+      print(rows[-1], flush=True)
+    if precision != "highest" and not args.no_agreement:
+      agreement.append(precision_agreement(PRESETS["simulation P=20"], precision, model_state))
+      print(agreement[-1], flush=True)
+
+  info = device_info()
+  print(f"\nDevice: {info['device']} ({info['platform']}), jax {info['jax']}; model 5 x 3 x 256")
+  print_table(rows, [("what", "what", "s"), ("precision", "precision", "s"), ("n", "N", "d"),
+                     ("compile_s", "compile s", ".1f"), ("median_ms", "median ms", ".3f"),
+                     ("p90_ms", "p90 ms", ".3f"), ("plans_per_s", "plans/s", ",.0f"),
+                     ("gflop_per_plan", "GFLOP/plan", ".2f"), ("floor_ms", "floor ms", ".3f"),
+                     ("x_floor", "x floor", ".2f")])
+  if agreement:
+    print()
+    print_table(agreement, [("precision", "precision", "s"),
+                            ("mean_abs_dK_vs_highest", "|dK| vs highest", ".1f"),
+                            ("mean_abs_dK_between_keys", "|dK| 2 keys", ".1f"),
+                            ("max_rel_cost_change", "max rel dcost", ".2e")])
+  print(json.dumps({"benchmark": "cem_latency", **info, "matmul_rates": rates, "rows": rows,
+                    "precision_agreement": agreement}))
+
+
+if __name__ == "__main__":
+  main()

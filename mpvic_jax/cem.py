@@ -1,0 +1,216 @@
+"""Cross-entropy method (CEM) over bounded action sequences, as pure functions.
+
+``optimise(config, state, cost_fn, key)`` refines a sampling distribution over action sequences
+(H, A) in ``config.iterations`` CEM iterations (one ``lax.scan``): sample ``population`` sequences
+from a truncated normal within the per-axis bounds, score them with ``cost_fn`` in one batched
+call, keep the ``elites`` cheapest, and move the mean and variance toward the elites' with
+smoothing ``alpha``: ``mean <- alpha mean + (1 - alpha) elite_mean`` (same for the variance; the
+PETS convention, so the paper's "learning rate 0.1" is alpha = 0.1). Non-finite costs rank last
+(+inf, never elite) and are counted.
+
+Bounds. ``bound_handling='cap'`` is PETS's sampler: a normal truncated at ±2σ with σ capped by half
+the distance from the mean to the nearer bound. Its σ collapses to 0 when the mean reaches a
+bound, so a plan whose optimum is K_min (an arm at rest) can never leave it again once warm started
+there. The default ``'truncate'`` instead truncates the normal at ±2σ *and* at the bounds, so the
+distribution stays one-sided but alive at a bound. Both keep every sample within the bounds.
+
+Warm start (``shift``): the next plan starts from the previous mean shifted by one step, the last
+step filled with the middle of the bounds, and the initial variance (PETS).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from mpvic_jax._checks import require_positive_int
+
+BOUND_HANDLING = ("truncate", "cap")
+
+
+@dataclasses.dataclass(frozen=True)
+class CEMConfig:
+  """Static CEM settings (validated on construction).
+
+  Attributes:
+    population: sequences sampled per iteration.
+    elites: cheapest sequences refitted to (<= population).
+    alpha: smoothing, weight of the old mean/variance in [0, 1).
+    iterations: CEM iterations per plan.
+    horizon: H, steps per sequence.
+    lower, upper: per-axis action bounds (A,), finite, lower <= upper (N/m for stiffness).
+    fixed: per-axis value to hold instead of optimising (None = optimised); within the bounds.
+    initial_std: per-axis initial standard deviation; None = (upper - lower) / 4 (PETS).
+    bound_handling: 'truncate' (default) or 'cap'; see the module doc.
+    unroll: unroll the iteration loop (and the planner's horizon loop) into straight-line code;
+      None = unroll on accelerators, not on CPU. On a GPU this removes a device-to-host round
+      trip per loop iteration (XLA checks a while loop's condition on the host); on the CPU it
+      only lengthens compile time.
+  """
+  population: int = 200
+  elites: int = 40
+  alpha: float = 0.1
+  iterations: int = 10
+  horizon: int = 5
+  lower: tuple[float, ...] = (0.0, 0.0, 0.0)
+  upper: tuple[float, ...] = (3000.0, 3000.0, 3000.0)
+  fixed: tuple[float | None, ...] | None = None
+  initial_std: tuple[float, ...] | None = None
+  bound_handling: str = "truncate"
+  unroll: bool | None = None
+
+  def __post_init__(self):
+    for name in ("population", "elites", "iterations", "horizon"):
+      require_positive_int(name, getattr(self, name))
+    if self.elites > self.population:
+      raise ValueError(f"elites={self.elites} must be <= population={self.population}")
+    if not (isinstance(self.alpha, (int, float)) and 0.0 <= self.alpha < 1.0):
+      raise ValueError(f"alpha={self.alpha!r} must be a number in [0, 1)")
+    lower, upper = tuple(self.lower), tuple(self.upper)
+    if not lower or len(lower) != len(upper):
+      raise ValueError(f"lower={self.lower} and upper={self.upper} must be non-empty and of one length")
+    for i, (lo, hi) in enumerate(zip(lower, upper)):
+      if not (math.isfinite(lo) and math.isfinite(hi)):
+        raise ValueError(f"bounds of axis {i} must be finite, got lower={lo}, upper={hi}")
+      if lo > hi:
+        raise ValueError(f"lower[{i}]={lo} must be <= upper[{i}]={hi}")
+    if self.fixed is not None:
+      if len(self.fixed) != len(lower):
+        raise ValueError(f"fixed={self.fixed} must have one entry (value or None) per axis "
+                         f"({len(lower)})")
+      for i, value in enumerate(self.fixed):
+        if value is not None and not (math.isfinite(value) and lower[i] <= value <= upper[i]):
+          raise ValueError(f"fixed[{i}]={value} must be finite and within [{lower[i]}, {upper[i]}]")
+    if self.initial_std is not None:
+      if len(self.initial_std) != len(lower) or not all(
+          math.isfinite(s) and s > 0 for s in self.initial_std):
+        raise ValueError(f"initial_std={self.initial_std} must be {len(lower)} finite numbers > 0")
+    if self.bound_handling not in BOUND_HANDLING:
+      raise ValueError(f"bound_handling={self.bound_handling!r} must be one of {BOUND_HANDLING}")
+
+  @property
+  def unroll_loops(self) -> bool:
+    return (jax.default_backend() != "cpu") if self.unroll is None else bool(self.unroll)
+
+  @property
+  def action_dim(self) -> int:
+    return len(self.lower)
+
+  @classmethod
+  def simulation(cls, **overrides) -> "CEMConfig":
+    """The paper's simulation preset: population 200, elites 40, alpha 0.1, 10 iterations, H 5."""
+    return cls(**{**dict(population=200, elites=40, alpha=0.1, iterations=10, horizon=5),
+                  **overrides})
+
+  @classmethod
+  def real_robot(cls, **overrides) -> "CEMConfig":
+    """The paper's real-robot preset: population 64, elites 32, alpha 0.5, 5 iterations, H 5."""
+    return cls(**{**dict(population=64, elites=32, alpha=0.5, iterations=5, horizon=5),
+                  **overrides})
+
+
+class CEMState(NamedTuple):
+  """Sampling distribution: mean and std, each (H, A)."""
+  mean: jax.Array
+  std: jax.Array
+
+
+def _bounds(config: CEMConfig):
+  return jnp.asarray(config.lower, jnp.float32), jnp.asarray(config.upper, jnp.float32)
+
+
+def _fixed_mask(config: CEMConfig):
+  """(A,) bool mask of fixed axes and (A,) their values (0 where free)."""
+  fixed = config.fixed or (None,) * config.action_dim
+  mask = jnp.asarray([v is not None for v in fixed])
+  values = jnp.asarray([0.0 if v is None else v for v in fixed], jnp.float32)
+  return mask, values
+
+
+def init(config: CEMConfig) -> CEMState:
+  """Mean at the middle of the bounds (fixed axes at their value), initial std."""
+  lower, upper = _bounds(config)
+  std = (upper - lower) / 4.0 if config.initial_std is None else jnp.asarray(config.initial_std,
+                                                                               jnp.float32)
+  mask, values = _fixed_mask(config)
+  mean = jnp.where(mask, values, (lower + upper) / 2.0)
+  shape = (config.horizon, config.action_dim)
+  return CEMState(jnp.broadcast_to(mean, shape), jnp.broadcast_to(jnp.where(mask, 0.0, std), shape))
+
+
+def shift(config: CEMConfig, state: CEMState) -> CEMState:
+  """Warm start for the next step: mean shifted by one step (last = middle), std reset."""
+  fresh = init(config)
+  return CEMState(jnp.concatenate([state.mean[1:], fresh.mean[-1:]], axis=0), fresh.std)
+
+
+def sample(config: CEMConfig, state: CEMState, key: jax.Array) -> jax.Array:
+  """(population, H, A) sequences within the bounds."""
+  lower, upper = _bounds(config)
+  mean = jnp.clip(state.mean, lower, upper)
+  shape = (config.population, *mean.shape)
+  if config.bound_handling == "cap":
+    std = jnp.minimum(state.std, jnp.minimum(mean - lower, upper - mean) / 2.0)
+    unit = jax.random.truncated_normal(key, -2.0, 2.0, shape)
+  else:
+    std = state.std
+    safe = jnp.where(std > 0, std, 1.0)
+    lo = jnp.where(std > 0, jnp.maximum(-2.0, (lower - mean) / safe), 0.0)
+    hi = jnp.where(std > 0, jnp.minimum(2.0, (upper - mean) / safe), 0.0)
+    unit = jnp.where(std > 0, jax.random.truncated_normal(key, lo, hi, shape), 0.0)
+  mask, values = _fixed_mask(config)
+  return jnp.where(mask, values, jnp.clip(mean + std * unit, lower, upper))
+
+
+class CEMInfo(NamedTuple):
+  """Per-plan diagnostics (scalars unless stated)."""
+  nonfinite_costs: jax.Array  # samples whose cost was not finite, summed over iterations
+  best_cost: jax.Array  # lowest finite cost seen (inf if none)
+  best_actions: jax.Array  # (H, A) the sequence that had it
+  elite_cost: jax.Array  # mean cost of the last iteration's elites
+  final_std: jax.Array  # (H, A) std after the last iteration
+
+
+def optimise(config: CEMConfig, state: CEMState, cost_fn: Callable[[jax.Array, jax.Array], jax.Array],
+             key: jax.Array) -> tuple[CEMState, CEMInfo]:
+  """Runs the CEM iterations.
+
+  Args:
+    config: static settings.
+    state: starting distribution (``init`` or ``shift`` of the previous plan's).
+    cost_fn: ``cost_fn(actions (population, H, A), key) -> (population,)`` costs (lower is better).
+    key: PRNG key.
+  Returns:
+    (refined distribution, ``CEMInfo``).
+  """
+  mask, values = _fixed_mask(config)
+  lower, upper = _bounds(config)
+  state = CEMState(jnp.where(mask, values, jnp.clip(state.mean, lower, upper)), state.std)
+
+  def iteration(carry, key):
+    state, best_cost, best_actions, nonfinite = carry
+    key_sample, key_cost = jax.random.split(key)
+    actions = sample(config, state, key_sample)
+    costs = cost_fn(actions, key_cost)
+    finite = jnp.isfinite(costs)
+    costs = jnp.where(finite, costs, jnp.inf)
+    neg_elite_costs, elite_idx = jax.lax.top_k(-costs, config.elites)
+    elites = actions[elite_idx]
+    new_mean = config.alpha * state.mean + (1 - config.alpha) * jnp.mean(elites, axis=0)
+    new_mean = jnp.where(mask, values, jnp.clip(new_mean, lower, upper))  # exact under rounding
+    new_var = config.alpha * state.std ** 2 + (1 - config.alpha) * jnp.var(elites, axis=0)
+    new_std = jnp.where(mask, 0.0, jnp.sqrt(new_var))
+    better = -neg_elite_costs[0] < best_cost
+    carry = (CEMState(new_mean, new_std), jnp.where(better, -neg_elite_costs[0], best_cost),
+             jnp.where(better, elites[0], best_actions),
+             nonfinite + jnp.sum(~finite).astype(jnp.int32))
+    return carry, -jnp.mean(neg_elite_costs)
+
+  carry = (state, jnp.asarray(jnp.inf, jnp.float32), state.mean, jnp.zeros((), jnp.int32))
+  (state, best_cost, best_actions, nonfinite), elite_costs = jax.lax.scan(
+      iteration, carry, jax.random.split(key, config.iterations), unroll=config.unroll_loops)
+  return state, CEMInfo(nonfinite, best_cost, best_actions, elite_costs[-1], state.std)

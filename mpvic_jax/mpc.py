@@ -1,0 +1,284 @@
+"""Deep MPVIC (the paper's Algorithm 2): CEM over stiffness sequences through a learned model.
+
+At each 10 Hz step the planner samples stiffness sequences K_{t:t+H} (``cem``), rolls each through
+the model from the current state s_t with the sensed force f_t and the target s_r held (or given per
+step), scores them with a cost, and applies the first stiffness of the refined mean.
+
+Propagation (``PlannerConfig.propagation``):
+  * ``'ts_inf'`` (PETS TS-inf): ``particles`` P rollouts per sequence, each bound to one ensemble
+    member for the whole horizon, the next state sampled from that member's Gaussian; a sequence
+    costs the mean over its particles. If B divides P each sequence gets P/B particles of every
+    member; otherwise (e.g. P = 1) particles are dealt to members by a random permutation, which
+    needs B to divide population x P. Each member evaluates only its own particles.
+  * ``'mean'``: one rollout per sequence on the mean of the members' predictions; every member
+    evaluates every sequence, so the step also yields the ensemble's epistemic variance (eq. (6)),
+    which the exploration cost maximises (Algorithm 1).
+
+Costs are plain functions ``cost(params, step: StepInfo) -> (...)`` of one predicted step, summed
+over the horizon; ``params`` is any pytree of traced values (weights you can change without
+recompiling). ``tracking_cost`` is eq. (7); ``exploration_cost`` is Algorithm 1's. To write a task
+cost, write such a function, e.g. a cost on z only::
+
+  def hold_height(params, step):
+    return params["q"] * (step.target[..., 2] - step.next_obs[..., 2]) ** 2
+
+A model is any object with ``num_members`` and ``predict(model_params, x, per_member)`` returning
+per-member (mean, var) of Δs like ``ProbabilisticEnsemble.predict`` (``analytic.IdealImpedanceModel``
+is one with a known closed form).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Callable, NamedTuple
+
+import flax.struct
+import jax
+import jax.numpy as jnp
+
+from mpvic_jax import cem
+from mpvic_jax._checks import require_positive_int
+from mpvic_jax.ensemble import epistemic_variance, model_inputs
+
+PROPAGATIONS = ("ts_inf", "mean")
+
+
+class StepInfo(NamedTuple):
+  """One predicted step of a batch of rollouts (leading shape ``...``), the argument of a cost.
+
+  Attributes:
+    obs: (..., 6) state before the step (m, m/s, relative to home).
+    next_obs: (..., 6) predicted state after it.
+    stiffness: (..., 3) stiffness applied during the step, N/m.
+    force: (..., 3) force assumed during the step, N.
+    target: (..., 3) target during the step, m.
+    epistemic: (..., 6) eq. (6) variance of the members' predicted Δs ('mean' propagation only;
+      None with 'ts_inf').
+    step: index of the step within the horizon (int32 scalar).
+  """
+  obs: jax.Array
+  next_obs: jax.Array
+  stiffness: jax.Array
+  force: jax.Array
+  target: jax.Array
+  epistemic: jax.Array | None
+  step: jax.Array
+
+
+@flax.struct.dataclass
+class TrackingCostParams:
+  """Weights of eq. (7), all traced. C = α_Q g(δp) (δpᵀQ_p δp + δvᵀQ_v δv) + α_R λ̃ᵀ R λ̃ with
+  δp = s_r - x (m), δv = -ẋ (m/s), λ̃ = K / stiffness_scale (the eigenvalues of the diagonal K,
+  normalised) and g = 1 + q_linear ‖δp‖ (q_linear = 0: constant Q; > 0: Q grows linearly with the
+  deviation, for tracking).
+
+  With the defaults a constant force F held against stiffness K costs about
+  100 (F/K)² + α_R (K / 3000)², minimised at K ≈ (9e8 F² / α_R)^¼: 970 N/m for F = 10 N and
+  α_R = 0.1, 1730 N/m for α_R = 0.01, K_min without force.
+  """
+  q_position: jax.Array = dataclasses.field(default_factory=lambda: jnp.full(3, 100.0))
+  q_velocity: jax.Array = dataclasses.field(default_factory=lambda: jnp.full(3, 1.0))
+  r: jax.Array = dataclasses.field(default_factory=lambda: jnp.ones(3))
+  alpha_q: jax.Array = 1.0
+  alpha_r: jax.Array = 0.1
+  q_linear: jax.Array = 0.0
+  stiffness_scale: jax.Array = 3000.0
+
+
+def tracking_cost(params: TrackingCostParams, step: StepInfo) -> jax.Array:
+  """Eq. (7) for one step: (...,)."""
+  dpos = step.target - step.next_obs[..., :3]
+  dvel = -step.next_obs[..., 3:]
+  gain = params.alpha_q * (1.0 + params.q_linear * jnp.linalg.norm(dpos, axis=-1))
+  state_cost = jnp.sum(params.q_position * dpos ** 2 + params.q_velocity * dvel ** 2, axis=-1)
+  lam = step.stiffness / params.stiffness_scale
+  return gain * state_cost + params.alpha_r * jnp.sum(params.r * lam ** 2, axis=-1)
+
+
+@flax.struct.dataclass
+class ExplorationCostParams:
+  """output_scale: (6,) divides the epistemic variance per output (e.g. the normaliser's
+  target_std², so position and velocity count alike)."""
+  output_scale: jax.Array = dataclasses.field(default_factory=lambda: jnp.ones(6))
+
+
+def exploration_cost(params: ExplorationCostParams, step: StepInfo) -> jax.Array:
+  """Algorithm 1: minus the (scaled) epistemic variance summed over outputs: (...,)."""
+  if step.epistemic is None:
+    raise ValueError("exploration_cost needs propagation='mean' (the epistemic variance of all "
+                     "members at each step)")
+  return -jnp.sum(step.epistemic / params.output_scale, axis=-1)
+
+
+@dataclasses.dataclass(frozen=True)
+class PlannerConfig:
+  """Static planner settings.
+
+  Attributes:
+    cem: ``cem.CEMConfig`` (bounds are the stiffness range, N/m; ``fixed`` holds axes).
+    particles: P, TS-inf particles per sequence (ignored by 'mean').
+    propagation: 'ts_inf' or 'mean' (see the module doc).
+  """
+  cem: cem.CEMConfig = cem.CEMConfig.simulation()
+  particles: int = 20
+  propagation: str = "ts_inf"
+
+  def __post_init__(self):
+    if not isinstance(self.cem, cem.CEMConfig):
+      raise ValueError(f"cem={self.cem!r} must be a cem.CEMConfig")
+    require_positive_int("particles", self.particles)
+    if self.propagation not in PROPAGATIONS:
+      raise ValueError(f"propagation={self.propagation!r} must be one of {PROPAGATIONS}")
+    if self.cem.action_dim != 3:
+      raise ValueError(f"cem bounds have {self.cem.action_dim} axes; stiffness has 3")
+
+
+class PlanState(NamedTuple):
+  """Carried between plans of one robot: the CEM mean of the last plan, (H, 3), N/m."""
+  mean: jax.Array
+
+
+class PlanInfo(NamedTuple):
+  """Diagnostics of one plan (add leading axes for a batch)."""
+  nonfinite_costs: jax.Array  # sequences whose cost was not finite, summed over iterations
+  best_cost: jax.Array
+  elite_cost: jax.Array
+  plan: jax.Array  # (H, 3) the refined mean sequence
+
+
+class MPVICPlanner:
+  """Deep MPVIC: ``init() -> PlanState`` and ``plan(...) -> (K_t, PlanState, PlanInfo)``."""
+
+  def __init__(self, model, cost_fn: Callable[[Any, StepInfo], jax.Array],
+               config: PlannerConfig = PlannerConfig()):
+    self.model, self.cost_fn, self.config = model, cost_fn, config
+    b = model.num_members
+    if config.propagation == "ts_inf" and config.particles % b:
+      total = config.cem.population * config.particles
+      if total % b:
+        raise ValueError(f"population x particles = {config.cem.population} x {config.particles}"
+                         f" = {total} must be divisible by the model's {b} members for 'ts_inf'")
+    if cost_fn is exploration_cost and config.propagation != "mean":
+      raise ValueError("exploration_cost needs propagation='mean'")
+
+  def init(self) -> PlanState:
+    return PlanState(cem.init(self.config.cem).mean)
+
+  def flops_per_plan(self, forward_flops_all_members: int) -> int:
+    """Model FLOPs of one plan, given the FLOPs of one input through all members."""
+    c = self.config
+    evaluations = c.cem.iterations * c.cem.population * c.cem.horizon
+    if c.propagation == "mean":
+      return evaluations * forward_flops_all_members
+    return evaluations * c.particles * forward_flops_all_members // self.model.num_members
+
+  def _horizon_inputs(self, force, target):
+    h = self.config.cem.horizon
+    force = jnp.broadcast_to(jnp.asarray(force, jnp.float32), (h, 3))
+    target = jnp.broadcast_to(jnp.asarray(target, jnp.float32), (h, 3))
+    return force, target
+
+  def sequence_costs(self, model_params, obs, force, target, cost_params, actions, key):
+    """Costs (population,) of ``actions`` (population, H, 3) from state ``obs`` (6,);
+    force / target (3,) held or (H, 3) per step."""
+    force, target = self._horizon_inputs(force, target)
+    if self.config.propagation == "mean":
+      return self._costs_mean(model_params, obs, force, target, cost_params, actions)
+    return self._costs_ts_inf(model_params, obs, force, target, cost_params, actions, key)
+
+  def _costs_mean(self, model_params, obs, force, target, cost_params, actions):
+    pop = actions.shape[0]
+
+    def step(carry, h):
+      state, total = carry
+      k = actions[:, h]
+      x = model_inputs(state, k, jnp.broadcast_to(force[h], (pop, 3)),
+                       jnp.broadcast_to(target[h], (pop, 3)))
+      means, _ = self.model.predict(model_params, x)  # (B, pop, 6)
+      next_state = state + jnp.mean(means, axis=0)
+      epistemic = epistemic_variance(means) if self.model.num_members > 1 else jnp.zeros_like(state)
+      info = StepInfo(state, next_state, k, force[h], target[h], epistemic, h)
+      return (next_state, total + self.cost_fn(cost_params, info)), None
+
+    start = (jnp.broadcast_to(obs, (pop, 6)), jnp.zeros(pop))
+    (_, total), _ = jax.lax.scan(step, start, jnp.arange(self.config.cem.horizon),
+                                 unroll=self.config.cem.unroll_loops)
+    return total
+
+  def _costs_ts_inf(self, model_params, obs, force, target, cost_params, actions, key):
+    pop, p, b = actions.shape[0], self.config.particles, self.model.num_members
+    n = pop * p // b
+    key_assign, key_noise = jax.random.split(key)
+    if p % b == 0:  # P/B particles of every member per sequence
+      candidate = jnp.broadcast_to(jnp.arange(n) // (p // b), (b, n))
+    else:
+      candidate = jax.random.permutation(key_assign, pop * p).reshape(b, n) // p
+
+    def step(carry, inputs):
+      state, total = carry
+      h, noise_key = inputs
+      k = actions[candidate, h]  # (B, n, 3)
+      x = model_inputs(state, k, jnp.broadcast_to(force[h], (b, n, 3)),
+                       jnp.broadcast_to(target[h], (b, n, 3)))
+      mean, var = self.model.predict(model_params, x, per_member=True)
+      next_state = state + mean + jnp.sqrt(var) * jax.random.normal(noise_key, state.shape)
+      info = StepInfo(state, next_state, k, force[h], target[h], None, h)
+      return (next_state, total + self.cost_fn(cost_params, info)), None
+
+    h = self.config.cem.horizon
+    start = (jnp.broadcast_to(obs, (b, n, 6)), jnp.zeros((b, n)))
+    (_, total), _ = jax.lax.scan(step, start, (jnp.arange(h), jax.random.split(key_noise, h)),
+                                 unroll=self.config.cem.unroll_loops)
+    return jnp.zeros(pop).at[candidate.reshape(-1)].add(total.reshape(-1)) / p
+
+  def plan(self, model_params, plan_state: PlanState, obs, force, target, cost_params,
+           key) -> tuple[jax.Array, PlanState, PlanInfo]:
+    """One MPC step for one robot.
+
+    Args:
+      model_params: the model's parameters (e.g. an ``EnsembleState``).
+      plan_state: ``PlanState`` of the previous plan (or ``init()``).
+      obs: (6,) current state; force: (3,) sensed force or (H, 3); target: (3,) or (H, 3).
+      cost_params: pytree passed to the cost.
+      key: PRNG key.
+    Returns:
+      (stiffness (3,) N/m to apply now, next PlanState (warm start), PlanInfo).
+    """
+    c = self.config.cem
+    start = cem.CEMState(plan_state.mean, cem.init(c).std)
+    cost = lambda actions, k: self.sequence_costs(model_params, obs, force, target, cost_params,
+                                                  actions, k)
+    refined, info = cem.optimise(c, start, cost, key)
+    next_state = PlanState(cem.shift(c, refined).mean)
+    return refined.mean[0], next_state, PlanInfo(info.nonfinite_costs, info.best_cost,
+                                                 info.elite_cost, refined.mean)
+
+  def plan_batch(self, model_params, plan_state, obs, force, target, cost_params, key):
+    """``plan`` for N robots: plan_state/obs/force/target with a leading N axis, one model and
+    cost_params for all; key is split per robot."""
+    keys = jax.random.split(key, obs.shape[0])
+    return jax.vmap(self.plan, in_axes=(None, 0, 0, 0, 0, None, 0))(
+        model_params, plan_state, obs, force, target, cost_params, keys)
+
+  def closed_loop(self, model_params, plant_step, obs, forces, targets, cost_params, key):
+    """Runs the MPC against a plant for T steps (one ``lax.scan``).
+
+    Args:
+      plant_step: ``plant_step(obs, stiffness, force, target) -> next_obs`` (e.g.
+        ``analytic.ideal_impedance_step``).
+      obs: (6,) initial state; forces, targets: (T, 3) per step (the planner sees the current one).
+    Returns:
+      dict of (T, ...) arrays: obs (state at each step), stiffness, nonfinite_costs.
+    """
+    def step(carry, inputs):
+      obs, plan_state = carry
+      force, target, k = inputs
+      stiffness, plan_state, info = self.plan(model_params, plan_state, obs, force, target,
+                                              cost_params, k)
+      next_obs = plant_step(obs, stiffness, force, target)
+      return (next_obs, plan_state), {"obs": obs, "stiffness": stiffness,
+                                      "nonfinite_costs": info.nonfinite_costs}
+
+    keys = jax.random.split(key, forces.shape[0])
+    _, out = jax.lax.scan(step, (obs, self.init()), (forces, targets, keys))
+    return out

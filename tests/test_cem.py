@@ -1,0 +1,131 @@
+"""CEM optimiser: known minimisers of quadratics, bounds, non-finite costs, determinism, configs."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+from mpvic_jax import cem
+
+
+def quadratic(optimum, scale=1.0):
+  return lambda actions, key: jnp.sum(((actions - optimum) / scale) ** 2, axis=(1, 2))
+
+
+def small_config(lower, upper, **kw):
+  return cem.CEMConfig(**{**dict(population=100, elites=10, alpha=0.1, iterations=25, horizon=2,
+                                 lower=tuple(lower), upper=tuple(upper)), **kw})
+
+
+@pytest.mark.parametrize("jit", [True, False])
+def test_reaches_minimiser_of_quadratic_including_clipped_one(jit):
+  # PETS's initial std (width / 4) puts a bound 2 sigma from the middle, where CEM's shrinking
+  # variance often stalls short of it; width / 2 reaches it reliably.
+  config = small_config((0.0, -5.0, 100.0), (3000.0, 5.0, 200.0), population=200, elites=40,
+                        iterations=20, initial_std=(1500.0, 5.0, 50.0))
+  optimum = jnp.array([[700.0, 9.0, 150.0], [2500.0, -1.0, 50.0]])  # 9 and 50: outside bounds
+  expected = jnp.clip(optimum, jnp.array(config.lower), jnp.array(config.upper))
+  width = np.array(config.upper) - np.array(config.lower)
+  run = lambda key: cem.optimise(config, cem.init(config), quadratic(optimum, width), key)
+  if jit:
+    state, info = jax.jit(run)(jax.random.PRNGKey(0))
+  else:
+    with jax.disable_jit():
+      state, info = run(jax.random.PRNGKey(0))
+  error = np.abs(np.asarray(state.mean) - expected) / width
+  assert np.all(error < 0.03), error
+  assert int(info.nonfinite_costs) == 0 and np.isfinite(float(info.best_cost))
+
+
+bound_pairs = st.tuples(st.floats(-1e4, 1e4), st.floats(0.0, 5e3)).map(lambda p: (p[0], p[0] + p[1]))
+
+
+@given(bounds=st.lists(bound_pairs, min_size=3, max_size=3),
+       mean=st.lists(st.floats(-3e4, 3e4), min_size=3, max_size=3),
+       std=st.lists(st.floats(0.0, 1e4), min_size=3, max_size=3),
+       handling=st.sampled_from(cem.BOUND_HANDLING), seed=st.integers(0, 2 ** 31 - 1))
+def test_samples_stay_within_any_bounds(bounds, mean, std, handling, seed):
+  lower, upper = zip(*bounds)
+  config = cem.CEMConfig(population=64, elites=8, horizon=3, lower=lower, upper=upper,
+                         bound_handling=handling)
+  state = cem.CEMState(jnp.broadcast_to(jnp.array(mean), (3, 3)),
+                       jnp.broadcast_to(jnp.array(std), (3, 3)))
+  samples = np.asarray(cem.sample(config, state, jax.random.PRNGKey(seed)))  # eager: no compile
+  assert np.all(np.isfinite(samples))
+  assert np.all(samples >= np.float32(lower)) and np.all(samples <= np.float32(upper))
+
+
+@pytest.mark.parametrize("handling", cem.BOUND_HANDLING)
+@pytest.mark.parametrize("lower, upper, start", [
+    ((0.0, 0.0, 1.0), (0.0, 10.0, 1.0), (0.0, 50.0, 0.0)),  # degenerate axes, mean outside
+    ((-1e4, 5.0, 0.0), (-9e3, 6.0, 3000.0), (0.0, 5.5, 3000.0)),
+])
+def test_refined_mean_stays_within_bounds(lower, upper, start, handling):
+  config = cem.CEMConfig(population=32, elites=4, iterations=3, horizon=2, lower=lower,
+                         upper=upper, bound_handling=handling)
+  state = cem.CEMState(jnp.broadcast_to(jnp.array(start), (2, 3)), cem.init(config).std)
+  refined, _ = cem.optimise(config, state, lambda a, _: jnp.sum(a ** 2, (1, 2)), jax.random.PRNGKey(0))
+  assert np.all(np.asarray(refined.mean) >= np.float32(lower))
+  assert np.all(np.asarray(refined.mean) <= np.float32(upper))
+
+
+def test_nonfinite_costs_rank_last_and_are_counted():
+  config = small_config((0.0,) * 3, (3000.0,) * 3)
+
+  def cost(actions, key):  # diverges (NaN / inf) for K_x above 1000, else prefers K_x high
+    c = -actions[:, 0, 0] + jnp.sum(actions[:, :, 1:], axis=(1, 2)) * 0
+    c = jnp.where(actions[:, 0, 0] > 1000.0, jnp.nan, c)
+    return jnp.where(actions[:, 1, 0] > 2000.0, jnp.inf, c)
+
+  state, info = jax.jit(lambda k: cem.optimise(config, cem.init(config), cost, k))(jax.random.PRNGKey(1))
+  assert int(info.nonfinite_costs) > 0
+  assert np.all(np.isfinite(np.asarray(state.mean)))
+  assert 900.0 < float(state.mean[0, 0]) <= 1000.0  # best finite is just below the cliff
+  assert float(info.best_actions[0, 0]) <= 1000.0 and float(info.best_actions[1, 0]) <= 2000.0
+
+
+def test_same_key_same_result_and_fixed_axes_held():
+  config = small_config((0.0,) * 3, (3000.0,) * 3, fixed=(None, None, 1000.0))
+  run = jax.jit(lambda k: cem.optimise(config, cem.init(config), quadratic(jnp.full((2, 3), 400.0)), k))
+  a, b, c = run(jax.random.PRNGKey(3)), run(jax.random.PRNGKey(3)), run(jax.random.PRNGKey(4))
+  np.testing.assert_array_equal(a[0].mean, b[0].mean)
+  assert not np.array_equal(a[0].mean, c[0].mean)
+  np.testing.assert_array_equal(a[0].mean[:, 2], 1000.0)
+  samples = cem.sample(config, cem.init(config), jax.random.PRNGKey(0))
+  np.testing.assert_array_equal(samples[..., 2], 1000.0)
+
+
+def test_cap_sampler_collapses_at_a_bound_truncate_does_not():
+  """Why 'truncate' is the default: PETS's cap leaves no spread once the mean sits on K_min."""
+  at_bound = lambda config: cem.CEMState(jnp.zeros((2, 3)), cem.init(config).std)
+  cap = small_config((0.0,) * 3, (3000.0,) * 3, bound_handling="cap")
+  trunc = small_config((0.0,) * 3, (3000.0,) * 3)
+  assert float(jnp.max(cem.sample(cap, at_bound(cap), jax.random.PRNGKey(0)))) == 0.0
+  spread = cem.sample(trunc, at_bound(trunc), jax.random.PRNGKey(0))
+  assert float(jnp.min(spread)) >= 0.0 and float(jnp.mean(spread)) > 100.0
+
+
+def test_shift_warm_start():
+  config = small_config((0.0,) * 3, (3000.0,) * 3, horizon=3)
+  state = cem.CEMState(jnp.arange(9.0).reshape(3, 3), jnp.ones((3, 3)))
+  shifted = cem.shift(config, state)
+  np.testing.assert_array_equal(shifted.mean[:2], state.mean[1:])
+  np.testing.assert_array_equal(shifted.mean[2], 1500.0)
+  np.testing.assert_array_equal(shifted.std, 750.0)
+
+
+@pytest.mark.parametrize("overrides, match", [
+    (dict(elites=300), "elites=300 must be <= population=200"),
+    (dict(horizon=0), "horizon"), (dict(iterations=-1), "iterations"),
+    (dict(lower=(0.0, 10.0, 0.0), upper=(1.0, 5.0, 1.0)), r"lower\[1\]=10.0 must be <= upper\[1\]"),
+    (dict(upper=(float("inf"), 1.0, 1.0)), "must be finite"),
+    (dict(lower=(float("nan"), 0.0, 0.0)), "must be finite"),
+    (dict(alpha=1.0), "alpha"), (dict(fixed=(None, 5000.0, None)), r"fixed\[1\]"),
+    (dict(fixed=(None,)), "one entry"), (dict(bound_handling="clip"), "bound_handling"),
+    (dict(initial_std=(1.0, 0.0, 1.0)), "initial_std"),
+])
+def test_bad_config_rejected(overrides, match):
+  with pytest.raises(ValueError, match=match):
+    cem.CEMConfig(**overrides)

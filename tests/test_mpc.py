@@ -1,0 +1,178 @@
+"""Deep MPVIC planner with the known ideal-impedance model as model and plant.
+
+Expectations (paper, Fig. 6 and eq. (7)): stiffness rises with the external force and with the
+deviation from the target, falls with α_R (which then lets the arm deviate more), and stays near
+K_min at rest. The tracking cost's own optimum under a constant force F is K* = (9e8 F² / α_R)^¼
+(``TrackingCostParams`` doc), which the closed loop must approach.
+"""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from mpvic_jax import analytic, cem, mpc
+from mpvic_jax.ensemble import EnsembleConfig, ProbabilisticEnsemble
+
+T = 20
+K_MAX = 3000.0
+
+
+@pytest.fixture(scope="module")
+def planner():
+  return mpc.MPVICPlanner(analytic.IdealImpedanceModel(num_members=5), mpc.tracking_cost,
+                          mpc.PlannerConfig(particles=5))
+
+
+@pytest.fixture(scope="module")
+def closed_loops(planner):
+  """Closed loops for (force along x, alpha_r, initial x offset): one compile for all."""
+  cases = [(0.0, 0.1, 0.0), (2.0, 0.1, 0.0), (10.0, 0.1, 0.0), (10.0, 0.01, 0.0),
+           (0.0, 0.1, 0.05)]
+  forces = jnp.array([[[f, 0.0, 0.0]] * T for f, _, _ in cases])
+  obs = jnp.array([[x0, 0, 0, 0, 0, 0] for _, _, x0 in cases], jnp.float32)
+  alpha_r = jnp.array([a for _, a, _ in cases])
+
+  def one(obs, forces, alpha_r):
+    params = mpc.TrackingCostParams(alpha_r=alpha_r)
+    return planner.closed_loop(None, analytic.ideal_impedance_step, obs, forces,
+                               jnp.zeros((T, 3)), params, jax.random.PRNGKey(0))
+
+  out = jax.jit(jax.vmap(one))(obs, forces, alpha_r)
+  return {case: jax.tree.map(lambda a, i=i: np.asarray(a[i]), out) for i, case in enumerate(cases)}
+
+
+def settled(run, field):
+  return run[field][-5:].mean(axis=0)
+
+
+def test_compliant_at_rest(closed_loops):
+  k_rest = settled(closed_loops[(0.0, 0.1, 0.0)], "stiffness")
+  assert np.all(k_rest < 0.1 * K_MAX), k_rest
+
+
+def test_stiffness_rises_with_force_and_matches_cost_optimum(closed_loops):
+  k = {f: settled(closed_loops[(f, 0.1, 0.0)], "stiffness")[0] for f in (0.0, 2.0, 10.0)}
+  assert k[0.0] < k[2.0] < k[10.0], k
+  optimum = (9e8 * 10.0 ** 2 / 0.1) ** 0.25  # 974 N/m
+  assert abs(k[10.0] - optimum) < 0.2 * optimum, k[10.0]
+  # the unloaded axes stay compliant
+  assert np.all(settled(closed_loops[(10.0, 0.1, 0.0)], "stiffness")[1:] < 0.1 * K_MAX)
+
+
+def test_larger_alpha_r_gives_lower_stiffness_and_larger_deviation(closed_loops):
+  compliant, stiff = closed_loops[(10.0, 0.1, 0.0)], closed_loops[(10.0, 0.01, 0.0)]
+  assert settled(compliant, "stiffness")[0] < 0.8 * settled(stiff, "stiffness")[0]
+  assert settled(compliant, "obs")[0] > 1.2 * settled(stiff, "obs")[0] > 0.0
+  # the plant's own static deflection F/K confirms the deviation the planner accepted
+  k = settled(compliant, "stiffness")[0]
+  assert abs(settled(compliant, "obs")[0] - 10.0 / k) < 0.2 * 10.0 / k
+
+
+def test_deviation_from_target_raises_stiffness(closed_loops):
+  displaced = closed_loops[(0.0, 0.1, 0.05)]["stiffness"][0, 0]
+  at_rest = closed_loops[(0.0, 0.1, 0.0)]["stiffness"][0, 0]
+  assert displaced > at_rest + 200.0, (displaced, at_rest)
+  assert abs(closed_loops[(0.0, 0.1, 0.05)]["obs"][-1, 0]) < 0.01  # and it returns to the target
+
+
+def test_ts_inf_particles_and_mean_propagation_agree_on_a_deterministic_model():
+  """Particle bookkeeping vs a second implementation: with zero model noise and identical
+  members, every particle of a sequence follows the same path, so TS-inf (balanced P = 10,
+  randomly dealt P = 1) and mean propagation give identical sequence costs."""
+  model = analytic.IdealImpedanceModel(num_members=5)
+  actions = cem.sample(cem.CEMConfig(), cem.init(cem.CEMConfig()), jax.random.PRNGKey(0))
+  args = (None, jnp.array([0.02, -0.01, 0.0, 0.1, 0.0, -0.1]), jnp.array([5.0, -3.0, 1.0]),
+          jnp.array([0.0, 0.05, 0.0]), mpc.TrackingCostParams(), actions, jax.random.PRNGKey(1))
+  costs = {}
+  for propagation, particles in (("mean", 1), ("ts_inf", 10), ("ts_inf", 1)):
+    planner = mpc.MPVICPlanner(model, mpc.tracking_cost,
+                               mpc.PlannerConfig(particles=particles, propagation=propagation))
+    costs[(propagation, particles)] = np.asarray(jax.jit(planner.sequence_costs)(*args))
+  np.testing.assert_allclose(costs[("ts_inf", 10)], costs[("mean", 1)], rtol=1e-5)
+  np.testing.assert_allclose(costs[("ts_inf", 1)], costs[("mean", 1)], rtol=1e-5)
+
+
+class NaNAboveModel(analytic.IdealImpedanceModel):
+  """The ideal model, but its prediction is NaN whenever K_x > 1500 N/m (a 'diverged' model)."""
+
+  def predict(self, params, x, per_member=False):
+    mean, var = super().predict(params, x, per_member)
+    bad = (x[..., 6] > 1500.0)[..., None]
+    bad = bad if per_member else jnp.broadcast_to(bad, mean.shape[:-1] + (1,))
+    return jnp.where(bad, jnp.nan, mean), var
+
+
+def test_nan_model_never_yields_nan_stiffness():
+  planner = mpc.MPVICPlanner(NaNAboveModel(num_members=5), mpc.tracking_cost, mpc.PlannerConfig())
+  state = planner.init()
+  stiffness, state, info = jax.jit(planner.plan)(None, state, jnp.zeros(6), jnp.array([20.0, 0, 0]),
+                                                 jnp.zeros(3), mpc.TrackingCostParams(alpha_r=0.01),
+                                                 jax.random.PRNGKey(0))
+  assert np.all(np.isfinite(np.asarray(stiffness))) and np.all(np.isfinite(np.asarray(state.mean)))
+  assert int(info.nonfinite_costs) > 0
+  assert float(stiffness[0]) <= 1500.0  # it wants more, but only finite candidates count
+
+
+def test_same_key_same_plan_and_batch_equals_single(planner):
+  obs = jnp.array([[0.0] * 6, [0.03, 0, 0, 0, 0, 0], [0.0, 0, 0.01, 0, 0.1, 0]])
+  force = jnp.array([[0.0, 0, 0], [5.0, 0, 0], [0, 0, -10.0]])
+  states = jax.tree.map(lambda a: jnp.stack([a] * 3), planner.init())
+  params = mpc.TrackingCostParams()
+  key = jax.random.PRNGKey(7)
+  batch = jax.jit(planner.plan_batch)
+  k1, _, _ = batch(None, states, obs, force, jnp.zeros((3, 3)), params, key)
+  k2, _, _ = batch(None, states, obs, force, jnp.zeros((3, 3)), params, key)
+  np.testing.assert_array_equal(k1, k2)
+  keys = jax.random.split(key, 3)
+  single = jax.jit(planner.plan)
+  for i in range(3):
+    ki, _, _ = single(None, planner.init(), obs[i], force[i], jnp.zeros(3), params, keys[i])
+    np.testing.assert_allclose(ki, k1[i], rtol=1e-4, atol=1e-2)
+
+
+class DisagreeingModel(analytic.IdealImpedanceModel):
+  """Members agree at K_x = 0 and disagree more the higher K_x (epistemic grows with K_x)."""
+
+  def predict(self, params, x, per_member=False):
+    mean, var = super().predict(params, x, per_member)
+    offsets = (jnp.arange(self.num_members) - 2.0).reshape((-1,) + (1,) * (mean.ndim - 1))
+    return mean + offsets * 1e-5 * x[..., 6:7], var
+
+
+def test_exploration_cost_seeks_epistemic_variance():
+  planner = mpc.MPVICPlanner(DisagreeingModel(num_members=5), mpc.exploration_cost,
+                             mpc.PlannerConfig(propagation="mean"))
+  stiffness, _, info = jax.jit(planner.plan)(None, planner.init(), jnp.zeros(6), jnp.zeros(3),
+                                             jnp.zeros(3), mpc.ExplorationCostParams(),
+                                             jax.random.PRNGKey(0))
+  assert float(stiffness[0]) > 0.8 * K_MAX and float(info.best_cost) < 0.0
+
+
+def test_exploration_planner_with_a_real_ensemble_runs_batched():
+  ensemble = ProbabilisticEnsemble(EnsembleConfig(num_members=3, hidden_sizes=(16,)))
+  config = mpc.PlannerConfig(cem=cem.CEMConfig.real_robot(), propagation="mean")
+  planner = mpc.MPVICPlanner(ensemble, mpc.exploration_cost, config)
+  n = 4
+  states = jax.tree.map(lambda a: jnp.stack([a] * n), planner.init())
+  stiffness, states, info = jax.jit(planner.plan_batch)(
+      ensemble.init(jax.random.PRNGKey(0)), states, jnp.zeros((n, 6)), jnp.zeros((n, 3)),
+      jnp.zeros((n, 3)), mpc.ExplorationCostParams(), jax.random.PRNGKey(1))
+  assert stiffness.shape == (n, 3) and states.mean.shape == (n, 5, 3)
+  assert np.all((np.asarray(stiffness) >= 0) & (np.asarray(stiffness) <= K_MAX))
+  assert np.all(np.asarray(info.best_cost) < 0)
+
+
+@pytest.mark.parametrize("make, match", [
+    (lambda: mpc.PlannerConfig(particles=0), "particles"),
+    (lambda: mpc.PlannerConfig(propagation="ts1"), "propagation"),
+    (lambda: mpc.PlannerConfig(cem=cem.CEMConfig(lower=(0.0,), upper=(1.0,))), "3"),
+    (lambda: mpc.MPVICPlanner(analytic.IdealImpedanceModel(num_members=5), mpc.tracking_cost,
+                              mpc.PlannerConfig(cem=cem.CEMConfig(population=201), particles=3)),
+     "603 must be divisible by the model's 5 members"),
+    (lambda: mpc.MPVICPlanner(analytic.IdealImpedanceModel(num_members=5), mpc.exploration_cost,
+                              mpc.PlannerConfig()), "propagation='mean'"),
+])
+def test_bad_config_rejected(make, match):
+  with pytest.raises(ValueError, match=match):
+    make()
