@@ -1,14 +1,28 @@
-"""``python -m mpvic_jax.explore``: collect model-learning data from N parallel Pandas.
+"""``python -m mpvic_jax.explore``: learn the generalised impedance model (the paper's Algorithm 1).
 
-This is the first stage of the paper's Algorithm 1 ("populate the dataset with a random
-controller"): every robot runs the free-space excitation (random force in [-20, 20] N and target
-within +-10 cm, new every step) under a uniformly random diagonal stiffness in [K_min, K_max].
-The ensemble training and curiosity-driven CEM rounds that complete Algorithm 1 build on this
-(issues 3-5). Everything runs as one jitted ``lax.scan`` per chunk of steps; Python only logs.
+Stages, all on N parallel robots in the free-space excitation (random force in [-20, 20] N and
+target within ±10 cm, new every step):
+  0. random trials: ``initial_steps`` env steps with uniformly random stiffness fill the buffer;
+  1. ``rounds`` times: fit the PE model on the buffer (warm start, holdout early stop), score it on
+     the held-out sets, then explore ``round_steps`` env steps, every step a batched CEM plan per
+     robot that maximises the ensemble's disagreement (eq. (6); ``--exploration random``: uniform K
+     instead), appending the transitions;
+  2. a last fit and score on everything.
+Exploration runs as one jitted ``lax.scan`` per ``chunk_steps`` steps (plan_batch -> step_batch ->
+buffer append); training is the ensemble's jitted epoch; Python only loops over rounds, logs and
+checkpoints.
 
-Run directory (``--out``): ``config.json``, ``transitions.npz`` (arrays of shape (M, ...) with
-obs, stiffness, force, target, next_obs), ``metrics.csv`` (per chunk), ``summary.json``,
-``visited.png`` (distributions of visited states, forces and stiffness) and ``robot0.mp4``.
+Held-out sets (never trained on, seeds apart from exploration): ``free_space`` (the excitation
+under random K) and ``task_a`` (home target, sinusoidal force of amplitude 10 N plus U[-5, 5] N
+noise, random K). Task c's push scene joins when the tasks exist (issue 6).
+
+Run directory: ``config.json``, ``metrics.csv`` (one row per fit: transitions, held-out MSE and
+NLL per set, epochs, skipped steps, diverged envs, non-finite costs, wall time per phase),
+``checkpoints/`` (orbax, after every round: model, buffer, env and planner state, keys, metrics),
+``heldout.npz``, ``transitions.npz``, ``learning_curve.png``, ``visited.png``, ``summary.json``
+and ``robot0.mp4``. ``--exploration both`` runs curiosity and random on the same budget and seed
+into ``OUT/curiosity`` and ``OUT/random`` and plots both curves in ``OUT/comparison.png``.
+``--resume`` continues a killed run from its last complete round.
 """
 
 from __future__ import annotations
@@ -17,6 +31,7 @@ import argparse
 import csv
 import dataclasses
 import json
+import math
 import os
 import pathlib
 import sys
@@ -25,72 +40,339 @@ import time
 import mpvic_jax  # noqa: F401  (XLA flags before JAX starts)
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 from tqdm import tqdm
 
+from mpvic_jax import buffer as buffer_lib
+from mpvic_jax import cem, mpc
 from mpvic_jax._checks import require_positive_int
+from mpvic_jax.checkpoint import Checkpointer
+from mpvic_jax.ensemble import (EnsembleConfig, ProbabilisticEnsemble, dataset_from_transitions,
+                                total_variance)
 from mpvic_jax.env import EnvConfig, ImpedanceEnv
+
+EXPLORATIONS = ("curiosity", "random")
+CEM_PRESETS = {"simulation": cem.CEMConfig.simulation, "real_robot": cem.CEMConfig.real_robot}
 
 
 @dataclasses.dataclass(frozen=True)
-class CollectConfig:
-  """What to collect. ``num_transitions`` is rounded up to whole env steps of all robots."""
+class ExploreConfig:
+  """What the job runs (validated on construction). Budget: num_envs x (initial_steps + rounds x
+  round_steps) transitions (10 Hz steps of all robots).
+
+  Attributes:
+    num_envs: parallel robots.
+    initial_steps: env steps of random trials before the first fit.
+    round_steps: env steps per exploration round.
+    rounds: exploration rounds.
+    exploration: 'curiosity' (CEM on the epistemic cost) or 'random' (uniform K).
+    num_members, hidden_sizes: the PE model.
+    max_epochs: most epochs per fit (early stopping usually ends sooner).
+    batch_size: training minibatch per member.
+    cem_preset: 'simulation' (200/40/0.1/10/5) or 'real_robot' (64/32/0.5/5/5).
+    heldout_envs, heldout_steps: size of each held-out set (robots x steps).
+    chunk_steps: env steps per jitted exploration call (progress granularity).
+    seed: the one seed every random choice flows from.
+    keep_checkpoints: checkpoints kept.
+  """
   num_envs: int = 32
-  num_transitions: int = 6400
+  initial_steps: int = 50
+  round_steps: int = 50
+  rounds: int = 3
+  exploration: str = "curiosity"
+  num_members: int = 5
+  hidden_sizes: tuple[int, ...] = (128, 128, 128)
+  max_epochs: int = 40
+  batch_size: int = 256
+  cem_preset: str = "real_robot"
+  heldout_envs: int = 16
+  heldout_steps: int = 50
   chunk_steps: int = 10
   seed: int = 0
-  video_steps: int = 50
+  keep_checkpoints: int = 3
 
   def __post_init__(self):
-    for name in ("num_envs", "num_transitions", "chunk_steps"):
+    for name in ("num_envs", "initial_steps", "round_steps", "max_epochs", "heldout_envs",
+                 "heldout_steps", "chunk_steps", "keep_checkpoints", "num_members", "batch_size"):
       require_positive_int(name, getattr(self, name))
-    if not isinstance(self.video_steps, int) or self.video_steps < 0:
-      raise ValueError(f"video_steps={self.video_steps!r} must be an integer >= 0")
-    if self.num_transitions < self.num_envs:
-      raise ValueError(f"num_transitions={self.num_transitions} must be >= num_envs="
-                       f"{self.num_envs} (one step of every robot)")
+    if not isinstance(self.rounds, int) or self.rounds < 0:
+      raise ValueError(f"rounds={self.rounds!r} must be an integer >= 0")
+    if not isinstance(self.seed, int) or self.seed < 0:
+      raise ValueError(f"seed={self.seed!r} must be an integer >= 0")
+    if self.exploration not in EXPLORATIONS:
+      raise ValueError(f"exploration={self.exploration!r} must be one of {EXPLORATIONS}")
+    if self.cem_preset not in CEM_PRESETS:
+      raise ValueError(f"cem_preset={self.cem_preset!r} must be one of {tuple(CEM_PRESETS)}")
+    for name in ("initial_steps", "round_steps"):
+      if getattr(self, name) % self.chunk_steps:
+        raise ValueError(f"{name}={getattr(self, name)} must be a multiple of chunk_steps="
+                         f"{self.chunk_steps}")
+    ensemble = self.ensemble_config()  # validates members / widths
+    first = self.num_envs * self.initial_steps
+    if first - math.ceil(ensemble.holdout_fraction * first) < self.batch_size:
+      raise ValueError(f"batch_size={self.batch_size} must be <= the training part of the first "
+                       f"fit's num_envs x initial_steps = {first} transitions (90%)")
+
+  @classmethod
+  def default_for(cls, platform: str) -> "ExploreConfig":
+    """CPU: a run of a few minutes on 2 cores. Accelerators: the paper's scale (100 000
+    transitions, 5 x 3 x 256 model, simulation CEM preset) spread over 4 096 robots."""
+    if platform == "cpu":
+      return cls()
+    return cls(num_envs=4096, initial_steps=5, round_steps=5, rounds=3, chunk_steps=5,
+               cem_preset="simulation",
+               hidden_sizes=(256, 256, 256), max_epochs=100, heldout_envs=256, heldout_steps=20)
 
   @property
-  def total_steps(self) -> int:
-    return -(-self.num_transitions // self.num_envs)
+  def budget(self) -> int:
+    return self.num_envs * (self.initial_steps + self.rounds * self.round_steps)
+
+  def ensemble_config(self) -> EnsembleConfig:
+    return EnsembleConfig(num_members=self.num_members, hidden_sizes=tuple(self.hidden_sizes),
+                          max_epochs=self.max_epochs, batch_size=self.batch_size)
 
 
-def collect(env: ImpedanceEnv, cfg: CollectConfig, progress=None):
-  """Runs the random-stiffness excitation; returns (transitions dict of (M, ...), metrics rows)."""
-  ec = env.config
-  chunk = min(cfg.chunk_steps, cfg.total_steps)
+# ------------------------------------------------------------------------------------------------
+# Jitted pieces
+# ------------------------------------------------------------------------------------------------
+class Explorer:
+  """The env, model, planner and the jitted chunk functions of one run."""
 
-  @jax.jit
-  def run_chunk(state, key):
-    k = jax.random.uniform(key, (chunk, cfg.num_envs, 3), minval=ec.stiffness_min,
-                           maxval=ec.stiffness_max)
-    return env.rollout(state, k)
+  def __init__(self, config: ExploreConfig, env_config: EnvConfig):
+    self.config, self.env = config, ImpedanceEnv(env_config)
+    self.ensemble = ProbabilisticEnsemble(config.ensemble_config())
+    ec = env_config
+    cem_config = CEM_PRESETS[config.cem_preset](
+        lower=(ec.stiffness_min,) * 3, upper=(ec.stiffness_max,) * 3)
+    self.planner = mpc.MPVICPlanner(self.ensemble, mpc.exploration_cost,
+                                    mpc.PlannerConfig(cem=cem_config, propagation="mean"))
+    self.random_chunk = jax.jit(self._random_chunk)
+    self.curious_chunk = jax.jit(self._curious_chunk)
 
-  key_reset, key_k = jax.random.split(jax.random.PRNGKey(cfg.seed))
-  state = env.reset_batch(key_reset, cfg.num_envs)
-  parts, rows = [], []
-  done, start = 0, time.perf_counter()
-  chunk_keys = jax.random.split(key_k, -(-cfg.total_steps // chunk))
-  for chunk_key in chunk_keys:
-    state, tr = run_chunk(state, chunk_key)
-    tr = jax.tree.map(np.asarray, tr)
-    parts.append(tr)
-    done += chunk
-    elapsed = time.perf_counter() - start
-    rows.append(dict(env_steps=done, transitions=done * cfg.num_envs, wall_s=round(elapsed, 3),
-                     transitions_per_s=round(done * cfg.num_envs / elapsed, 1),
-                     invalid=int((~tr.valid).sum()), max_saturation=float(tr.saturation.max()),
-                     diverged_total=int(np.asarray(state.diverged).sum()),
-                     nonfinite_stiffness_total=int(np.asarray(state.nonfinite_stiffness).sum())))
-    if progress is not None:
-      progress(rows[-1])
-  merged = {f: np.concatenate([getattr(p, f) for p in parts])[:cfg.total_steps]
-            for f in parts[0]._fields}
-  # (T, N, ...) -> (T * N, ...), keeping only valid transitions and the requested count.
-  valid = merged.pop("valid").reshape(-1)
-  flat = {f: v.reshape((-1,) + v.shape[2:])[valid] for f, v in merged.items()}
-  flat = {f: v[:cfg.num_transitions] for f, v in flat.items()}
-  return flat, rows
+  def _random_stiffness(self, key, shape):
+    ec = self.env.config
+    return jax.random.uniform(key, shape, minval=ec.stiffness_min, maxval=ec.stiffness_max)
+
+  def _random_chunk(self, env_state, buf, key):
+    """chunk_steps env steps with uniformly random K, appended to the buffer."""
+    c = self.config
+    stiffness = self._random_stiffness(key, (c.chunk_steps, c.num_envs, 3))
+    env_state, tr = self.env.rollout(env_state, stiffness)
+    return env_state, buffer_lib.append(buf, tr), {"nonfinite_costs": jnp.zeros((), jnp.int32),
+                                                   "stiffness": tr.stiffness}
+
+  def _curious_chunk(self, model_state, env_state, plan_state, buf, key):
+    """chunk_steps env steps, each a batched exploration plan per robot then an env step."""
+    cost_params = mpc.ExplorationCostParams(output_scale=model_state.normaliser.target_std ** 2)
+
+    def step(carry, k):
+      env_state, plan_state, buf = carry
+      stiffness, plan_state, info = self.planner.plan_batch(
+          model_state, plan_state, env_state.obs, env_state.force, env_state.target, cost_params, k)
+      env_state, tr = self.env.step_batch(env_state, stiffness)
+      return (env_state, plan_state, buffer_lib.append(buf, tr)), (
+          jnp.sum(info.nonfinite_costs), tr.stiffness)
+
+    (env_state, plan_state, buf), (nonfinite, stiffness) = jax.lax.scan(
+        step, (env_state, plan_state, buf), jax.random.split(key, self.config.chunk_steps))
+    return env_state, plan_state, buf, {"nonfinite_costs": jnp.sum(nonfinite),
+                                        "stiffness": stiffness}
+
+
+def heldout_sets(env_config: EnvConfig, config: ExploreConfig) -> dict[str, dict[str, np.ndarray]]:
+  """The held-out transitions (valid only), seeded apart from exploration. Each: dict of arrays."""
+  n, steps = config.heldout_envs, config.heldout_steps
+  key = jax.random.fold_in(jax.random.PRNGKey(config.seed), 1_000_003)
+  k_free, k_task, k_kfree, k_ktask, k_force = jax.random.split(key, 5)
+  ec = env_config
+  stiffness = lambda k: jax.random.uniform(k, (steps, n, 3), minval=ec.stiffness_min,
+                                           maxval=ec.stiffness_max)
+  free_env = ImpedanceEnv(dataclasses.replace(ec, num_envs=n))
+  _, free = jax.jit(free_env.rollout)(free_env.reset_batch(k_free), stiffness(k_kfree))
+
+  task_env = ImpedanceEnv(dataclasses.replace(ec, num_envs=n, excitation=False))
+  t = jnp.arange(steps) * ec.env_dt
+  phase, axis_weights = jax.random.uniform(k_force, (2, n, 3))
+  noise = jax.random.uniform(jax.random.fold_in(k_force, 1), (steps, n, 3), minval=-5, maxval=5)
+  forces = 10.0 * jnp.sin(2 * jnp.pi * 0.5 * t[:, None, None] + 2 * jnp.pi * phase) + noise
+
+  def task_step(state, inputs):
+    force, k = inputs
+    return task_env.step_batch(state.replace(force=force), k)
+
+  _, task = jax.jit(lambda s, f, k: jax.lax.scan(task_step, s, (f, k)))(
+      task_env.reset_batch(k_task), forces * (axis_weights > 0.3), stiffness(k_ktask))
+  out = {}
+  for name, tr in (("free_space", free), ("task_a", task)):
+    valid = np.asarray(tr.valid).reshape(-1)
+    out[name] = {f: np.asarray(getattr(tr, f)).reshape(valid.size, -1)[valid]
+                 for f in buffer_lib.FIELDS}
+  return out
+
+
+def score(ensemble: ProbabilisticEnsemble, model_state, data: dict[str, np.ndarray]) -> dict:
+  """Held-out error in physical units: MSE of the ensemble-mean Δs (position m², velocity
+  (m/s)²) and the mean Gaussian NLL (nats per transition) of the moment-matched mixture."""
+  ds = dataset_from_transitions(*(data[f] for f in buffer_lib.FIELDS))
+  mean, var = jax.jit(ensemble.predict)(model_state, ds.inputs)
+  mu, total = jnp.mean(mean, axis=0), total_variance(mean, var)
+  err = (mu - ds.targets) ** 2
+  nll = 0.5 * jnp.sum(err / total + jnp.log(2 * jnp.pi * total), axis=-1)
+  return {"mse_pos": float(jnp.mean(err[:, :3])), "mse_vel": float(jnp.mean(err[:, 3:])),
+          "nll": float(jnp.mean(nll))}
+
+
+# ------------------------------------------------------------------------------------------------
+# The job
+# ------------------------------------------------------------------------------------------------
+def run(config: ExploreConfig, env_config: EnvConfig, out: pathlib.Path, resume: bool,
+        progress_bar: bool = True) -> dict:
+  """Runs (or resumes) one exploration run into ``out``; returns the summary dict."""
+  explorer = Explorer(config, env_config)
+  env, ensemble = explorer.env, explorer.ensemble
+  meta = {"explore": dataclasses.asdict(config), "env": dataclasses.asdict(env_config),
+          "resolved_backend": env.backend, "jax_backend": jax.default_backend(),
+          "device": jax.devices()[0].device_kind}
+  if not resume:
+    (out / "config.json").write_text(json.dumps(meta, indent=2))
+
+  heldout_path = out / "heldout.npz"
+  if heldout_path.exists():
+    with np.load(heldout_path) as f:
+      heldout = {name: {k.split("/", 1)[1]: f[k] for k in f.files if k.startswith(name + "/")}
+                 for name in ("free_space", "task_a")}
+  else:
+    heldout = heldout_sets(env_config, config)
+    _save_npz(heldout_path, {f"{name}/{k}": v for name, d in heldout.items() for k, v in d.items()})
+
+  key_env, key_model, key_loop = jax.random.split(jax.random.PRNGKey(config.seed), 3)
+  state = {"model": ensemble.init(key_model),
+           "buffer": buffer_lib.create(config.budget),
+           "env": env.reset_batch(key_env, config.num_envs),
+           "plan": jax.tree.map(lambda a: jnp.broadcast_to(a, (config.num_envs, *a.shape)),
+                                explorer.planner.init()),
+           "key": key_loop}
+  rows, completed = [], 0
+  ckpt = Checkpointer(out / "checkpoints", max_to_keep=config.keep_checkpoints)
+  if resume and ckpt.latest_step() is not None:
+    state, saved = ckpt.restore(state)
+    rows, completed = saved["rows"], saved["completed"]
+    print(f"resuming {out} after stage {completed} ({int(state['buffer'].size)} transitions)")
+
+  total_stages = config.rounds + 2  # random trials, rounds, final fit
+  bar = tqdm(total=config.budget, unit="tr", desc=config.exploration, disable=not progress_bar,
+             initial=int(state["buffer"].added) + int(state["buffer"].rejected))
+  chosen_k = []
+
+  def collect(steps, random_mode):
+    nonlocal state
+    nonfinite, start = 0, time.perf_counter()
+    for _ in range(steps // config.chunk_steps):
+      key, sub = jax.random.split(state["key"])
+      if random_mode:
+        env_state, buf, info = explorer.random_chunk(state["env"], state["buffer"], sub)
+      else:
+        env_state, plan, buf, info = explorer.curious_chunk(
+            state["model"], state["env"], state["plan"], state["buffer"], sub)
+        state["plan"] = plan
+      state.update(env=env_state, buffer=buf, key=key)
+      nonfinite += int(info["nonfinite_costs"])
+      chosen_k.append(np.asarray(info["stiffness"][:, 0]))
+      bar.n = int(buf.added) + int(buf.rejected)
+      bar.refresh()
+    return nonfinite, time.perf_counter() - start
+
+  for stage in range(completed, total_stages):
+    row = {"stage": stage}
+    if stage == 0:
+      row["nonfinite_costs"], row["collect_s"] = collect(config.initial_steps, True)
+    else:
+      start = time.perf_counter()
+      bar.set_postfix_str(f"stage {stage}/{total_stages - 1}: training")
+      fit_key = jax.random.fold_in(state["key"], stage)
+      state["model"], fit = ensemble.fit(state["model"], buffer_lib.to_dataset(state["buffer"]),
+                                         fit_key)
+      row.update(fit_s=time.perf_counter() - start, epochs=fit["epochs"],
+                 skipped_minibatches=fit["skipped_minibatches"],
+                 holdout_mse_norm=float(np.mean(fit["holdout_mse"])))
+      for name, data in heldout.items():
+        for metric, value in score(ensemble, state["model"], data).items():
+          row[f"{name}_{metric}"] = value
+      row["transitions"] = int(state["buffer"].size)
+      bar.set_postfix_str(f"stage {stage}: free-space pos MSE {row['free_space_mse_pos']:.2e}")
+      if stage <= config.rounds:
+        row["nonfinite_costs"], row["collect_s"] = collect(
+            config.round_steps, config.exploration == "random")
+    row.update(buffer_size=int(state["buffer"].size), rejected=int(state["buffer"].rejected),
+               diverged_total=int(jnp.sum(state["env"].diverged)))
+    rows.append(row)
+    ckpt.save(stage, state, {"rows": rows, "completed": stage + 1, "config": meta})
+  bar.close()
+  ckpt.close()
+
+  _write_csv(out / "metrics.csv", rows)
+  data = buffer_lib.as_numpy(state["buffer"])
+  _save_npz(out / "transitions.npz", data)
+  plot_learning_curves({config.exploration: rows}, out / "learning_curve.png")
+  plot_visited(data, out / "visited.png")
+  final = rows[-1]
+  summary = {"exploration": config.exploration, "transitions": int(state["buffer"].size),
+             "rejected_diverged": int(state["buffer"].rejected),
+             "nonfinite_costs": int(sum(r.get("nonfinite_costs", 0) for r in rows)),
+             "skipped_minibatches": int(sum(r.get("skipped_minibatches", 0) for r in rows)),
+             **{k: v for k, v in final.items() if k.startswith(("free_space_", "task_a_"))},
+             "wall_s": {phase: float(sum(r.get(phase, 0.0) for r in rows))
+                        for phase in ("collect_s", "fit_s")}}
+  (out / "summary.json").write_text(json.dumps(summary, indent=2))
+  if chosen_k:
+    _write_video(env, np.concatenate(chosen_k)[-50:], out / "robot0.mp4", config.seed)
+  return summary
+
+
+def _save_npz(path: pathlib.Path, arrays: dict) -> None:
+  tmp = path.with_suffix(".tmp.npz")
+  np.savez_compressed(tmp, **arrays)
+  os.replace(tmp, path)  # never a half-written file under the final name
+
+
+def _write_csv(path: pathlib.Path, rows: list[dict]) -> None:
+  fields = list(dict.fromkeys(k for r in rows for k in r))
+  with open(path, "w", newline="") as f:
+    writer = csv.DictWriter(f, fieldnames=fields)
+    writer.writeheader()
+    writer.writerows(rows)
+
+
+def _write_video(env: ImpedanceEnv, stiffness: np.ndarray, path: pathlib.Path, seed: int) -> None:
+  """Robot 0's last chosen stiffness sequence replayed from home under the excitation."""
+  from mpvic_jax import render  # pylint: disable=import-outside-toplevel
+  state = env.reset(jax.random.PRNGKey(seed + 1))
+  render.write_mp4(env.mj_model, render.record_qpos(env, state, stiffness), path)
+
+
+def plot_learning_curves(runs: dict[str, list[dict]], path: pathlib.Path) -> None:
+  """Held-out MSE (position, velocity) and NLL vs transitions, one line per run and set."""
+  import matplotlib  # pylint: disable=import-outside-toplevel
+  matplotlib.use("Agg")
+  import matplotlib.pyplot as plt  # pylint: disable=import-outside-toplevel
+  fig, axes = plt.subplots(1, 3, figsize=(14, 4))
+  for label, rows in runs.items():
+    fits = [r for r in rows if "transitions" in r]
+    x = [r["transitions"] for r in fits]
+    for name, style in (("free_space", "-o"), ("task_a", "--s")):
+      for ax, metric in zip(axes, ("mse_pos", "mse_vel", "nll")):
+        ax.plot(x, [r[f"{name}_{metric}"] for r in fits], style, label=f"{label} / {name}")
+  for ax, title in zip(axes, ("held-out MSE, position (m²)", "held-out MSE, velocity ((m/s)²)",
+                              "held-out NLL (nats / transition)")):
+    ax.set_title(title)
+    ax.set_xlabel("transitions trained on")
+    if "MSE" in title:
+      ax.set_yscale("log")
+    ax.legend(fontsize=7)
+  fig.tight_layout()
+  fig.savefig(path, dpi=100)
+  plt.close(fig)
 
 
 def plot_visited(data: dict, path: pathlib.Path) -> None:
@@ -115,85 +397,104 @@ def plot_visited(data: dict, path: pathlib.Path) -> None:
 
 
 def parse_args(argv):
-  defaults = CollectConfig()
+  defaults = ExploreConfig.default_for(jax.default_backend())
   env_defaults = EnvConfig()
   p = argparse.ArgumentParser(prog="python -m mpvic_jax.explore", description=__doc__.split("\n")[0],
                               formatter_class=argparse.ArgumentDefaultsHelpFormatter)
   p.add_argument("--num-envs", type=int, default=defaults.num_envs, help="parallel robots")
-  p.add_argument("--num-transitions", type=int, default=defaults.num_transitions,
-                 help="transitions to collect (10 Hz steps of all robots together)")
+  p.add_argument("--initial-steps", type=int, default=defaults.initial_steps,
+                 help="env steps of random-stiffness trials before the first fit")
+  p.add_argument("--round-steps", type=int, default=defaults.round_steps,
+                 help="env steps per exploration round")
+  p.add_argument("--rounds", type=int, default=defaults.rounds, help="exploration rounds")
+  p.add_argument("--exploration", default=defaults.exploration, choices=[*EXPLORATIONS, "both"],
+                 help="curiosity: CEM maximising ensemble disagreement; random: uniform K")
+  p.add_argument("--members", type=int, default=defaults.num_members, help="ensemble members")
+  p.add_argument("--hidden", type=int, nargs="+", default=list(defaults.hidden_sizes),
+                 help="hidden layer widths")
+  p.add_argument("--max-epochs", type=int, default=defaults.max_epochs, help="per fit")
+  p.add_argument("--batch-size", type=int, default=defaults.batch_size, help="training minibatch")
+  p.add_argument("--cem-preset", default=defaults.cem_preset, choices=list(CEM_PRESETS))
+  p.add_argument("--heldout-envs", type=int, default=defaults.heldout_envs)
+  p.add_argument("--heldout-steps", type=int, default=defaults.heldout_steps)
   p.add_argument("--chunk-steps", type=int, default=defaults.chunk_steps,
                  help="env steps per jitted call (progress granularity)")
   p.add_argument("--seed", type=int, default=defaults.seed)
   p.add_argument("--backend", default=env_defaults.backend, choices=["auto", "mjx", "c"])
   p.add_argument("--stiffness-max", type=float, default=env_defaults.stiffness_max, help="N/m")
-  p.add_argument("--video-steps", type=int, default=defaults.video_steps,
-                 help="env steps of robot 0 rendered to robot0.mp4 (0: no video)")
-  p.add_argument("--out", default="runs/explore", help="run directory (must not hold a run)")
+  p.add_argument("--out", default="runs/explore", help="run directory")
+  p.add_argument("--resume", action="store_true",
+                 help="continue the run in --out from its last complete stage")
   return p.parse_args(argv)
+
+
+def _configs(args, exploration):
+  config = ExploreConfig(num_envs=args.num_envs, initial_steps=args.initial_steps,
+                         round_steps=args.round_steps, rounds=args.rounds, exploration=exploration,
+                         num_members=args.members, hidden_sizes=tuple(args.hidden),
+                         max_epochs=args.max_epochs, batch_size=args.batch_size, cem_preset=args.cem_preset,
+                         heldout_envs=args.heldout_envs, heldout_steps=args.heldout_steps,
+                         chunk_steps=args.chunk_steps, seed=args.seed)
+  env_config = EnvConfig(num_envs=args.num_envs, backend=args.backend,
+                         stiffness_max=args.stiffness_max)
+  return config, env_config
 
 
 def main(argv=None) -> int:
   args = parse_args(sys.argv[1:] if argv is None else argv)
+  explorations = list(EXPLORATIONS) if args.exploration == "both" else [args.exploration]
   try:
-    cfg = CollectConfig(num_envs=args.num_envs, num_transitions=args.num_transitions,
-                        chunk_steps=args.chunk_steps, seed=args.seed, video_steps=args.video_steps)
-    env_cfg = EnvConfig(num_envs=args.num_envs, backend=args.backend,
-                        stiffness_max=args.stiffness_max)
+    configs = {name: _configs(args, name) for name in explorations}
   except ValueError as err:
     print(f"error: {err}", file=sys.stderr)
     return 2
-  out = pathlib.Path(args.out)
-  if (out / "config.json").exists():
-    print(f"error: --out {out} already holds a run; choose another directory", file=sys.stderr)
-    return 2
-  try:
-    out.mkdir(parents=True, exist_ok=True)
-    probe = out / ".write_test"
-    probe.write_text("")
-    probe.unlink()
-  except OSError as err:
-    print(f"error: --out {out} is not writable: {err}", file=sys.stderr)
-    return 2
+  root = pathlib.Path(args.out)
+  outs = {name: (root / name if len(explorations) > 1 else root) for name in explorations}
+  for name, out in outs.items():
+    held = (out / "config.json").exists()
+    if held and not args.resume:
+      print(f"error: --out {out} already holds a run; choose another directory or pass --resume",
+            file=sys.stderr)
+      return 2
+    if args.resume and held:
+      saved = json.loads((out / "config.json").read_text())["explore"]
+      wanted = dataclasses.asdict(configs[name][0])
+      diff = {k for k in wanted if json.dumps(saved.get(k)) != json.dumps(wanted[k])}
+      if diff:
+        print(f"error: --resume with settings that differ from the run's config.json: "
+              f"{sorted(diff)}", file=sys.stderr)
+        return 2
+    try:
+      out.mkdir(parents=True, exist_ok=True)
+      probe = out / ".write_test"
+      probe.write_text("")
+      probe.unlink()
+    except OSError as err:
+      print(f"error: --out {out} is not writable: {err}", file=sys.stderr)
+      return 2
 
-  env = ImpedanceEnv(env_cfg)
-  config = {"collect": dataclasses.asdict(cfg), "env": dataclasses.asdict(env_cfg),
-            "resolved_backend": env.backend, "jax_backend": jax.default_backend(),
-            "device": jax.devices()[0].device_kind}
-  (out / "config.json").write_text(json.dumps(config, indent=2))
-  print(f"collecting {cfg.num_transitions} transitions from {cfg.num_envs} robots "
-        f"({env.backend} physics on {jax.default_backend()}) into {out}")
-
-  bar = tqdm(total=cfg.total_steps * cfg.num_envs, unit="tr", desc="transitions")
-  def progress(row):
-    bar.n = row["transitions"]
-    bar.set_postfix(invalid=row["invalid"], diverged=row["diverged_total"])
-    bar.refresh()
-  data, rows = collect(env, cfg, progress)
-  bar.close()
-
-  tmp = out / "transitions.tmp.npz"
-  np.savez_compressed(tmp, **data)
-  os.replace(tmp, out / "transitions.npz")  # never a half-written file under the final name
-  with open(out / "metrics.csv", "w", newline="") as f:
-    writer = csv.DictWriter(f, fieldnames=list(rows[0]))
-    writer.writeheader()
-    writer.writerows(rows)
-  plot_visited(data, out / "visited.png")
-  if cfg.video_steps:
-    from mpvic_jax import render  # pylint: disable=import-outside-toplevel
-    state = env.reset(jax.random.PRNGKey(cfg.seed + 1))
-    stiffness = jax.random.uniform(jax.random.PRNGKey(cfg.seed + 2), (cfg.video_steps, 3),
-                                   minval=env_cfg.stiffness_min, maxval=env_cfg.stiffness_max)
-    render.write_mp4(env.mj_model, render.record_qpos(env, state, stiffness), out / "robot0.mp4")
-  summary = {"transitions": int(len(data["obs"])), "wall_s": rows[-1]["wall_s"],
-             "transitions_per_s": rows[-1]["transitions_per_s"],
-             "diverged": rows[-1]["diverged_total"],
-             "max_abs_deviation_m": float(np.abs(data["obs"][:, :3]).max()),
-             "max_saturation": float(max(r["max_saturation"] for r in rows))}
-  (out / "summary.json").write_text(json.dumps(summary, indent=2))
-  print(json.dumps(summary))
+  summaries, curves = {}, {}
+  for name in explorations:
+    config, env_config = configs[name]
+    print(f"{name} exploration: {config.budget} transitions from {config.num_envs} robots on "
+          f"{jax.default_backend()} into {outs[name]}")
+    summaries[name] = run(config, env_config, outs[name],
+                          resume=args.resume and (outs[name] / "config.json").exists())
+    with open(outs[name] / "metrics.csv") as f:
+      curves[name] = [{k: _number(v) for k, v in r.items()} for r in csv.DictReader(f)]
+    print(json.dumps(summaries[name]))
+  if len(explorations) > 1:
+    plot_learning_curves(curves, root / "comparison.png")
+    (root / "comparison.json").write_text(json.dumps(summaries, indent=2))
   return 0
+
+
+def _number(text: str):
+  try:
+    value = float(text)
+  except ValueError:
+    return text
+  return int(value) if value.is_integer() and "." not in text else value
 
 
 if __name__ == "__main__":

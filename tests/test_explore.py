@@ -1,43 +1,92 @@
-"""The data-collection job end to end on a tiny budget, and its flag checks."""
+"""The main job end to end on a tiny budget: outputs, kill + resume, and flag checks."""
 
+import csv
 import json
 
 import numpy as np
 import pytest
 
 from mpvic_jax import explore
+from mpvic_jax.ensemble import ProbabilisticEnsemble
+
+TINY = ["--num-envs", "4", "--initial-steps", "4", "--round-steps", "2", "--rounds", "1",
+        "--chunk-steps", "2", "--hidden", "16", "--max-epochs", "2", "--batch-size", "8",
+        "--heldout-envs", "2", "--heldout-steps", "4", "--backend", "c"]
 
 
-def test_collect_writes_a_complete_run_directory(tmp_path):
-  out = tmp_path / "run"
-  rc = explore.main(["--num-envs", "4", "--num-transitions", "40", "--chunk-steps", "5",
-                     "--video-steps", "3", "--backend", "c", "--out", str(out)])
-  assert rc == 0
-  for name in ("config.json", "transitions.npz", "metrics.csv", "summary.json", "visited.png",
-               "robot0.mp4"):
-    assert (out / name).stat().st_size > 0, name
-  data = np.load(out / "transitions.npz")
-  summary = json.loads((out / "summary.json").read_text())
-  assert len(data["obs"]) == summary["transitions"] <= 40
-  assert data["obs"].shape[1] == 6 and data["stiffness"].shape[1] == 3
+def read_rows(out):
+  with open(out / "metrics.csv") as f:
+    return list(csv.DictReader(f))
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory):
+  out = tmp_path_factory.mktemp("ref") / "run"
+  assert explore.main(TINY + ["--out", str(out)]) == 0
+  return out
+
+
+def test_run_directory_is_complete(reference):
+  for name in ("config.json", "metrics.csv", "summary.json", "heldout.npz", "transitions.npz",
+               "learning_curve.png", "visited.png", "robot0.mp4"):
+    assert (reference / name).stat().st_size > 0, name
+  rows = read_rows(reference)
+  assert [r["stage"] for r in rows] == ["0", "1", "2"]  # random trials, round 1, final fit
+  data = np.load(reference / "transitions.npz")
+  summary = json.loads((reference / "summary.json").read_text())
+  # budget 4 x (4 + 2) = 24 transitions, minus any that diverged
+  assert len(data["obs"]) == summary["transitions"] == 24 - summary["rejected_diverged"]
   assert np.isfinite(data["next_obs"]).all()
   assert data["stiffness"].min() >= 0 and data["stiffness"].max() <= 3000
-  # A second run into the same directory is refused and the first run is untouched.
-  before = (out / "transitions.npz").read_bytes()
-  assert explore.main(["--num-envs", "4", "--num-transitions", "40", "--out", str(out)]) == 2
-  assert (out / "transitions.npz").read_bytes() == before
+  assert [int(r["transitions"]) for r in rows[1:]] == [16 - int(rows[0]["rejected"]),
+                                                       summary["transitions"]]
+  for key in ("free_space_mse_pos", "task_a_nll"):
+    assert np.isfinite(summary[key])
+  assert len(list((reference / "checkpoints").iterdir())) >= 3
+
+
+def test_killed_run_resumes_with_nothing_lost_or_duplicated(tmp_path, reference, monkeypatch):
+  out = tmp_path / "run"
+  original_fit, calls = ProbabilisticEnsemble.fit, []
+
+  def dying_fit(self, *args, **kwargs):
+    calls.append(1)
+    if len(calls) == 2:  # killed while training in stage 2
+      raise KeyboardInterrupt
+    return original_fit(self, *args, **kwargs)
+
+  monkeypatch.setattr(ProbabilisticEnsemble, "fit", dying_fit)
+  with pytest.raises(KeyboardInterrupt):
+    explore.main(TINY + ["--out", str(out)])
+  assert not (out / "transitions.npz").exists()
+  monkeypatch.setattr(ProbabilisticEnsemble, "fit", original_fit)
+  assert explore.main(TINY + ["--out", str(out)]) == 2  # refuses to overwrite without --resume
+  assert explore.main(TINY + ["--out", str(out), "--resume"]) == 0
+
+  ref, got = np.load(reference / "transitions.npz"), np.load(out / "transitions.npz")
+  for field in ref.files:
+    np.testing.assert_array_equal(got[field], ref[field])
+  ref_rows, got_rows = read_rows(reference), read_rows(out)
+  assert [r["stage"] for r in got_rows] == ["0", "1", "2"]
+  for a, b in zip(ref_rows, got_rows):
+    for key in ("transitions", "free_space_mse_pos", "task_a_nll", "epochs"):
+      assert a.get(key) == b.get(key), key
+  # a resume with different settings is refused
+  assert explore.main(TINY[:-2] + ["--backend", "c", "--seed", "3", "--out", str(out),
+                                   "--resume"]) == 2
 
 
 @pytest.mark.parametrize("flags, message", [
     (["--num-envs", "0"], "num_envs"),
-    (["--num-transitions", "-5"], "num_transitions"),
-    (["--num-envs", "8", "--num-transitions", "4"], "num_transitions"),
-    (["--chunk-steps", "0"], "chunk_steps"),
+    (["--rounds", "-1"], "rounds"),
+    (["--initial-steps", "5"], "initial_steps=5 must be a multiple of chunk_steps=2"),
+    (["--batch-size", "64"], "batch_size=64"),
     (["--stiffness-max", "-3"], "stiffness_max"),
+    (["--hidden", "0"], "hidden_sizes"),
 ])
 def test_bad_flags_are_rejected_before_anything_runs(tmp_path, capsys, flags, message):
   out = tmp_path / "never"
-  assert explore.main(flags + ["--out", str(out)]) == 2
+  assert explore.main(TINY + flags + ["--out", str(out)]) == 2
   assert message in capsys.readouterr().err
   assert not out.exists()
 
@@ -45,5 +94,5 @@ def test_bad_flags_are_rejected_before_anything_runs(tmp_path, capsys, flags, me
 def test_unwritable_output_is_reported(tmp_path, capsys):
   blocker = tmp_path / "file"
   blocker.write_text("x")
-  assert explore.main(["--out", str(blocker / "sub")]) == 2
+  assert explore.main(TINY + ["--out", str(blocker / "sub")]) == 2
   assert "not writable" in capsys.readouterr().err
