@@ -227,9 +227,12 @@ def score(ensemble: ProbabilisticEnsemble, model_state, data: dict[str, np.ndarr
 # The job
 # ------------------------------------------------------------------------------------------------
 def run(config: ExploreConfig, env_config: EnvConfig, out: pathlib.Path, resume: bool,
-        progress_bar: bool = True) -> dict:
-  """Runs (or resumes) one exploration run into ``out``; returns the summary dict."""
-  explorer = Explorer(config, env_config)
+        progress_bar: bool = True, explorer: Explorer | None = None) -> dict:
+  """Runs (or resumes) one exploration run into ``out``; returns the summary dict.
+
+  ``explorer``: reuse one built for the same configs (its compiled functions are kept).
+  """
+  explorer = explorer or Explorer(config, env_config)
   env, ensemble = explorer.env, explorer.ensemble
   meta = {"explore": dataclasses.asdict(config), "env": dataclasses.asdict(env_config),
           "resolved_backend": env.backend, "jax_backend": jax.default_backend(),
