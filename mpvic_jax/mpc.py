@@ -118,10 +118,15 @@ class PlannerConfig:
     cem: ``cem.CEMConfig`` (bounds are the stiffness range, N/m; ``fixed`` holds axes).
     particles: P, TS-inf particles per sequence (ignored by 'mean').
     propagation: 'ts_inf' or 'mean' (see the module doc).
+    apply: 'mean' applies the first step of the refined CEM mean (PETS, the default); 'best' the
+      first step of the cheapest sequence sampled. The mean of the elites of a two-sided objective
+      (the exploration cost is high at both stiffness extremes) lands between the modes; 'best'
+      keeps to one of them.
   """
   cem: cem.CEMConfig = cem.CEMConfig.simulation()
   particles: int = 20
   propagation: str = "ts_inf"
+  apply: str = "mean"
 
   def __post_init__(self):
     if not isinstance(self.cem, cem.CEMConfig):
@@ -129,6 +134,8 @@ class PlannerConfig:
     require_positive_int("particles", self.particles)
     if self.propagation not in PROPAGATIONS:
       raise ValueError(f"propagation={self.propagation!r} must be one of {PROPAGATIONS}")
+    if self.apply not in ("mean", "best"):
+      raise ValueError(f"apply={self.apply!r} must be 'mean' or 'best'")
     if self.cem.action_dim != 3:
       raise ValueError(f"cem bounds have {self.cem.action_dim} axes; stiffness has 3")
 
@@ -250,7 +257,8 @@ class MPVICPlanner:
                                                   actions, k)
     refined, info = cem.optimise(c, start, cost, key)
     next_state = PlanState(cem.shift(c, refined).mean)
-    return refined.mean[0], next_state, PlanInfo(info.nonfinite_costs, info.best_cost,
+    chosen = refined.mean[0] if self.config.apply == "mean" else info.best_actions[0]
+    return chosen, next_state, PlanInfo(info.nonfinite_costs, info.best_cost,
                                                  info.elite_cost, refined.mean)
 
   def plan_batch(self, model_params, plan_state, obs, force, target, cost_params, key):

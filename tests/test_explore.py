@@ -96,3 +96,11 @@ def test_unwritable_output_is_reported(tmp_path, capsys):
   blocker.write_text("x")
   assert explore.main(TINY + ["--out", str(blocker / "sub")]) == 2
   assert "not writable" in capsys.readouterr().err
+
+
+def test_learning_curves_plot_from_metrics_csv(reference, tmp_path):
+  """The comparison plot reads metrics.csv back; the stage-0 row (no fit) must not be plotted."""
+  rows = [{k: explore._number(v) for k, v in r.items()} for r in read_rows(reference)]
+  assert rows[0]["transitions"] == "" and isinstance(rows[1]["transitions"], int)
+  explore.plot_learning_curves({"a": rows, "b": rows}, tmp_path / "cmp.png")
+  assert (tmp_path / "cmp.png").stat().st_size > 10_000

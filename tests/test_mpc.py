@@ -140,9 +140,10 @@ class DisagreeingModel(analytic.IdealImpedanceModel):
     return mean + offsets * 1e-5 * x[..., 6:7], var
 
 
-def test_exploration_cost_seeks_epistemic_variance():
+@pytest.mark.parametrize("apply", ["mean", "best"])
+def test_exploration_cost_seeks_epistemic_variance(apply):
   planner = mpc.MPVICPlanner(DisagreeingModel(num_members=5), mpc.exploration_cost,
-                             mpc.PlannerConfig(propagation="mean"))
+                             mpc.PlannerConfig(propagation="mean", apply=apply))
   stiffness, _, info = jax.jit(planner.plan)(None, planner.init(), jnp.zeros(6), jnp.zeros(3),
                                              jnp.zeros(3), mpc.ExplorationCostParams(),
                                              jax.random.PRNGKey(0))
@@ -166,6 +167,7 @@ def test_exploration_planner_with_a_real_ensemble_runs_batched():
 @pytest.mark.parametrize("make, match", [
     (lambda: mpc.PlannerConfig(particles=0), "particles"),
     (lambda: mpc.PlannerConfig(propagation="ts1"), "propagation"),
+    (lambda: mpc.PlannerConfig(apply="first"), "apply"),
     (lambda: mpc.PlannerConfig(cem=cem.CEMConfig(lower=(0.0,), upper=(1.0,))), "3"),
     (lambda: mpc.MPVICPlanner(analytic.IdealImpedanceModel(num_members=5), mpc.tracking_cost,
                               mpc.PlannerConfig(cem=cem.CEMConfig(population=201), particles=3)),
