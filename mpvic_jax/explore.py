@@ -18,6 +18,7 @@ noise, random K). Task c's push scene joins when the tasks exist (issue 6).
 
 Run directory: ``config.json``, ``metrics.csv`` (one row per fit: transitions, held-out MSE and
 NLL per set, epochs, skipped steps, diverged envs, non-finite costs, wall time per phase),
+``tensorboard/`` (the same numbers as TensorBoard scalars ``explore/<column>`` per stage),
 ``checkpoints/`` (orbax, after every round: model, buffer, env and planner state, keys, metrics),
 ``heldout.npz``, ``transitions.npz``, ``learning_curve.png``, ``visited.png``, ``summary.json``
 and ``robot0.mp4``. ``--exploration both`` runs curiosity and random on the same budget and seed
@@ -272,6 +273,7 @@ def run(config: ExploreConfig, env_config: EnvConfig, out: pathlib.Path, resume:
     print(f"resuming {out} after stage {completed} ({int(state['buffer'].size)} transitions)")
 
   total_stages = config.rounds + 2  # random trials, rounds, final fit
+  from tensorboardX import SummaryWriter  # pylint: disable=import-outside-toplevel
   bar = tqdm(total=config.budget, unit="tr", desc=config.exploration, disable=not progress_bar,
              initial=int(state["buffer"].added) + int(state["buffer"].rejected))
   chosen_k = []
@@ -319,6 +321,13 @@ def run(config: ExploreConfig, env_config: EnvConfig, out: pathlib.Path, resume:
                diverged_total=int(jnp.sum(state["env"].diverged)))
     rows.append(row)
     ckpt.save(stage, state, {"rows": rows, "completed": stage + 1, "config": meta})
+    # After the checkpoint (a kill in between loses this stage's events, never duplicates them);
+    # one closed writer per stage, as close() is what waits for tensorboardX's writer thread.
+    events = SummaryWriter(str(out / "tensorboard"), filename_suffix=f".stage{stage}")
+    for name, value in row.items():
+      if name != "stage" and isinstance(value, (int, float)):
+        events.add_scalar(f"explore/{name}", value, global_step=stage)
+    events.close()
   bar.close()
   ckpt.close()
 

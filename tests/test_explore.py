@@ -27,7 +27,7 @@ def reference(tmp_path_factory):
 
 
 def test_run_directory_is_complete(reference):
-  for name in ("config.json", "metrics.csv", "summary.json", "heldout.npz", "transitions.npz",
+  for name in ("tensorboard", "config.json", "metrics.csv", "summary.json", "heldout.npz", "transitions.npz",
                "learning_curve.png", "visited.png", "robot0.mp4"):
     assert (reference / name).stat().st_size > 0, name
   rows = read_rows(reference)
@@ -43,6 +43,32 @@ def test_run_directory_is_complete(reference):
   for key in ("free_space_mse_pos", "task_a_nll"):
     assert np.isfinite(summary[key])
   assert len(list((reference / "checkpoints").iterdir())) >= 3
+
+
+def read_scalars(folder):
+  """{tag: {step: value}} from the TFRecord event files in ``folder`` (parsed by hand)."""
+  import struct
+  from tensorboardX.proto import event_pb2
+  scalars = {}
+  for path in sorted(folder.iterdir()):
+    raw = path.read_bytes()
+    offset = 0
+    while offset < len(raw):
+      (length,) = struct.unpack("<Q", raw[offset:offset + 8])
+      event = event_pb2.Event.FromString(raw[offset + 12:offset + 12 + length])
+      offset += 12 + length + 4
+      for value in event.summary.value:
+        scalars.setdefault(value.tag, {})[event.step] = value.simple_value
+  return scalars
+
+
+def test_tensorboard_events_match_metrics_csv(reference):
+  scalars = read_scalars(reference / "tensorboard")
+  for row in read_rows(reference)[1:]:
+    stage = int(row["stage"])
+    assert scalars["explore/transitions"][stage] == float(row["transitions"])
+    assert scalars["explore/free_space_mse_pos"][stage] == pytest.approx(
+        float(row["free_space_mse_pos"]), rel=1e-6)
 
 
 def test_killed_run_resumes_with_nothing_lost_or_duplicated(tmp_path, reference, monkeypatch):
@@ -68,6 +94,8 @@ def test_killed_run_resumes_with_nothing_lost_or_duplicated(tmp_path, reference,
     np.testing.assert_array_equal(got[field], ref[field])
   ref_rows, got_rows = read_rows(reference), read_rows(out)
   assert [r["stage"] for r in got_rows] == ["0", "1", "2"]
+  steps = read_scalars(out / "tensorboard")["explore/buffer_size"]
+  assert sorted(steps) == [0, 1, 2]  # each stage once across the two processes
   for a, b in zip(ref_rows, got_rows):
     for key in ("transitions", "free_space_mse_pos", "task_a_nll", "epochs"):
       assert a.get(key) == b.get(key), key
