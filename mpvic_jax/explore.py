@@ -434,15 +434,20 @@ def parse_args(argv):
                  help="hidden layer widths")
   p.add_argument("--max-epochs", type=int, default=defaults.max_epochs, help="per fit")
   p.add_argument("--batch-size", type=int, default=defaults.batch_size, help="training minibatch")
-  p.add_argument("--cem-preset", default=defaults.cem_preset, choices=list(CEM_PRESETS))
+  p.add_argument("--cem-preset", default=defaults.cem_preset, choices=list(CEM_PRESETS),
+                 help="CEM settings of the exploration planner (paper: simulation 200/40/0.1/10/5, "
+                      "real robot 64/32/0.5/5/5)")
   p.add_argument("--apply", default=defaults.apply, choices=["mean", "best"],
                  help="exploration applies the refined CEM mean or the best sampled sequence")
-  p.add_argument("--heldout-envs", type=int, default=defaults.heldout_envs)
-  p.add_argument("--heldout-steps", type=int, default=defaults.heldout_steps)
+  p.add_argument("--heldout-envs", type=int, default=defaults.heldout_envs,
+                 help="robots per held-out set")
+  p.add_argument("--heldout-steps", type=int, default=defaults.heldout_steps,
+                 help="env steps per held-out set")
   p.add_argument("--chunk-steps", type=int, default=defaults.chunk_steps,
                  help="env steps per jitted call (progress granularity)")
-  p.add_argument("--seed", type=int, default=defaults.seed)
-  p.add_argument("--backend", default=env_defaults.backend, choices=["auto", "mjx", "c"])
+  p.add_argument("--seed", type=int, default=defaults.seed, help="the one seed of the run")
+  p.add_argument("--backend", default=env_defaults.backend, choices=["auto", "mjx", "c"],
+                 help="physics: auto = MuJoCo's C engine on a CPU-only JAX, MJX otherwise")
   p.add_argument("--stiffness-max", type=float, default=env_defaults.stiffness_max, help="N/m")
   p.add_argument("--out", default="runs/explore", help="run directory")
   p.add_argument("--resume", action="store_true",
