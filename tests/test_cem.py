@@ -39,7 +39,10 @@ def test_reaches_minimiser_of_quadratic_including_clipped_one(jit):
   assert int(info.nonfinite_costs) == 0 and np.isfinite(float(info.best_cost))
 
 
-bound_pairs = st.tuples(st.floats(-1e4, 1e4), st.floats(0.0, 5e3)).map(lambda p: (p[0], p[0] + p[1]))
+# float32-representable, normal (XLA's CPU flushes subnormals to zero) bounds
+f32 = lambda lo, hi: st.floats(lo, hi, width=32, allow_subnormal=False)
+bound_pairs = st.tuples(f32(-1e4, 1e4), f32(0.0, 5e3)).map(
+    lambda p: (p[0], float(np.float32(p[0] + p[1]))))
 
 
 @given(bounds=st.lists(bound_pairs, min_size=3, max_size=3),
