@@ -13,7 +13,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mpvic_jax.ensemble import _dot_settings
+from mpvic_jax.ensemble import dot_settings
 
 
 def compile_timed(fn: Callable, *args) -> tuple[Callable, float]:
@@ -46,7 +46,7 @@ def matmul_rate(precision: str = "highest", repeats: int = 10) -> dict:
   ``precision`` ('highest', 'tf32' or 'bf16' as in ``EnsembleConfig``) and returns the best, with
   the shape that reached it. This is the rate the benchmarks' FLOP floors divide by.
   """
-  dot_precision, operand_dtype = _dot_settings(precision)
+  dot_precision, operand_dtype = dot_settings(precision)
   on_cpu = jax.default_backend() == "cpu"
   shapes = [(1, 1024, 1024, 1024), (1, 2048, 2048, 2048), (5, 4096, 256, 256)]
   if not on_cpu:

@@ -33,7 +33,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from mpvic_jax._checks import require_positive_int
+from mpvic_jax._checks import require_float, require_positive_int
 
 PRECISIONS = ("highest", "tf32", "bf16")
 LOG_2PI = math.log(2.0 * math.pi)
@@ -84,11 +84,11 @@ class EnsembleConfig:
       raise ValueError(f"hidden_sizes={self.hidden_sizes!r} must be a non-empty tuple of ints >= 1")
     for width in self.hidden_sizes:
       require_positive_int("hidden_sizes[i]", width)
-    _require_float("learning_rate", self.learning_rate, 0.0, math.inf, low_open=True)
-    _require_float("weight_decay", self.weight_decay, 0.0, math.inf)
-    _require_float("logvar_bound_weight", self.logvar_bound_weight, 0.0, math.inf)
-    _require_float("holdout_fraction", self.holdout_fraction, 0.0, 0.5, low_open=True)
-    _require_float("improvement_threshold", self.improvement_threshold, 0.0, 1.0)
+    require_float("learning_rate", self.learning_rate, 0.0, low_open=True)
+    require_float("weight_decay", self.weight_decay, 0.0)
+    require_float("logvar_bound_weight", self.logvar_bound_weight, 0.0)
+    require_float("holdout_fraction", self.holdout_fraction, 0.0, 0.5, low_open=True)
+    require_float("improvement_threshold", self.improvement_threshold, 0.0, 1.0)
     if self.matmul_precision not in PRECISIONS:
       raise ValueError(f"matmul_precision={self.matmul_precision!r} must be one of {PRECISIONS}")
 
@@ -96,14 +96,6 @@ class EnsembleConfig:
     """Multiply-add FLOPs (2 per MAC) of one input through all members."""
     widths = (self.input_dim, *self.hidden_sizes, 2 * self.output_dim)
     return 2 * self.num_members * sum(a * b for a, b in zip(widths[:-1], widths[1:]))
-
-
-def _require_float(name, value, low, high, low_open=False):
-  ok = isinstance(value, (int, float, np.floating)) and not isinstance(value, bool)
-  ok = ok and math.isfinite(value) and (value > low if low_open else value >= low) and value <= high
-  if not ok:
-    bracket = "(" if low_open else "["
-    raise ValueError(f"{name}={value!r} must be a finite number in {bracket}{low}, {high}]")
 
 
 class Dataset(NamedTuple):
@@ -167,7 +159,8 @@ class EnsembleState:
   epochs: jax.Array
 
 
-def _dot_settings(precision: str):
+def dot_settings(precision: str):
+  """(lax precision, operand dtype or None) of a float32 matmul at ``precision`` (PRECISIONS)."""
   if precision == "highest":
     return jax.lax.Precision.HIGHEST, None
   if precision == "tf32":
@@ -187,7 +180,7 @@ class EnsembleDense(nn.Module):
                                             out_axis=-1, batch_axis=(0,))
     kernel = self.param("kernel", init, (self.num_members, x.shape[-1], self.features))
     bias = self.param("bias", nn.initializers.zeros, (self.num_members, self.features))
-    precision, operand_dtype = _dot_settings(self.precision)
+    precision, operand_dtype = dot_settings(self.precision)
     if operand_dtype is not None:
       x, kernel = x.astype(operand_dtype), kernel.astype(operand_dtype)
     y = jnp.einsum("bni,bio->bno", x, kernel, precision=precision,

@@ -16,7 +16,6 @@ its joint limits is reset, flagged in the transition and counted in ``EnvState.d
 from __future__ import annotations
 
 import dataclasses
-import math
 from typing import Any, NamedTuple
 
 import flax.struct
@@ -25,7 +24,7 @@ import jax.numpy as jnp
 
 from mpvic_jax import physics as physics_lib
 from mpvic_jax import robot
-from mpvic_jax._checks import require_positive_int
+from mpvic_jax._checks import require_float, require_positive_int
 from mpvic_jax.controller import ArmState, VICParams, vic_torque
 
 # A state counts as diverged beyond these margins (joint limits are soft constraints in MuJoCo).
@@ -70,17 +69,13 @@ class EnvConfig:
     robot.check_scene_name(self.scene)
     require_positive_int("num_envs", self.num_envs)
     for name in ("physics_dt", "control_dt", "env_dt"):
-      value = getattr(self, name)
-      if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
-        raise ValueError(f"{name}={value!r} must be a finite number > 0 (seconds)")
+      require_float(name, getattr(self, name), 0.0, low_open=True, unit=" (seconds)")
     if self.physics_dt > 0.002 + 1e-12:
       raise ValueError(f"physics_dt={self.physics_dt} must be <= 0.002 s")
     _ratio("control_dt", self.control_dt, "physics_dt", self.physics_dt)
     _ratio("env_dt", self.env_dt, "control_dt", self.control_dt)
     for name in ("stiffness_min", "stiffness_max", "force_range", "target_range"):
-      value = getattr(self, name)
-      if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
-        raise ValueError(f"{name}={value!r} must be a finite number >= 0")
+      require_float(name, getattr(self, name), 0.0)
     if self.stiffness_min > self.stiffness_max:
       raise ValueError(f"stiffness_min={self.stiffness_min} must be <= "
                        f"stiffness_max={self.stiffness_max}")

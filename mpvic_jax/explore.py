@@ -108,8 +108,8 @@ class ExploreConfig:
       raise ValueError(f"seed={self.seed!r} must be an integer >= 0")
     if self.exploration not in EXPLORATIONS:
       raise ValueError(f"exploration={self.exploration!r} must be one of {EXPLORATIONS}")
-    if self.apply not in ("mean", "best"):
-      raise ValueError(f"apply={self.apply!r} must be 'mean' or 'best'")
+    if self.apply not in mpc.APPLY_MODES:
+      raise ValueError(f"apply={self.apply!r} must be one of {mpc.APPLY_MODES}")
     if self.cem_preset not in CEM_PRESETS:
       raise ValueError(f"cem_preset={self.cem_preset!r} must be one of {tuple(CEM_PRESETS)}")
     for name in ("initial_steps", "round_steps"):
@@ -156,6 +156,7 @@ class Explorer:
     self.planner = mpc.MPVICPlanner(self.ensemble, mpc.exploration_cost,
                                     mpc.PlannerConfig(cem=cem_config, propagation="mean",
                                                       apply=config.apply))
+    self.predict = jax.jit(self.ensemble.predict)  # one compile per held-out set size
     self.random_chunk = jax.jit(self._random_chunk)
     self.curious_chunk = jax.jit(self._curious_chunk)
 
@@ -220,11 +221,12 @@ def heldout_sets(env_config: EnvConfig, config: ExploreConfig) -> dict[str, dict
   return out
 
 
-def score(ensemble: ProbabilisticEnsemble, model_state, data: dict[str, np.ndarray]) -> dict:
-  """Held-out error in physical units: MSE of the ensemble-mean Δs (position m², velocity
+def score(predict, model_state, data: dict[str, np.ndarray]) -> dict:
+  """Held-out error of ``predict`` (a jitted ``ProbabilisticEnsemble.predict``) in physical
+  units: MSE of the ensemble-mean Δs (position m², velocity
   (m/s)²) and the mean Gaussian NLL (nats per transition) of the moment-matched mixture."""
   ds = dataset_from_transitions(*(data[f] for f in buffer_lib.FIELDS))
-  mean, var = jax.jit(ensemble.predict)(model_state, ds.inputs)
+  mean, var = predict(model_state, ds.inputs)
   mu, total = jnp.mean(mean, axis=0), total_variance(mean, var)
   err = (mu - ds.targets) ** 2
   nll = 0.5 * jnp.sum(err / total + jnp.log(2 * jnp.pi * total), axis=-1)
@@ -310,7 +312,7 @@ def run(config: ExploreConfig, env_config: EnvConfig, out: pathlib.Path, resume:
                  skipped_minibatches=fit["skipped_minibatches"],
                  holdout_mse_norm=float(np.mean(fit["holdout_mse"])))
       for name, data in heldout.items():
-        for metric, value in score(ensemble, state["model"], data).items():
+        for metric, value in score(explorer.predict, state["model"], data).items():
           row[f"{name}_{metric}"] = value
       row["transitions"] = int(state["buffer"].size)
       bar.set_postfix_str(f"stage {stage}: free-space pos MSE {row['free_space_mse_pos']:.2e}")
@@ -437,7 +439,7 @@ def parse_args(argv):
   p.add_argument("--cem-preset", default=defaults.cem_preset, choices=list(CEM_PRESETS),
                  help="CEM settings of the exploration planner (paper: simulation 200/40/0.1/10/5, "
                       "real robot 64/32/0.5/5/5)")
-  p.add_argument("--apply", default=defaults.apply, choices=["mean", "best"],
+  p.add_argument("--apply", default=defaults.apply, choices=list(mpc.APPLY_MODES),
                  help="exploration applies the refined CEM mean or the best sampled sequence")
   p.add_argument("--heldout-envs", type=int, default=defaults.heldout_envs,
                  help="robots per held-out set")

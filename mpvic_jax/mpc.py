@@ -41,6 +41,7 @@ from mpvic_jax._checks import require_positive_int
 from mpvic_jax.ensemble import epistemic_variance, model_inputs
 
 PROPAGATIONS = ("ts_inf", "mean")
+APPLY_MODES = ("mean", "best")
 
 
 class StepInfo(NamedTuple):
@@ -134,8 +135,8 @@ class PlannerConfig:
     require_positive_int("particles", self.particles)
     if self.propagation not in PROPAGATIONS:
       raise ValueError(f"propagation={self.propagation!r} must be one of {PROPAGATIONS}")
-    if self.apply not in ("mean", "best"):
-      raise ValueError(f"apply={self.apply!r} must be 'mean' or 'best'")
+    if self.apply not in APPLY_MODES:
+      raise ValueError(f"apply={self.apply!r} must be one of {APPLY_MODES}")
     if self.cem.action_dim != 3:
       raise ValueError(f"cem bounds have {self.cem.action_dim} axes; stiffness has 3")
 
