@@ -39,6 +39,8 @@ PRESETS = {
     "simulation P=1": mpc.PlannerConfig(cem=cem.CEMConfig.simulation(), particles=1),
     "real-robot P=20": mpc.PlannerConfig(cem=cem.CEMConfig.real_robot(), particles=20),
 }
+PRESET_FLAGS = {"sim-p20": "simulation P=20", "sim-p1": "simulation P=1",
+                "real-p20": "real-robot P=20"}
 EXPLORATION = mpc.PlannerConfig(cem=cem.CEMConfig.simulation(), propagation="mean")
 
 
@@ -123,6 +125,8 @@ def main():
                       choices=["highest", "tf32", "bf16"])
   parser.add_argument("--batch-sizes", nargs="+", type=int,
                       default=[1, 64] if on_cpu else [1, 64, 1024, 4096])
+  parser.add_argument("--presets", nargs="+", default=list(PRESET_FLAGS), choices=list(PRESET_FLAGS),
+                      help="single-plan latency rows to time (default: all)")
   parser.add_argument("--repeats", type=int, default=10 if on_cpu else 50)
   parser.add_argument("--fit-epochs", type=int, default=3,
                       help="epochs of the model fit before timing (0: random model)")
@@ -140,8 +144,9 @@ def main():
     rate = rates[precision]["flops_per_s"]
     print(f"matmul floor rate [{precision}]: {rate / 1e12:.3f} TFLOP/s at shape "
           f"{rates[precision]['shape']}", flush=True)
-    for name, config in PRESETS.items():
-      rows.append(latency_row(name, config, precision, model_state, args.repeats, rate))
+    for flag in args.presets:
+      name = PRESET_FLAGS[flag]
+      rows.append(latency_row(name, PRESETS[name], precision, model_state, args.repeats, rate))
       print(rows[-1], flush=True)
     for n in args.batch_sizes:
       rows.append(exploration_row(n, precision, model_state, max(3, args.repeats // 5), rate))

@@ -36,6 +36,21 @@ def tree_digest(tree: Any) -> str:
   return digest.hexdigest()
 
 
+def _stored_leaves(tree: Any) -> dict[str, Any]:
+  """The leaves orbax stores, keyed by their index in tree order. Zero-size arrays (e.g. an MJX
+  ``Data``'s ``act`` for a model without actuator state) are left out: orbax refuses them, and
+  the template restores them."""
+  return {f"{i:05d}": leaf for i, leaf in enumerate(jax.tree.leaves(tree)) if np.size(leaf)}
+
+
+def _from_stored_leaves(template: Any, stored: dict[str, Any]) -> Any:
+  """Inverse of ``_stored_leaves``: the template's structure, zero-size leaves from it."""
+  leaves, treedef = jax.tree.flatten(template)
+  return jax.tree.unflatten(treedef, [stored[f"{i:05d}"] if np.size(leaf) else
+                                      np.zeros(np.shape(leaf), np.asarray(leaf).dtype)
+                                      for i, leaf in enumerate(leaves)])
+
+
 class Checkpointer:
   """Saves and restores numbered steps in ``directory``, keeping the last ``max_to_keep``."""
 
@@ -63,7 +78,7 @@ class Checkpointer:
     state = jax.device_get(state)
     integrity = {"sha256": tree_digest(state), "leaves": len(jax.tree.leaves(state))}
     self._manager.save(int(step), args=ocp.args.Composite(
-        state=ocp.args.StandardSave(state), config=ocp.args.JsonSave(config),
+        state=ocp.args.StandardSave(_stored_leaves(state)), config=ocp.args.JsonSave(config),
         integrity=ocp.args.JsonSave(integrity)), force=True)
     self._manager.wait_until_finished()
 
@@ -82,7 +97,8 @@ class Checkpointer:
     hint = (f"; the other saved steps {others} are unaffected: restore one with step=N, or "
             f"delete {self.directory / str(step)} to make the previous one the latest"
             if others else "")
-    abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, jax.device_get(template))
+    template = jax.device_get(template)
+    abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, _stored_leaves(template))
     try:
       restored = self._manager.restore(step, args=ocp.args.Composite(
           state=ocp.args.StandardRestore(abstract), config=ocp.args.JsonRestore(),
@@ -90,7 +106,7 @@ class Checkpointer:
     except Exception as err:  # orbax/tensorstore raise many types for damaged files
       raise CheckpointError(f"checkpoint step {step} in {self.directory} is unreadable "
                             f"({type(err).__name__}: {str(err)[:300]}){hint}") from err
-    state = restored["state"]
+    state = _from_stored_leaves(template, restored["state"])
     expected = (restored["integrity"] or {}).get("sha256")
     if expected != tree_digest(state):
       raise CheckpointError(f"checkpoint step {step} in {self.directory} does not match the "

@@ -128,7 +128,7 @@ class ExploreConfig:
     transitions, 5 x 3 x 256 model, simulation CEM preset) spread over 4 096 robots."""
     if platform == "cpu":
       return cls()
-    return cls(num_envs=4096, initial_steps=5, round_steps=5, rounds=3, chunk_steps=5,
+    return cls(num_envs=4096, initial_steps=5, round_steps=5, rounds=4, chunk_steps=5,
                cem_preset="simulation",
                hidden_sizes=(256, 256, 256), max_epochs=100, heldout_envs=256, heldout_steps=20)
 
@@ -348,7 +348,11 @@ def run(config: ExploreConfig, env_config: EnvConfig, out: pathlib.Path, resume:
                         for phase in ("collect_s", "fit_s")}}
   (out / "summary.json").write_text(json.dumps(summary, indent=2))
   if chosen_k:
-    _write_video(env, np.concatenate(chosen_k)[-50:], out / "robot0.mp4", config.seed)
+    try:
+      _write_video(env, np.concatenate(chosen_k)[-50:], out / "robot0.mp4", config.seed)
+    except Exception as err:  # pylint: disable=broad-except  (no GL / no ffmpeg: keep the run)
+      print(f"robot0.mp4 not written ({type(err).__name__}: {err}); every other output is saved",
+            file=sys.stderr)
   return summary
 
 

@@ -217,15 +217,19 @@ class MPVICPlanner:
     pop, p, b = actions.shape[0], self.config.particles, self.model.num_members
     n = pop * p // b
     key_assign, key_noise = jax.random.split(key)
-    if p % b == 0:  # P/B particles of every member per sequence
-      candidate = jnp.broadcast_to(jnp.arange(n) // (p // b), (b, n))
+    balanced = p % b == 0  # P/B particles of every member per sequence
+    if balanced:  # particle j of every member follows sequence j // (P/B): no gather/scatter
+      candidate = None
     else:
       candidate = jax.random.permutation(key_assign, pop * p).reshape(b, n) // p
 
     def step(carry, inputs):
       state, total = carry
       h, noise_key = inputs
-      k = actions[candidate, h]  # (B, n, 3)
+      if balanced:
+        k = jnp.broadcast_to(jnp.repeat(actions[:, h], p // b, axis=0), (b, n, 3))
+      else:
+        k = actions[candidate, h]  # (B, n, 3)
       x = model_inputs(state, k, jnp.broadcast_to(force[h], (b, n, 3)),
                        jnp.broadcast_to(target[h], (b, n, 3)))
       mean, var = self.model.predict(model_params, x, per_member=True)
@@ -237,6 +241,8 @@ class MPVICPlanner:
     start = (jnp.broadcast_to(obs, (b, n, 6)), jnp.zeros((b, n)))
     (_, total), _ = jax.lax.scan(step, start, (jnp.arange(h), jax.random.split(key_noise, h)),
                                  unroll=self.config.cem.unroll_loops)
+    if balanced:
+      return jnp.sum(total.reshape(b, pop, p // b), axis=(0, 2)) / p
     return jnp.zeros(pop).at[candidate.reshape(-1)].add(total.reshape(-1)) / p
 
   def plan(self, model_params, plan_state: PlanState, obs, force, target, cost_params,

@@ -10,7 +10,7 @@ import pytest
 from mpvic_jax import buffer as buffer_lib
 from mpvic_jax.checkpoint import Checkpointer, CheckpointError
 from mpvic_jax.ensemble import EnsembleConfig, ProbabilisticEnsemble
-from mpvic_jax.env import Transition
+from mpvic_jax.env import EnvConfig, ImpedanceEnv, Transition
 
 
 def make_transitions(start, shape, valid):
@@ -72,6 +72,21 @@ def test_checkpoint_round_trip_is_exact_and_keeps_last_k(tmp_path, run_state):
   older, config = ckpt.restore(zeros_like(run_state), step=2)
   assert config["round"] == 2
   ckpt.close()
+
+
+def test_checkpoint_round_trips_an_mjx_env_state(tmp_path):
+  """A batched MJX env state has zero-size arrays (no actuator state: ``act`` is (N, 0)), which
+  orbax alone refuses to save; the explore job checkpoints exactly this state on a GPU."""
+  env = ImpedanceEnv(EnvConfig(num_envs=2, backend="mjx"))
+  state = jax.jit(env.reset_batch)(jax.random.PRNGKey(3))
+  assert any(np.size(leaf) == 0 for leaf in jax.tree.leaves(state))
+  with Checkpointer(tmp_path / "ckpt") as ckpt:
+    ckpt.save(0, state, {})
+    restored, _ = ckpt.restore(zeros_like(state))
+  assert jax.tree.structure(restored) == jax.tree.structure(state)
+  for got, want in zip(jax.tree.leaves(restored), jax.tree.leaves(state)):
+    assert got.shape == want.shape and got.dtype == want.dtype
+    np.testing.assert_array_equal(got, want)
 
 
 def largest_file(folder: pathlib.Path) -> pathlib.Path:
