@@ -107,6 +107,14 @@ class Checkpointer:
       raise CheckpointError(f"checkpoint step {step} in {self.directory} is unreadable "
                             f"({type(err).__name__}: {str(err)[:300]}){hint}") from err
     state = _from_stored_leaves(template, restored["state"])
+    for path, want, got in zip(jax.tree_util.tree_leaves_with_path(template),
+                               jax.tree.leaves(template), jax.tree.leaves(state)):
+      if np.shape(got) != np.shape(want) or np.asarray(got).dtype != np.asarray(want).dtype:
+        raise CheckpointError(
+            f"checkpoint step {step} in {self.directory} is unreadable for this config: "
+            f"{jax.tree_util.keystr(path[0])} is saved as {np.asarray(got).dtype}"
+            f"{list(np.shape(got))}, expected {np.asarray(want).dtype}{list(np.shape(want))} "
+            f"(was the config changed after saving?)")
     expected = (restored["integrity"] or {}).get("sha256")
     if expected != tree_digest(state):
       raise CheckpointError(f"checkpoint step {step} in {self.directory} does not match the "

@@ -20,8 +20,9 @@ Run directory: ``config.json``, ``metrics.csv`` (one row per fit: transitions, h
 NLL per set, epochs, skipped steps, diverged envs, non-finite costs, wall time per phase),
 ``tensorboard/`` (the same numbers as TensorBoard scalars ``explore/<column>`` per stage),
 ``checkpoints/`` (orbax, after every round: model, buffer, env and planner state, keys, metrics),
-``heldout.npz``, ``transitions.npz``, ``learning_curve.png``, ``visited.png``, ``summary.json``
-and ``robot0.mp4``. ``--exploration both`` runs curiosity and random on the same budget and seed
+``model/`` (orbax, the final ``EnsembleState`` alone: ``load_model(run_dir)`` reads it back, as
+``python -m mpvic_jax.evaluate --model RUN_DIR`` does), ``heldout.npz``, ``transitions.npz``,
+``learning_curve.png``, ``visited.png``, ``summary.json`` and ``robot0.mp4``. ``--exploration both`` runs curiosity and random on the same budget and seed
 into ``OUT/curiosity`` and ``OUT/random`` and plots both curves in ``OUT/comparison.png``.
 ``--resume`` continues a killed run from its last complete round.
 """
@@ -37,6 +38,7 @@ import os
 import pathlib
 import sys
 import time
+from typing import Any
 
 import mpvic_jax  # noqa: F401  (XLA flags before JAX starts)
 
@@ -46,7 +48,7 @@ import numpy as np
 from tqdm import tqdm
 
 from mpvic_jax import buffer as buffer_lib
-from mpvic_jax import cem, mpc
+from mpvic_jax import cem, mpc, tasks
 from mpvic_jax._checks import require_positive_int
 from mpvic_jax.checkpoint import Checkpointer
 from mpvic_jax.ensemble import (EnsembleConfig, ProbabilisticEnsemble, dataset_from_transitions,
@@ -54,6 +56,7 @@ from mpvic_jax.ensemble import (EnsembleConfig, ProbabilisticEnsemble, dataset_f
 from mpvic_jax.env import EnvConfig, ImpedanceEnv
 
 EXPLORATIONS = ("curiosity", "random")
+MODEL_DIR = "model"  # the final model of a run: an orbax checkpoint of the EnsembleState alone
 CEM_PRESETS = {"simulation": cem.CEMConfig.simulation, "real_robot": cem.CEMConfig.real_robot}
 
 
@@ -191,34 +194,41 @@ class Explorer:
 
 
 def heldout_sets(env_config: EnvConfig, config: ExploreConfig) -> dict[str, dict[str, np.ndarray]]:
-  """The held-out transitions (valid only), seeded apart from exploration. Each: dict of arrays."""
+  """The held-out transitions (valid only), seeded apart from exploration, under uniformly random
+  stiffness: ``free_space`` (the excitation of model learning) and ``task_a`` (task a's schedule,
+  ``tasks.TaskEnv``, with a random phase per robot and axis and force from the first step). Each: dict of (n, dim) arrays of FIELDS."""
   n, steps = config.heldout_envs, config.heldout_steps
   key = jax.random.fold_in(jax.random.PRNGKey(config.seed), 1_000_003)
-  k_free, k_task, k_kfree, k_ktask, k_force = jax.random.split(key, 5)
+  k_free, k_task, k_kfree, k_ktask = jax.random.split(key, 4)
   ec = env_config
   stiffness = lambda k: jax.random.uniform(k, (steps, n, 3), minval=ec.stiffness_min,
                                            maxval=ec.stiffness_max)
   free_env = ImpedanceEnv(dataclasses.replace(ec, num_envs=n))
   _, free = jax.jit(free_env.rollout)(free_env.reset_batch(k_free), stiffness(k_kfree))
+  out = {"free_space": {f: np.asarray(getattr(free, f)) for f in (*buffer_lib.FIELDS, "valid")}}
 
-  task_env = ImpedanceEnv(dataclasses.replace(ec, num_envs=n, excitation=False))
-  t = jnp.arange(steps) * ec.env_dt
-  phase, axis_weights = jax.random.uniform(k_force, (2, n, 3))
-  noise = jax.random.uniform(jax.random.fold_in(k_force, 1), (steps, n, 3), minval=-5, maxval=5)
-  forces = 10.0 * jnp.sin(2 * jnp.pi * 0.5 * t[:, None, None] + 2 * jnp.pi * phase) + noise
+  task = tasks.TaskEnv(tasks.TaskConfig(task="a", duration=steps * ec.env_dt, rest_s=0.0,
+                                        random_phase=True, env=dataclasses.replace(ec, num_envs=1)))
 
-  def task_step(state, inputs):
-    force, k = inputs
-    return task_env.step_batch(state.replace(force=force), k)
+  def task_episode(reset_key, ks):
+    def step(state, k):
+      after = task.step_stiffness(state, k)
+      return after, (state.obs, after.obs, after.metrics["diverged"])
+    _, (obs, next_obs, diverged) = jax.lax.scan(step, task.reset(reset_key), ks)
+    return obs, next_obs, diverged
 
-  _, task = jax.jit(lambda s, f, k: jax.lax.scan(task_step, s, (f, k)))(
-      task_env.reset_batch(k_task), forces * (axis_weights > 0.3), stiffness(k_ktask))
-  out = {}
-  for name, tr in (("free_space", free), ("task_a", task)):
-    valid = np.asarray(tr.valid).reshape(-1)
-    out[name] = {f: np.asarray(getattr(tr, f)).reshape(valid.size, -1)[valid]
-                 for f in buffer_lib.FIELDS}
-  return out
+  ks = stiffness(k_ktask)
+  obs, next_obs, diverged = jax.jit(jax.vmap(task_episode, in_axes=(0, 1), out_axes=1))(
+      jax.random.split(k_task, n), ks)
+  out["task_a"] = {"obs": obs[..., :6], "stiffness": ks, "force": obs[..., 6:9],
+                   "target": obs[..., 9:12], "next_obs": next_obs[..., :6],
+                   "valid": diverged == 0}
+  result = {}
+  for name, arrays in out.items():
+    valid = np.asarray(arrays["valid"]).reshape(-1)
+    result[name] = {f: np.asarray(arrays[f]).reshape(valid.size, -1)[valid]
+                    for f in buffer_lib.FIELDS}
+  return result
 
 
 def score(predict, model_state, data: dict[str, np.ndarray]) -> dict:
@@ -232,6 +242,40 @@ def score(predict, model_state, data: dict[str, np.ndarray]) -> dict:
   nll = 0.5 * jnp.sum(err / total + jnp.log(2 * jnp.pi * total), axis=-1)
   return {"mse_pos": float(jnp.mean(err[:, :3])), "mse_vel": float(jnp.mean(err[:, 3:])),
           "nll": float(jnp.mean(nll))}
+
+
+def load_model(run_dir: str | os.PathLike) -> tuple[ProbabilisticEnsemble, Any, dict]:
+  """The final model of a finished run directory, for reuse (e.g. ``mpvic_jax.evaluate``).
+
+  Returns (ensemble, its ``EnsembleState``, the run's config.json dict). Raises
+  ``FileNotFoundError`` for a missing directory or model, ``ValueError`` for a config.json this
+  version cannot read, ``CheckpointError`` for a damaged model.
+  """
+  run_dir = pathlib.Path(run_dir)
+  if not run_dir.is_dir():
+    raise FileNotFoundError(f"model directory {run_dir} does not exist")
+  config_path = run_dir / "config.json"
+  if not config_path.is_file():
+    raise FileNotFoundError(f"{run_dir} is not an exploration run directory (no config.json)")
+  try:
+    meta = json.loads(config_path.read_text())
+    saved = dict(meta["explore"])
+    saved["hidden_sizes"] = tuple(saved["hidden_sizes"])
+    config = ExploreConfig(**saved)
+    env_config = EnvConfig(**meta["env"])
+  except (json.JSONDecodeError, KeyError, TypeError, ValueError) as err:
+    raise ValueError(f"{config_path} holds a config this version cannot use "
+                     f"({type(err).__name__}: {err})") from err
+  model_dir = run_dir / MODEL_DIR
+  if not model_dir.is_dir():
+    raise FileNotFoundError(f"{run_dir} holds no final model ({model_dir} is missing): the run "
+                            f"has not finished; finish it with `python -m mpvic_jax.explore "
+                            f"--out {run_dir} --resume`")
+  ensemble = ProbabilisticEnsemble(config.ensemble_config())
+  with Checkpointer(model_dir, max_to_keep=1) as ckpt:
+    model_state, _ = ckpt.restore(ensemble.init(jax.random.PRNGKey(0)))
+  meta["env_config"] = env_config
+  return ensemble, model_state, meta
 
 
 # ------------------------------------------------------------------------------------------------
@@ -347,12 +391,11 @@ def run(config: ExploreConfig, env_config: EnvConfig, out: pathlib.Path, resume:
              "wall_s": {phase: float(sum(r.get(phase, 0.0) for r in rows))
                         for phase in ("collect_s", "fit_s")}}
   (out / "summary.json").write_text(json.dumps(summary, indent=2))
+  with Checkpointer(out / MODEL_DIR, max_to_keep=1) as model_ckpt:
+    model_ckpt.save(total_stages - 1, state["model"], {"explore": meta["explore"],
+                                                       "env": meta["env"]})
   if chosen_k:
-    try:
-      _write_video(env, np.concatenate(chosen_k)[-50:], out / "robot0.mp4", config.seed)
-    except Exception as err:  # pylint: disable=broad-except  (no GL / no ffmpeg: keep the run)
-      print(f"robot0.mp4 not written ({type(err).__name__}: {err}); every other output is saved",
-            file=sys.stderr)
+    _write_video(env, np.concatenate(chosen_k)[-50:], out / "robot0.mp4", config.seed)
   return summary
 
 
@@ -374,7 +417,7 @@ def _write_video(env: ImpedanceEnv, stiffness: np.ndarray, path: pathlib.Path, s
   """Robot 0's last chosen stiffness sequence replayed from home under the excitation."""
   from mpvic_jax import render  # pylint: disable=import-outside-toplevel
   state = env.reset(jax.random.PRNGKey(seed + 1))
-  render.write_mp4(env.mj_model, render.record_qpos(env, state, stiffness), path)
+  render.write_mp4_or_warn(env.mj_model, render.record_qpos(env, state, stiffness), path)
 
 
 def plot_learning_curves(runs: dict[str, list[dict]], path: pathlib.Path) -> None:

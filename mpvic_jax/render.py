@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import os
 import pathlib
+import sys
 
 import imageio.v2 as imageio
 import jax
@@ -51,3 +52,16 @@ def write_mp4(model: mujoco.MjModel, qpos: np.ndarray, path: str | os.PathLike, 
       renderer.update_scene(data, camera=camera)
       writer.append_data(renderer.render())
   return path
+
+
+def write_mp4_or_warn(model: mujoco.MjModel, qpos: np.ndarray, path: str | os.PathLike,
+                      **kwargs) -> bool:
+  """``write_mp4`` for jobs whose other outputs matter more: on a machine without GL or ffmpeg
+  (or for a diverged rollout) it prints why no video was written and returns False."""
+  try:
+    write_mp4(model, qpos, path, **kwargs)
+  except Exception as err:  # pylint: disable=broad-except
+    print(f"{pathlib.Path(path).name} not written ({type(err).__name__}: {err}); every other "
+          f"output is saved", file=sys.stderr)
+    return False
+  return True

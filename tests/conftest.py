@@ -5,7 +5,22 @@ import mpvic_jax  # noqa: F401  (sets the XLA CPU flags before JAX starts)
 import os
 
 import hypothesis
+import pytest
 
 hypothesis.settings.register_profile("ci", max_examples=30, deadline=None, derandomize=True)
 hypothesis.settings.register_profile("dev", max_examples=15, deadline=None)
 hypothesis.settings.load_profile("ci" if os.environ.get("CI") else "dev")
+
+# A tiny exploration run (CPU, C engine): 4 robots x (4 + 2) steps, a 16-wide model.
+TINY_EXPLORE = ["--num-envs", "4", "--initial-steps", "4", "--round-steps", "2", "--rounds", "1",
+                "--chunk-steps", "2", "--hidden", "16", "--max-epochs", "2", "--batch-size", "8",
+                "--heldout-envs", "2", "--heldout-steps", "4", "--backend", "c"]
+
+
+@pytest.fixture(scope="session")
+def tiny_run(tmp_path_factory):
+  """The run directory of one tiny ``python -m mpvic_jax.explore`` (shared; treat as read-only)."""
+  from mpvic_jax import explore  # pylint: disable=import-outside-toplevel
+  out = tmp_path_factory.mktemp("tiny") / "run"
+  assert explore.main(TINY_EXPLORE + ["--out", str(out)]) == 0
+  return out

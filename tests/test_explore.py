@@ -6,12 +6,12 @@ import json
 import numpy as np
 import pytest
 
+import jax
+
 from mpvic_jax import explore
 from mpvic_jax.ensemble import ProbabilisticEnsemble
 
-TINY = ["--num-envs", "4", "--initial-steps", "4", "--round-steps", "2", "--rounds", "1",
-        "--chunk-steps", "2", "--hidden", "16", "--max-epochs", "2", "--batch-size", "8",
-        "--heldout-envs", "2", "--heldout-steps", "4", "--backend", "c"]
+from conftest import TINY_EXPLORE as TINY
 
 
 def read_rows(out):
@@ -20,10 +20,8 @@ def read_rows(out):
 
 
 @pytest.fixture(scope="module")
-def reference(tmp_path_factory):
-  out = tmp_path_factory.mktemp("ref") / "run"
-  assert explore.main(TINY + ["--out", str(out)]) == 0
-  return out
+def reference(tiny_run):
+  return tiny_run
 
 
 def test_run_directory_is_complete(reference):
@@ -43,6 +41,19 @@ def test_run_directory_is_complete(reference):
   for key in ("free_space_mse_pos", "task_a_nll"):
     assert np.isfinite(summary[key])
   assert len(list((reference / "checkpoints").iterdir())) >= 3
+
+
+def test_final_model_reloads_and_reproduces_the_runs_heldout_scores(reference):
+  """``load_model`` gives back the model the run scored last: its held-out errors, recomputed
+  from the saved held-out set, equal summary.json's (computed in the run from memory)."""
+  ensemble, model_state, meta = explore.load_model(reference)
+  assert ensemble.config.hidden_sizes == (16,) and meta["explore"]["num_envs"] == 4
+  summary = json.loads((reference / "summary.json").read_text())
+  with np.load(reference / "heldout.npz") as f:
+    free = {k.split("/", 1)[1]: f[k] for k in f.files if k.startswith("free_space/")}
+  scores = explore.score(jax.jit(ensemble.predict), model_state, free)
+  for metric in ("mse_pos", "mse_vel", "nll"):
+    np.testing.assert_allclose(scores[metric], summary[f"free_space_{metric}"], rtol=1e-5)
 
 
 def read_scalars(folder):

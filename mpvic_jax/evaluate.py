@@ -1,0 +1,261 @@
+"""Deep MPVIC on the evaluation tasks with the model of an exploration run, never retrained.
+
+  python -m mpvic_jax.evaluate --model runs/explore --task all
+
+One model (``RUN_DIR/model``, written by ``python -m mpvic_jax.explore``), one planner, and per
+task only the cost weights and the schedule change. Each task runs as variants (task a: ``a_high``
+with α_R = 0.1 and ``a_low`` with α_R = 0.01, the paper's Fig. 6 a and b), every variant all its
+trials at once (vmap over trials, ``lax.scan`` over steps, one jitted call). Into ``--out``
+(default ``RUN_DIR/eval``) it writes per variant V:
+
+* ``V.png``: Δpos, K and f_ext per axis vs time, mean ± std over trials (as the paper's Fig. 6);
+* ``V.csv``: every trial's time series (trial, t, dpos_*, stiffness_*, force_*, reward);
+* ``V.mp4``: trial 0 rendered;
+
+and ``summary.json``: per variant the episode return (mean, std over trials), the success
+measures, the qualitative checks of the paper's claims, timing and fault counts.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import dataclasses
+import json
+import pathlib
+import sys
+import time
+
+import mpvic_jax  # noqa: F401  (XLA flags before JAX starts)
+
+import jax
+import numpy as np
+
+from mpvic_jax import explore, mpc, render, tasks
+from mpvic_jax._checks import require_positive_int
+from mpvic_jax.checkpoint import CheckpointError
+
+VARIANTS = {"a": (("a_high", {"alpha_r": 0.1}), ("a_low", {"alpha_r": 0.01}))}
+AXES = "xyz"
+
+
+@dataclasses.dataclass(frozen=True)
+class EvaluateConfig:
+  """How the tasks are run (validated on construction).
+
+  Attributes:
+    trials: episodes per variant (the paper: 20 for task a).
+    cem_preset: 'simulation' (the paper's, 200/40/0.1/10/5) or 'real_robot'.
+    particles: TS-inf particles per sequence (the paper's PETS setting is 20).
+    seed: the one seed of the evaluation.
+    duration: episode length, s (``tasks.TaskConfig.duration``).
+  """
+  trials: int = 20
+  cem_preset: str = "simulation"
+  particles: int = 5
+  seed: int = 0
+  duration: float = tasks.TaskConfig.duration
+
+  def __post_init__(self):
+    require_positive_int("trials", self.trials)
+    tasks.TaskConfig(duration=self.duration)  # validates it
+    require_positive_int("particles", self.particles)
+    if self.cem_preset not in explore.CEM_PRESETS:
+      raise ValueError(f"cem_preset={self.cem_preset!r} must be one of "
+                       f"{tuple(explore.CEM_PRESETS)}")
+    if not isinstance(self.seed, int) or self.seed < 0:
+      raise ValueError(f"seed={self.seed!r} must be an integer >= 0")
+
+  @classmethod
+  def default_for(cls, platform: str) -> "EvaluateConfig":
+    """CPU: 5 particles (one per member), a few minutes on 2 cores; accelerators: P = 20."""
+    return cls() if platform == "cpu" else cls(particles=20)
+
+
+def make_planner(ensemble, env_config, config: EvaluateConfig) -> mpc.MPVICPlanner:
+  cem_config = explore.CEM_PRESETS[config.cem_preset](
+      lower=(env_config.stiffness_min,) * 3, upper=(env_config.stiffness_max,) * 3)
+  return mpc.MPVICPlanner(ensemble, mpc.tracking_cost,
+                          mpc.PlannerConfig(cem=cem_config, particles=config.particles))
+
+
+def run_variant(ensemble, model_state, task_config: tasks.TaskConfig, config: EvaluateConfig,
+                key) -> tuple[dict[str, np.ndarray], dict]:
+  """All trials of one task variant. Returns ((steps, trials, ...) arrays, timing dict)."""
+  task_env = tasks.TaskEnv(task_config)
+  planner = make_planner(ensemble, task_env.robot.config, config)
+  fn = jax.jit(lambda state, k: tasks.run_mpvic(task_env, planner, state,
+                                                task_config.cost_params(), config.trials, k))
+  start = time.perf_counter()
+  compiled = fn.lower(model_state, key).compile()
+  compile_s = time.perf_counter() - start
+  start = time.perf_counter()
+  out = jax.block_until_ready(compiled(model_state, key))
+  run_s = time.perf_counter() - start
+  plans = task_config.steps * config.trials
+  return jax.tree.map(np.asarray, out), {"compile_s": compile_s, "run_s": run_s,
+                                         "plans_per_s": plans / run_s}
+
+
+def series(out: dict[str, np.ndarray], name: str) -> np.ndarray:
+  """(steps, trials, 3) of ``dpos``, ``stiffness`` or ``force``."""
+  return np.stack([out[f"{name}_{a}"] for a in AXES], axis=-1)
+
+
+def summarise(out: dict[str, np.ndarray], task_config: tasks.TaskConfig) -> dict:
+  """Returns, success measures and the numbers behind the paper's claims for one variant."""
+  returns = out["reward"].sum(axis=0)
+  dpos, stiffness, force = series(out, "dpos"), series(out, "stiffness"), series(out, "force")
+  dt = task_config.env.env_dt
+  # Row i holds the stiffness applied during step i and the force of step i + 1; pair each K
+  # with the force it acted against (the previous row's).
+  applied_force = np.concatenate([np.zeros_like(force[:1]), force[:-1]])
+  resting = np.arange(len(dpos)) * dt < task_config.rest_s - 1e-6
+  summary = {
+      "trials": int(returns.size), "steps": int(len(dpos)),
+      "return_mean": float(returns.mean()), "return_std": float(returns.std()),
+      "deviation_mean_m": float(np.linalg.norm(dpos, axis=-1).mean()),
+      "deviation_max_m": float(np.linalg.norm(dpos, axis=-1).max()),
+      "stiffness_at_rest_mean": float(stiffness[resting].mean()) if resting.any() else None,
+      "stiffness_under_force_mean": float(stiffness[~resting].mean()),
+      "corr_stiffness_abs_force": _corr(stiffness[~resting], np.abs(applied_force[~resting])),
+      "corr_stiffness_abs_deviation": _corr(stiffness[1:], np.abs(dpos[:-1])),
+      "diverged": int(out["diverged"].sum()),
+      "nonfinite_costs": int(out["nonfinite_costs"].sum()),
+  }
+  if summary["stiffness_at_rest_mean"] is not None:
+    summary["check_compliant_at_rest"] = bool(
+        summary["stiffness_at_rest_mean"] < summary["stiffness_under_force_mean"])
+  summary["check_stiffness_rises_with_force"] = bool(summary["corr_stiffness_abs_force"] > 0)
+  return summary
+
+
+def _corr(a: np.ndarray, b: np.ndarray) -> float:
+  a, b = a.reshape(-1), b.reshape(-1)
+  if a.std() == 0 or b.std() == 0:
+    return 0.0
+  return float(np.corrcoef(a, b)[0, 1])
+
+
+def write_csv(out: dict[str, np.ndarray], dt: float, path: pathlib.Path) -> None:
+  columns = [f"{n}_{a}" for n in ("dpos", "stiffness", "force") for a in AXES] + ["reward"]
+  steps, trials = out["reward"].shape
+  with open(path, "w", newline="") as f:
+    writer = csv.writer(f)
+    writer.writerow(["trial", "t", *columns])
+    for trial in range(trials):
+      for i in range(steps):
+        writer.writerow([trial, f"{(i + 1) * dt:.3f}",
+                         *(f"{float(out[c][i, trial]):.6g}" for c in columns)])
+
+
+def plot_variant(out: dict[str, np.ndarray], dt: float, title: str, path: pathlib.Path) -> None:
+  """Fig. 6 style: rows Δpos (cm), K (N/m), f_ext (N); columns x, y, z; mean ± std."""
+  import matplotlib  # pylint: disable=import-outside-toplevel
+  matplotlib.use("Agg")
+  import matplotlib.pyplot as plt  # pylint: disable=import-outside-toplevel
+  t = (np.arange(out["reward"].shape[0]) + 1) * dt
+  rows = (("dpos", 100.0, "Δpos (cm)"), ("stiffness", 1.0, "K (N/m)"), ("force", 1.0, "f_ext (N)"))
+  fig, axes = plt.subplots(3, 3, figsize=(11, 7), sharex=True)
+  for r, (name, scale, label) in enumerate(rows):
+    values = series(out, name) * scale
+    for c, axis in enumerate(AXES):
+      mean, std = values[..., c].mean(axis=1), values[..., c].std(axis=1)
+      ax = axes[r, c]
+      ax.plot(t, mean, lw=1.5)
+      ax.fill_between(t, mean - std, mean + std, alpha=0.3)
+      ax.grid(alpha=0.3)
+      if r == 0:
+        ax.set_title(axis)
+      if c == 0:
+        ax.set_ylabel(label)
+      if r == 2:
+        ax.set_xlabel("t (s)")
+  fig.suptitle(title)
+  fig.tight_layout()
+  fig.savefig(path, dpi=110)
+  plt.close(fig)
+
+
+def evaluate(model_dir: pathlib.Path, task_names: list[str], config: EvaluateConfig,
+             out_dir: pathlib.Path) -> dict:
+  """Runs every variant of ``task_names`` with the model of ``model_dir`` (loaded once; see
+  ``explore.load_model`` for the errors of a bad directory); returns the summary."""
+  ensemble, model_state, meta = explore.load_model(model_dir)
+  env_config = dataclasses.replace(meta["env_config"], num_envs=1, backend="auto")
+  make_planner(ensemble, env_config, config)  # a bad particle count fails here, before compiling
+  out_dir.mkdir(parents=True, exist_ok=True)
+  summary = {"model": str(model_dir), "config": dataclasses.asdict(config),
+             "jax_backend": jax.default_backend(), "variants": {}}
+  key = jax.random.PRNGKey(config.seed)
+  for task in task_names:
+    for name, overrides in VARIANTS[task]:
+      task_config = tasks.TaskConfig(task=task, env=env_config, duration=config.duration,
+                                     **overrides)
+      print(f"{name}: {config.trials} trials x {task_config.steps} steps "
+            f"({config.cem_preset} CEM, P = {config.particles}) ...", flush=True)
+      out, timing = run_variant(ensemble, model_state, task_config, config,
+                                jax.random.fold_in(key, len(summary["variants"])))
+      result = {**summarise(out, task_config), **timing, "alpha_r": task_config.alpha_r}
+      print(f"  return {result['return_mean']:.3f} ± {result['return_std']:.3f}, mean deviation "
+            f"{100 * result['deviation_mean_m']:.2f} cm, K at rest / under force "
+            f"{result.get('stiffness_at_rest_mean') or float('nan'):.0f} / "
+            f"{result['stiffness_under_force_mean']:.0f} N/m; {timing['run_s']:.1f} s "
+            f"(+{timing['compile_s']:.1f} s compile)", flush=True)
+      summary["variants"][name] = result
+      dt = task_config.env.env_dt
+      write_csv(out, dt, out_dir / f"{name}.csv")
+      plot_variant(out, dt, f"task {name} (α_R = {task_config.alpha_r}), "
+                   f"{config.trials} trials, mean ± std", out_dir / f"{name}.png")
+      robot = tasks.TaskEnv(task_config).robot
+      home = np.asarray(robot.physics.qpos(robot.reset(jax.random.PRNGKey(0)).physics))[None]
+      render.write_mp4_or_warn(robot.mj_model, np.concatenate([home, out["qpos"][:, 0]]),
+                               out_dir / f"{name}.mp4")
+  if "a_high" in summary["variants"] and "a_low" in summary["variants"]:
+    summary["check_high_compliance_deviates_more"] = bool(
+        summary["variants"]["a_high"]["deviation_mean_m"]
+        > summary["variants"]["a_low"]["deviation_mean_m"])
+  (out_dir / "summary.json").write_text(json.dumps(summary, indent=2))
+  return summary
+
+
+def parse_args(argv):
+  defaults = EvaluateConfig.default_for(jax.default_backend())
+  p = argparse.ArgumentParser(prog="python -m mpvic_jax.evaluate",
+                              description=__doc__.split("\n")[0],
+                              formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+  p.add_argument("--model", required=True, help="run directory of `python -m mpvic_jax.explore`")
+  p.add_argument("--task", default="all", choices=[*tasks.TASKS, "all"], help="task to run")
+  p.add_argument("--trials", type=int, default=defaults.trials, help="episodes per variant")
+  p.add_argument("--cem-preset", default=defaults.cem_preset, choices=list(explore.CEM_PRESETS),
+                 help="planner's CEM settings")
+  p.add_argument("--particles", type=int, default=defaults.particles,
+                 help="TS-inf particles per sequence (default by backend: CPU 5, else 20)")
+  p.add_argument("--seed", type=int, default=defaults.seed, help="the one seed of the evaluation")
+  p.add_argument("--duration", type=float, default=defaults.duration, help="episode length, s")
+  p.add_argument("--out", default=None, help="output directory (default: MODEL/eval)")
+  return p.parse_args(argv)
+
+
+def main(argv=None) -> int:
+  args = parse_args(sys.argv[1:] if argv is None else argv)
+  try:
+    config = EvaluateConfig(trials=args.trials, cem_preset=args.cem_preset,
+                            particles=args.particles, seed=args.seed, duration=args.duration)
+  except ValueError as err:
+    print(f"error: {err}", file=sys.stderr)
+    return 2
+  model_dir = pathlib.Path(args.model)
+  out_dir = pathlib.Path(args.out) if args.out else model_dir / "eval"
+  task_names = list(tasks.TASKS) if args.task == "all" else [args.task]
+  try:
+    summary = evaluate(model_dir, task_names, config, out_dir)
+  except (FileNotFoundError, ValueError, CheckpointError) as err:
+    print(f"error: {err}", file=sys.stderr)
+    return 2
+  print(json.dumps(summary))
+  return 0
+
+
+if __name__ == "__main__":
+  sys.exit(main())

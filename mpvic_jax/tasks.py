@@ -1,0 +1,225 @@
+"""Evaluation tasks as brax ``Env``s: one task = a scene, a schedule of forces/targets and a cost.
+
+Each task is a ``brax.envs.base.Env`` (``reset(rng) -> State``, ``step(State, action) -> State``
+with ``State(pipeline_state, obs, reward, done, metrics, info)``), so brax's SAC trains on it
+unchanged, and deep MPVIC runs on it through ``step_stiffness`` (the same step, in N/m):
+
+* ``pipeline_state``: the ``env.EnvState`` of the VIC-controlled Panda (one robot; vmap for more).
+* ``obs`` (12,): ``[s (6), f (3), s_r (3)]``, the learned model's inputs without K: TCP position
+  (m) and velocity (m/s) relative to home, the external force acting during the next step (N) and
+  the target (m, relative to home).
+* action (3,) in [-1, 1]: the stiffness, affinely mapped onto [K_min, K_max] per axis
+  (``action_to_stiffness``), brax's convention for bounded actions.
+* ``reward``: minus the task's eq. (7) cost (``mpc.tracking_cost`` with the task's weights) of the
+  real transition, the very cost deep MPVIC plans with, so rewards compare across methods.
+* ``done``: 1.0 at the end of the episode (``TaskConfig.duration``).
+* ``info['t']``: steps taken; ``metrics``: the per-step quantities the paper plots.
+
+Tasks (``TASKS``):
+  a: Cartesian compliance (paper Fig. 6 a, b). Free space, hold the home pose (target 0) while an
+     external force acts on the TCP from ``rest_s`` on: per axis
+     f(t) = A sin(2π ν (t - rest_s) + φ) + U(-n, n), A = 10 N, ν = 0.2 Hz, n = 5 N, the noise
+     drawn anew every step; φ = 0 on every axis (trials differ by their noise, so the mean over
+     trials shows the wave, as in the paper's figure) or, with ``random_phase``, φ ~ U[0, 2π) per
+     trial and axis. α_R = 0.1 (high compliance) or 0.01 (low).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import jax
+import jax.numpy as jnp
+from brax.envs.base import Env, State
+
+from mpvic_jax import mpc
+from mpvic_jax._checks import require_float, require_positive_int
+from mpvic_jax.env import EnvConfig, EnvState, ImpedanceEnv
+
+TASKS = ("a",)
+OBSERVATION_SIZE = 12
+
+
+@dataclasses.dataclass(frozen=True)
+class TaskConfig:
+  """One task and its schedule (validated on construction).
+
+  Attributes:
+    task: a name in ``TASKS``.
+    duration: episode length, s (a whole number of 10 Hz env steps).
+    alpha_r: compliance weight α_R of the cost (eq. (7)).
+    force_amplitude: A, N.
+    force_noise: n, N (uniform noise in [-n, n] per step and axis).
+    force_frequency: ν, Hz.
+    rest_s: time without external force at the start, s.
+    random_phase: draw the wave's phase per trial and axis (else 0).
+    env: the ``EnvConfig`` of the robot (its scene is the task's; ``excitation`` is turned off).
+  """
+  task: str = "a"
+  duration: float = 10.0
+  alpha_r: float = 0.1
+  force_amplitude: float = 10.0
+  force_noise: float = 5.0
+  force_frequency: float = 0.2
+  rest_s: float = 1.0
+  random_phase: bool = False
+  env: EnvConfig = EnvConfig()
+
+  def __post_init__(self):
+    if self.task not in TASKS:
+      raise ValueError(f"task={self.task!r} is unknown; allowed: {TASKS}")
+    require_float("duration", self.duration, 0.0, low_open=True, unit=" (seconds)")
+    require_float("alpha_r", self.alpha_r, 0.0)
+    require_float("force_amplitude", self.force_amplitude, 0.0, unit=" (N)")
+    require_float("force_noise", self.force_noise, 0.0, unit=" (N)")
+    require_float("force_frequency", self.force_frequency, 0.0, unit=" (Hz)")
+    require_float("rest_s", self.rest_s, 0.0, self.duration, unit=" (seconds)")
+    if not isinstance(self.env, EnvConfig):
+      raise ValueError(f"env={self.env!r} must be an EnvConfig")
+    steps = self.duration / self.env.env_dt
+    if abs(steps - round(steps)) > 1e-6:
+      raise ValueError(f"duration={self.duration} must be a whole number of env_dt="
+                       f"{self.env.env_dt} s steps")
+
+  @property
+  def steps(self) -> int:
+    """Env steps per episode."""
+    return round(self.duration / self.env.env_dt)
+
+  @property
+  def scene(self) -> str:
+    return "free_space"
+
+  def cost_params(self) -> mpc.TrackingCostParams:
+    return mpc.TrackingCostParams(alpha_r=jnp.float32(self.alpha_r))
+
+
+class TaskEnv(Env):
+  """A task of ``TASKS`` as a brax ``Env`` over one VIC-controlled Panda (see the module doc)."""
+
+  def __init__(self, config: TaskConfig = TaskConfig()):
+    self.config = config
+    self.robot = ImpedanceEnv(dataclasses.replace(config.env, scene=config.scene, num_envs=1,
+                                                  excitation=False))
+    ec = self.robot.config
+    self._k_lo = jnp.full(3, ec.stiffness_min, jnp.float32)
+    self._k_hi = jnp.full(3, ec.stiffness_max, jnp.float32)
+
+  # --- brax Env API -------------------------------------------------------------------------------
+  @property
+  def observation_size(self) -> int:
+    return OBSERVATION_SIZE
+
+  @property
+  def action_size(self) -> int:
+    return 3
+
+  @property
+  def backend(self) -> str:
+    return self.robot.backend
+
+  def reset(self, rng: jax.Array) -> State:
+    """A robot at rest at home; the trial's random schedule parameters drawn from ``rng``."""
+    k_robot, k_phase, k_noise = jax.random.split(rng, 3)
+    robot_state = self.robot.reset(k_robot)
+    info = {"t": jnp.zeros((), jnp.int32),
+            "phase": (jax.random.uniform(k_phase, (3,), maxval=2 * math.pi)
+                      if self.config.random_phase else jnp.zeros(3)),
+            "noise_key": k_noise}
+    robot_state = robot_state.replace(force=self.force(info), target=jnp.zeros(3))
+    zero = jnp.zeros((), jnp.float32)
+    return State(pipeline_state=robot_state, obs=self._obs(robot_state), reward=zero, done=zero,
+                 metrics=self._metrics(robot_state, jnp.zeros(3)), info=info)
+
+  def step(self, state: State, action: jax.Array) -> State:
+    """One 10 Hz step with stiffness ``action_to_stiffness(action)``."""
+    return self.step_stiffness(state, self.action_to_stiffness(action))
+
+  # --- the same step in physical units --------------------------------------------------------------
+  def step_stiffness(self, state: State, stiffness: jax.Array) -> State:
+    """One 10 Hz step with stiffness (3,) N/m (clipped to the bounds)."""
+    before: EnvState = state.pipeline_state
+    after, transition = self.robot.step(before, stiffness)
+    info = {**state.info, "t": state.info["t"] + 1}
+    after = after.replace(force=self.force(info), target=before.target)
+    step = mpc.StepInfo(transition.obs, transition.next_obs, transition.stiffness,
+                        transition.force, transition.target, None, jnp.zeros((), jnp.int32))
+    reward = -mpc.tracking_cost(self.config.cost_params(), step)
+    done = (info["t"] >= self.config.steps).astype(jnp.float32)
+    metrics = self._metrics(after, transition.stiffness)
+    metrics["diverged"] = (~transition.valid).astype(jnp.float32)
+    return State(pipeline_state=after, obs=self._obs(after), reward=reward, done=done,
+                 metrics=metrics, info=info)
+
+  def force(self, info: dict) -> jax.Array:
+    """(3,) N, the external force during step ``info['t']`` (zero before ``rest_s``)."""
+    c = self.config
+    t = info["t"] * self.robot.config.env_dt
+    noise = jax.random.uniform(jax.random.fold_in(info["noise_key"], info["t"]), (3,),
+                               minval=-c.force_noise, maxval=c.force_noise)
+    wave = c.force_amplitude * jnp.sin(2 * math.pi * c.force_frequency * (t - c.rest_s)
+                                       + info["phase"])
+    return jnp.where(t >= c.rest_s - 1e-6, wave + noise, 0.0)
+
+  def action_to_stiffness(self, action: jax.Array) -> jax.Array:
+    """[-1, 1]^3 -> [K_min, K_max]^3 N/m (clipped)."""
+    unit = (jnp.clip(action, -1.0, 1.0) + 1.0) / 2.0
+    return self._k_lo + unit * (self._k_hi - self._k_lo)
+
+  def stiffness_to_action(self, stiffness: jax.Array) -> jax.Array:
+    """Inverse of ``action_to_stiffness`` on the bounds."""
+    return 2.0 * (stiffness - self._k_lo) / (self._k_hi - self._k_lo) - 1.0
+
+  # --- helpers --------------------------------------------------------------------------------------
+  @staticmethod
+  def _obs(robot_state: EnvState) -> jax.Array:
+    return jnp.concatenate([robot_state.obs, robot_state.force, robot_state.target])
+
+  @staticmethod
+  def _metrics(robot_state: EnvState, stiffness: jax.Array) -> dict[str, jax.Array]:
+    """Per-step quantities (physical units): deviation from the target, K, the force ahead."""
+    metrics = {f"dpos_{a}": robot_state.obs[i] - robot_state.target[i] for i, a in enumerate("xyz")}
+    metrics.update({f"stiffness_{a}": stiffness[i] for i, a in enumerate("xyz")})
+    metrics.update({f"force_{a}": robot_state.force[i] for i, a in enumerate("xyz")})
+    metrics["diverged"] = jnp.zeros((), jnp.float32)
+    return metrics
+
+
+def run_mpvic(task_env: TaskEnv, planner: mpc.MPVICPlanner, model_state, cost_params,
+              trials: int, key: jax.Array) -> dict[str, jax.Array]:
+  """Deep MPVIC on ``trials`` independent episodes of a task (vmap over trials, scan over steps).
+
+  Args:
+    task_env: the task.
+    planner: an ``MPVICPlanner`` whose cost takes ``cost_params`` (e.g. ``mpc.tracking_cost``).
+    model_state: the model's parameters (e.g. the ``EnsembleState`` of an exploration run).
+    trials: number of episodes (static).
+    key: PRNG key; trial i resets from the i-th split.
+  Returns:
+    dict of (steps, trials, ...) arrays: every ``metrics`` entry, ``reward``, ``obs`` (12,),
+    ``qpos`` (nq,) after each step, and ``nonfinite_costs`` of each plan.
+  """
+  require_positive_int("trials", trials)
+  k_reset, k_plan = jax.random.split(key)
+
+  def episode(reset_key, plan_key):
+    state = task_env.reset(reset_key)
+
+    def step(carry, k):
+      state, plan_state = carry
+      robot = state.pipeline_state
+      stiffness, plan_state, info = planner.plan(model_state, plan_state, robot.obs, robot.force,
+                                                 robot.target, cost_params, k)
+      state = task_env.step_stiffness(state, stiffness)
+      out = {**state.metrics, "reward": state.reward, "obs": state.obs,
+             "qpos": task_env.robot.physics.qpos(state.pipeline_state.physics),
+             "nonfinite_costs": info.nonfinite_costs}
+      return (state, plan_state), out
+
+    _, out = jax.lax.scan(step, (state, planner.init()),
+                          jax.random.split(plan_key, task_env.config.steps))
+    return out
+
+  out = jax.vmap(episode)(jax.random.split(k_reset, trials), jax.random.split(k_plan, trials))
+  return jax.tree.map(lambda a: jnp.swapaxes(a, 0, 1), out)
