@@ -39,6 +39,9 @@ class ArmState(NamedTuple):
     bias: (7,) MuJoCo qfrc_bias of the arm dofs (Coriolis, centrifugal and gravity), N m.
     tcp_pos: (3,) TCP position in the world, m.
     tcp_rot: (3, 3) TCP orientation (columns = TCP axes in world coordinates).
+    tau_constraint: (7,) MuJoCo qfrc_constraint of the arm dofs, N m: what contacts, equality
+      constraints and joint limits exert on the arm (the joint-torque view of an external force,
+      as the Panda's own estimate; zeros where the backend was not asked to sense it).
   """
   q: jax.Array
   qd: jax.Array
@@ -47,6 +50,17 @@ class ArmState(NamedTuple):
   bias: jax.Array
   tcp_pos: jax.Array
   tcp_rot: jax.Array
+  tau_constraint: jax.Array
+
+
+def external_force_estimate(arm: ArmState, damping: float = 1e-3) -> jax.Array:
+  """(3,) N, the force the environment exerts on the TCP (world frame, the package's sign
+  convention), from the constraint torques: the linear part of the least-squares wrench w with
+  J^T w = tau_constraint (damped: w = (J J^T + damping^2 I)^-1 J tau)."""
+  jac = arm.jacobian
+  jjt = jnp.matmul(jac, jac.T, precision=HIGHEST) + damping ** 2 * jnp.eye(6)
+  wrench = jnp.linalg.solve(jjt, jnp.matmul(jac, arm.tau_constraint, precision=HIGHEST))
+  return wrench[:3]
 
 
 @flax.struct.dataclass

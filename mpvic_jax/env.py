@@ -25,7 +25,7 @@ import jax.numpy as jnp
 from mpvic_jax import physics as physics_lib
 from mpvic_jax import robot
 from mpvic_jax._checks import require_float, require_positive_int
-from mpvic_jax.controller import ArmState, VICParams, vic_torque
+from mpvic_jax.controller import ArmState, VICParams, external_force_estimate, vic_torque
 
 # A state counts as diverged beyond these margins (joint limits are soft constraints in MuJoCo).
 JOINT_LIMIT_MARGIN = 0.1  # rad
@@ -47,6 +47,13 @@ class EnvConfig:
     target_range: excitation target bound around home, m.
     excitation: resample force and target after every step (model learning).
     backend: 'auto' (C engine on CPU, MJX elsewhere), 'mjx' or 'c'.
+    sense_contact_force: report, in ``Transition.force`` (mean over the step's VIC updates), the
+      applied force plus the force that contacts and equality constraints exert on the TCP,
+      estimated from the arm's constraint torques (``controller.external_force_estimate``, as the
+      Panda estimates its wrist force from joint torques). For the contact tasks. The VIC still
+      compensates only the applied force: fed back into the inertia-shaping law, the estimate
+      (one VIC update old) makes a rigid contact unstable whenever the arm's task inertia exceeds
+      twice the apparent mass (loop gain Λ/M - 1 > 1; measured: 385 N sensed for an 11 N press).
     solver_iterations, ls_iterations: MuJoCo constraint-solver / line-search iterations. Free
       space has only joint limits, for which 1 / 4 suffices (and is 30-45% faster in MJX on an
       H100 than 4 / 8); raise them for contact-rich scenes.
@@ -62,6 +69,7 @@ class EnvConfig:
   target_range: float = 0.1
   excitation: bool = True
   backend: str = "auto"
+  sense_contact_force: bool = False
   solver_iterations: int = 1
   ls_iterations: int = 4
 
@@ -152,7 +160,8 @@ class ImpedanceEnv:
     self.mj_model = robot.load_model(config.scene, physics_dt=config.physics_dt,
                                      solver_iterations=config.solver_iterations,
                                      ls_iterations=config.ls_iterations)
-    self.physics = physics_lib.make_physics(self.mj_model, self.backend, config.substeps)
+    self.physics = physics_lib.make_physics(self.mj_model, self.backend, config.substeps,
+                                            sense_constraints=config.sense_contact_force)
     self.vic_params = vic_params or VICParams.default()
     qpos0 = robot.home_qpos(self.mj_model)
     home_pos, home_rot = robot.tcp_pose(self.mj_model, qpos0)
@@ -183,6 +192,12 @@ class ImpedanceEnv:
                                 maxval=cfg.target_range)
     return force, target
 
+  def sensed_force(self, arm: ArmState, applied: jax.Array) -> jax.Array:
+    """(3,) N: the applied force, plus the contact estimate with ``sense_contact_force``."""
+    if not self.config.sense_contact_force:
+      return applied
+    return applied + external_force_estimate(arm)
+
   def _observe(self, arm: ArmState) -> jax.Array:
     lin_vel = jnp.matmul(arm.jacobian[:3], arm.qd, precision=jax.lax.Precision.HIGHEST)
     return jnp.concatenate([arm.tcp_pos - self.home_tcp_pos, lin_vel])
@@ -208,15 +223,18 @@ class ImpedanceEnv:
 
     def control_update(carry, _):
       phys, arm = carry
+      sensed = self.sensed_force(arm, force)
       tau, info = vic_torque(arm, stiffness, target_world, self.home_tcp_rot, force,
                              self.vic_params)
       qfrc = jnp.zeros(nv).at[:robot.N_JOINTS].set(
           jnp.matmul(arm.jacobian[:3].T, force, precision=jax.lax.Precision.HIGHEST))
       phys = self.physics.advance(phys, tau, qfrc)
-      return (phys, self.physics.sense(phys)), info["saturation"]
+      return (phys, self.physics.sense(phys)), (info["saturation"], sensed)
 
-    (phys, arm), saturation = jax.lax.scan(
+    (phys, arm), (saturation, sensed) = jax.lax.scan(
         control_update, (state.physics, state.arm), None, length=self.config.control_steps)
+    if self.config.sense_contact_force:
+      force = jnp.mean(sensed, axis=0)
 
     qpos, qvel = self.physics.qpos(phys), self.physics.qvel(phys)
     q = qpos[:robot.N_JOINTS]

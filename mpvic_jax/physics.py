@@ -31,6 +31,12 @@ from mpvic_jax.controller import ArmState
 BACKENDS = ("auto", "mjx", "c")
 
 
+def _sensed_fields(n: int):
+  """(name, shape) of the ArmState fields the C engine's sense callback returns."""
+  return (("q", (n,)), ("qd", (n,)), ("mass_matrix", (n, n)), ("jacobian", (6, n)),
+          ("bias", (n,)), ("tcp_pos", (3,)), ("tcp_rot", (3, 3)))
+
+
 def resolve_backend(name: str) -> str:
   """'auto' -> 'c' on a CPU-only JAX, 'mjx' otherwise."""
   if name not in BACKENDS:
@@ -40,9 +46,14 @@ def resolve_backend(name: str) -> str:
   return name
 
 
-def make_physics(model: mujoco.MjModel, backend: str, substeps: int):
+def make_physics(model: mujoco.MjModel, backend: str, substeps: int,
+                 sense_constraints: bool = False):
+  """The backend's physics. ``sense_constraints``: the C engine also reports the arm's
+  constraint torques (``ArmState.tau_constraint``; MJX always does)."""
   backend = resolve_backend(backend)
-  return MjxPhysics(model, substeps) if backend == "mjx" else CPhysics(model, substeps)
+  if backend == "mjx":
+    return MjxPhysics(model, substeps)
+  return CPhysics(model, substeps, sense_constraints=sense_constraints)
 
 
 class MjxPhysics:
@@ -72,7 +83,8 @@ class MjxPhysics:
         jacobian=jnp.concatenate([jacp.T, jacr.T])[:, :n],
         bias=data.qfrc_bias[:n],
         tcp_pos=data.site_xpos[self._tcp_site],
-        tcp_rot=data.site_xmat[self._tcp_site].reshape(3, 3))
+        tcp_rot=data.site_xmat[self._tcp_site].reshape(3, 3),
+        tau_constraint=data.qfrc_constraint[:n])
 
   def advance(self, data: mjx.Data, ctrl: jax.Array, qfrc: jax.Array) -> mjx.Data:
     data = data.replace(ctrl=ctrl, qfrc_applied=qfrc)
@@ -88,12 +100,15 @@ class MjxPhysics:
 
 
 class CState(NamedTuple):
-  """C-engine state of one robot: MuJoCo's mjSTATE_FULLPHYSICS vector (nstate,), float32.
+  """C-engine state of one robot: MuJoCo's mjSTATE_FULLPHYSICS vector (nstate,), float32, and
+  the arm's constraint torques (7,) N m after the last ``advance`` (zeros unless the backend
+  senses them).
 
   Its time entry is restarted at every ``advance`` (time does not enter the dynamics); use the
   env's step counter for time.
   """
   state: jax.Array
+  tau_constraint: jax.Array
 
 
 _FULLPHYSICS = mujoco.mjtState.mjSTATE_FULLPHYSICS.value
@@ -105,9 +120,12 @@ class CPhysics:
 
   name = "c"
 
-  def __init__(self, model: mujoco.MjModel, substeps: int, num_threads: int | None = None):
+  def __init__(self, model: mujoco.MjModel, substeps: int, num_threads: int | None = None,
+               sense_constraints: bool = False):
     self.mj_model = model
     self.substeps = substeps
+    # One extra mj_forward per robot and VIC update (single-threaded): only where asked.
+    self.sense_constraints = sense_constraints
     self.nstate = mujoco.mj_stateSize(model, _FULLPHYSICS)
     self._tcp_site = model.site(robot.TCP_SITE).id
     self._num_threads = num_threads or os.cpu_count() or 1
@@ -125,7 +143,7 @@ class CPhysics:
   def init(self, qpos: jax.Array, qvel: jax.Array) -> CState:
     state = jnp.asarray(self._template, jnp.float32)
     state = state.at[self._qpos_slice].set(qpos).at[self._qvel_slice].set(qvel)
-    return CState(state)
+    return CState(state, jnp.zeros(robot.N_JOINTS, jnp.float32))
 
   def qpos(self, phys: CState) -> jax.Array:
     return phys.state[..., self._qpos_slice]
@@ -135,33 +153,26 @@ class CPhysics:
 
   def sense(self, phys: CState) -> ArmState:
     n = robot.N_JOINTS
-    shapes = ArmState(
-        q=jax.ShapeDtypeStruct((n,), jnp.float32), qd=jax.ShapeDtypeStruct((n,), jnp.float32),
-        mass_matrix=jax.ShapeDtypeStruct((n, n), jnp.float32),
-        jacobian=jax.ShapeDtypeStruct((6, n), jnp.float32),
-        bias=jax.ShapeDtypeStruct((n,), jnp.float32),
-        tcp_pos=jax.ShapeDtypeStruct((3,), jnp.float32),
-        tcp_rot=jax.ShapeDtypeStruct((3, 3), jnp.float32))
     batch = phys.state.shape[:-1]
-    out_shapes = jax.tree.map(lambda s: jax.ShapeDtypeStruct(batch + s.shape, s.dtype), shapes)
-    return jax.pure_callback(self._sense_host, out_shapes, phys.state,
-                             vmap_method="broadcast_all")
+    out_shapes = {k: jax.ShapeDtypeStruct(batch + s, jnp.float32) for k, s in _sensed_fields(n)}
+    sensed = jax.pure_callback(self._sense_host, out_shapes, phys.state,
+                               vmap_method="broadcast_all")
+    return ArmState(**sensed, tau_constraint=phys.tau_constraint)
 
   def advance(self, phys: CState, ctrl: jax.Array, qfrc: jax.Array) -> CState:
-    out = jax.ShapeDtypeStruct(phys.state.shape, jnp.float32)
-    state = jax.pure_callback(self._advance_host, out, phys.state, ctrl, qfrc,
-                              vmap_method="broadcast_all")
-    return CState(state)
+    out = jax.ShapeDtypeStruct(phys.state.shape[:-1] + (self.nstate + robot.N_JOINTS,),
+                               jnp.float32)
+    packed = jax.pure_callback(self._advance_host, out, phys.state, ctrl, qfrc,
+                               vmap_method="broadcast_all")
+    return CState(packed[..., :self.nstate], packed[..., self.nstate:])
 
   # --- host side --------------------------------------------------------------------------------
-  def _sense_host(self, states: np.ndarray) -> ArmState:
+  def _sense_host(self, states: np.ndarray) -> dict[str, np.ndarray]:
     batch = states.shape[:-1]
     flat = np.asarray(states, np.float64).reshape(-1, self.nstate)
     m, d, n = self.mj_model, self._sense_data, robot.N_JOINTS
     count = flat.shape[0]
-    out = {k: np.empty((count,) + s, np.float32) for k, s in (
-        ("q", (n,)), ("qd", (n,)), ("mass_matrix", (n, n)), ("jacobian", (6, n)), ("bias", (n,)),
-        ("tcp_pos", (3,)), ("tcp_rot", (3, 3)))}
+    out = {k: np.empty((count,) + s, np.float32) for k, s in _sensed_fields(n)}
     full_m = np.empty((m.nv, m.nv))
     jac = np.empty((6, m.nv))
     for i in range(count):
@@ -177,7 +188,7 @@ class CPhysics:
       out["bias"][i] = d.qfrc_bias[:n]
       out["tcp_pos"][i] = d.site_xpos[self._tcp_site]
       out["tcp_rot"][i] = d.site_xmat[self._tcp_site].reshape(3, 3)
-    return ArmState(**{k: v.reshape(batch + v.shape[1:]) for k, v in out.items()})
+    return {k: v.reshape(batch + v.shape[1:]) for k, v in out.items()}
 
   def _advance_host(self, states: np.ndarray, ctrl: np.ndarray, qfrc: np.ndarray) -> np.ndarray:
     batch = states.shape[:-1]
@@ -197,5 +208,14 @@ class CPhysics:
     # non-finite input into NaN, so the env's divergence check sees it instead of a silent reset.
     diverged = bad_input | (out[:, 0] < (self.substeps - 0.5) * m.opt.timestep)
     out[diverged] = np.nan
-    return out.astype(np.float32).reshape(batch + (self.nstate,))
+    tau = np.zeros((len(out), robot.N_JOINTS))
+    if self.sense_constraints:  # the constraint torques at the end state under the held input
+      d = self._sense_data
+      for i in np.flatnonzero(~diverged):
+        mujoco.mj_setState(m, d, out[i], _FULLPHYSICS)
+        d.ctrl[:], d.qfrc_applied[:] = control[i, -1, :m.nu], control[i, -1, m.nu:]
+        mujoco.mj_forward(m, d)
+        tau[i] = d.qfrc_constraint[:robot.N_JOINTS]
+    packed = np.concatenate([out, tau], axis=1).astype(np.float32)
+    return packed.reshape(batch + (self.nstate + robot.N_JOINTS,))
 

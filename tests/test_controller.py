@@ -21,7 +21,7 @@ def arms():
   qs.append(np.array([0.0, 0.0, 0.0, -0.0698, 0.0, 0.0, 0.0]))  # elbow straight: singular
   qd = rng.normal(0, 0.5, (len(qs), 7))
   states = jnp.stack([c.init(q, v).state for q, v in zip(qs, qd)])
-  return c.sense(physics.CState(states))
+  return c.sense(physics.CState(states, jnp.zeros((len(qs), 7), jnp.float32)))
 
 
 def test_task_space_inertia_inverts_the_mobility_matrix(arms):
