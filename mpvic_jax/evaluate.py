@@ -22,6 +22,7 @@ import argparse
 import csv
 import dataclasses
 import json
+import math
 import pathlib
 import sys
 import time
@@ -30,11 +31,13 @@ import mpvic_jax  # noqa: F401  (XLA flags before JAX starts)
 
 import jax
 import numpy as np
+from tqdm import tqdm
 
 from mpvic_jax import explore, mpc, render, tasks
 from mpvic_jax._checks import require_positive_int
 from mpvic_jax.checkpoint import CheckpointError
 
+CHUNK_STEPS = 10  # env steps per jitted call (progress granularity)
 VARIANTS = {"a": (("a_high", {"alpha_r": 0.1}), ("a_low", {"alpha_r": 0.01}))}
 AXES = "xyz"
 
@@ -80,21 +83,30 @@ def make_planner(ensemble, env_config, config: EvaluateConfig) -> mpc.MPVICPlann
 
 
 def run_variant(ensemble, model_state, task_config: tasks.TaskConfig, config: EvaluateConfig,
-                key) -> tuple[dict[str, np.ndarray], dict]:
-  """All trials of one task variant. Returns ((steps, trials, ...) arrays, timing dict)."""
+                key, name: str = "", progress: bool = True) -> tuple[dict[str, np.ndarray], dict]:
+  """All trials of one task variant, in jitted chunks of up to ``CHUNK_STEPS`` steps (a progress
+  bar between them). Returns ((steps, trials, ...) arrays, timing dict)."""
   task_env = tasks.TaskEnv(task_config)
   planner = make_planner(ensemble, task_env.robot.config, config)
-  fn = jax.jit(lambda state, k: tasks.run_mpvic(task_env, planner, state,
-                                                task_config.cost_params(), config.trials, k))
+  steps = task_config.steps
+  chunk = math.gcd(steps, CHUNK_STEPS)
+  carry = jax.jit(lambda k: tasks.mpvic_start(task_env, planner, config.trials, k))(key)
+  advance = jax.jit(lambda m, p, c: tasks.mpvic_steps(task_env, planner, m, p, c, chunk))
+  cost_params = task_config.cost_params()
   start = time.perf_counter()
-  compiled = fn.lower(model_state, key).compile()
+  compiled = advance.lower(model_state, cost_params, carry).compile()
   compile_s = time.perf_counter() - start
-  start = time.perf_counter()
-  out = jax.block_until_ready(compiled(model_state, key))
-  run_s = time.perf_counter() - start
-  plans = task_config.steps * config.trials
-  return jax.tree.map(np.asarray, out), {"compile_s": compile_s, "run_s": run_s,
-                                         "plans_per_s": plans / run_s}
+  pieces = []
+  with tqdm(total=steps, unit="step", desc=name, disable=not progress) as bar:
+    start = time.perf_counter()
+    for _ in range(steps // chunk):
+      carry, out = compiled(model_state, cost_params, carry)
+      pieces.append(jax.device_get(out))
+      bar.update(chunk)
+    run_s = time.perf_counter() - start
+  out = jax.tree.map(lambda *a: np.concatenate(a, axis=0), *pieces)
+  return out, {"compile_s": compile_s, "run_s": run_s,
+               "plans_per_s": steps * config.trials / run_s}
 
 
 def series(out: dict[str, np.ndarray], name: str) -> np.ndarray:
@@ -195,7 +207,7 @@ def evaluate(model_dir: pathlib.Path, task_names: list[str], config: EvaluateCon
       print(f"{name}: {config.trials} trials x {task_config.steps} steps "
             f"({config.cem_preset} CEM, P = {config.particles}) ...", flush=True)
       out, timing = run_variant(ensemble, model_state, task_config, config,
-                                jax.random.fold_in(key, len(summary["variants"])))
+                                jax.random.fold_in(key, len(summary["variants"])), name)
       result = {**summarise(out, task_config), **timing, "alpha_r": task_config.alpha_r}
       print(f"  return {result['return_mean']:.3f} ± {result['return_std']:.3f}, mean deviation "
             f"{100 * result['deviation_mean_m']:.2f} cm, K at rest / under force "

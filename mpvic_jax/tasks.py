@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -186,40 +187,59 @@ class TaskEnv(Env):
     return metrics
 
 
-def run_mpvic(task_env: TaskEnv, planner: mpc.MPVICPlanner, model_state, cost_params,
-              trials: int, key: jax.Array) -> dict[str, jax.Array]:
-  """Deep MPVIC on ``trials`` independent episodes of a task (vmap over trials, scan over steps).
+class MPVICCarry(NamedTuple):
+  """Deep MPVIC's loop state over a batch of trials (leading axis: trials)."""
+  state: State  # the task state of each trial
+  plan_state: mpc.PlanState  # the planner's warm start of each trial
+  plan_key: jax.Array  # each trial's planning key; step t plans with fold_in(plan_key, t)
 
-  Args:
-    task_env: the task.
-    planner: an ``MPVICPlanner`` whose cost takes ``cost_params`` (e.g. ``mpc.tracking_cost``).
-    model_state: the model's parameters (e.g. the ``EnsembleState`` of an exploration run).
-    trials: number of episodes (static).
-    key: PRNG key; trial i resets from the i-th split.
-  Returns:
-    dict of (steps, trials, ...) arrays: every ``metrics`` entry, ``reward``, ``obs`` (12,),
-    ``qpos`` (nq,) after each step, and ``nonfinite_costs`` of each plan.
-  """
+
+def mpvic_start(task_env: TaskEnv, planner: mpc.MPVICPlanner, trials: int,
+                key: jax.Array) -> MPVICCarry:
+  """``trials`` episodes at their start: trial i resets from the i-th split of ``key``."""
   require_positive_int("trials", trials)
   k_reset, k_plan = jax.random.split(key)
+  states = jax.vmap(task_env.reset)(jax.random.split(k_reset, trials))
+  plan_states = jax.tree.map(lambda a: jnp.broadcast_to(a, (trials, *a.shape)), planner.init())
+  return MPVICCarry(states, plan_states, jax.random.split(k_plan, trials))
 
-  def episode(reset_key, plan_key):
-    state = task_env.reset(reset_key)
 
-    def step(carry, k):
-      state, plan_state = carry
+def mpvic_steps(task_env: TaskEnv, planner: mpc.MPVICPlanner, model_state, cost_params,
+                carry: MPVICCarry, steps: int) -> tuple[MPVICCarry, dict[str, jax.Array]]:
+  """``steps`` (static) deep-MPVIC steps of every trial (vmap over trials, scan over steps).
+
+  Args:
+    planner: an ``MPVICPlanner`` whose cost takes ``cost_params`` (e.g. ``mpc.tracking_cost``).
+    model_state: the model's parameters (e.g. the ``EnsembleState`` of an exploration run).
+  Returns:
+    (carry, dict of (steps, trials, ...) arrays: every ``metrics`` entry, ``reward``, ``obs``
+    (12,), ``qpos`` (nq,) after each step, and ``nonfinite_costs`` of each plan). Chunks give the
+    same numbers as one call over all steps.
+  """
+  def trial(state, plan_state, plan_key):
+    def step(inner, _):
+      state, plan_state = inner
       robot = state.pipeline_state
+      key = jax.random.fold_in(plan_key, state.info["t"])
       stiffness, plan_state, info = planner.plan(model_state, plan_state, robot.obs, robot.force,
-                                                 robot.target, cost_params, k)
+                                                 robot.target, cost_params, key)
       state = task_env.step_stiffness(state, stiffness)
       out = {**state.metrics, "reward": state.reward, "obs": state.obs,
              "qpos": task_env.robot.physics.qpos(state.pipeline_state.physics),
              "nonfinite_costs": info.nonfinite_costs}
       return (state, plan_state), out
 
-    _, out = jax.lax.scan(step, (state, planner.init()),
-                          jax.random.split(plan_key, task_env.config.steps))
-    return out
+    (state, plan_state), out = jax.lax.scan(step, (state, plan_state), None, length=steps)
+    return state, plan_state, out
 
-  out = jax.vmap(episode)(jax.random.split(k_reset, trials), jax.random.split(k_plan, trials))
-  return jax.tree.map(lambda a: jnp.swapaxes(a, 0, 1), out)
+  states, plan_states, out = jax.vmap(trial)(carry.state, carry.plan_state, carry.plan_key)
+  return (MPVICCarry(states, plan_states, carry.plan_key),
+          jax.tree.map(lambda a: jnp.swapaxes(a, 0, 1), out))
+
+
+def run_mpvic(task_env: TaskEnv, planner: mpc.MPVICPlanner, model_state, cost_params,
+              trials: int, key: jax.Array) -> dict[str, jax.Array]:
+  """Deep MPVIC on ``trials`` whole episodes of a task: ``mpvic_start`` then one ``mpvic_steps``
+  over the episode. Returns its dict of (steps, trials, ...) arrays."""
+  carry = mpvic_start(task_env, planner, trials, key)
+  return mpvic_steps(task_env, planner, model_state, cost_params, carry, task_env.config.steps)[1]

@@ -135,6 +135,24 @@ def test_mpvic_high_compliance_deviates_more(mpvic_runs):
   assert stiffness[0.1] < stiffness[0.01]
 
 
+def test_mpvic_in_chunks_equals_one_call():
+  """``mpvic_steps`` in chunks (what evaluate does, for its progress bar) gives the same numbers
+  as one call over the episode (to float32 rounding: XLA fuses the two programs differently)."""
+  planner = mpc.MPVICPlanner(analytic.IdealImpedanceModel(num_members=5), mpc.tracking_cost,
+                             mpc.PlannerConfig(cem=cem.CEMConfig.real_robot(), particles=5))
+  config = tasks.TaskConfig(duration=1.2, rest_s=0.5, env=EnvConfig(backend="c"))
+  env, params, key = tasks.TaskEnv(config), config.cost_params(), jax.random.PRNGKey(5)
+  whole = jax.jit(lambda k: tasks.run_mpvic(env, planner, None, params, 2, k))(key)
+  carry = tasks.mpvic_start(env, planner, 2, key)
+  pieces = []
+  for _ in range(3):
+    carry, out = jax.jit(lambda c: tasks.mpvic_steps(env, planner, None, params, c, 4))(carry)
+    pieces.append(out)
+  for name in ("reward", "stiffness_x", "dpos_z", "qpos"):
+    np.testing.assert_allclose(np.concatenate([np.asarray(p[name]) for p in pieces]),
+                               np.asarray(whole[name]), rtol=1e-4, atol=1e-6)
+
+
 @pytest.mark.parametrize("field, value, match", [
     ("task", "z", "task"), ("duration", 0.0, "duration"), ("duration", 1.05, "duration"),
     ("alpha_r", -1.0, "alpha_r"), ("force_amplitude", float("nan"), "force_amplitude"),
