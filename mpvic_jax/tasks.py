@@ -148,8 +148,9 @@ class TaskEnv(Env):
                         transition.force, transition.target, None, jnp.zeros((), jnp.int32))
     reward = -mpc.tracking_cost(self.config.cost_params(), step)
     done = (info["t"] >= self.config.steps).astype(jnp.float32)
-    metrics = self._metrics(after, transition.stiffness)
-    metrics["diverged"] = (~transition.valid).astype(jnp.float32)
+    # Keep every metric already there (brax's wrappers add their own to the reset state).
+    metrics = {**state.metrics, **self._metrics(after, transition.stiffness),
+               "diverged": (~transition.valid).astype(jnp.float32)}
     return State(pipeline_state=after, obs=self._obs(after), reward=reward, done=done,
                  metrics=metrics, info=info)
 
