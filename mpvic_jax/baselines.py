@@ -108,10 +108,7 @@ def run_policy(task_env: tasks.TaskEnv, policy, trials: int, key: jax.Array) -> 
     def step(state, _):
       action = policy(state.obs, jax.random.fold_in(act_key, state.info["t"]))
       state = task_env.step(state, action)
-      out = {**state.metrics, "reward": state.reward, "obs": state.obs,
-             "qpos": task_env.robot.physics.qpos(state.pipeline_state.physics),
-             "nonfinite_costs": jnp.zeros((), jnp.int32)}
-      return state, out
+      return state, tasks.step_record(task_env, state, jnp.zeros((), jnp.int32))
     return jax.lax.scan(step, task_env.reset(reset_key), None, length=task_env.config.steps)[1]
 
   out = jax.vmap(episode)(jax.random.split(k_reset, trials), jax.random.split(k_act, trials))

@@ -188,6 +188,14 @@ class TaskEnv(Env):
     return metrics
 
 
+def step_record(task_env: TaskEnv, state: State, nonfinite_costs: jax.Array) -> dict:
+  """What a controller's episode keeps of each step: every ``metrics`` entry, ``reward``,
+  ``obs`` (12,), ``qpos`` (nq,) and the plan's ``nonfinite_costs``."""
+  return {**state.metrics, "reward": state.reward, "obs": state.obs,
+          "qpos": task_env.robot.physics.qpos(state.pipeline_state.physics),
+          "nonfinite_costs": nonfinite_costs}
+
+
 class MPVICCarry(NamedTuple):
   """Deep MPVIC's loop state over a batch of trials (leading axis: trials)."""
   state: State  # the task state of each trial
@@ -225,10 +233,7 @@ def mpvic_steps(task_env: TaskEnv, planner: mpc.MPVICPlanner, model_state, cost_
       stiffness, plan_state, info = planner.plan(model_state, plan_state, robot.obs, robot.force,
                                                  robot.target, cost_params, key)
       state = task_env.step_stiffness(state, stiffness)
-      out = {**state.metrics, "reward": state.reward, "obs": state.obs,
-             "qpos": task_env.robot.physics.qpos(state.pipeline_state.physics),
-             "nonfinite_costs": info.nonfinite_costs}
-      return (state, plan_state), out
+      return (state, plan_state), step_record(task_env, state, info.nonfinite_costs)
 
     (state, plan_state), out = jax.lax.scan(step, (state, plan_state), None, length=steps)
     return state, plan_state, out
