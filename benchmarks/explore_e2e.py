@@ -35,10 +35,13 @@ def main():
   for name in ("num_envs", "initial_steps", "round_steps", "rounds", "chunk_steps"):
     parser.add_argument("--" + name.replace("_", "-"), type=int, default=getattr(defaults, name))
   parser.add_argument("--exploration", default="curiosity", choices=explore.EXPLORATIONS)
+  parser.add_argument("--devices", type=int, default=1,
+                      help="devices to shard the robots over (0 = all)")
   args = parser.parse_args()
   try:
     config = dataclasses.replace(defaults, **{k: getattr(args, k) for k in (
         "num_envs", "initial_steps", "round_steps", "rounds", "chunk_steps", "exploration")})
+    devices = len(explore.resolve_devices(args.devices, config.num_envs))
   except ValueError as err:
     parser.error(str(err))
   env_config = EnvConfig(num_envs=config.num_envs)
@@ -48,10 +51,10 @@ def main():
     with tempfile.TemporaryDirectory() as tmp:
       start = time.perf_counter()
       summaries.append(explore.run(config, env_config, pathlib.Path(tmp), resume=False,
-                                   progress_bar=False, explorer=explorer))
+                                   progress_bar=False, explorer=explorer, devices=devices))
       walls.append(time.perf_counter() - start)
   timed = summaries[1]
-  row = {"transitions": timed["transitions"], "num_envs": config.num_envs,
+  row = {"transitions": timed["transitions"], "num_envs": config.num_envs, "devices": devices,
          "collect_s": timed["wall_s"]["collect_s"], "fit_s": timed["wall_s"]["fit_s"],
          "total_s": walls[1], "compile_s": walls[0] - walls[1],
          "transitions_per_s": timed["transitions"] / walls[1]}
@@ -60,6 +63,7 @@ def main():
         f"{config.exploration}, model {config.num_members} x {config.hidden_sizes}, "
         f"CEM {config.cem_preset}")
   print_table([row], [("transitions", "transitions", "d"), ("num_envs", "robots", "d"),
+                      ("devices", "devices", "d"),
                       ("collect_s", "collect s", ".1f"), ("fit_s", "fit s", ".1f"),
                       ("total_s", "total s", ".1f"), ("compile_s", "compile s", ".1f"),
                       ("transitions_per_s", "transitions/s", ",.0f")])

@@ -281,12 +281,41 @@ def load_model(run_dir: str | os.PathLike) -> tuple[ProbabilisticEnsemble, Any, 
 # ------------------------------------------------------------------------------------------------
 # The job
 # ------------------------------------------------------------------------------------------------
+def resolve_devices(devices: int, num_envs: int) -> list:
+  """The first ``devices`` JAX devices (0 = all of them), checked against the env count."""
+  available = jax.devices()
+  if not isinstance(devices, int) or devices < 0:
+    raise ValueError(f"devices={devices!r} must be an integer >= 0 (0 = all {len(available)})")
+  count = devices or len(available)
+  if count > len(available):
+    raise ValueError(f"devices={devices} but only {len(available)} "
+                     f"{available[0].platform} device(s) are visible")
+  if num_envs % count:
+    raise ValueError(f"num_envs={num_envs} must be divisible by the {count} devices it is "
+                     f"sharded over")
+  return available[:count]
+
+
+def shard_envs(state: dict, devices: list) -> dict:
+  """Places the run state on ``devices``: the env and planner states split along their env axis,
+  everything else (model, buffer, key) replicated. jit then partitions every chunk the same way
+  (GSPMD); the numbers equal one device's, up to float rounding."""
+  mesh = jax.sharding.Mesh(np.asarray(devices), ("envs",))
+  split = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("envs"))
+  whole = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
+  return {name: jax.device_put(value, split if name in ("env", "plan") else whole)
+          for name, value in state.items()}
+
+
 def run(config: ExploreConfig, env_config: EnvConfig, out: pathlib.Path, resume: bool,
-        progress_bar: bool = True, explorer: Explorer | None = None) -> dict:
+        progress_bar: bool = True, explorer: Explorer | None = None, devices: int = 1) -> dict:
   """Runs (or resumes) one exploration run into ``out``; returns the summary dict.
 
   ``explorer``: reuse one built for the same configs (its compiled functions are kept).
+  ``devices``: shard the robots over this many devices (0 = all; ``shard_envs``); a run may be
+  resumed on another device count.
   """
+  device_list = resolve_devices(devices, config.num_envs)
   explorer = explorer or Explorer(config, env_config)
   env, ensemble = explorer.env, explorer.ensemble
   meta = {"explore": dataclasses.asdict(config), "env": dataclasses.asdict(env_config),
@@ -317,6 +346,8 @@ def run(config: ExploreConfig, env_config: EnvConfig, out: pathlib.Path, resume:
     state, saved = ckpt.restore(state)
     rows, completed = saved["rows"], saved["completed"]
     print(f"resuming {out} after stage {completed} ({int(state['buffer'].size)} transitions)")
+  if len(device_list) > 1:
+    state = shard_envs(state, device_list)
 
   total_stages = config.rounds + 2  # random trials, rounds, final fit
   from tensorboardX import SummaryWriter  # pylint: disable=import-outside-toplevel
@@ -498,6 +529,9 @@ def parse_args(argv):
   p.add_argument("--backend", default=env_defaults.backend, choices=["auto", "mjx", "c"],
                  help="physics: auto = MuJoCo's C engine on a CPU-only JAX, MJX otherwise")
   p.add_argument("--stiffness-max", type=float, default=env_defaults.stiffness_max, help="N/m")
+  p.add_argument("--devices", default="1",
+                 help="devices to shard the robots over: a count or 'all' (JAX devices of this "
+                      "host; num-envs must divide evenly)")
   p.add_argument("--out", default="runs/explore", help="run directory")
   p.add_argument("--resume", action="store_true",
                  help="continue the run in --out from its last complete stage")
@@ -522,6 +556,10 @@ def main(argv=None) -> int:
   explorations = list(EXPLORATIONS) if args.exploration == "both" else [args.exploration]
   try:
     configs = {name: _configs(args, name) for name in explorations}
+    if args.devices != "all" and not (args.devices.isdigit() and int(args.devices) >= 1):
+      raise ValueError(f"--devices={args.devices!r} must be a count >= 1 or 'all'")
+    args.devices = 0 if args.devices == "all" else int(args.devices)
+    resolve_devices(args.devices, args.num_envs)
   except ValueError as err:
     print(f"error: {err}", file=sys.stderr)
     return 2
@@ -556,7 +594,8 @@ def main(argv=None) -> int:
     print(f"{name} exploration: {config.budget} transitions from {config.num_envs} robots on "
           f"{jax.default_backend()} into {outs[name]}")
     summaries[name] = run(config, env_config, outs[name],
-                          resume=args.resume and (outs[name] / "config.json").exists())
+                          resume=args.resume and (outs[name] / "config.json").exists(),
+                          devices=args.devices)
     with open(outs[name] / "metrics.csv") as f:
       curves[name] = [{k: _number(v) for k, v in r.items()} for r in csv.DictReader(f)]
     print(json.dumps(summaries[name]))

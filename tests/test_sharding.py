@@ -1,0 +1,52 @@
+"""Robots sharded over 4 (forced host) CPU devices: the same run as on one device, and device
+counts that do not fit rejected. Runs in subprocesses: the device count is fixed when JAX starts."""
+
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from mpvic_jax import explore
+
+from conftest import TINY_EXPLORE
+
+
+def explore_with_devices(out, devices, device_count=4):
+  env = {**os.environ, "XLA_FLAGS": f"--xla_force_host_platform_device_count={device_count}"}
+  return subprocess.run([sys.executable, "-m", "mpvic_jax.explore", *TINY_EXPLORE,
+                         "--devices", devices, "--out", str(out)],
+                        env=env, capture_output=True, text=True, timeout=600)
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+  root = tmp_path_factory.mktemp("sharded")
+  results = {d: explore_with_devices(root / d, d) for d in ("1", "4")}
+  for d, result in results.items():
+    assert result.returncode == 0, result.stderr[-2000:]
+  return root
+
+
+def test_sharded_run_equals_one_device(runs):
+  one, four = (np.load(runs / d / "transitions.npz") for d in ("1", "4"))
+  assert one.files == four.files
+  for name in one.files:  # same transitions, to float32 rounding compounded over the rollout
+    np.testing.assert_allclose(four[name], one[name], rtol=1e-3, atol=1e-3)
+  summaries = [json.loads((runs / d / "summary.json").read_text()) for d in ("1", "4")]
+  assert summaries[0]["transitions"] == summaries[1]["transitions"]
+  np.testing.assert_allclose(summaries[1]["free_space_mse_pos"], summaries[0]["free_space_mse_pos"],
+                             rtol=1e-2)
+
+
+def test_device_counts_that_do_not_fit_are_rejected(tmp_path, capsys):
+  result = explore_with_devices(tmp_path / "three", "3")  # 4 robots over 3 devices
+  assert result.returncode == 2 and "divisible" in result.stderr
+  assert not (tmp_path / "three").exists()
+  # in this process JAX sees one CPU device
+  assert explore.main(TINY_EXPLORE + ["--devices", "2", "--out", str(tmp_path / "two")]) == 2
+  assert "only 1" in capsys.readouterr().err
+  assert explore.main(TINY_EXPLORE + ["--devices", "none", "--out", str(tmp_path / "x")]) == 2
+  assert "--devices" in capsys.readouterr().err
