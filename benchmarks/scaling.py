@@ -1,0 +1,87 @@
+"""Multi-device scaling of exploration: transitions/s (= exploration plans/s) for 1, 2, 4, 8 devices.
+
+For each device count D (``--devices``, those the host has): the robots (``--num-envs``, divisible
+by every D) are sharded over D devices (``explore.shard_envs``) and one jitted curiosity chunk
+(``--chunk-steps`` env steps, each a batched exploration plan and an env step) is timed, median of
+``--repeats`` calls after a warm-up call that compiles (compile time reported apart). Scaling
+efficiency = rate(D) / (D x rate(1)). The model is a freshly initialised ensemble of the default
+size for the backend (planning cost does not depend on its weights).
+
+Prints a table, then one JSON line.
+  python benchmarks/scaling.py --num-envs 4096 --devices 1 2 4 8          # a multi-GPU host
+  XLA_FLAGS=--xla_force_host_platform_device_count=4 python benchmarks/scaling.py --num-envs 8 \\
+      --devices 1 2 4 --chunk-steps 1 --repeats 2                          # CPU smoke run
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+
+import mpvic_jax  # noqa: F401  (XLA flags first)
+
+import jax
+import jax.numpy as jnp
+
+from mpvic_jax import buffer as buffer_lib
+from mpvic_jax import explore
+from mpvic_jax.benchmarking import compile_timed, device_info, print_table, time_calls
+from mpvic_jax.env import EnvConfig
+
+
+def main():
+  defaults = explore.ExploreConfig.default_for(jax.default_backend())
+  parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+  parser.add_argument("--num-envs", type=int, default=defaults.num_envs)
+  parser.add_argument("--devices", type=int, nargs="+", default=[1, 2, 4, 8])
+  parser.add_argument("--chunk-steps", type=int, default=defaults.chunk_steps)
+  parser.add_argument("--repeats", type=int, default=5)
+  args = parser.parse_args()
+  counts = [d for d in args.devices if d <= len(jax.devices())]
+  if not counts or args.repeats < 1 or args.chunk_steps < 1:
+    parser.error(f"need --repeats, --chunk-steps >= 1 and a device count <= {len(jax.devices())}")
+  try:
+    config = dataclasses.replace(defaults, num_envs=args.num_envs, chunk_steps=args.chunk_steps,
+                                 initial_steps=args.chunk_steps, round_steps=args.chunk_steps,
+                                 batch_size=1)  # no training here
+    for d in counts:
+      explore.resolve_devices(d, config.num_envs)
+  except ValueError as err:
+    parser.error(str(err))
+
+  explorer = explore.Explorer(config, EnvConfig(num_envs=config.num_envs))
+  keys = jax.random.split(jax.random.PRNGKey(0), 3)
+  base = {"model": explorer.ensemble.init(keys[0]),
+          "env": explorer.env.reset_batch(keys[1], config.num_envs),
+          "plan": jax.tree.map(lambda a: jnp.broadcast_to(a, (config.num_envs, *a.shape)),
+                               explorer.planner.init()),
+          "buffer": buffer_lib.create(config.num_envs * config.chunk_steps), "key": keys[2]}
+  rows = []
+  for d in counts:
+    state = explore.shard_envs(base, explore.resolve_devices(d, config.num_envs))
+    fn = explorer._curious_chunk  # pylint: disable=protected-access
+    call_args = (state["model"], state["env"], state["plan"], state["buffer"], state["key"])
+    compiled, compile_s = compile_timed(fn, *call_args)
+    timing = time_calls(compiled, call_args, args.repeats)
+    transitions = config.num_envs * config.chunk_steps
+    rows.append({"devices": d, "num_envs": config.num_envs, "compile_s": compile_s,
+                 "median_s": timing["median_s"],
+                 "transitions_per_s": transitions / timing["median_s"]})
+    print(rows[-1], flush=True)
+  single = rows[0]["transitions_per_s"] / rows[0]["devices"]
+  for row in rows:
+    row["efficiency"] = row["transitions_per_s"] / (row["devices"] * single)
+  info = device_info()
+  print(f"\nDevice: {info['device']} ({info['platform']}) x {len(jax.devices())}, jax {info['jax']}; "
+        f"model {config.num_members} x {config.hidden_sizes}, CEM {config.cem_preset}")
+  print_table(rows, [("devices", "devices", "d"), ("num_envs", "robots", "d"),
+                     ("compile_s", "compile s", ".1f"), ("median_s", "chunk s", ".3f"),
+                     ("transitions_per_s", "transitions/s", ",.0f"),
+                     ("efficiency", "efficiency", ".2f")])
+  print(json.dumps({"benchmark": "scaling", **info, "rows": rows,
+                    "chunk_steps": config.chunk_steps}))
+
+
+if __name__ == "__main__":
+  main()
