@@ -162,8 +162,10 @@ class ImpedanceEnv:
                                      ls_iterations=config.ls_iterations)
     self.physics = physics_lib.make_physics(self.mj_model, self.backend, config.substeps,
                                             sense_constraints=config.sense_contact_force)
-    self.vic_params = vic_params or VICParams.default()
     qpos0 = robot.home_qpos(self.mj_model)
+    # The posture the null space holds is the scene's home (flange up for the cup and tray).
+    self.vic_params = vic_params or VICParams.default().replace(
+        nullspace_target=jnp.asarray(qpos0[:robot.N_JOINTS], jnp.float32))
     home_pos, home_rot = robot.tcp_pose(self.mj_model, qpos0)
     self.home_qpos = jnp.asarray(qpos0, jnp.float32)
     self.home_tcp_pos = jnp.asarray(home_pos, jnp.float32)

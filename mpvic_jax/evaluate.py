@@ -38,7 +38,8 @@ from mpvic_jax._checks import require_positive_int
 from mpvic_jax.checkpoint import CheckpointError
 
 CHUNK_STEPS = 10  # env steps per jitted call (progress granularity)
-VARIANTS = {"a": (("a_high", {"alpha_r": 0.1}), ("a_low", {"alpha_r": 0.01}))}
+VARIANTS = {"a": (("a_high", {"alpha_r": 0.1}), ("a_low", {"alpha_r": 0.01})),
+            "b": (("b", {"alpha_r": 0.1}),)}
 AXES = "xyz"
 
 
@@ -122,7 +123,7 @@ def summarise(out: dict[str, np.ndarray], task_config: tasks.TaskConfig) -> dict
   # Row i holds the stiffness applied during step i and the force of step i + 1; pair each K
   # with the force it acted against (the previous row's).
   applied_force = np.concatenate([np.zeros_like(force[:1]), force[:-1]])
-  resting = np.arange(len(dpos)) * dt < task_config.rest_s - 1e-6
+  resting = np.arange(len(dpos)) * dt < task_config.quiet_s - 1e-6
   summary = {
       "trials": int(returns.size), "steps": int(len(dpos)),
       "return_mean": float(returns.mean()), "return_std": float(returns.std()),
@@ -139,6 +140,17 @@ def summarise(out: dict[str, np.ndarray], task_config: tasks.TaskConfig) -> dict
     summary["check_compliant_at_rest"] = bool(
         summary["stiffness_at_rest_mean"] < summary["stiffness_under_force_mean"])
   summary["check_stiffness_rises_with_force"] = bool(summary["corr_stiffness_abs_force"] > 0)
+  if task_config.task == "b":  # K_z around each drop, and where the arm ends up
+    t = np.arange(1, len(dpos) + 1) * dt  # row i ends at t = (i + 1) dt
+    drops = task_config.drop_interval * np.arange(1, 5)
+    drops = drops[drops < t[-1]]
+    before = [stiffness[(t > d - 0.5) & (t <= d), :, 2].mean() for d in drops]
+    after = [stiffness[(t > d) & (t <= d + 1.0), :, 2].max(axis=0).mean() for d in drops]
+    summary["stiffness_z_before_drops"] = [float(v) for v in before]
+    summary["stiffness_z_peak_after_drops"] = [float(v) for v in after]
+    summary["final_deviation_m"] = float(np.linalg.norm(dpos[-5:], axis=-1).mean())
+    summary["check_stiffness_z_rises_at_each_drop"] = bool(all(a > b for a, b in
+                                                               zip(after, before)))
   return summary
 
 

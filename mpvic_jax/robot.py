@@ -46,18 +46,25 @@ TCP_SITE = "ee/tcp"
 FT_SITE = "ft_site"
 
 
+# The cup and the tray must open upwards, which Q_HOME (flange pointing down) cannot give and
+# joint 6 cannot flip within its limits: this posture (found by IK, all joints >= 0.15 rad inside
+# their limits) holds the TCP at (0.50, 0.00, 0.40) m with its z axis vertical, up.
+Q_FLANGE_UP = np.array([1.239, 0.926, -1.174, -2.281, -1.902, 0.894, 0.0])
+
+
 @dataclasses.dataclass(frozen=True)
 class SceneSpec:
-  """Which world file and which end effector make up a scene."""
+  """Which world file and which end effector make up a scene, and the arm's home posture."""
   world_file: str
   end_effector: str  # ee_<end_effector>.xml, whose root body has the same name
+  arm_home: tuple[float, ...] = tuple(Q_HOME)
 
 
 SCENES: dict[str, SceneSpec] = {
     "free_space": SceneSpec("scene_free_space.xml", "hand"),
-    "cup_drop": SceneSpec("scene_cup_drop.xml", "cup"),
+    "cup_drop": SceneSpec("scene_cup_drop.xml", "cup", tuple(Q_FLANGE_UP)),
     "push": SceneSpec("scene_push.xml", "pusher"),
-    "tray": SceneSpec("scene_tray.xml", "tray"),
+    "tray": SceneSpec("scene_tray.xml", "tray", tuple(Q_FLANGE_UP)),
     "drawer": SceneSpec("scene_drawer.xml", "hand"),
 }
 END_EFFECTORS = ("hand", "cup", "tray", "pusher")
@@ -115,8 +122,13 @@ def build_spec(scene: str = "free_space", end_effector: str | None = None,
 def load_model(scene: str = "free_space", end_effector: str | None = None,
                physics_dt: float = 0.002, solver_iterations: int = 4,
                ls_iterations: int = 8) -> mujoco.MjModel:
-  """Compiled MjModel of a scene (cached; treat it as read-only)."""
-  model = build_spec(scene, end_effector, physics_dt, solver_iterations, ls_iterations).compile()
+  """Compiled MjModel of a scene (cached; treat it as read-only), with a keyframe ``home``: the
+  scene's arm home posture, everything else at qpos0."""
+  spec = build_spec(scene, end_effector, physics_dt, solver_iterations, ls_iterations)
+  qpos = spec.compile().qpos0.copy()
+  qpos[:N_JOINTS] = SCENES[scene].arm_home
+  spec.add_key(name="home", qpos=qpos.tolist())
+  model = spec.compile()
   _check_arm_layout(model)
   return model
 
@@ -132,7 +144,10 @@ def _check_arm_layout(model: mujoco.MjModel) -> None:
 
 
 def home_qpos(model: mujoco.MjModel) -> np.ndarray:
-  """Full qpos with the arm at ``Q_HOME`` and everything else at the model's default."""
+  """Full qpos of the model's ``home`` keyframe (``load_model``'s: the scene's arm home, the rest
+  at qpos0); for a model without one, the arm at ``Q_HOME``."""
+  if any(model.key(i).name == "home" for i in range(model.nkey)):
+    return model.key("home").qpos.copy()
   qpos = model.qpos0.copy()
   qpos[:N_JOINTS] = Q_HOME
   return qpos

@@ -15,13 +15,18 @@ unchanged, and deep MPVIC runs on it through ``step_stiffness`` (the same step, 
 * ``done``: 1.0 at the end of the episode (``TaskConfig.duration``).
 * ``info['t']``: steps taken; ``metrics``: the per-step quantities the paper plots.
 
-Tasks (``TASKS``):
+Tasks (``TASKS``; a and b so far):
   a: Cartesian compliance (paper Fig. 6 a, b). Free space, hold the home pose (target 0) while an
      external force acts on the TCP from ``rest_s`` on: per axis
      f(t) = A sin(2π ν (t - rest_s) + φ) + U(-n, n), A = 10 N, ν = 0.2 Hz, n = 5 N, the noise
      drawn anew every step; φ = 0 on every axis (trials differ by their noise, so the mean over
      trials shows the wave, as in the paper's figure) or, with ``random_phase``, φ ~ U[0, 2π) per
      trial and axis. α_R = 0.1 (high compliance) or 0.01 (low).
+  b: reacting to falling objects (Fig. 6 c). The cup end effector (flange up) holds its home
+     position; every ``drop_interval`` s (2 s) the next of four balls (0.1, 0.25, 0.5, 1.0 kg)
+     appears at rest 0.5–1.0 m above the cup and falls in. No applied force: the observed force
+     is the wrist force estimated from the arm's constraint torques (``EnvConfig
+     .sense_contact_force``). α_R = 0.1.
 """
 
 from __future__ import annotations
@@ -38,7 +43,9 @@ from mpvic_jax import mpc
 from mpvic_jax._checks import require_float, require_positive_int
 from mpvic_jax.env import EnvConfig, EnvState, ImpedanceEnv
 
-TASKS = ("a",)
+TASKS = ("a", "b")
+SCENES = {"a": "free_space", "b": "cup_drop"}
+DROPPED_BODIES = ("scene/ball0", "scene/ball1", "scene/ball2", "scene/ball3")  # task b, in order
 OBSERVATION_SIZE = 12
 
 
@@ -55,7 +62,11 @@ class TaskConfig:
     force_frequency: ν, Hz.
     rest_s: time without external force at the start, s.
     random_phase: draw the wave's phase per trial and axis (else 0).
-    env: the ``EnvConfig`` of the robot (its scene is the task's; ``excitation`` is turned off).
+    drop_interval: task b, s between drops (the first at drop_interval).
+    drop_height: task b, (low, high) m: each object starts at rest this far above the cup
+      (uniform per trial and drop), within ±1 cm of its axis.
+    env: the ``EnvConfig`` of the robot (its scene is the task's; ``excitation`` is turned off;
+      task b senses contact forces and solves contacts with at least 4 / 8 iterations).
   """
   task: str = "a"
   duration: float = 10.0
@@ -65,6 +76,8 @@ class TaskConfig:
   force_frequency: float = 0.2
   rest_s: float = 1.0
   random_phase: bool = False
+  drop_interval: float = 2.0
+  drop_height: tuple[float, float] = (0.5, 1.0)
   env: EnvConfig = EnvConfig()
 
   def __post_init__(self):
@@ -76,6 +89,11 @@ class TaskConfig:
     require_float("force_noise", self.force_noise, 0.0, unit=" (N)")
     require_float("force_frequency", self.force_frequency, 0.0, unit=" (Hz)")
     require_float("rest_s", self.rest_s, 0.0, self.duration, unit=" (seconds)")
+    require_float("drop_interval", self.drop_interval, 0.0, low_open=True, unit=" (seconds)")
+    if not (len(self.drop_height) == 2 and all(math.isfinite(h) for h in self.drop_height)
+            and 0.1 <= self.drop_height[0] <= self.drop_height[1]):
+      raise ValueError(f"drop_height={self.drop_height} must be (low, high) with "
+                       f"0.1 <= low <= high, m")
     if not isinstance(self.env, EnvConfig):
       raise ValueError(f"env={self.env!r} must be an EnvConfig")
     steps = self.duration / self.env.env_dt
@@ -90,7 +108,21 @@ class TaskConfig:
 
   @property
   def scene(self) -> str:
-    return "free_space"
+    return SCENES[self.task]
+
+  @property
+  def quiet_s(self) -> float:
+    """Time before the first disturbance (force or drop), s."""
+    return self.rest_s if self.task == "a" else self.drop_interval
+
+  def robot_config(self) -> EnvConfig:
+    """The robot's ``EnvConfig`` for this task."""
+    env = dataclasses.replace(self.env, scene=self.scene, num_envs=1, excitation=False)
+    if self.task == "b":
+      env = dataclasses.replace(env, sense_contact_force=True,
+                                solver_iterations=max(env.solver_iterations, 4),
+                                ls_iterations=max(env.ls_iterations, 8))
+    return env
 
   def cost_params(self) -> mpc.TrackingCostParams:
     return mpc.TrackingCostParams(alpha_r=jnp.float32(self.alpha_r))
@@ -101,9 +133,13 @@ class TaskEnv(Env):
 
   def __init__(self, config: TaskConfig = TaskConfig()):
     self.config = config
-    self.robot = ImpedanceEnv(dataclasses.replace(config.env, scene=config.scene, num_envs=1,
-                                                  excitation=False))
+    self.robot = ImpedanceEnv(config.robot_config())
     ec = self.robot.config
+    model = self.robot.mj_model
+    if config.task == "b":
+      bodies = [model.body(name) for name in DROPPED_BODIES]
+      self._drop_qpos = jnp.asarray([model.jnt_qposadr[b.jntadr[0]] for b in bodies])
+      self._drop_dof = jnp.asarray([model.jnt_dofadr[b.jntadr[0]] for b in bodies])
     self._k_lo = jnp.full(3, ec.stiffness_min, jnp.float32)
     self._k_hi = jnp.full(3, ec.stiffness_max, jnp.float32)
 
@@ -122,12 +158,18 @@ class TaskEnv(Env):
 
   def reset(self, rng: jax.Array) -> State:
     """A robot at rest at home; the trial's random schedule parameters drawn from ``rng``."""
-    k_robot, k_phase, k_noise = jax.random.split(rng, 3)
+    k_robot, k_phase, k_noise, k_drop = jax.random.split(rng, 4)
     robot_state = self.robot.reset(k_robot)
+    lo, hi = self.config.drop_height
+    n = len(DROPPED_BODIES)
     info = {"t": jnp.zeros((), jnp.int32),
             "phase": (jax.random.uniform(k_phase, (3,), maxval=2 * math.pi)
                       if self.config.random_phase else jnp.zeros(3)),
-            "noise_key": k_noise}
+            "noise_key": k_noise,
+            "drop_offset": jnp.concatenate([
+                jax.random.uniform(k_drop, (n, 2), minval=-0.01, maxval=0.01),
+                jax.random.uniform(jax.random.fold_in(k_drop, 1), (n, 1), minval=lo,
+                                   maxval=hi)], axis=1)}
     robot_state = robot_state.replace(force=self.force(info), target=jnp.zeros(3))
     zero = jnp.zeros((), jnp.float32)
     return State(pipeline_state=robot_state, obs=self._obs(robot_state), reward=zero, done=zero,
@@ -144,6 +186,8 @@ class TaskEnv(Env):
     after, transition = self.robot.step(before, stiffness)
     info = {**state.info, "t": state.info["t"] + 1}
     after = after.replace(force=self.force(info), target=before.target)
+    if self.config.task == "b":
+      after = self._drop(after, info)
     step = mpc.StepInfo(transition.obs, transition.next_obs, transition.stiffness,
                         transition.force, transition.target, None, jnp.zeros((), jnp.int32))
     reward = -mpc.tracking_cost(self.config.cost_params(), step)
@@ -154,9 +198,31 @@ class TaskEnv(Env):
     return State(pipeline_state=after, obs=self._obs(after), reward=reward, done=done,
                  metrics=metrics, info=info)
 
+  def _drop(self, robot_state: EnvState, info: dict) -> EnvState:
+    """Task b: at t = k drop_interval (k = 1..4) object k - 1 appears at rest above the cup."""
+    c, dt = self.config, self.robot.config.env_dt
+    drops = info["t"] * dt / c.drop_interval
+    k = jnp.round(drops).astype(jnp.int32) - 1
+    due = (jnp.abs(drops - jnp.round(drops)) < 1e-6) & (k >= 0) & (k < len(DROPPED_BODIES))
+    k = jnp.clip(k, 0, len(DROPPED_BODIES) - 1)
+    physics = self.robot.physics
+    qpos, qvel = physics.qpos(robot_state.physics), physics.qvel(robot_state.physics)
+    pose = jnp.concatenate([robot_state.arm.tcp_pos + info["drop_offset"][k],
+                            jnp.array([1.0, 0.0, 0.0, 0.0])])
+    qpos = jax.lax.dynamic_update_slice(qpos, pose, (self._drop_qpos[k],))
+    qvel = jax.lax.dynamic_update_slice(qvel, jnp.zeros(6), (self._drop_dof[k],))
+    dropped = physics.init(qpos, qvel)
+    # A fresh state has no constraint torques yet: keep the last reading for this step's sensor.
+    arm = physics.sense(dropped)._replace(tau_constraint=robot_state.arm.tau_constraint)
+    dropped_state = robot_state.replace(physics=dropped, arm=arm)
+    return jax.tree.map(lambda a, b: jnp.where(due, a, b), dropped_state, robot_state)
+
   def force(self, info: dict) -> jax.Array:
-    """(3,) N, the external force during step ``info['t']`` (zero before ``rest_s``)."""
+    """(3,) N, the applied external force during step ``info['t']``: task a's schedule (zero
+    before ``rest_s``), none in task b (its forces come from contacts)."""
     c = self.config
+    if c.task != "a":
+      return jnp.zeros(3)
     t = info["t"] * self.robot.config.env_dt
     noise = jax.random.uniform(jax.random.fold_in(info["noise_key"], info["t"]), (3,),
                                minval=-c.force_noise, maxval=c.force_noise)
@@ -174,16 +240,18 @@ class TaskEnv(Env):
     return 2.0 * (stiffness - self._k_lo) / (self._k_hi - self._k_lo) - 1.0
 
   # --- helpers --------------------------------------------------------------------------------------
-  @staticmethod
-  def _obs(robot_state: EnvState) -> jax.Array:
-    return jnp.concatenate([robot_state.obs, robot_state.force, robot_state.target])
+  def _obs(self, robot_state: EnvState) -> jax.Array:
+    """[s, f, s_r]: f is the applied force of the next step plus, where the task senses
+    contacts, the wrist force estimated now."""
+    sensed = self.robot.sensed_force(robot_state.arm, robot_state.force)
+    return jnp.concatenate([robot_state.obs, sensed, robot_state.target])
 
-  @staticmethod
-  def _metrics(robot_state: EnvState, stiffness: jax.Array) -> dict[str, jax.Array]:
-    """Per-step quantities (physical units): deviation from the target, K, the force ahead."""
+  def _metrics(self, robot_state: EnvState, stiffness: jax.Array) -> dict[str, jax.Array]:
+    """Per-step quantities (physical units): deviation from the target, K, the force observed."""
+    sensed = self.robot.sensed_force(robot_state.arm, robot_state.force)
     metrics = {f"dpos_{a}": robot_state.obs[i] - robot_state.target[i] for i, a in enumerate("xyz")}
     metrics.update({f"stiffness_{a}": stiffness[i] for i, a in enumerate("xyz")})
-    metrics.update({f"force_{a}": robot_state.force[i] for i, a in enumerate("xyz")})
+    metrics.update({f"force_{a}": sensed[i] for i, a in enumerate("xyz")})
     metrics["diverged"] = jnp.zeros((), jnp.float32)
     return metrics
 
@@ -228,10 +296,10 @@ def mpvic_steps(task_env: TaskEnv, planner: mpc.MPVICPlanner, model_state, cost_
   def trial(state, plan_state, plan_key):
     def step(inner, _):
       state, plan_state = inner
-      robot = state.pipeline_state
       key = jax.random.fold_in(plan_key, state.info["t"])
-      stiffness, plan_state, info = planner.plan(model_state, plan_state, robot.obs, robot.force,
-                                                 robot.target, cost_params, key)
+      obs, force, target = state.obs[:6], state.obs[6:9], state.obs[9:12]
+      stiffness, plan_state, info = planner.plan(model_state, plan_state, obs, force, target,
+                                                 cost_params, key)
       state = task_env.step_stiffness(state, stiffness)
       return (state, plan_state), step_record(task_env, state, info.nonfinite_costs)
 

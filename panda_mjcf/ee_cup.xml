@@ -6,7 +6,7 @@
   <worldbody>
     <body name="cup" childclass="ee">
       <inertial mass="0.4" pos="0 0 0.05" diaginertia="0.0012 0.0012 0.0015"/>
-      <geom name="cup_bottom" type="cylinder" size="0.06 0.005" pos="0 0 0.01"/>
+      <geom name="cup_bottom" type="cylinder" size="0.06 0.02" pos="0 0 -0.005"/>  <!-- thick: a ball falling 1 m moves 9 mm a step -->
       <geom size="0.006 0.024 0.045" pos="0.06 0 0.06"/>
       <geom size="0.006 0.024 0.045" pos="-0.06 0 0.06"/>
       <geom size="0.024 0.006 0.045" pos="0 0.06 0.06"/>

@@ -7,7 +7,7 @@
     <material name="grid" texture="grid" texrepeat="8 8" reflectance="0.1"/>
   </asset>
   <default>
-    <default class="object"><geom type="sphere" contype="1" conaffinity="3" condim="3" friction="0.8 0.005 0.0001"/></default>
+    <default class="object"><geom type="sphere" contype="1" conaffinity="3" condim="3" friction="0.8 0.005 0.0001" solref="0.005 1"/></default>
   </default>
   <worldbody>
     <light pos="0.3 -0.8 2.0" dir="0 0.3 -1" directional="true"/>

@@ -91,3 +91,36 @@ def test_free_space_senses_no_contact_force():
   _, tr_plain = jax.jit(plain.step)(plain.reset(jax.random.PRNGKey(1)), jnp.full(3, 800.0))
   np.testing.assert_allclose(np.asarray(tr.force), np.asarray(tr_plain.force), atol=1e-4)
   np.testing.assert_allclose(np.asarray(tr.next_obs), np.asarray(tr_plain.next_obs), atol=1e-6)
+
+
+@pytest.mark.parametrize("scene", ["cup_drop", "tray"])
+def test_cup_and_tray_open_upwards_at_home(scene):
+  from mpvic_jax import robot
+  model = robot.load_model(scene)
+  _, rot = robot.tcp_pose(model, robot.home_qpos(model))
+  assert rot[2, 2] > 0.999  # the TCP z axis (out of the cup / tray) points up
+
+
+def test_ball_resting_in_the_cup_weighs_m_g():
+  """A 0.25 kg ball put into the cup: the sensed force settles at its weight, -m g along z."""
+  env = ImpedanceEnv(EnvConfig(scene="cup_drop", excitation=False, sense_contact_force=True,
+                               backend="c", solver_iterations=4, ls_iterations=8))
+  model = env.mj_model
+  ball = model.body("scene/ball1")
+  assert abs(model.body_mass[ball.id] - 0.25) < 1e-9
+  adr = model.jnt_qposadr[ball.jntadr[0]]
+  state = env.reset(jax.random.PRNGKey(0))
+  qpos = np.asarray(env.physics.qpos(state.physics)).copy()
+  qpos[adr:adr + 3] = np.asarray(env.home_tcp_pos) + [0.0, 0.0, 0.04]
+  phys = env.physics.init(jnp.asarray(qpos), jnp.zeros(model.nv))
+  state = state.replace(physics=phys, arm=env.physics.sense(phys))
+
+  def step(s, _):
+    s, tr = env.step(s, jnp.full(3, 1500.0))
+    return s, (tr.force, tr.valid)
+
+  state, (forces, valid) = jax.jit(lambda s: jax.lax.scan(step, s, None, length=20))(state)
+  forces = np.asarray(forces)
+  assert np.all(np.asarray(valid))
+  np.testing.assert_allclose(forces[-5:].mean(axis=0), [0.0, 0.0, -0.25 * 9.81], atol=0.15)
+  assert np.linalg.norm(np.asarray(state.obs[:3])) < 0.01  # the arm holds near home

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 from brax.envs.base import Env
 
-from mpvic_jax import analytic, cem, mpc, tasks
+from mpvic_jax import analytic, cem, evaluate, mpc, tasks
 from mpvic_jax.env import EnvConfig
 
 CONFIG = tasks.TaskConfig(duration=3.0, rest_s=1.0, random_phase=True, env=EnvConfig(backend="c"))
@@ -153,10 +153,45 @@ def test_mpvic_in_chunks_equals_one_call():
                                np.asarray(whole[name]), rtol=1e-4, atol=1e-6)
 
 
+@pytest.fixture(scope="module")
+def task_b_runs():
+  """Deep MPVIC with the ideal model on task b, 6 s (two drops: 0.1 and 0.25 kg), 2 trials."""
+  config = tasks.TaskConfig(task="b", duration=6.0, env=EnvConfig(backend="c"))
+  env = tasks.TaskEnv(config)
+  planner = mpc.MPVICPlanner(analytic.IdealImpedanceModel(num_members=5), mpc.tracking_cost,
+                             mpc.PlannerConfig(cem=cem.CEMConfig.simulation(), particles=5))
+  out = jax.jit(lambda k: tasks.run_mpvic(env, planner, None, config.cost_params(), 2, k))(
+      jax.random.PRNGKey(3))
+  return env, config, jax.tree.map(np.asarray, out)
+
+
+def test_task_b_drops_the_balls_on_schedule_and_senses_their_weight(task_b_runs):
+  env, config, out = task_b_runs
+  model = env.robot.mj_model
+  ball0 = model.jnt_qposadr[model.body("scene/ball0").jntadr[0]]
+  height = out["qpos"][19, :, ball0 + 2] - (out["obs"][19, :, 2] + env.robot.home_tcp_pos[2])
+  assert np.all((height > 0.49) & (height < 1.01))  # appears 0.5-1.0 m above the cup at t = 2 s
+  assert np.all(out["qpos"][18, :, ball0] > 1.0)  # parked far away before
+  fz = _stack(out, "force")[..., 2]  # (steps, trials): env on robot, +z up
+  np.testing.assert_array_equal(fz[:19], 0.0)  # nothing in the cup before the first drop
+  g = 9.81  # settled: the weight of what lies in the cup (independent: the balls' masses)
+  np.testing.assert_allclose(fz[34:38].mean(axis=0), -0.1 * g, atol=0.1)
+  np.testing.assert_allclose(fz[54:58].mean(axis=0), -(0.1 + 0.25) * g, atol=0.15)
+  assert np.all(out["diverged"] == 0)
+
+
+def test_task_b_stiffens_at_each_impact_and_returns_to_rest(task_b_runs):
+  _, config, out = task_b_runs
+  summary = evaluate.summarise(out, config)
+  assert summary["check_stiffness_z_rises_at_each_drop"], summary
+  assert summary["final_deviation_m"] < 0.005
+
+
 @pytest.mark.parametrize("field, value, match", [
     ("task", "z", "task"), ("duration", 0.0, "duration"), ("duration", 1.05, "duration"),
     ("alpha_r", -1.0, "alpha_r"), ("force_amplitude", float("nan"), "force_amplitude"),
-    ("rest_s", 20.0, "rest_s")])
+    ("rest_s", 20.0, "rest_s"), ("drop_interval", 0.0, "drop_interval"),
+    ("drop_height", (1.0, 0.5), "drop_height")])
 def test_bad_task_config_rejected(field, value, match):
   with pytest.raises(ValueError, match=match):
     tasks.TaskConfig(**{field: value})
