@@ -4,7 +4,8 @@
 
 One model (``RUN_DIR/model``, written by ``python -m mpvic_jax.explore``), one planner, and per
 task only the cost weights and the schedule change. Each task runs as variants (task a: ``a_high``
-with α_R = 0.1 and ``a_low`` with α_R = 0.01, the paper's Fig. 6 a and b), every variant all its
+with α_R = 0.1 and ``a_low`` with α_R = 0.01, the paper's Fig. 6 a and b; task b: ``b``, α_R = 0.1,
+Fig. 6 c, with the drop statistics in its summary), every variant all its
 trials at once (vmap over trials, ``lax.scan`` over steps, one jitted call). Into ``--out``
 (default ``RUN_DIR/eval``) it writes per variant V:
 
