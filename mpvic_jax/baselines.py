@@ -1,10 +1,15 @@
-"""Baselines on the same task envs as deep MPVIC: brax's own SAC (model-free RL).
+"""Baselines on the same task envs as deep MPVIC: brax's own SAC (model-free RL) and PETS.
 
 ``train_sac(task_config, sac_config)`` trains ``brax.training.agents.sac`` on a ``tasks.TaskEnv``
 (action = stiffness in [-1, 1]^3, mapped onto the same bounds MPVIC uses; reward = minus the task's
 eq. (7) cost) and returns an inference function; ``run_policy`` then runs it on the identical
 trials ``tasks.run_mpvic`` runs (same reset keys), returning the same per-step arrays, so
 ``evaluate.summarise`` and its figures serve both.
+
+``train_pets(task_config, pets_config)`` is PETS (Chua et al. 2018) as the paper compares it: the
+same PE model and CEM planner as deep MPVIC, but the model learns from episodes of the task
+itself with the task's cost: a first round under uniformly random stiffness, then rounds of
+(fit -> deep-MPVIC episodes with the current model), every transition kept.
 
 brax 0.14.2 (the newest) still calls ``jax.device_put_replicated``, which JAX removed;
 ``_install_jax_compat`` puts back an equivalent (replicate along a new leading device axis) before
@@ -19,8 +24,12 @@ from typing import Callable
 import jax
 import jax.numpy as jnp
 
-from mpvic_jax import tasks
+from mpvic_jax import buffer as buffer_lib
+from mpvic_jax import mpc, tasks
 from mpvic_jax._checks import require_float, require_positive_int
+from mpvic_jax.ensemble import EnsembleConfig, ProbabilisticEnsemble
+from mpvic_jax.env import Transition
+from mpvic_jax.explore import CEM_PRESETS
 
 
 def _install_jax_compat() -> None:
@@ -113,3 +122,82 @@ def run_policy(task_env: tasks.TaskEnv, policy, trials: int, key: jax.Array) -> 
 
   out = jax.vmap(episode)(jax.random.split(k_reset, trials), jax.random.split(k_act, trials))
   return jax.tree.map(lambda a: jnp.swapaxes(a, 0, 1), out)
+
+
+@dataclasses.dataclass(frozen=True)
+class PETSConfig:
+  """PETS settings (validated on construction).
+
+  Attributes:
+    iterations: rounds; round 0 runs uniformly random stiffness, each later one deep MPVIC with
+      the model fitted on everything so far.
+    trials: episodes per round (run at once, vmapped).
+    ensemble: the PE model (the paper: the same as deep MPVIC's).
+    cem_preset: 'simulation' or 'real_robot'.
+    particles: TS-inf particles.
+    seed: the one seed.
+  """
+  iterations: int = 10
+  trials: int = 10
+  ensemble: EnsembleConfig = EnsembleConfig()
+  cem_preset: str = "simulation"
+  particles: int = 20
+  seed: int = 0
+
+  def __post_init__(self):
+    for name in ("iterations", "trials", "particles"):
+      require_positive_int(name, getattr(self, name))
+    if self.cem_preset not in CEM_PRESETS:
+      raise ValueError(f"cem_preset={self.cem_preset!r} must be one of {tuple(CEM_PRESETS)}")
+    if not isinstance(self.ensemble, EnsembleConfig):
+      raise ValueError(f"ensemble={self.ensemble!r} must be an EnsembleConfig")
+    if not isinstance(self.seed, int) or self.seed < 0:
+      raise ValueError(f"seed={self.seed!r} must be an integer >= 0")
+
+
+def episode_transitions(task_env: tasks.TaskEnv, out: dict, key: jax.Array,
+                        trials: int) -> Transition:
+  """The model transitions (steps, trials) of episodes run by ``run_policy`` / ``run_mpvic``
+  with ``key``: (s, K, f, s_r) before each step, s after it; a diverged step is invalid."""
+  starts = jax.vmap(task_env.reset)(jax.random.split(jax.random.split(key)[0], trials)).obs
+  after = out["obs"]
+  before = jnp.concatenate([starts[None], after[:-1]], axis=0)
+  stiffness = jnp.stack([out[f"stiffness_{a}"] for a in "xyz"], axis=-1)
+  return Transition(obs=before[..., :6], stiffness=stiffness, force=before[..., 6:9],
+                    target=before[..., 9:12], next_obs=after[..., :6],
+                    valid=out["diverged"] == 0, saturation=jnp.zeros(out["diverged"].shape))
+
+
+def train_pets(task_config: tasks.TaskConfig, config: PETSConfig = PETSConfig(),
+               progress_fn: Callable[[dict], None] = lambda row: None):
+  """PETS on one task. Returns (ensemble, model state, planner, history rows): each row holds the
+  round, its mean episode return, the transitions kept so far and the fit's epochs."""
+  task_env = tasks.TaskEnv(task_config)
+  ensemble = ProbabilisticEnsemble(config.ensemble)
+  ec = task_env.robot.config
+  planner = mpc.MPVICPlanner(ensemble, mpc.tracking_cost, mpc.PlannerConfig(
+      cem=CEM_PRESETS[config.cem_preset](lower=(ec.stiffness_min,) * 3,
+                                         upper=(ec.stiffness_max,) * 3),
+      particles=config.particles))
+  cost_params = task_config.cost_params()
+  trials = config.trials
+  random_policy = lambda obs, key: jax.random.uniform(key, (3,), minval=-1.0, maxval=1.0)
+  run_random = jax.jit(lambda k: run_policy(task_env, random_policy, trials, k))
+  run_planned = jax.jit(lambda m, k: tasks.run_mpvic(task_env, planner, m, cost_params, trials, k))
+  buf = buffer_lib.create(config.iterations * trials * task_config.steps)
+  append = jax.jit(lambda b, out, k: buffer_lib.append(
+      b, episode_transitions(task_env, out, k, trials)))
+  root = jax.random.PRNGKey(config.seed)
+  model_state = ensemble.init(jax.random.fold_in(root, 0))
+  history = []
+  for it in range(config.iterations):
+    key = jax.random.fold_in(root, it + 1)
+    out = run_random(key) if it == 0 else run_planned(model_state, key)
+    buf = append(buf, out, key)
+    model_state, fit = ensemble.fit(model_state, buffer_lib.to_dataset(buf),
+                                    jax.random.fold_in(key, 7))
+    row = {"iteration": it, "return_mean": float(jnp.mean(jnp.sum(out["reward"], axis=0))),
+           "transitions": int(buf.size), "rejected": int(buf.rejected), "epochs": fit["epochs"]}
+    history.append(row)
+    progress_fn(row)
+  return ensemble, model_state, planner, history

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from mpvic_jax import analytic, baselines, cem, evaluate, mpc, tasks
+from mpvic_jax.ensemble import EnsembleConfig
 from mpvic_jax.env import EnvConfig
 
 TASK = tasks.TaskConfig(duration=1.0, rest_s=0.3, env=EnvConfig(backend="c"))
@@ -51,3 +52,40 @@ def test_sac_policy_runs_on_mpvics_trials(trained):
 def test_bad_sac_config_rejected(field, value):
   with pytest.raises(ValueError, match=field):
     baselines.SACConfig(**{field: value})
+
+
+PETS = baselines.PETSConfig(iterations=2, trials=2, cem_preset="real_robot", particles=2,
+                            ensemble=EnsembleConfig(num_members=2, hidden_sizes=(16,),
+                                                    max_epochs=2, batch_size=8))
+
+
+def test_pets_learns_from_task_episodes_and_transfers_end_to_end():
+  rows = []
+  ensemble, model, planner, history = baselines.train_pets(TASK, PETS, rows.append)
+  assert rows == history and [r["iteration"] for r in rows] == [0, 1]
+  per_round = 2 * TASK.steps  # trials x steps, all valid unless a robot diverged
+  assert [r["transitions"] + r["rejected"] for r in rows] == [per_round, 2 * per_round]
+  assert all(np.isfinite(r["return_mean"]) for r in rows)
+  # the task-a model, untouched, on task b (the paper's transfer test)
+  task_b = tasks.TaskConfig(task="b", duration=2.5, env=EnvConfig(backend="c"))
+  out = jax.jit(lambda k: tasks.run_mpvic(tasks.TaskEnv(task_b), planner, model,
+                                          task_b.cost_params(), 2, k))(jax.random.PRNGKey(1))
+  assert np.isfinite(np.asarray(out["reward"])).all()
+
+
+def test_episode_transitions_chain_the_observations():
+  env = tasks.TaskEnv(TASK)
+  key = jax.random.PRNGKey(2)
+  policy = lambda obs, k: jax.numpy.zeros(3)  # K = 1500 N/m
+  out = jax.jit(lambda k: baselines.run_policy(env, policy, 2, k))(key)
+  tr = baselines.episode_transitions(env, out, key, 2)
+  np.testing.assert_array_equal(np.asarray(tr.next_obs[:-1]), np.asarray(tr.obs[1:]))
+  np.testing.assert_allclose(np.asarray(tr.obs[0]), 0.0, atol=1e-9)  # every trial starts at home
+  np.testing.assert_allclose(np.asarray(tr.stiffness), 1500.0)
+
+
+@pytest.mark.parametrize("field, value", [("iterations", 0), ("trials", -1),
+                                          ("cem_preset", "fast"), ("particles", 0)])
+def test_bad_pets_config_rejected(field, value):
+  with pytest.raises(ValueError, match=field):
+    baselines.PETSConfig(**{field: value})
