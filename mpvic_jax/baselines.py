@@ -19,6 +19,7 @@ brax is used.
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import Callable
 
 import jax
@@ -172,6 +173,12 @@ def train_pets(task_config: tasks.TaskConfig, config: PETSConfig = PETSConfig(),
                progress_fn: Callable[[dict], None] = lambda row: None):
   """PETS on one task. Returns (ensemble, model state, planner, history rows): each row holds the
   round, its mean episode return, the transitions kept so far and the fit's epochs."""
+  first = config.trials * task_config.steps
+  training = first - math.ceil(config.ensemble.holdout_fraction * first)
+  if training < config.ensemble.batch_size:
+    raise ValueError(f"trials={config.trials} x {task_config.steps} steps give the first fit "
+                     f"{training} training transitions, fewer than the ensemble's batch_size="
+                     f"{config.ensemble.batch_size}: raise trials")
   task_env = tasks.TaskEnv(task_config)
   ensemble = ProbabilisticEnsemble(config.ensemble)
   ec = task_env.robot.config
