@@ -40,7 +40,7 @@ from mpvic_jax.checkpoint import CheckpointError
 
 CHUNK_STEPS = 10  # env steps per jitted call (progress granularity)
 VARIANTS = {"a": (("a_high", {"alpha_r": 0.1}), ("a_low", {"alpha_r": 0.01})),
-            "b": (("b", {"alpha_r": 0.1}),)}
+            "b": (("b", {"alpha_r": 0.1}),), "d": (("d", {"alpha_r": 0.1}),)}
 AXES = "xyz"
 
 
@@ -141,7 +141,7 @@ def summarise(out: dict[str, np.ndarray], task_config: tasks.TaskConfig) -> dict
     summary["check_compliant_at_rest"] = bool(
         summary["stiffness_at_rest_mean"] < summary["stiffness_under_force_mean"])
   summary["check_stiffness_rises_with_force"] = bool(summary["corr_stiffness_abs_force"] > 0)
-  if task_config.task == "b":  # K_z around each drop, and where the arm ends up
+  if task_config.task in tasks.DROPPED_BODIES:  # K_z around each drop, where the arm ends up
     t = np.arange(1, len(dpos) + 1) * dt  # row i ends at t = (i + 1) dt
     drops = task_config.drop_interval * np.arange(1, 5)
     drops = drops[drops < t[-1]]

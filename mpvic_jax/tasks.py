@@ -27,6 +27,8 @@ Tasks (``TASKS``; a and b so far):
      appears at rest 0.5–1.0 m above the cup and falls in. No applied force: the observed force
      is the wrist force estimated from the arm's constraint torques (``EnvConfig
      .sense_contact_force``). α_R = 0.1.
+  d: objects added to a tray (the paper's real-robot task, here simulated): like b with the tray
+     (flange up) and boxes of 0.2, 0.4, 0.6, 0.8 kg set down 5–10 cm above it, one per quadrant.
 """
 
 from __future__ import annotations
@@ -43,9 +45,15 @@ from mpvic_jax import mpc
 from mpvic_jax._checks import require_float, require_positive_int
 from mpvic_jax.env import EnvConfig, EnvState, ImpedanceEnv
 
-TASKS = ("a", "b")
-SCENES = {"a": "free_space", "b": "cup_drop"}
-DROPPED_BODIES = ("scene/ball0", "scene/ball1", "scene/ball2", "scene/ball3")  # task b, in order
+TASKS = ("a", "b", "d")
+SCENES = {"a": "free_space", "b": "cup_drop", "d": "tray"}
+# The objects tasks b and d add, in order (b: balls of 0.1, 0.25, 0.5, 1.0 kg into the cup; d:
+# boxes of 0.2, 0.4, 0.6, 0.8 kg onto the tray, one per quadrant).
+DROPPED_BODIES = {"b": ("scene/ball0", "scene/ball1", "scene/ball2", "scene/ball3"),
+                  "d": ("scene/box0", "scene/box1", "scene/box2", "scene/box3")}
+DROP_SPOTS = {"b": ((0.0, 0.0),) * 4,
+              "d": ((0.07, 0.07), (-0.07, 0.07), (-0.07, -0.07), (0.07, -0.07))}  # m from the TCP
+DROP_HEIGHTS = {"b": (0.5, 1.0), "d": (0.05, 0.1)}  # m above the TCP
 OBSERVATION_SIZE = 12
 
 
@@ -63,8 +71,8 @@ class TaskConfig:
     rest_s: time without external force at the start, s.
     random_phase: draw the wave's phase per trial and axis (else 0).
     drop_interval: task b, s between drops (the first at drop_interval).
-    drop_height: task b, (low, high) m: each object starts at rest this far above the cup
-      (uniform per trial and drop), within ±1 cm of its axis.
+    drop_height: tasks b and d, (low, high) m: each object starts at rest this far above the
+      TCP (uniform per trial and drop), within ±1 cm of its spot; None: b 0.5–1.0, d 0.05–0.1.
     env: the ``EnvConfig`` of the robot (its scene is the task's; ``excitation`` is turned off;
       task b senses contact forces and solves contacts with at least 4 / 8 iterations).
   """
@@ -77,7 +85,7 @@ class TaskConfig:
   rest_s: float = 1.0
   random_phase: bool = False
   drop_interval: float = 2.0
-  drop_height: tuple[float, float] = (0.5, 1.0)
+  drop_height: tuple[float, float] | None = None
   env: EnvConfig = EnvConfig()
 
   def __post_init__(self):
@@ -90,10 +98,11 @@ class TaskConfig:
     require_float("force_frequency", self.force_frequency, 0.0, unit=" (Hz)")
     require_float("rest_s", self.rest_s, 0.0, self.duration, unit=" (seconds)")
     require_float("drop_interval", self.drop_interval, 0.0, low_open=True, unit=" (seconds)")
-    if not (len(self.drop_height) == 2 and all(math.isfinite(h) for h in self.drop_height)
-            and 0.1 <= self.drop_height[0] <= self.drop_height[1]):
+    if self.drop_height is not None and not (
+        len(self.drop_height) == 2 and all(math.isfinite(h) for h in self.drop_height)
+        and 0.04 <= self.drop_height[0] <= self.drop_height[1]):
       raise ValueError(f"drop_height={self.drop_height} must be (low, high) with "
-                       f"0.1 <= low <= high, m")
+                       f"0.04 <= low <= high, m")
     if not isinstance(self.env, EnvConfig):
       raise ValueError(f"env={self.env!r} must be an EnvConfig")
     steps = self.duration / self.env.env_dt
@@ -118,7 +127,7 @@ class TaskConfig:
   def robot_config(self) -> EnvConfig:
     """The robot's ``EnvConfig`` for this task."""
     env = dataclasses.replace(self.env, scene=self.scene, num_envs=1, excitation=False)
-    if self.task == "b":
+    if self.task in DROPPED_BODIES:
       env = dataclasses.replace(env, sense_contact_force=True,
                                 solver_iterations=max(env.solver_iterations, 4),
                                 ls_iterations=max(env.ls_iterations, 8))
@@ -136,8 +145,8 @@ class TaskEnv(Env):
     self.robot = ImpedanceEnv(config.robot_config())
     ec = self.robot.config
     model = self.robot.mj_model
-    if config.task == "b":
-      bodies = [model.body(name) for name in DROPPED_BODIES]
+    if config.task in DROPPED_BODIES:
+      bodies = [model.body(name) for name in DROPPED_BODIES[config.task]]
       self._drop_qpos = jnp.asarray([model.jnt_qposadr[b.jntadr[0]] for b in bodies])
       self._drop_dof = jnp.asarray([model.jnt_dofadr[b.jntadr[0]] for b in bodies])
     self._k_lo = jnp.full(3, ec.stiffness_min, jnp.float32)
@@ -160,14 +169,16 @@ class TaskEnv(Env):
     """A robot at rest at home; the trial's random schedule parameters drawn from ``rng``."""
     k_robot, k_phase, k_noise, k_drop = jax.random.split(rng, 4)
     robot_state = self.robot.reset(k_robot)
-    lo, hi = self.config.drop_height
-    n = len(DROPPED_BODIES)
+    task = self.config.task
+    lo, hi = self.config.drop_height or DROP_HEIGHTS.get(task, (0.5, 1.0))
+    spots = jnp.asarray(DROP_SPOTS.get(task, DROP_SPOTS["b"]), jnp.float32)
+    n = len(spots)
     info = {"t": jnp.zeros((), jnp.int32),
             "phase": (jax.random.uniform(k_phase, (3,), maxval=2 * math.pi)
                       if self.config.random_phase else jnp.zeros(3)),
             "noise_key": k_noise,
             "drop_offset": jnp.concatenate([
-                jax.random.uniform(k_drop, (n, 2), minval=-0.01, maxval=0.01),
+                spots + jax.random.uniform(k_drop, (n, 2), minval=-0.01, maxval=0.01),
                 jax.random.uniform(jax.random.fold_in(k_drop, 1), (n, 1), minval=lo,
                                    maxval=hi)], axis=1)}
     robot_state = robot_state.replace(force=self.force(info), target=jnp.zeros(3))
@@ -186,7 +197,7 @@ class TaskEnv(Env):
     after, transition = self.robot.step(before, stiffness)
     info = {**state.info, "t": state.info["t"] + 1}
     after = after.replace(force=self.force(info), target=before.target)
-    if self.config.task == "b":
+    if self.config.task in DROPPED_BODIES:
       after = self._drop(after, info)
     step = mpc.StepInfo(transition.obs, transition.next_obs, transition.stiffness,
                         transition.force, transition.target, None, jnp.zeros((), jnp.int32))
@@ -199,12 +210,13 @@ class TaskEnv(Env):
                  metrics=metrics, info=info)
 
   def _drop(self, robot_state: EnvState, info: dict) -> EnvState:
-    """Task b: at t = k drop_interval (k = 1..4) object k - 1 appears at rest above the cup."""
+    """Tasks b, d: at t = k drop_interval (k = 1..4) object k - 1 appears at rest above the TCP."""
     c, dt = self.config, self.robot.config.env_dt
     drops = info["t"] * dt / c.drop_interval
     k = jnp.round(drops).astype(jnp.int32) - 1
-    due = (jnp.abs(drops - jnp.round(drops)) < 1e-6) & (k >= 0) & (k < len(DROPPED_BODIES))
-    k = jnp.clip(k, 0, len(DROPPED_BODIES) - 1)
+    count = len(DROPPED_BODIES[c.task])
+    due = (jnp.abs(drops - jnp.round(drops)) < 1e-6) & (k >= 0) & (k < count)
+    k = jnp.clip(k, 0, count - 1)
     physics = self.robot.physics
     qpos, qvel = physics.qpos(robot_state.physics), physics.qvel(robot_state.physics)
     pose = jnp.concatenate([robot_state.arm.tcp_pos + info["drop_offset"][k],

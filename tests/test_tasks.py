@@ -153,10 +153,13 @@ def test_mpvic_in_chunks_equals_one_call():
                                np.asarray(whole[name]), rtol=1e-4, atol=1e-6)
 
 
-@pytest.fixture(scope="module")
-def task_b_runs():
-  """Deep MPVIC with the ideal model on task b, 6 s (two drops: 0.1 and 0.25 kg), 2 trials."""
-  config = tasks.TaskConfig(task="b", duration=6.0, env=EnvConfig(backend="c"))
+FIRST_MASSES = {"b": (0.1, 0.25), "d": (0.2, 0.4)}  # kg: the first two objects of each task
+
+
+@pytest.fixture(scope="module", params=["b", "d"])
+def drop_runs(request):
+  """Deep MPVIC with the ideal model on task b (cup) or d (tray), 6 s (two objects), 2 trials."""
+  config = tasks.TaskConfig(task=request.param, duration=6.0, env=EnvConfig(backend="c"))
   env = tasks.TaskEnv(config)
   planner = mpc.MPVICPlanner(analytic.IdealImpedanceModel(num_members=5), mpc.tracking_cost,
                              mpc.PlannerConfig(cem=cem.CEMConfig.simulation(), particles=5))
@@ -165,23 +168,26 @@ def task_b_runs():
   return env, config, jax.tree.map(np.asarray, out)
 
 
-def test_task_b_drops_the_balls_on_schedule_and_senses_their_weight(task_b_runs):
-  env, config, out = task_b_runs
+def test_objects_arrive_on_schedule_and_their_weight_is_sensed(drop_runs):
+  env, config, out = drop_runs
   model = env.robot.mj_model
-  ball0 = model.jnt_qposadr[model.body("scene/ball0").jntadr[0]]
-  height = out["qpos"][19, :, ball0 + 2] - (out["obs"][19, :, 2] + env.robot.home_tcp_pos[2])
-  assert np.all((height > 0.49) & (height < 1.01))  # appears 0.5-1.0 m above the cup at t = 2 s
-  assert np.all(out["qpos"][18, :, ball0] > 1.0)  # parked far away before
+  first = model.body(tasks.DROPPED_BODIES[config.task][0])
+  adr = model.jnt_qposadr[first.jntadr[0]]
+  assert abs(model.body_mass[first.id] - FIRST_MASSES[config.task][0]) < 1e-9
+  lo, hi = tasks.DROP_HEIGHTS[config.task]
+  height = out["qpos"][19, :, adr + 2] - (out["obs"][19, :, 2] + env.robot.home_tcp_pos[2])
+  assert np.all((height > lo - 0.01) & (height < hi + 0.01))  # set above the TCP at t = 2 s
+  assert np.all(out["qpos"][18, :, adr] > 1.0)  # parked far away before
   fz = _stack(out, "force")[..., 2]  # (steps, trials): env on robot, +z up
-  np.testing.assert_array_equal(fz[:19], 0.0)  # nothing in the cup before the first drop
-  g = 9.81  # settled: the weight of what lies in the cup (independent: the balls' masses)
-  np.testing.assert_allclose(fz[34:38].mean(axis=0), -0.1 * g, atol=0.1)
-  np.testing.assert_allclose(fz[54:58].mean(axis=0), -(0.1 + 0.25) * g, atol=0.15)
+  np.testing.assert_array_equal(fz[:19], 0.0)  # nothing carried before the first object
+  g, (m0, m1) = 9.81, FIRST_MASSES[config.task]  # settled: the weight carried (the masses)
+  np.testing.assert_allclose(fz[34:38].mean(axis=0), -m0 * g, atol=0.1)
+  np.testing.assert_allclose(fz[54:58].mean(axis=0), -(m0 + m1) * g, atol=0.15)
   assert np.all(out["diverged"] == 0)
 
 
-def test_task_b_stiffens_at_each_impact_and_returns_to_rest(task_b_runs):
-  _, config, out = task_b_runs
+def test_stiffens_at_each_object_and_returns_to_rest(drop_runs):
+  _, config, out = drop_runs
   summary = evaluate.summarise(out, config)
   assert summary["check_stiffness_z_rises_at_each_drop"], summary
   assert summary["final_deviation_m"] < 0.005
@@ -191,7 +197,7 @@ def test_task_b_stiffens_at_each_impact_and_returns_to_rest(task_b_runs):
     ("task", "z", "task"), ("duration", 0.0, "duration"), ("duration", 1.05, "duration"),
     ("alpha_r", -1.0, "alpha_r"), ("force_amplitude", float("nan"), "force_amplitude"),
     ("rest_s", 20.0, "rest_s"), ("drop_interval", 0.0, "drop_interval"),
-    ("drop_height", (1.0, 0.5), "drop_height")])
+    ("drop_height", (1.0, 0.5), "drop_height"), ("drop_height", (0.01, 0.1), "drop_height")])
 def test_bad_task_config_rejected(field, value, match):
   with pytest.raises(ValueError, match=match):
     tasks.TaskConfig(**{field: value})
