@@ -14,6 +14,12 @@ def require_positive_int(name: str, value: Any) -> None:
     raise ValueError(f"{name}={value!r} must be an integer >= 1")
 
 
+def require_nonnegative_int(name: str, value: Any) -> None:
+  """``value`` must be an integer (not a bool) >= 0 (e.g. a seed)."""
+  if not isinstance(value, (int, np.integer)) or isinstance(value, bool) or value < 0:
+    raise ValueError(f"{name}={value!r} must be an integer >= 0")
+
+
 def require_float(name: str, value: Any, low: float = -math.inf, high: float = math.inf,
                   low_open: bool = False, unit: str = "") -> None:
   """``value`` must be a finite real number (not a bool) with low <= value <= high (low < value

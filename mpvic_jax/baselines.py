@@ -26,11 +26,11 @@ import jax
 import jax.numpy as jnp
 
 from mpvic_jax import buffer as buffer_lib
-from mpvic_jax import mpc, tasks
-from mpvic_jax._checks import require_float, require_positive_int
+from mpvic_jax import evaluate, tasks
+from mpvic_jax._checks import require_float, require_nonnegative_int, require_positive_int
 from mpvic_jax.ensemble import EnsembleConfig, ProbabilisticEnsemble
 from mpvic_jax.env import Transition
-from mpvic_jax.explore import CEM_PRESETS
+from mpvic_jax.explore import check_cem_preset
 
 
 def _install_jax_compat() -> None:
@@ -83,8 +83,7 @@ class SACConfig:
     require_float("learning_rate", self.learning_rate, 0.0, low_open=True)
     require_float("discounting", self.discounting, 0.0, 1.0)
     require_float("reward_scaling", self.reward_scaling, 0.0, low_open=True)
-    if not isinstance(self.seed, int) or self.seed < 0:
-      raise ValueError(f"seed={self.seed!r} must be an integer >= 0")
+    require_nonnegative_int("seed", self.seed)
 
 
 def train_sac(task_config: tasks.TaskConfig, config: SACConfig = SACConfig(),
@@ -148,12 +147,10 @@ class PETSConfig:
   def __post_init__(self):
     for name in ("iterations", "trials", "particles"):
       require_positive_int(name, getattr(self, name))
-    if self.cem_preset not in CEM_PRESETS:
-      raise ValueError(f"cem_preset={self.cem_preset!r} must be one of {tuple(CEM_PRESETS)}")
+    check_cem_preset(self.cem_preset)
     if not isinstance(self.ensemble, EnsembleConfig):
       raise ValueError(f"ensemble={self.ensemble!r} must be an EnsembleConfig")
-    if not isinstance(self.seed, int) or self.seed < 0:
-      raise ValueError(f"seed={self.seed!r} must be an integer >= 0")
+    require_nonnegative_int("seed", self.seed)
 
 
 def episode_transitions(task_env: tasks.TaskEnv, out: dict, key: jax.Array,
@@ -181,11 +178,8 @@ def train_pets(task_config: tasks.TaskConfig, config: PETSConfig = PETSConfig(),
                      f"{config.ensemble.batch_size}: raise trials")
   task_env = tasks.TaskEnv(task_config)
   ensemble = ProbabilisticEnsemble(config.ensemble)
-  ec = task_env.robot.config
-  planner = mpc.MPVICPlanner(ensemble, mpc.tracking_cost, mpc.PlannerConfig(
-      cem=CEM_PRESETS[config.cem_preset](lower=(ec.stiffness_min,) * 3,
-                                         upper=(ec.stiffness_max,) * 3),
-      particles=config.particles))
+  planner = evaluate.tracking_planner(ensemble, task_env.robot.config, config.cem_preset,
+                                      config.particles)
   cost_params = task_config.cost_params()
   trials = config.trials
   random_policy = lambda obs, key: jax.random.uniform(key, (3,), minval=-1.0, maxval=1.0)

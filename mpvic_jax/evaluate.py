@@ -35,7 +35,7 @@ import numpy as np
 from tqdm import tqdm
 
 from mpvic_jax import explore, mpc, render, tasks
-from mpvic_jax._checks import require_positive_int
+from mpvic_jax._checks import require_nonnegative_int, require_positive_int
 from mpvic_jax.checkpoint import CheckpointError
 
 CHUNK_STEPS = 10  # env steps per jitted call (progress granularity)
@@ -65,11 +65,8 @@ class EvaluateConfig:
     require_positive_int("trials", self.trials)
     tasks.TaskConfig(duration=self.duration)  # validates it
     require_positive_int("particles", self.particles)
-    if self.cem_preset not in explore.CEM_PRESETS:
-      raise ValueError(f"cem_preset={self.cem_preset!r} must be one of "
-                       f"{tuple(explore.CEM_PRESETS)}")
-    if not isinstance(self.seed, int) or self.seed < 0:
-      raise ValueError(f"seed={self.seed!r} must be an integer >= 0")
+    explore.check_cem_preset(self.cem_preset)
+    require_nonnegative_int("seed", self.seed)
 
   @classmethod
   def default_for(cls, platform: str) -> "EvaluateConfig":
@@ -77,18 +74,22 @@ class EvaluateConfig:
     return cls() if platform == "cpu" else cls(particles=20)
 
 
+def tracking_planner(ensemble, env_config, cem_preset: str, particles: int) -> mpc.MPVICPlanner:
+  """The task planner: eq. (7) cost, TS-inf with ``particles``, the CEM preset over the env's
+  stiffness bounds (deep MPVIC's and PETS's)."""
+  return mpc.MPVICPlanner(ensemble, mpc.tracking_cost, mpc.PlannerConfig(
+      cem=explore.cem_config_for(cem_preset, env_config), particles=particles))
+
+
 def make_planner(ensemble, env_config, config: EvaluateConfig) -> mpc.MPVICPlanner:
-  cem_config = explore.CEM_PRESETS[config.cem_preset](
-      lower=(env_config.stiffness_min,) * 3, upper=(env_config.stiffness_max,) * 3)
-  return mpc.MPVICPlanner(ensemble, mpc.tracking_cost,
-                          mpc.PlannerConfig(cem=cem_config, particles=config.particles))
+  return tracking_planner(ensemble, env_config, config.cem_preset, config.particles)
 
 
-def run_variant(ensemble, model_state, task_config: tasks.TaskConfig, config: EvaluateConfig,
+def run_variant(ensemble, model_state, task_env: tasks.TaskEnv, config: EvaluateConfig,
                 key, name: str = "", progress: bool = True) -> tuple[dict[str, np.ndarray], dict]:
   """All trials of one task variant, in jitted chunks of up to ``CHUNK_STEPS`` steps (a progress
   bar between them). Returns ((steps, trials, ...) arrays, timing dict)."""
-  task_env = tasks.TaskEnv(task_config)
+  task_config = task_env.config
   planner = make_planner(ensemble, task_env.robot.config, config)
   steps = task_config.steps
   chunk = math.gcd(steps, CHUNK_STEPS)
@@ -219,7 +220,8 @@ def evaluate(model_dir: pathlib.Path, task_names: list[str], config: EvaluateCon
                                      **overrides)
       print(f"{name}: {config.trials} trials x {task_config.steps} steps "
             f"({config.cem_preset} CEM, P = {config.particles}) ...", flush=True)
-      out, timing = run_variant(ensemble, model_state, task_config, config,
+      task_env = tasks.TaskEnv(task_config)
+      out, timing = run_variant(ensemble, model_state, task_env, config,
                                 jax.random.fold_in(key, len(summary["variants"])), name)
       result = {**summarise(out, task_config), **timing, "alpha_r": task_config.alpha_r}
       print(f"  return {result['return_mean']:.3f} ± {result['return_std']:.3f}, mean deviation "
@@ -232,8 +234,8 @@ def evaluate(model_dir: pathlib.Path, task_names: list[str], config: EvaluateCon
       write_csv(out, dt, out_dir / f"{name}.csv")
       plot_variant(out, dt, f"task {name} (α_R = {task_config.alpha_r}), "
                    f"{config.trials} trials, mean ± std", out_dir / f"{name}.png")
-      robot = tasks.TaskEnv(task_config).robot
-      home = np.asarray(robot.physics.qpos(robot.reset(jax.random.PRNGKey(0)).physics))[None]
+      robot = task_env.robot
+      home = np.asarray(robot.home_qpos)[None]
       render.write_mp4_or_warn(robot.mj_model, np.concatenate([home, out["qpos"][:, 0]]),
                                out_dir / f"{name}.mp4")
   if "a_high" in summary["variants"] and "a_low" in summary["variants"]:

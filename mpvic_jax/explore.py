@@ -49,7 +49,7 @@ from tqdm import tqdm
 
 from mpvic_jax import buffer as buffer_lib
 from mpvic_jax import cem, mpc, tasks
-from mpvic_jax._checks import require_positive_int
+from mpvic_jax._checks import require_nonnegative_int, require_positive_int
 from mpvic_jax.checkpoint import Checkpointer
 from mpvic_jax.ensemble import (EnsembleConfig, ProbabilisticEnsemble, dataset_from_transitions,
                                 total_variance)
@@ -58,6 +58,18 @@ from mpvic_jax.env import EnvConfig, ImpedanceEnv
 EXPLORATIONS = ("curiosity", "random")
 MODEL_DIR = "model"  # the final model of a run: an orbax checkpoint of the EnsembleState alone
 CEM_PRESETS = {"simulation": cem.CEMConfig.simulation, "real_robot": cem.CEMConfig.real_robot}
+
+
+def check_cem_preset(preset: str) -> None:
+  if preset not in CEM_PRESETS:
+    raise ValueError(f"cem_preset={preset!r} must be one of {tuple(CEM_PRESETS)}")
+
+
+def cem_config_for(preset: str, env_config: EnvConfig) -> cem.CEMConfig:
+  """The CEM preset (a key of ``CEM_PRESETS``) over the env's stiffness bounds on every axis."""
+  check_cem_preset(preset)
+  return CEM_PRESETS[preset](lower=(env_config.stiffness_min,) * 3,
+                             upper=(env_config.stiffness_max,) * 3)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -105,16 +117,13 @@ class ExploreConfig:
     for name in ("num_envs", "initial_steps", "round_steps", "max_epochs", "heldout_envs",
                  "heldout_steps", "chunk_steps", "keep_checkpoints", "num_members", "batch_size"):
       require_positive_int(name, getattr(self, name))
-    if not isinstance(self.rounds, int) or self.rounds < 0:
-      raise ValueError(f"rounds={self.rounds!r} must be an integer >= 0")
-    if not isinstance(self.seed, int) or self.seed < 0:
-      raise ValueError(f"seed={self.seed!r} must be an integer >= 0")
+    require_nonnegative_int("rounds", self.rounds)
+    require_nonnegative_int("seed", self.seed)
     if self.exploration not in EXPLORATIONS:
       raise ValueError(f"exploration={self.exploration!r} must be one of {EXPLORATIONS}")
     if self.apply not in mpc.APPLY_MODES:
       raise ValueError(f"apply={self.apply!r} must be one of {mpc.APPLY_MODES}")
-    if self.cem_preset not in CEM_PRESETS:
-      raise ValueError(f"cem_preset={self.cem_preset!r} must be one of {tuple(CEM_PRESETS)}")
+    check_cem_preset(self.cem_preset)
     for name in ("initial_steps", "round_steps"):
       if getattr(self, name) % self.chunk_steps:
         raise ValueError(f"{name}={getattr(self, name)} must be a multiple of chunk_steps="
@@ -154,8 +163,7 @@ class Explorer:
     self.config, self.env = config, ImpedanceEnv(env_config)
     self.ensemble = ProbabilisticEnsemble(config.ensemble_config())
     ec = env_config
-    cem_config = CEM_PRESETS[config.cem_preset](
-        lower=(ec.stiffness_min,) * 3, upper=(ec.stiffness_max,) * 3)
+    cem_config = cem_config_for(config.cem_preset, ec)
     self.planner = mpc.MPVICPlanner(self.ensemble, mpc.exploration_cost,
                                     mpc.PlannerConfig(cem=cem_config, propagation="mean",
                                                       apply=config.apply))

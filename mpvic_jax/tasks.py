@@ -183,8 +183,9 @@ class TaskEnv(Env):
                                    maxval=hi)], axis=1)}
     robot_state = robot_state.replace(force=self.force(info), target=jnp.zeros(3))
     zero = jnp.zeros((), jnp.float32)
-    return State(pipeline_state=robot_state, obs=self._obs(robot_state), reward=zero, done=zero,
-                 metrics=self._metrics(robot_state, jnp.zeros(3)), info=info)
+    obs = self._obs(robot_state)
+    return State(pipeline_state=robot_state, obs=obs, reward=zero, done=zero,
+                 metrics=self._metrics(obs, jnp.zeros(3)), info=info)
 
   def step(self, state: State, action: jax.Array) -> State:
     """One 10 Hz step with stiffness ``action_to_stiffness(action)``."""
@@ -203,10 +204,11 @@ class TaskEnv(Env):
                         transition.force, transition.target, None, jnp.zeros((), jnp.int32))
     reward = -mpc.tracking_cost(self.config.cost_params(), step)
     done = (info["t"] >= self.config.steps).astype(jnp.float32)
+    obs = self._obs(after)
     # Keep every metric already there (brax's wrappers add their own to the reset state).
-    metrics = {**state.metrics, **self._metrics(after, transition.stiffness),
+    metrics = {**state.metrics, **self._metrics(obs, transition.stiffness),
                "diverged": (~transition.valid).astype(jnp.float32)}
-    return State(pipeline_state=after, obs=self._obs(after), reward=reward, done=done,
+    return State(pipeline_state=after, obs=obs, reward=reward, done=done,
                  metrics=metrics, info=info)
 
   def _drop(self, robot_state: EnvState, info: dict) -> EnvState:
@@ -231,7 +233,7 @@ class TaskEnv(Env):
 
   def force(self, info: dict) -> jax.Array:
     """(3,) N, the applied external force during step ``info['t']``: task a's schedule (zero
-    before ``rest_s``), none in task b (its forces come from contacts)."""
+    before ``rest_s``), none in tasks b and d (their forces come from contacts)."""
     c = self.config
     if c.task != "a":
       return jnp.zeros(3)
@@ -258,12 +260,13 @@ class TaskEnv(Env):
     sensed = self.robot.sensed_force(robot_state.arm, robot_state.force)
     return jnp.concatenate([robot_state.obs, sensed, robot_state.target])
 
-  def _metrics(self, robot_state: EnvState, stiffness: jax.Array) -> dict[str, jax.Array]:
-    """Per-step quantities (physical units): deviation from the target, K, the force observed."""
-    sensed = self.robot.sensed_force(robot_state.arm, robot_state.force)
-    metrics = {f"dpos_{a}": robot_state.obs[i] - robot_state.target[i] for i, a in enumerate("xyz")}
+  @staticmethod
+  def _metrics(obs: jax.Array, stiffness: jax.Array) -> dict[str, jax.Array]:
+    """Per-step quantities (physical units) from an observation ``_obs``: deviation from the
+    target, K, the force observed."""
+    metrics = {f"dpos_{a}": obs[i] - obs[9 + i] for i, a in enumerate("xyz")}
     metrics.update({f"stiffness_{a}": stiffness[i] for i, a in enumerate("xyz")})
-    metrics.update({f"force_{a}": sensed[i] for i, a in enumerate("xyz")})
+    metrics.update({f"force_{a}": obs[6 + i] for i, a in enumerate("xyz")})
     metrics["diverged"] = jnp.zeros((), jnp.float32)
     return metrics
 
