@@ -179,7 +179,7 @@ def train_pets(task_config: tasks.TaskConfig, config: PETSConfig = PETSConfig(),
   task_env = tasks.TaskEnv(task_config)
   ensemble = ProbabilisticEnsemble(config.ensemble)
   planner = evaluate.tracking_planner(ensemble, task_env.robot.config, config.cem_preset,
-                                      config.particles)
+                                      config.particles, task_config.fixed_stiffness)
   cost_params = task_config.cost_params()
   trials = config.trials
   random_policy = lambda obs, key: jax.random.uniform(key, (3,), minval=-1.0, maxval=1.0)

@@ -57,6 +57,8 @@ class EnvConfig:
     solver_iterations, ls_iterations: MuJoCo constraint-solver / line-search iterations. Free
       space has only joint limits, for which 1 / 4 suffices (and is 30-45% faster in MJX on an
       H100 than 4 / 8); raise them for contact-rich scenes.
+    mass_bodies: names of bodies (e.g. ``"scene/cube"``) whose mass each robot carries in
+      ``EnvState.body_mass`` (domain randomisation; the model's masses at ``reset``).
   """
   scene: str = "free_space"
   num_envs: int = 1
@@ -72,6 +74,7 @@ class EnvConfig:
   sense_contact_force: bool = False
   solver_iterations: int = 1
   ls_iterations: int = 4
+  mass_bodies: tuple[str, ...] = ()
 
   def __post_init__(self):
     robot.check_scene_name(self.scene)
@@ -92,6 +95,11 @@ class EnvConfig:
     physics_lib.resolve_backend(self.backend)
     require_positive_int("solver_iterations", self.solver_iterations)
     require_positive_int("ls_iterations", self.ls_iterations)
+    if isinstance(self.mass_bodies, list):  # as read back from a run's config.json
+      object.__setattr__(self, "mass_bodies", tuple(self.mass_bodies))
+    if not isinstance(self.mass_bodies, tuple) or not all(
+        isinstance(b, str) for b in self.mass_bodies):
+      raise ValueError(f"mass_bodies={self.mass_bodies!r} must be a tuple of body names")
 
   @property
   def substeps(self) -> int:
@@ -124,6 +132,8 @@ class EnvState:
     steps: number of steps since the last reset.
     diverged: number of resets caused by divergence since ``reset``.
     nonfinite_stiffness: number of steps whose stiffness was not finite (replaced by K_min).
+    body_mass: (k,) kg, this robot's mass of each of ``EnvConfig.mass_bodies`` (kept through
+      divergence resets).
   """
   physics: Any
   arm: ArmState
@@ -134,6 +144,7 @@ class EnvState:
   steps: jax.Array
   diverged: jax.Array
   nonfinite_stiffness: jax.Array
+  body_mass: jax.Array
 
 
 class Transition(NamedTuple):
@@ -160,8 +171,16 @@ class ImpedanceEnv:
     self.mj_model = robot.load_model(config.scene, physics_dt=config.physics_dt,
                                      solver_iterations=config.solver_iterations,
                                      ls_iterations=config.ls_iterations)
+    mass_bodies = []
+    for name in config.mass_bodies:
+      try:
+        mass_bodies.append(self.mj_model.body(name).id)
+      except KeyError:
+        raise ValueError(f"mass_bodies: no body {name!r} in scene {config.scene!r}") from None
     self.physics = physics_lib.make_physics(self.mj_model, self.backend, config.substeps,
-                                            sense_constraints=config.sense_contact_force)
+                                            sense_constraints=config.sense_contact_force,
+                                            mass_bodies=tuple(mass_bodies))
+    self.default_body_mass = jnp.asarray(self.mj_model.body_mass[mass_bodies], jnp.float32)
     qpos0 = robot.home_qpos(self.mj_model)
     # The posture the null space holds is the scene's home (flange up for the cup and tray).
     self.vic_params = vic_params or VICParams.default().replace(
@@ -214,13 +233,14 @@ class ImpedanceEnv:
       force, target = jnp.zeros(3), jnp.zeros(3)
     zero = jnp.zeros((), jnp.int32)
     return EnvState(physics=phys, arm=arm, obs=self._observe(arm), force=force, target=target,
-                    key=key, steps=zero, diverged=zero, nonfinite_stiffness=zero)
+                    key=key, steps=zero, diverged=zero, nonfinite_stiffness=zero,
+                    body_mass=self.default_body_mass)
 
   def step(self, state: EnvState, stiffness: jax.Array) -> tuple[EnvState, Transition]:
     """Applies stiffness (3,) N/m for env_dt with the state's force and target."""
     stiffness, nonfinite = self.clip_stiffness(jnp.asarray(stiffness, jnp.float32))
     target_world = self.home_tcp_pos + state.target
-    force = state.force
+    force, mass = state.force, state.body_mass
     nv = self.mj_model.nv
 
     def control_update(carry, _):
@@ -230,8 +250,8 @@ class ImpedanceEnv:
                              self.vic_params)
       qfrc = jnp.zeros(nv).at[:robot.N_JOINTS].set(
           jnp.matmul(arm.jacobian[:3].T, force, precision=jax.lax.Precision.HIGHEST))
-      phys = self.physics.advance(phys, tau, qfrc)
-      return (phys, self.physics.sense(phys)), (info["saturation"], sensed)
+      phys = self.physics.advance(phys, tau, qfrc, mass)
+      return (phys, self.physics.sense(phys, mass)), (info["saturation"], sensed)
 
     (phys, arm), (saturation, sensed) = jax.lax.scan(
         control_update, (state.physics, state.arm), None, length=self.config.control_steps)
@@ -251,7 +271,7 @@ class ImpedanceEnv:
       force_next, target_next = self._sample_command(k_cmd)
       stepped = stepped.replace(force=force_next, target=target_next)
     fresh = self.reset(k_reset)
-    fresh = fresh.replace(key=key, diverged=state.diverged + 1)
+    fresh = fresh.replace(key=key, diverged=state.diverged + 1, body_mass=mass)
     new_state = jax.tree.map(lambda a, b: jnp.where(healthy, a, b), stepped, fresh)
     new_state = new_state.replace(
         nonfinite_stiffness=state.nonfinite_stiffness + nonfinite.astype(jnp.int32))

@@ -3,14 +3,17 @@
   python -m mpvic_jax.evaluate --model runs/explore --task all
 
 One model (``RUN_DIR/model``, written by ``python -m mpvic_jax.explore``), one planner, and per
-task only the cost weights and the schedule change. Each task runs as variants (task a: ``a_high``
-with α_R = 0.1 and ``a_low`` with α_R = 0.01, the paper's Fig. 6 a and b; task b: ``b``, α_R = 0.1,
-Fig. 6 c, with the drop statistics in its summary), every variant all its
-trials at once (vmap over trials, ``lax.scan`` over steps, one jitted call). Into ``--out``
+task only the cost weights, the schedule and the fixed axes change. Each task runs as variants
+(task a: ``a_high`` with α_R = 0.1 and ``a_low`` with α_R = 0.01, the paper's Fig. 6 a and b;
+``b``, ``c``, ``d``, ``e`` with α_R = 0.1: Fig. 6 c, d and the two real-robot tasks, with the drop
+statistics (b, d) or the cube's distance to its target (c) and the drawer's opening (e) in their
+summaries), every variant all its trials at once (vmap over trials, ``lax.scan`` over steps,
+jitted chunks). Into ``--out``
 (default ``RUN_DIR/eval``) it writes per variant V:
 
 * ``V.png``: Δpos, K and f_ext per axis vs time, mean ± std over trials (as the paper's Fig. 6);
-* ``V.csv``: every trial's time series (trial, t, dpos_*, stiffness_*, force_*, reward);
+* ``V.csv``: every trial's time series (trial, t, dpos_*, stiffness_*, force_*, reward, and
+  ``object_error`` in c, ``drawer_opening`` in e, m);
 * ``V.mp4``: trial 0 rendered;
 
 and ``summary.json``: per variant the episode return (mean, std over trials), the success
@@ -40,7 +43,9 @@ from mpvic_jax.checkpoint import CheckpointError
 
 CHUNK_STEPS = 10  # env steps per jitted call (progress granularity)
 VARIANTS = {"a": (("a_high", {"alpha_r": 0.1}), ("a_low", {"alpha_r": 0.01})),
-            "b": (("b", {"alpha_r": 0.1}),), "d": (("d", {"alpha_r": 0.1}),)}
+            "b": (("b", {"alpha_r": 0.1}),), "c": (("c", {"alpha_r": 0.1}),),
+            "d": (("d", {"alpha_r": 0.1}),), "e": (("e", {"alpha_r": 0.1}),)}
+PUSH_AXES = {"c": (0, 1), "e": (0,)}  # the axes along which tasks c and e move their object
 AXES = "xyz"
 
 
@@ -74,15 +79,18 @@ class EvaluateConfig:
     return cls() if platform == "cpu" else cls(particles=20)
 
 
-def tracking_planner(ensemble, env_config, cem_preset: str, particles: int) -> mpc.MPVICPlanner:
+def tracking_planner(ensemble, env_config, cem_preset: str, particles: int,
+                     fixed: tuple[float | None, ...] | None = None) -> mpc.MPVICPlanner:
   """The task planner: eq. (7) cost, TS-inf with ``particles``, the CEM preset over the env's
-  stiffness bounds (deep MPVIC's and PETS's)."""
+  stiffness bounds with the task's ``fixed`` axes (deep MPVIC's and PETS's)."""
   return mpc.MPVICPlanner(ensemble, mpc.tracking_cost, mpc.PlannerConfig(
-      cem=explore.cem_config_for(cem_preset, env_config), particles=particles))
+      cem=explore.cem_config_for(cem_preset, env_config, fixed), particles=particles))
 
 
-def make_planner(ensemble, env_config, config: EvaluateConfig) -> mpc.MPVICPlanner:
-  return tracking_planner(ensemble, env_config, config.cem_preset, config.particles)
+def make_planner(ensemble, task_env: tasks.TaskEnv, config: EvaluateConfig) -> mpc.MPVICPlanner:
+  """The planner of ``config`` for one task (its robot's bounds and fixed axes)."""
+  return tracking_planner(ensemble, task_env.robot.config, config.cem_preset, config.particles,
+                          task_env.config.fixed_stiffness)
 
 
 def run_variant(ensemble, model_state, task_env: tasks.TaskEnv, config: EvaluateConfig,
@@ -90,7 +98,7 @@ def run_variant(ensemble, model_state, task_env: tasks.TaskEnv, config: Evaluate
   """All trials of one task variant, in jitted chunks of up to ``CHUNK_STEPS`` steps (a progress
   bar between them). Returns ((steps, trials, ...) arrays, timing dict)."""
   task_config = task_env.config
-  planner = make_planner(ensemble, task_env.robot.config, config)
+  planner = make_planner(ensemble, task_env, config)
   steps = task_config.steps
   chunk = math.gcd(steps, CHUNK_STEPS)
   carry = jax.jit(lambda k: tasks.mpvic_start(task_env, planner, config.trials, k))(key)
@@ -121,6 +129,7 @@ def summarise(out: dict[str, np.ndarray], task_config: tasks.TaskConfig) -> dict
   """Returns, success measures and the numbers behind the paper's claims for one variant."""
   returns = out["reward"].sum(axis=0)
   dpos, stiffness, force = series(out, "dpos"), series(out, "stiffness"), series(out, "force")
+  free = [i for i, v in enumerate(task_config.fixed_stiffness or (None,) * 3) if v is None]
   dt = task_config.env.env_dt
   # Row i holds the stiffness applied during step i and the force of step i + 1; pair each K
   # with the force it acted against (the previous row's).
@@ -131,10 +140,13 @@ def summarise(out: dict[str, np.ndarray], task_config: tasks.TaskConfig) -> dict
       "return_mean": float(returns.mean()), "return_std": float(returns.std()),
       "deviation_mean_m": float(np.linalg.norm(dpos, axis=-1).mean()),
       "deviation_max_m": float(np.linalg.norm(dpos, axis=-1).max()),
-      "stiffness_at_rest_mean": float(stiffness[resting].mean()) if resting.any() else None,
-      "stiffness_under_force_mean": float(stiffness[~resting].mean()),
-      "corr_stiffness_abs_force": _corr(stiffness[~resting], np.abs(applied_force[~resting])),
-      "corr_stiffness_abs_deviation": _corr(stiffness[1:], np.abs(dpos[:-1])),
+      # K statistics over the axes the controller chooses (task c holds K_z).
+      "stiffness_at_rest_mean": (float(stiffness[resting][..., free].mean()) if resting.any()
+                                 else None),
+      "stiffness_under_force_mean": float(stiffness[~resting][..., free].mean()),
+      "corr_stiffness_abs_force": _corr(stiffness[~resting][..., free],
+                                        np.abs(applied_force[~resting][..., free])),
+      "corr_stiffness_abs_deviation": _corr(stiffness[1:, :, free], np.abs(dpos[:-1, :, free])),
       "diverged": int(out["diverged"].sum()),
       "nonfinite_costs": int(out["nonfinite_costs"].sum()),
   }
@@ -153,7 +165,39 @@ def summarise(out: dict[str, np.ndarray], task_config: tasks.TaskConfig) -> dict
     summary["final_deviation_m"] = float(np.linalg.norm(dpos[-5:], axis=-1).mean())
     summary["check_stiffness_z_rises_at_each_drop"] = bool(all(a > b for a, b in
                                                                zip(after, before)))
+  if task_config.task in PUSH_AXES:
+    summary.update(_push_summary(out, task_config, stiffness))
   return summary
+
+
+def _push_summary(out: dict[str, np.ndarray], task_config: tasks.TaskConfig,
+                  stiffness: np.ndarray) -> dict:
+  """Tasks c and e: the success measure at the end, and K along the push axes while the target
+  moves (the first half of the path, where static friction must be overcome) vs after it
+  arrived (the last second)."""
+  dt, c = task_config.env.env_dt, task_config
+  t = np.arange(stiffness.shape[0]) * dt  # row i applies its K from t = i dt
+  push = stiffness[..., list(PUSH_AXES[c.task])]  # (steps, trials, axes)
+  early = (t >= c.rest_s - 1e-6) & (t < c.rest_s + max(c.target_ramp_s, dt) / 2)
+  final = t >= t[-1] - 1.0 + 1e-6
+  k_max = c.env.stiffness_max
+  result = {"stiffness_push_early_mean": float(push[early].mean()),
+            "stiffness_push_peak_mean": float(push[early].max(axis=0).mean()),
+            "stiffness_push_final_mean": float(push[final].mean()),
+            "stiffness_bound": k_max}
+  result["check_stiffness_falls_near_target"] = bool(
+      result["stiffness_push_final_mean"] < result["stiffness_push_peak_mean"])
+  if c.task == "c":
+    error = out["object_error"][-1]  # (trials,) m
+    result.update(object_error_mean_m=float(error.mean()), object_error_std_m=float(error.std()),
+                  object_error_max_m=float(error.max()),
+                  check_object_within_1cm=bool(error.mean() < 0.01))
+  else:
+    opening = out["drawer_opening"][-1]
+    result.update(drawer_opening_mean_m=float(opening.mean()),
+                  drawer_opening_std_m=float(opening.std()),
+                  check_drawer_opens_15cm=bool(np.all(np.abs(opening - 0.15) <= 0.01)))
+  return result
 
 
 def _corr(a: np.ndarray, b: np.ndarray) -> float:
@@ -165,6 +209,7 @@ def _corr(a: np.ndarray, b: np.ndarray) -> float:
 
 def write_csv(out: dict[str, np.ndarray], dt: float, path: pathlib.Path) -> None:
   columns = [f"{n}_{a}" for n in ("dpos", "stiffness", "force") for a in AXES] + ["reward"]
+  columns += [c for c in ("object_error", "drawer_opening") if c in out]
   steps, trials = out["reward"].shape
   with open(path, "w", newline="") as f:
     writer = csv.writer(f)
@@ -175,8 +220,11 @@ def write_csv(out: dict[str, np.ndarray], dt: float, path: pathlib.Path) -> None
                          *(f"{float(out[c][i, trial]):.6g}" for c in columns)])
 
 
-def plot_variant(out: dict[str, np.ndarray], dt: float, title: str, path: pathlib.Path) -> None:
-  """Fig. 6 style: rows Δpos (cm), K (N/m), f_ext (N); columns x, y, z; mean ± std."""
+def plot_variant(out: dict[str, np.ndarray], dt: float, title: str, path: pathlib.Path,
+                 moving_target: bool = False) -> None:
+  """Fig. 6 style: rows Δpos (cm), K (N/m), f_ext (N); columns x, y, z; mean ± std. Δpos is the
+  deviation from the target, or with ``moving_target`` (tasks c, e) the TCP position relative to
+  home with the target dashed."""
   import matplotlib  # pylint: disable=import-outside-toplevel
   matplotlib.use("Agg")
   import matplotlib.pyplot as plt  # pylint: disable=import-outside-toplevel
@@ -185,11 +233,15 @@ def plot_variant(out: dict[str, np.ndarray], dt: float, title: str, path: pathli
   fig, axes = plt.subplots(3, 3, figsize=(11, 7), sharex=True)
   for r, (name, scale, label) in enumerate(rows):
     values = series(out, name) * scale
+    if name == "dpos" and moving_target:
+      values = out["obs"][..., :3] * scale
     for c, axis in enumerate(AXES):
       mean, std = values[..., c].mean(axis=1), values[..., c].std(axis=1)
       ax = axes[r, c]
       ax.plot(t, mean, lw=1.5)
       ax.fill_between(t, mean - std, mean + std, alpha=0.3)
+      if name == "dpos" and moving_target:
+        ax.plot(t, out["obs"][:, 0, 9 + c] * scale, "k--", lw=1, label="target")
       ax.grid(alpha=0.3)
       if r == 0:
         ax.set_title(axis)
@@ -209,7 +261,8 @@ def evaluate(model_dir: pathlib.Path, task_names: list[str], config: EvaluateCon
   ``explore.load_model`` for the errors of a bad directory); returns the summary."""
   ensemble, model_state, meta = explore.load_model(model_dir)
   env_config = dataclasses.replace(meta["env_config"], num_envs=1, backend="auto")
-  make_planner(ensemble, env_config, config)  # a bad particle count fails here, before compiling
+  # A bad particle count fails here, before compiling.
+  tracking_planner(ensemble, env_config, config.cem_preset, config.particles)
   out_dir.mkdir(parents=True, exist_ok=True)
   summary = {"model": str(model_dir), "config": dataclasses.asdict(config),
              "jax_backend": jax.default_backend(), "variants": {}}
@@ -229,11 +282,18 @@ def evaluate(model_dir: pathlib.Path, task_names: list[str], config: EvaluateCon
             f"{result.get('stiffness_at_rest_mean') or float('nan'):.0f} / "
             f"{result['stiffness_under_force_mean']:.0f} N/m; {timing['run_s']:.1f} s "
             f"(+{timing['compile_s']:.1f} s compile)", flush=True)
+      if "object_error_mean_m" in result:
+        print(f"  cube {100 * result['object_error_mean_m']:.2f} ± "
+              f"{100 * result['object_error_std_m']:.2f} cm from its target", flush=True)
+      if "drawer_opening_mean_m" in result:
+        print(f"  drawer open {100 * result['drawer_opening_mean_m']:.2f} ± "
+              f"{100 * result['drawer_opening_std_m']:.2f} cm", flush=True)
       summary["variants"][name] = result
       dt = task_config.env.env_dt
       write_csv(out, dt, out_dir / f"{name}.csv")
       plot_variant(out, dt, f"task {name} (α_R = {task_config.alpha_r}), "
-                   f"{config.trials} trials, mean ± std", out_dir / f"{name}.png")
+                   f"{config.trials} trials, mean ± std", out_dir / f"{name}.png",
+                   moving_target=task in tasks.GOALS)
       robot = task_env.robot
       home = np.asarray(robot.home_qpos)[None]
       render.write_mp4_or_warn(robot.mj_model, np.concatenate([home, out["qpos"][:, 0]]),

@@ -65,11 +65,13 @@ def check_cem_preset(preset: str) -> None:
     raise ValueError(f"cem_preset={preset!r} must be one of {tuple(CEM_PRESETS)}")
 
 
-def cem_config_for(preset: str, env_config: EnvConfig) -> cem.CEMConfig:
-  """The CEM preset (a key of ``CEM_PRESETS``) over the env's stiffness bounds on every axis."""
+def cem_config_for(preset: str, env_config: EnvConfig,
+                   fixed: tuple[float | None, ...] | None = None) -> cem.CEMConfig:
+  """The CEM preset (a key of ``CEM_PRESETS``) over the env's stiffness bounds on every axis,
+  holding the ``fixed`` axes (N/m, None = optimised)."""
   check_cem_preset(preset)
   return CEM_PRESETS[preset](lower=(env_config.stiffness_min,) * 3,
-                             upper=(env_config.stiffness_max,) * 3)
+                             upper=(env_config.stiffness_max,) * 3, fixed=fixed)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -2,10 +2,15 @@
 
 Both expose pure, jittable, vmappable functions of one robot's physics state:
   init(qpos, qvel) -> phys            a fresh state at rest configuration qpos, velocity qvel
-  sense(phys) -> ArmState             what the VIC needs at the current state
-  advance(phys, ctrl, qfrc) -> phys   ``substeps`` physics steps with ctrl (nu,) and
+  sense(phys, mass) -> ArmState       what the VIC needs at the current state
+  advance(phys, ctrl, qfrc, mass) -> phys
+                                      ``substeps`` physics steps with ctrl (nu,) and
                                       qfrc_applied (nv,) held constant
   qpos(phys), qvel(phys)              (nq,), (nv,)
+
+``mass`` (k,) kg is this robot's mass of each body in ``mass_bodies`` (the body ids given at
+construction; k = 0, ``None`` or the model's own masses when nothing is randomised), so one batch
+can hold e.g. a cube of a different mass per trial.
 
 MJX is the default on accelerators. On the CPU, batched MJX runs far below MuJoCo's C engine (see
 README "CPU speed"), so ``backend="auto"`` picks the C engine there: its ``advance`` calls
@@ -15,6 +20,7 @@ mj_jacSite, both through ``jax.pure_callback`` so the env stays one jitted funct
 
 from __future__ import annotations
 
+import copy
 import os
 from typing import NamedTuple
 
@@ -47,13 +53,21 @@ def resolve_backend(name: str) -> str:
 
 
 def make_physics(model: mujoco.MjModel, backend: str, substeps: int,
-                 sense_constraints: bool = False):
+                 sense_constraints: bool = False, mass_bodies: tuple[int, ...] = ()):
   """The backend's physics. ``sense_constraints``: the C engine also reports the arm's
-  constraint torques (``ArmState.tau_constraint``; MJX always does)."""
+  constraint torques (``ArmState.tau_constraint``; MJX always does). ``mass_bodies``: ids of the
+  bodies whose mass each robot sets (the ``mass`` argument of ``sense`` / ``advance``)."""
   backend = resolve_backend(backend)
   if backend == "mjx":
-    return MjxPhysics(model, substeps)
-  return CPhysics(model, substeps, sense_constraints=sense_constraints)
+    return MjxPhysics(model, substeps, mass_bodies)
+  return CPhysics(model, substeps, sense_constraints=sense_constraints, mass_bodies=mass_bodies)
+
+
+def _check_mass_bodies(model: mujoco.MjModel, mass_bodies: tuple[int, ...]) -> tuple[int, ...]:
+  bodies = tuple(int(b) for b in mass_bodies)
+  if any(not 0 < b < model.nbody for b in bodies) or len(set(bodies)) != len(bodies):
+    raise ValueError(f"mass_bodies={bodies} must be distinct body ids in [1, {model.nbody - 1}]")
+  return bodies
 
 
 class MjxPhysics:
@@ -61,10 +75,12 @@ class MjxPhysics:
 
   name = "mjx"
 
-  def __init__(self, model: mujoco.MjModel, substeps: int):
+  def __init__(self, model: mujoco.MjModel, substeps: int, mass_bodies: tuple[int, ...] = ()):
     self.mj_model = model
     self.model = mjx.put_model(model)
     self.substeps = substeps
+    self.mass_bodies = _check_mass_bodies(model, mass_bodies)
+    self._mass_ids = jnp.asarray(self.mass_bodies, jnp.int32)
     self._tcp_site = model.site(robot.TCP_SITE).id
     self._tcp_body = int(model.site_bodyid[self._tcp_site])
     self._template = mjx.make_data(model)
@@ -73,22 +89,32 @@ class MjxPhysics:
     return self._template.replace(qpos=jnp.asarray(qpos, jnp.float32),
                                   qvel=jnp.asarray(qvel, jnp.float32))
 
-  def sense(self, data: mjx.Data) -> ArmState:
-    data = mjx.fwd_velocity(self.model, mjx.fwd_position(self.model, data))
+  def _model(self, mass: jax.Array | None) -> mjx.Model:
+    """The model with this robot's body masses (a batched model under vmap)."""
+    if mass is None or not self.mass_bodies:
+      return self.model
+    return self.model.replace(
+        body_mass=self.model.body_mass.at[self._mass_ids].set(jnp.asarray(mass, jnp.float32)))
+
+  def sense(self, data: mjx.Data, mass: jax.Array | None = None) -> ArmState:
+    model = self._model(mass)
+    data = mjx.fwd_velocity(model, mjx.fwd_position(model, data))
     n = robot.N_JOINTS
-    jacp, jacr = mjx.jac(self.model, data, data.site_xpos[self._tcp_site], self._tcp_body)
+    jacp, jacr = mjx.jac(model, data, data.site_xpos[self._tcp_site], self._tcp_body)
     return ArmState(
         q=data.qpos[:n], qd=data.qvel[:n],
-        mass_matrix=mjx.full_m(self.model, data)[:n, :n],
+        mass_matrix=mjx.full_m(model, data)[:n, :n],
         jacobian=jnp.concatenate([jacp.T, jacr.T])[:, :n],
         bias=data.qfrc_bias[:n],
         tcp_pos=data.site_xpos[self._tcp_site],
         tcp_rot=data.site_xmat[self._tcp_site].reshape(3, 3),
         tau_constraint=data.qfrc_constraint[:n])
 
-  def advance(self, data: mjx.Data, ctrl: jax.Array, qfrc: jax.Array) -> mjx.Data:
+  def advance(self, data: mjx.Data, ctrl: jax.Array, qfrc: jax.Array,
+              mass: jax.Array | None = None) -> mjx.Data:
+    model = self._model(mass)
     data = data.replace(ctrl=ctrl, qfrc_applied=qfrc)
-    return jax.lax.fori_loop(0, self.substeps, lambda _, d: mjx.step(self.model, d), data)
+    return jax.lax.fori_loop(0, self.substeps, lambda _, d: mjx.step(model, d), data)
 
   @staticmethod
   def qpos(data: mjx.Data) -> jax.Array:
@@ -121,9 +147,12 @@ class CPhysics:
   name = "c"
 
   def __init__(self, model: mujoco.MjModel, substeps: int, num_threads: int | None = None,
-               sense_constraints: bool = False):
+               sense_constraints: bool = False, mass_bodies: tuple[int, ...] = ()):
     self.mj_model = model
     self.substeps = substeps
+    self.mass_bodies = _check_mass_bodies(model, mass_bodies)
+    self._mass_ids = np.asarray(self.mass_bodies, np.int64)
+    self._robot_models: list[mujoco.MjModel] = []  # per-robot copies when masses vary
     # One extra mj_forward per robot and VIC update (single-threaded): only where asked.
     self.sense_constraints = sense_constraints
     self.nstate = mujoco.mj_stateSize(model, _FULLPHYSICS)
@@ -151,31 +180,52 @@ class CPhysics:
   def qvel(self, phys: CState) -> jax.Array:
     return phys.state[..., self._qvel_slice]
 
-  def sense(self, phys: CState) -> ArmState:
+  def _mass_arg(self, phys: CState, mass: jax.Array | None) -> jax.Array:
+    """(..., k) masses aligned with the batch of ``phys`` (the model's own when ``None``)."""
+    if mass is None:
+      mass = jnp.asarray(self.mj_model.body_mass[self._mass_ids], jnp.float32)
+    return jnp.broadcast_to(jnp.asarray(mass, jnp.float32),
+                            phys.state.shape[:-1] + (len(self.mass_bodies),))
+
+  def sense(self, phys: CState, mass: jax.Array | None = None) -> ArmState:
     n = robot.N_JOINTS
     batch = phys.state.shape[:-1]
     out_shapes = {k: jax.ShapeDtypeStruct(batch + s, jnp.float32) for k, s in _sensed_fields(n)}
     sensed = jax.pure_callback(self._sense_host, out_shapes, phys.state,
-                               vmap_method="broadcast_all")
+                               self._mass_arg(phys, mass), vmap_method="broadcast_all")
     return ArmState(**sensed, tau_constraint=phys.tau_constraint)
 
-  def advance(self, phys: CState, ctrl: jax.Array, qfrc: jax.Array) -> CState:
+  def advance(self, phys: CState, ctrl: jax.Array, qfrc: jax.Array,
+              mass: jax.Array | None = None) -> CState:
     out = jax.ShapeDtypeStruct(phys.state.shape[:-1] + (self.nstate + robot.N_JOINTS,),
                                jnp.float32)
     packed = jax.pure_callback(self._advance_host, out, phys.state, ctrl, qfrc,
-                               vmap_method="broadcast_all")
+                               self._mass_arg(phys, mass), vmap_method="broadcast_all")
     return CState(packed[..., :self.nstate], packed[..., self.nstate:])
 
   # --- host side --------------------------------------------------------------------------------
-  def _sense_host(self, states: np.ndarray) -> dict[str, np.ndarray]:
+  def _models_for(self, masses: np.ndarray) -> list[mujoco.MjModel]:
+    """One model per robot of the flat batch (masses (count, k)), or the shared one."""
+    if not self.mass_bodies:
+      return [self.mj_model]
+    while len(self._robot_models) < len(masses):
+      self._robot_models.append(copy.copy(self.mj_model))
+    models = self._robot_models[:len(masses)]
+    for model, mass in zip(models, masses):
+      model.body_mass[self._mass_ids] = mass
+    return models
+
+  def _sense_host(self, states: np.ndarray, masses: np.ndarray) -> dict[str, np.ndarray]:
     batch = states.shape[:-1]
     flat = np.asarray(states, np.float64).reshape(-1, self.nstate)
-    m, d, n = self.mj_model, self._sense_data, robot.N_JOINTS
+    d, n = self._sense_data, robot.N_JOINTS
     count = flat.shape[0]
+    models = self._models_for(np.asarray(masses, np.float64).reshape(count, -1))
     out = {k: np.empty((count,) + s, np.float32) for k, s in _sensed_fields(n)}
-    full_m = np.empty((m.nv, m.nv))
-    jac = np.empty((6, m.nv))
+    full_m = np.empty((self.mj_model.nv, self.mj_model.nv))
+    jac = np.empty((6, self.mj_model.nv))
     for i in range(count):
+      m = models[i % len(models)]
       mujoco.mj_setState(m, d, flat[i], _FULLPHYSICS)
       mujoco.mj_fwdPosition(m, d)
       mujoco.mj_fwdVelocity(m, d)
@@ -190,10 +240,12 @@ class CPhysics:
       out["tcp_rot"][i] = d.site_xmat[self._tcp_site].reshape(3, 3)
     return {k: v.reshape(batch + v.shape[1:]) for k, v in out.items()}
 
-  def _advance_host(self, states: np.ndarray, ctrl: np.ndarray, qfrc: np.ndarray) -> np.ndarray:
+  def _advance_host(self, states: np.ndarray, ctrl: np.ndarray, qfrc: np.ndarray,
+                    masses: np.ndarray) -> np.ndarray:
     batch = states.shape[:-1]
     m = self.mj_model
     flat = np.asarray(states, np.float64).reshape(-1, self.nstate)
+    models = self._models_for(np.asarray(masses, np.float64).reshape(len(flat), -1))
     control = np.concatenate([np.asarray(ctrl, np.float64).reshape(-1, m.nu),
                               np.asarray(qfrc, np.float64).reshape(-1, m.nv)], axis=-1)
     control = np.repeat(control[:, None, :], self.substeps, axis=1)
@@ -201,8 +253,8 @@ class CPhysics:
     flat[bad_input] = self._template  # simulate something harmless; the result is NaN below
     control[bad_input] = 0.0
     flat[:, 0] = 0.0  # time does not enter the dynamics; restarting it keeps float32 exact
-    traj, _ = self._roller.rollout([m], self._datas, flat, control, control_spec=_CONTROL_SPEC,
-                                   nstep=self.substeps)
+    traj, _ = self._roller.rollout(models, self._datas, flat, control,
+                                   control_spec=_CONTROL_SPEC, nstep=self.substeps)
     out = traj[:, -1, :]
     # MuJoCo resets a diverged mjData to qpos0 with a warning (time restarts at 0). Turn that and
     # non-finite input into NaN, so the env's divergence check sees it instead of a silent reset.
@@ -212,9 +264,10 @@ class CPhysics:
     if self.sense_constraints:  # the constraint torques at the end state under the held input
       d = self._sense_data
       for i in np.flatnonzero(~diverged):
-        mujoco.mj_setState(m, d, out[i], _FULLPHYSICS)
+        model = models[i % len(models)]
+        mujoco.mj_setState(model, d, out[i], _FULLPHYSICS)
         d.ctrl[:], d.qfrc_applied[:] = control[i, -1, :m.nu], control[i, -1, m.nu:]
-        mujoco.mj_forward(m, d)
+        mujoco.mj_forward(model, d)
         tau[i] = d.qfrc_constraint[:robot.N_JOINTS]
     packed = np.concatenate([out, tau], axis=1).astype(np.float32)
     return packed.reshape(batch + (self.nstate + robot.N_JOINTS,))

@@ -108,13 +108,6 @@ def build_spec(scene: str = "free_space", end_effector: str | None = None,
   arm.option.iterations = solver_iterations
   arm.option.ls_iterations = ls_iterations
   arm.option.disableflags |= mujoco.mjtDisableBit.mjDSBL_EULERDAMP
-  if scene == "drawer":
-    eq = arm.add_equality()
-    eq.name = "grasp"
-    eq.type = mujoco.mjtEq.mjEQ_WELD
-    eq.objtype = mujoco.mjtObj.mjOBJ_SITE
-    eq.name1, eq.name2 = TCP_SITE, "scene/handle_site"
-    eq.active = False
   return arm
 
 

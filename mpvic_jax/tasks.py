@@ -15,7 +15,7 @@ unchanged, and deep MPVIC runs on it through ``step_stiffness`` (the same step, 
 * ``done``: 1.0 at the end of the episode (``TaskConfig.duration``).
 * ``info['t']``: steps taken; ``metrics``: the per-step quantities the paper plots.
 
-Tasks (``TASKS``; a and b so far):
+Tasks (``TASKS``):
   a: Cartesian compliance (paper Fig. 6 a, b). Free space, hold the home pose (target 0) while an
      external force acts on the TCP from ``rest_s`` on: per axis
      f(t) = A sin(2π ν (t - rest_s) + φ) + U(-n, n), A = 10 N, ν = 0.2 Hz, n = 5 N, the noise
@@ -27,8 +27,20 @@ Tasks (``TASKS``; a and b so far):
      appears at rest 0.5–1.0 m above the cup and falls in. No applied force: the observed force
      is the wrist force estimated from the arm's constraint torques (``EnvConfig
      .sense_contact_force``). α_R = 0.1.
+  c: pushing (Fig. 6 d). The pusher's flat paddle rests 0.5 mm behind a cube (mass U[0.5, 3.0] kg
+     per trial, friction 0.4 on the table) with K → 0 at rest; from ``rest_s`` (1 s) the target
+     moves 10 cm in x and y along a minimum-jerk path of ``target_ramp_s`` (1 s); K_z is held at
+     1000 N/m. Success: the cube's final distance to its own target (its start + 10 cm in x, y).
+     A step target (``target_ramp_s = 0``) is possible, but the M = 1 kg impedance then flings
+     the cube 0.3–4 m (measured at K = 500–3000 N/m): no stiffness both overcomes a 3 kg cube's
+     friction and stops a 0.5 kg one within 1 cm.
   d: objects added to a tray (the paper's real-robot task, here simulated): like b with the tray
      (flange up) and boxes of 0.2, 0.4, 0.6, 0.8 kg set down 5–10 cm above it, one per quadrant.
+  e: opening a drawer (the paper's real-robot task, here simulated): the closed fingers of the hand
+     sit 0.5 mm behind the drawer's handle; from ``rest_s`` the target moves 15 cm in -x (toward
+     the robot) along the same minimum-jerk path, the fingers pull the handle, the slide resists
+     with 5 N dry friction and 20 N s/m damping. Success: the drawer's final opening (15 cm).
+In c, d and e the observed force is the wrist force estimated from the arm's constraint torques.
 """
 
 from __future__ import annotations
@@ -45,8 +57,12 @@ from mpvic_jax import mpc
 from mpvic_jax._checks import require_float, require_positive_int
 from mpvic_jax.env import EnvConfig, EnvState, ImpedanceEnv
 
-TASKS = ("a", "b", "d")
-SCENES = {"a": "free_space", "b": "cup_drop", "d": "tray"}
+TASKS = ("a", "b", "c", "d", "e")
+SCENES = {"a": "free_space", "b": "cup_drop", "c": "push", "d": "tray", "e": "drawer"}
+# Tasks c and e move the target from home to GOALS (m, relative to home) from rest_s on.
+GOALS = {"c": (0.1, 0.1, 0.0), "e": (-0.15, 0.0, 0.0)}
+FIXED_STIFFNESS = {"c": (None, None, 1000.0)}  # N/m per axis, None = chosen by the controller
+PUSHED_BODY, DRAWER_JOINT = "scene/cube", "scene/drawer_slide"
 # The objects tasks b and d add, in order (b: balls of 0.1, 0.25, 0.5, 1.0 kg into the cup; d:
 # boxes of 0.2, 0.4, 0.6, 0.8 kg onto the tray, one per quadrant).
 DROPPED_BODIES = {"b": ("scene/ball0", "scene/ball1", "scene/ball2", "scene/ball3"),
@@ -73,8 +89,11 @@ class TaskConfig:
     drop_interval: task b, s between drops (the first at drop_interval).
     drop_height: tasks b and d, (low, high) m: each object starts at rest this far above the
       TCP (uniform per trial and drop), within ±1 cm of its spot; None: b 0.5–1.0, d 0.05–0.1.
+    target_ramp_s: tasks c and e, s the target takes from home to ``GOALS`` (minimum jerk,
+      starting at ``rest_s``); 0: a step at ``rest_s``.
+    object_mass: task c, (low, high) kg of the cube's mass, uniform per trial.
     env: the ``EnvConfig`` of the robot (its scene is the task's; ``excitation`` is turned off;
-      task b senses contact forces and solves contacts with at least 4 / 8 iterations).
+      tasks b-e sense contact forces and solve contacts with at least 4 / 8 iterations).
   """
   task: str = "a"
   duration: float = 10.0
@@ -86,6 +105,8 @@ class TaskConfig:
   random_phase: bool = False
   drop_interval: float = 2.0
   drop_height: tuple[float, float] | None = None
+  target_ramp_s: float = 1.0
+  object_mass: tuple[float, float] = (0.5, 3.0)
   env: EnvConfig = EnvConfig()
 
   def __post_init__(self):
@@ -103,6 +124,13 @@ class TaskConfig:
         and 0.04 <= self.drop_height[0] <= self.drop_height[1]):
       raise ValueError(f"drop_height={self.drop_height} must be (low, high) with "
                        f"0.04 <= low <= high, m")
+    require_float("target_ramp_s", self.target_ramp_s, 0.0,
+                  self.duration - self.rest_s if self.task in GOALS else math.inf,
+                  unit=" (seconds; the path must end within the episode)")
+    if not (len(self.object_mass) == 2 and all(math.isfinite(m) for m in self.object_mass)
+            and 0.0 < self.object_mass[0] <= self.object_mass[1]):
+      raise ValueError(f"object_mass={self.object_mass} must be (low, high) with "
+                       f"0 < low <= high, kg")
     if not isinstance(self.env, EnvConfig):
       raise ValueError(f"env={self.env!r} must be an EnvConfig")
     steps = self.duration / self.env.env_dt
@@ -121,16 +149,23 @@ class TaskConfig:
 
   @property
   def quiet_s(self) -> float:
-    """Time before the first disturbance (force or drop), s."""
-    return self.rest_s if self.task == "a" else self.drop_interval
+    """Time before the first disturbance (force, drop or command), s."""
+    return self.drop_interval if self.task in DROPPED_BODIES else self.rest_s
+
+  @property
+  def fixed_stiffness(self) -> tuple[float | None, ...] | None:
+    """Per-axis stiffness the task holds (N/m; None = free), or None when all are free."""
+    return FIXED_STIFFNESS.get(self.task)
 
   def robot_config(self) -> EnvConfig:
     """The robot's ``EnvConfig`` for this task."""
     env = dataclasses.replace(self.env, scene=self.scene, num_envs=1, excitation=False)
-    if self.task in DROPPED_BODIES:
+    if self.task != "a":
       env = dataclasses.replace(env, sense_contact_force=True,
                                 solver_iterations=max(env.solver_iterations, 4),
                                 ls_iterations=max(env.ls_iterations, 8))
+    if self.task == "c":
+      env = dataclasses.replace(env, mass_bodies=(PUSHED_BODY,))
     return env
 
   def cost_params(self) -> mpc.TrackingCostParams:
@@ -149,8 +184,18 @@ class TaskEnv(Env):
       bodies = [model.body(name) for name in DROPPED_BODIES[config.task]]
       self._drop_qpos = jnp.asarray([model.jnt_qposadr[b.jntadr[0]] for b in bodies])
       self._drop_dof = jnp.asarray([model.jnt_dofadr[b.jntadr[0]] for b in bodies])
+    home = self.robot.home_qpos
+    if config.task == "c":
+      adr = int(model.jnt_qposadr[model.body(PUSHED_BODY).jntadr[0]])
+      self._object_qpos = adr
+      self.object_target = home[adr:adr + 2] + jnp.asarray(GOALS["c"][:2], jnp.float32)
+    if config.task == "e":
+      self._drawer_qpos = int(model.jnt_qposadr[model.joint(DRAWER_JOINT).id])
     self._k_lo = jnp.full(3, ec.stiffness_min, jnp.float32)
     self._k_hi = jnp.full(3, ec.stiffness_max, jnp.float32)
+    fixed = config.fixed_stiffness or (None,) * 3
+    self._fixed_mask = jnp.asarray([v is not None for v in fixed])
+    self._fixed_value = jnp.asarray([0.0 if v is None else v for v in fixed], jnp.float32)
 
   # --- brax Env API -------------------------------------------------------------------------------
   @property
@@ -181,11 +226,15 @@ class TaskEnv(Env):
                 spots + jax.random.uniform(k_drop, (n, 2), minval=-0.01, maxval=0.01),
                 jax.random.uniform(jax.random.fold_in(k_drop, 1), (n, 1), minval=lo,
                                    maxval=hi)], axis=1)}
-    robot_state = robot_state.replace(force=self.force(info), target=jnp.zeros(3))
+    robot_state = robot_state.replace(force=self.force(info), target=self.target(info))
+    if task == "c":  # a separate stream, so tasks a, b, d draw what they drew before c existed
+      lo, hi = self.config.object_mass
+      robot_state = robot_state.replace(body_mass=jax.random.uniform(
+          jax.random.fold_in(rng, 5), (1,), minval=lo, maxval=hi))
     zero = jnp.zeros((), jnp.float32)
     obs = self._obs(robot_state)
     return State(pipeline_state=robot_state, obs=obs, reward=zero, done=zero,
-                 metrics=self._metrics(obs, jnp.zeros(3)), info=info)
+                 metrics=self._metrics(obs, jnp.zeros(3), robot_state), info=info)
 
   def step(self, state: State, action: jax.Array) -> State:
     """One 10 Hz step with stiffness ``action_to_stiffness(action)``."""
@@ -193,11 +242,13 @@ class TaskEnv(Env):
 
   # --- the same step in physical units --------------------------------------------------------------
   def step_stiffness(self, state: State, stiffness: jax.Array) -> State:
-    """One 10 Hz step with stiffness (3,) N/m (clipped to the bounds)."""
+    """One 10 Hz step with stiffness (3,) N/m (clipped to the bounds; the task's fixed axes
+    held at their value)."""
     before: EnvState = state.pipeline_state
+    stiffness = jnp.where(self._fixed_mask, self._fixed_value, stiffness)
     after, transition = self.robot.step(before, stiffness)
     info = {**state.info, "t": state.info["t"] + 1}
-    after = after.replace(force=self.force(info), target=before.target)
+    after = after.replace(force=self.force(info), target=self.target(info))
     if self.config.task in DROPPED_BODIES:
       after = self._drop(after, info)
     step = mpc.StepInfo(transition.obs, transition.next_obs, transition.stiffness,
@@ -206,7 +257,7 @@ class TaskEnv(Env):
     done = (info["t"] >= self.config.steps).astype(jnp.float32)
     obs = self._obs(after)
     # Keep every metric already there (brax's wrappers add their own to the reset state).
-    metrics = {**state.metrics, **self._metrics(obs, transition.stiffness),
+    metrics = {**state.metrics, **self._metrics(obs, transition.stiffness, after),
                "diverged": (~transition.valid).astype(jnp.float32)}
     return State(pipeline_state=after, obs=obs, reward=reward, done=done,
                  metrics=metrics, info=info)
@@ -227,7 +278,8 @@ class TaskEnv(Env):
     qvel = jax.lax.dynamic_update_slice(qvel, jnp.zeros(6), (self._drop_dof[k],))
     dropped = physics.init(qpos, qvel)
     # A fresh state has no constraint torques yet: keep the last reading for this step's sensor.
-    arm = physics.sense(dropped)._replace(tau_constraint=robot_state.arm.tau_constraint)
+    arm = physics.sense(dropped, robot_state.body_mass)._replace(
+        tau_constraint=robot_state.arm.tau_constraint)
     dropped_state = robot_state.replace(physics=dropped, arm=arm)
     return jax.tree.map(lambda a, b: jnp.where(due, a, b), dropped_state, robot_state)
 
@@ -243,6 +295,21 @@ class TaskEnv(Env):
     wave = c.force_amplitude * jnp.sin(2 * math.pi * c.force_frequency * (t - c.rest_s)
                                        + info["phase"])
     return jnp.where(t >= c.rest_s - 1e-6, wave + noise, 0.0)
+
+  def target(self, info: dict) -> jax.Array:
+    """(3,) m relative to home, the VIC target during step ``info['t']``: zero, or in tasks c
+    and e the minimum-jerk path 10τ³ - 15τ⁴ + 6τ⁵ from home to ``GOALS``, τ = (t - rest_s) /
+    target_ramp_s clipped to [0, 1] (a step at rest_s when the ramp is 0)."""
+    c = self.config
+    if c.task not in GOALS:
+      return jnp.zeros(3)
+    t = info["t"] * self.robot.config.env_dt - c.rest_s
+    if c.target_ramp_s > 0:
+      tau = jnp.clip(t / c.target_ramp_s, 0.0, 1.0)
+      progress = tau ** 3 * (10.0 - 15.0 * tau + 6.0 * tau ** 2)
+    else:
+      progress = (t >= -1e-6).astype(jnp.float32)
+    return progress * jnp.asarray(GOALS[c.task], jnp.float32)
 
   def action_to_stiffness(self, action: jax.Array) -> jax.Array:
     """[-1, 1]^3 -> [K_min, K_max]^3 N/m (clipped)."""
@@ -260,14 +327,21 @@ class TaskEnv(Env):
     sensed = self.robot.sensed_force(robot_state.arm, robot_state.force)
     return jnp.concatenate([robot_state.obs, sensed, robot_state.target])
 
-  @staticmethod
-  def _metrics(obs: jax.Array, stiffness: jax.Array) -> dict[str, jax.Array]:
+  def _metrics(self, obs: jax.Array, stiffness: jax.Array,
+               robot_state: EnvState) -> dict[str, jax.Array]:
     """Per-step quantities (physical units) from an observation ``_obs``: deviation from the
-    target, K, the force observed."""
+    target, K, the force observed, and the task's success measure (c: ``object_error``, m, the
+    cube's xy distance to its target; e: ``drawer_opening``, m)."""
     metrics = {f"dpos_{a}": obs[i] - obs[9 + i] for i, a in enumerate("xyz")}
     metrics.update({f"stiffness_{a}": stiffness[i] for i, a in enumerate("xyz")})
     metrics.update({f"force_{a}": obs[6 + i] for i, a in enumerate("xyz")})
     metrics["diverged"] = jnp.zeros((), jnp.float32)
+    qpos = self.robot.physics.qpos(robot_state.physics)
+    if self.config.task == "c":
+      cube = qpos[self._object_qpos:self._object_qpos + 2]
+      metrics["object_error"] = jnp.linalg.norm(cube - self.object_target)
+    if self.config.task == "e":
+      metrics["drawer_opening"] = qpos[self._drawer_qpos]
     return metrics
 
 

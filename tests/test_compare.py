@@ -31,4 +31,6 @@ def test_compare_rejects_a_missing_model_and_bad_counts(tmp_path, capsys):
   assert "does not exist" in capsys.readouterr().err
   assert compare.main(["--model", str(tmp_path), "--sac-steps", "0"]) == 2
   assert "sac_steps" in capsys.readouterr().err
+  assert compare.main(["--model", str(tmp_path), "--tasks", "a", "a"]) == 2
+  assert "tasks" in capsys.readouterr().err
   assert not (tmp_path / "o").exists()
