@@ -12,9 +12,10 @@ Exploration runs as one jitted ``lax.scan`` per ``chunk_steps`` steps (plan_batc
 buffer append); training is the ensemble's jitted epoch; Python only loops over rounds, logs and
 checkpoints.
 
-Held-out sets (never trained on, seeds apart from exploration): ``free_space`` (the excitation
-under random K) and ``task_a`` (home target, sinusoidal force of amplitude 10 N plus U[-5, 5] N
-noise, random K). Task c's push scene joins when the tasks exist (issue 6).
+Held-out sets (never trained on, seeds apart from exploration; ``HELDOUT_SETS``): ``free_space``
+(the excitation under random K), ``task_a`` (home target, sinusoidal force of amplitude 10 N plus
+U[-5, 5] N noise, random K) and ``task_c`` (task c's push of a cube of random mass, random K_x,
+K_y, K_z held at 1000; the force is the wrist estimate the planner sees there).
 
 Run directory: ``config.json``, ``metrics.csv`` (one row per fit: transitions, held-out MSE and
 NLL per set, epochs, skipped steps, diverged envs, non-finite costs, wall time per phase),
@@ -203,10 +204,15 @@ class Explorer:
                                         "stiffness": stiffness}
 
 
+HELDOUT_SETS = ("free_space", "task_a", "task_c")
+
+
 def heldout_sets(env_config: EnvConfig, config: ExploreConfig) -> dict[str, dict[str, np.ndarray]]:
   """The held-out transitions (valid only), seeded apart from exploration, under uniformly random
-  stiffness: ``free_space`` (the excitation of model learning) and ``task_a`` (task a's schedule,
-  ``tasks.TaskEnv``, with a random phase per robot and axis and force from the first step). Each: dict of (n, dim) arrays of FIELDS."""
+  stiffness: ``free_space`` (the excitation of model learning), ``task_a`` (task a's schedule,
+  ``tasks.TaskEnv``, with a random phase per robot and axis and force from the first step) and
+  ``task_c`` (task c pushing from the first step, its 1 s path shortened to fit the set). Each:
+  dict of (n, dim) arrays of FIELDS."""
   n, steps = config.heldout_envs, config.heldout_steps
   key = jax.random.fold_in(jax.random.PRNGKey(config.seed), 1_000_003)
   k_free, k_task, k_kfree, k_ktask = jax.random.split(key, 4)
@@ -216,29 +222,41 @@ def heldout_sets(env_config: EnvConfig, config: ExploreConfig) -> dict[str, dict
   free_env = ImpedanceEnv(dataclasses.replace(ec, num_envs=n))
   _, free = jax.jit(free_env.rollout)(free_env.reset_batch(k_free), stiffness(k_kfree))
   out = {"free_space": {f: np.asarray(getattr(free, f)) for f in (*buffer_lib.FIELDS, "valid")}}
-
-  task = tasks.TaskEnv(tasks.TaskConfig(task="a", duration=steps * ec.env_dt, rest_s=0.0,
-                                        random_phase=True, env=dataclasses.replace(ec, num_envs=1)))
-
-  def task_episode(reset_key, ks):
-    def step(state, k):
-      after = task.step_stiffness(state, k)
-      return after, (state.obs, after.obs, after.metrics["diverged"])
-    _, (obs, next_obs, diverged) = jax.lax.scan(step, task.reset(reset_key), ks)
-    return obs, next_obs, diverged
-
-  ks = stiffness(k_ktask)
-  obs, next_obs, diverged = jax.jit(jax.vmap(task_episode, in_axes=(0, 1), out_axes=1))(
-      jax.random.split(k_task, n), ks)
-  out["task_a"] = {"obs": obs[..., :6], "stiffness": ks, "force": obs[..., 6:9],
-                   "target": obs[..., 9:12], "next_obs": next_obs[..., :6],
-                   "valid": diverged == 0}
+  duration, robot = steps * ec.env_dt, dataclasses.replace(ec, num_envs=1)
+  out["task_a"] = _task_transitions(
+      tasks.TaskConfig(task="a", duration=duration, rest_s=0.0, random_phase=True, env=robot),
+      k_task, stiffness(k_ktask))
+  k_push, k_kpush = jax.random.split(jax.random.fold_in(key, 3))
+  out["task_c"] = _task_transitions(
+      tasks.TaskConfig(task="c", duration=duration, rest_s=0.0,
+                       target_ramp_s=min(1.0, duration), env=robot),
+      k_push, stiffness(k_kpush))
   result = {}
   for name, arrays in out.items():
     valid = np.asarray(arrays["valid"]).reshape(-1)
     result[name] = {f: np.asarray(arrays[f]).reshape(valid.size, -1)[valid]
                     for f in buffer_lib.FIELDS}
   return result
+
+
+def _task_transitions(task_config: tasks.TaskConfig, key: jax.Array,
+                      stiffness: jax.Array) -> dict[str, jax.Array]:
+  """(steps, n, ...) transitions of n task episodes under ``stiffness`` (steps, n, 3) N/m (the
+  stiffness recorded is the one applied: the task may hold an axis)."""
+  task = tasks.TaskEnv(task_config)
+
+  def episode(reset_key, ks):
+    def step(state, k):
+      after = task.step_stiffness(state, k)
+      applied = jnp.stack([after.metrics[f"stiffness_{a}"] for a in "xyz"])
+      return after, (state.obs, applied, after.obs, after.metrics["diverged"])
+    _, out = jax.lax.scan(step, task.reset(reset_key), ks)
+    return out
+
+  obs, applied, next_obs, diverged = jax.jit(jax.vmap(episode, in_axes=(0, 1), out_axes=1))(
+      jax.random.split(key, stiffness.shape[1]), stiffness)
+  return {"obs": obs[..., :6], "stiffness": applied, "force": obs[..., 6:9],
+          "target": obs[..., 9:12], "next_obs": next_obs[..., :6], "valid": diverged == 0}
 
 
 def score(predict, model_state, data: dict[str, np.ndarray]) -> dict:
@@ -338,7 +356,7 @@ def run(config: ExploreConfig, env_config: EnvConfig, out: pathlib.Path, resume:
   if heldout_path.exists():
     with np.load(heldout_path) as f:
       heldout = {name: {k.split("/", 1)[1]: f[k] for k in f.files if k.startswith(name + "/")}
-                 for name in ("free_space", "task_a")}
+                 for name in HELDOUT_SETS}
   else:
     heldout = heldout_sets(env_config, config)
     _save_npz(heldout_path, {f"{name}/{k}": v for name, d in heldout.items() for k, v in d.items()})
@@ -428,7 +446,8 @@ def run(config: ExploreConfig, env_config: EnvConfig, out: pathlib.Path, resume:
              "rejected_diverged": int(state["buffer"].rejected),
              "nonfinite_costs": int(sum(r.get("nonfinite_costs", 0) for r in rows)),
              "skipped_minibatches": int(sum(r.get("skipped_minibatches", 0) for r in rows)),
-             **{k: v for k, v in final.items() if k.startswith(("free_space_", "task_a_"))},
+             **{k: v for k, v in final.items()
+                if k.startswith(tuple(f"{name}_" for name in HELDOUT_SETS))},
              "wall_s": {phase: float(sum(r.get(phase, 0.0) for r in rows))
                         for phase in ("collect_s", "fit_s")}}
   (out / "summary.json").write_text(json.dumps(summary, indent=2))
@@ -470,7 +489,7 @@ def plot_learning_curves(runs: dict[str, list[dict]], path: pathlib.Path) -> Non
   for label, rows in runs.items():
     fits = [r for r in rows if isinstance(r.get("transitions"), (int, float))]  # stage 0: none
     x = [r["transitions"] for r in fits]
-    for name, style in (("free_space", "-o"), ("task_a", "--s")):
+    for name, style in zip(HELDOUT_SETS, ("-o", "--s", ":^")):
       for ax, metric in zip(axes, ("mse_pos", "mse_vel", "nll")):
         ax.plot(x, [r[f"{name}_{metric}"] for r in fits], style, label=f"{label} / {name}")
   for ax, title in zip(axes, ("held-out MSE, position (m²)", "held-out MSE, velocity ((m/s)²)",

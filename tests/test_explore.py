@@ -38,8 +38,12 @@ def test_run_directory_is_complete(reference):
   assert data["stiffness"].min() >= 0 and data["stiffness"].max() <= 3000
   assert [int(r["transitions"]) for r in rows[1:]] == [16 - int(rows[0]["rejected"]),
                                                        summary["transitions"]]
-  for key in ("free_space_mse_pos", "task_a_nll"):
+  for key in ("free_space_mse_pos", "task_a_nll", "task_c_nll"):
     assert np.isfinite(summary[key])
+  with np.load(reference / "heldout.npz") as f:
+    push_k = f["task_c/stiffness"]
+  np.testing.assert_array_equal(push_k[:, 2], 1000.0)  # task c holds K_z; recorded as applied
+  assert push_k[:, :2].std() > 100  # K_x, K_y uniformly random
   assert len(list((reference / "checkpoints").iterdir())) >= 3
 
 
