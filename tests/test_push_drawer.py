@@ -49,52 +49,50 @@ def drawer_episodes():
   return _constant_k_episodes("e", 2, 3.5)
 
 
+MASSES = (0.5, 3.0)  # kg, the cube of two robots in one batch
+
+
+def _push_resting_cubes(backend):
+  """5 N along +x on the resting cube of two robots (0.5 and 3.0 kg) for one VIC update: 0.5 kg
+  slides (a = 10 m/s² - μg), 3 kg sticks (μ m g ≈ 12 N). Returns (env, dof, start, stepped)."""
+  env = ImpedanceEnv(EnvConfig(scene="push", backend=backend, excitation=False,
+                               solver_iterations=4, ls_iterations=8, mass_bodies=("scene/cube",)))
+  model = env.mj_model
+  dof = model.jnt_dofadr[model.body("scene/cube").jntadr[0]]
+  start = env.physics.init(env.home_qpos, jnp.zeros(model.nv))
+  batch = jax.tree.map(lambda a: jnp.stack([a, a]), start)
+  qfrc = jnp.zeros((2, model.nv)).at[:, dof].set(5.0)
+  stepped = jax.jit(jax.vmap(env.physics.advance))(batch, jnp.zeros((2, model.nu)), qfrc,
+                                                   jnp.array(MASSES)[:, None])
+  return env, dof, start, stepped
+
+
+@pytest.mark.parametrize("backend", ["c", "mjx"])
+def test_each_robot_pushes_its_own_cube_mass(backend):
+  env, dof, _, stepped = _push_resting_cubes(backend)
+  speed = np.asarray(env.physics.qvel(stepped))[:, dof]  # after 10 ms
+  assert speed[0] > 0.02 and abs(speed[1]) < speed[0] / 4, speed  # soft contacts creep a little
+  assert env.mj_model.body_mass[env.mj_model.body("scene/cube").id] == 1.0  # shared: untouched
+
+
 def test_a_robots_body_mass_is_what_a_model_with_that_mass_simulates():
-  config = EnvConfig(scene="push", backend="c", excitation=False, solver_iterations=4,
-                     ls_iterations=8, mass_bodies=("scene/cube",))
-  env = ImpedanceEnv(config)
+  env, dof, start, stepped = _push_resting_cubes("c")
   model = env.mj_model
   cube = model.body("scene/cube").id
   assert env.default_body_mass.tolist() == [model.body_mass[cube]]
-  # 5 N along +x on the resting cube: 0.5 kg slides (a = 10 - μg), 3 kg sticks (μ m g ≈ 12 N).
-  dof = model.jnt_dofadr[model.body(cube).jntadr[0]]
-  phys = env.physics.init(env.home_qpos, jnp.zeros(model.nv))
-  ctrl, qfrc = jnp.zeros(model.nu), jnp.zeros(model.nv).at[dof].set(5.0)
-  masses = jnp.array([[0.5], [3.0]])
-  batch = jax.tree.map(lambda a: jnp.stack([a, a]), phys)
-  stepped = np.asarray(jax.jit(jax.vmap(env.physics.advance))(
-      batch, jnp.stack([ctrl, ctrl]), jnp.stack([qfrc, qfrc]), masses).state, np.float64)
-  for i, mass in enumerate((0.5, 3.0)):
+  full = mujoco.mjtState.mjSTATE_FULLPHYSICS
+  for i, mass in enumerate(MASSES):
     edited = copy.copy(model)
     edited.body_mass[cube] = mass
     data = mujoco.MjData(edited)
-    full = mujoco.mjtState.mjSTATE_FULLPHYSICS
-    mujoco.mj_setState(edited, data, np.asarray(phys.state, np.float64), full)
+    mujoco.mj_setState(edited, data, np.asarray(start.state, np.float64), full)
     data.time, data.qfrc_applied[dof] = 0.0, 5.0
-    for _ in range(config.substeps):
+    for _ in range(env.config.substeps):
       mujoco.mj_step(edited, data)
     expected = np.empty(mujoco.mj_stateSize(edited, full))
     mujoco.mj_getState(edited, data, expected, full)
-    np.testing.assert_allclose(stepped[i], expected, rtol=1e-5, atol=1e-5)
-  speed = stepped[:, 1 + model.nq + dof]  # after 10 ms
-  assert speed[0] > 0.02 and abs(speed[1]) < speed[0] / 4, speed  # soft contacts creep a little
-  assert model.body_mass[cube] == 1.0  # the shared model is untouched
-
-
-def test_mjx_applies_a_robots_body_mass_too():
-  config = EnvConfig(scene="push", backend="mjx", excitation=False, solver_iterations=4,
-                     ls_iterations=8, mass_bodies=("scene/cube",))
-  env = ImpedanceEnv(config)
-  model = env.mj_model
-  cube = model.body("scene/cube").id
-  dof = model.jnt_dofadr[model.body(cube).jntadr[0]]
-  phys = env.physics.init(env.home_qpos, jnp.zeros(model.nv))
-  batch = jax.tree.map(lambda a: jnp.stack([a, a]), phys)
-  qfrc = jnp.zeros((2, model.nv)).at[:, dof].set(5.0)  # as in the C-engine test above
-  stepped = jax.jit(jax.vmap(env.physics.advance))(batch, jnp.zeros((2, model.nu)), qfrc,
-                                                   jnp.array([[0.5], [3.0]]))
-  speed = np.asarray(stepped.qvel)[:, dof]
-  assert speed[0] > 0.02 and abs(speed[1]) < speed[0] / 4, speed  # soft contacts creep a little
+    np.testing.assert_allclose(np.asarray(stepped.state[i], np.float64), expected, rtol=1e-5,
+                               atol=1e-5)
 
 
 def test_mass_bodies_survive_a_json_round_trip():
