@@ -5,9 +5,13 @@
 Deep MPVIC plans with the exploration run's generalised model (never trained on a task). SAC
 (brax's own) and PETS (the same PE model and CEM, learnt from task a's episodes with task a's
 cost) are trained on task a only, then all three run the identical trials (same reset keys) of
-task a (α_R = 0.1) and the other tasks asked (default b): the transfer test. Writes into ``--out``: ``compare.json`` (every
-return, the training histories), ``compare.md`` (a table of mean ± std returns and each method's
-return relative to deep MPVIC's: |R_MPVIC| / |R|, 1 = as good, < 1 worse) and ``compare.png`` (bars).
+task a (α_R = 0.1) and the other tasks asked (default b): the transfer test. With ``--table2``
+SAC and PETS are also trained on each other task asked, and the training samples each needs to
+reach deep MPVIC's mean return there are reported (the paper's Table 2; MPVIC's are the
+exploration run's, the same for every task). Writes into ``--out``: ``compare.json`` (every
+return, the training curves), ``compare.md`` (a table of mean ± std returns and each method's
+return relative to deep MPVIC's: |R_MPVIC| / |R|, 1 = as good, < 1 worse; and the Table 2
+analogue) and ``compare.png`` (bars).
 """
 
 from __future__ import annotations
@@ -43,6 +47,8 @@ class CompareConfig:
     pets_iterations, pets_trials: PETS rounds on task a and episodes per round.
     evaluate: the evaluation episodes (trials per method and task, duration, the one seed) and
       the planner settings of MPVIC and PETS (``evaluate.EvaluateConfig``).
+    table2: also train SAC and PETS on every task of ``tasks`` and report the samples each needs
+      to match deep MPVIC's return there.
   """
   tasks: tuple[str, ...] = TASK_NAMES
   sac_steps: int = 20_000
@@ -50,6 +56,7 @@ class CompareConfig:
   pets_iterations: int = 3
   pets_trials: int = 10
   evaluate: evaluate.EvaluateConfig = evaluate.EvaluateConfig(trials=10)
+  table2: bool = False
 
   def __post_init__(self):
     for name in ("sac_steps", "sac_envs", "pets_iterations", "pets_trials"):
@@ -69,25 +76,9 @@ def compare(model_dir: pathlib.Path, config: CompareConfig, out_dir: pathlib.Pat
                   for t in dict.fromkeys(("a",) + config.tasks)}
   log = print if progress else (lambda *a, **k: None)
   timings = {}
-
-  start = time.perf_counter()
-  sac_config = baselines.SACConfig(
-      num_timesteps=config.sac_steps, num_envs=config.sac_envs,
-      batch_size=min(256, config.sac_envs * task_configs["a"].steps),
-      min_replay_size=min(1_000, config.sac_steps // 2), max_replay_size=max(config.sac_steps, 1),
-      num_evals=5, num_eval_envs=4, seed=ev.seed)
-  policy, _, _ = baselines.train_sac(task_configs["a"], sac_config, lambda step, m: log(
-      f"SAC step {step}: eval return {float(m.get('eval/episode_reward', np.nan)):.3f}",
-      flush=True))
-  timings["sac_train_s"] = time.perf_counter() - start
-
-  start = time.perf_counter()
-  pets_config = baselines.PETSConfig(
-      iterations=config.pets_iterations, trials=config.pets_trials,
-      ensemble=ensemble.config, cem_preset=ev.cem_preset, particles=ev.particles, seed=ev.seed)
-  pets_ensemble, pets_model, _, pets_history = baselines.train_pets(
-      task_configs["a"], pets_config, lambda row: log(f"PETS {row}", flush=True))
-  timings["pets_train_s"] = time.perf_counter() - start
+  trained = {"a": _train_baselines(task_configs["a"], config, ensemble, timings, log)}
+  policy = trained["a"]["sac_policy"]
+  pets_ensemble, pets_model = trained["a"]["pets_ensemble"], trained["a"]["pets_model"]
 
   key = jax.random.PRNGKey(ev.seed)
   returns = {}
@@ -109,17 +100,91 @@ def compare(model_dir: pathlib.Path, config: CompareConfig, out_dir: pathlib.Pat
           f"{returns[(method, task)].std():.3f} ({timings[f'{method}_{task}_s']:.0f} s)",
           flush=True)
 
+  table2 = None
+  if config.table2:
+    explored = meta["explore"]
+    mpvic_samples = explored["num_envs"] * (explored["initial_steps"]
+                                            + explored["rounds"] * explored["round_steps"])
+    table2 = {}
+    for task in config.tasks:
+      if task not in trained:
+        trained[task] = _train_baselines(task_configs[task], config, ensemble, timings, log)
+      goal = float(returns[("MPVIC", task)].mean())
+      table2[task] = {"mpvic_return": goal, "MPVIC": mpvic_samples,
+                      "SAC": samples_to_match(trained[task]["sac_curve"], goal),
+                      "PETS": samples_to_match(trained[task]["pets_curve"], goal),
+                      "sac_curve": trained[task]["sac_curve"],
+                      "pets_curve": trained[task]["pets_curve"]}
+      log(f"table 2, task {task}: samples to reach MPVIC's {goal:.3f}: SAC "
+          f"{table2[task]['SAC']}, PETS {table2[task]['PETS']}", flush=True)
+
   result = {"model": str(model_dir), "config": dataclasses.asdict(config),
             "returns": {f"{m}/{t}": r.tolist() for (m, t), r in returns.items()},
-            "pets_history": pets_history, "timings_s": timings,
+            "pets_history": trained["a"]["pets_history"],
+            "sac_curve": trained["a"]["sac_curve"], "table2": table2, "timings_s": timings,
             "relative_to_mpvic": {f"{m}/{t}": float(abs(returns[("MPVIC", t)].mean())
                                                     / abs(returns[(m, t)].mean()))
                                   for (m, t) in returns}}
   out_dir.mkdir(parents=True, exist_ok=True)
   (out_dir / "compare.json").write_text(json.dumps(result, indent=2))
-  (out_dir / "compare.md").write_text(_table(returns, result["relative_to_mpvic"], config.tasks))
+  (out_dir / "compare.md").write_text(_table(returns, result["relative_to_mpvic"], config.tasks)
+                                       + ("" if table2 is None else "\n" + _table2(table2)))
   _plot(returns, config.tasks, out_dir / "compare.png")
   return result
+
+
+def _train_baselines(task_config: tasks.TaskConfig, config: CompareConfig, ensemble,
+                     timings: dict, log) -> dict:
+  """SAC and PETS trained on one task: the SAC policy, PETS's ensemble and model, and each
+  one's learning curve as [(training samples, mean episode return)]: SAC's at its evaluations,
+  PETS's per round (the return of round i's episodes, planned with the model fitted on the
+  transitions of the rounds before; round 0, random stiffness, is left out)."""
+  ev, task = config.evaluate, task_config.task
+  start = time.perf_counter()
+  sac_config = baselines.SACConfig(
+      num_timesteps=config.sac_steps, num_envs=config.sac_envs,
+      batch_size=min(256, config.sac_envs * task_config.steps),
+      min_replay_size=min(1_000, config.sac_steps // 2), max_replay_size=max(config.sac_steps, 1),
+      num_evals=5, num_eval_envs=4, seed=ev.seed)
+  sac_curve = []
+
+  def sac_progress(step, metrics):
+    value = float(metrics.get("eval/episode_reward", np.nan))
+    sac_curve.append((int(step), value))
+    log(f"SAC on {task}, step {step}: eval return {value:.3f}", flush=True)
+
+  policy, _, _ = baselines.train_sac(task_config, sac_config, sac_progress)
+  timings[f"sac_train_{task}_s"] = time.perf_counter() - start
+  start = time.perf_counter()
+  pets_config = baselines.PETSConfig(
+      iterations=config.pets_iterations, trials=config.pets_trials,
+      ensemble=ensemble.config, cem_preset=ev.cem_preset, particles=ev.particles, seed=ev.seed)
+  pets_ensemble, pets_model, _, history = baselines.train_pets(
+      task_config, pets_config, lambda row: log(f"PETS on {task}: {row}", flush=True))
+  timings[f"pets_train_{task}_s"] = time.perf_counter() - start
+  pets_curve = [(history[i - 1]["transitions"], history[i]["return_mean"])
+                for i in range(1, len(history))]
+  return {"sac_policy": policy, "sac_curve": sac_curve, "pets_ensemble": pets_ensemble,
+          "pets_model": pets_model, "pets_history": history, "pets_curve": pets_curve}
+
+
+def samples_to_match(curve: list[tuple[int, float]], goal: float) -> int | None:
+  """The fewest training samples in ``curve`` [(samples, return)] whose return reaches ``goal``
+  (returns are negative costs: higher is better), or None when none does."""
+  reached = [samples for samples, value in curve if np.isfinite(value) and value >= goal]
+  return min(reached) if reached else None
+
+
+def _table2(table2: dict) -> str:
+  lines = ["| task | MPVIC (exploration, any task) | SAC to match MPVIC | PETS to match MPVIC |",
+           "|---|---:|---:|---:|"]
+  for task, row in table2.items():
+    curves = {m: max(s for s, _ in row[f"{m.lower()}_curve"]) if row[f"{m.lower()}_curve"]
+              else 0 for m in ("SAC", "PETS")}
+    cells = [f"{row[m]:,}" if row[m] is not None else f"> {curves[m]:,} (not reached)"
+             for m in ("SAC", "PETS")]
+    lines.append(f"| {task} | {row['MPVIC']:,} | {' | '.join(cells)} |")
+  return "\n".join(lines) + "\n"
 
 
 def _table(returns, relative, task_names) -> str:
@@ -177,13 +242,16 @@ def main(argv=None) -> int:
   p.add_argument("--particles", type=int, default=defaults.evaluate.particles,
                  help="TS-inf particles")
   p.add_argument("--seed", type=int, default=defaults.evaluate.seed, help="the one seed")
+  p.add_argument("--table2", action="store_true",
+                 help="also train SAC and PETS on each task and report the samples they need to "
+                      "match deep MPVIC there (the paper's Table 2)")
   p.add_argument("--out", default="runs/compare", help="output directory")
   args = p.parse_args(sys.argv[1:] if argv is None else argv)
   try:
     config = CompareConfig(
         tasks=tuple(args.tasks), sac_steps=args.sac_steps, sac_envs=args.sac_envs,
         pets_iterations=args.pets_iterations, pets_trials=args.pets_trials,
-        evaluate=evaluate.EvaluateConfig(trials=args.trials, cem_preset=args.cem_preset,
+        table2=args.table2, evaluate=evaluate.EvaluateConfig(trials=args.trials, cem_preset=args.cem_preset,
                                          particles=args.particles, duration=args.duration,
                                          seed=args.seed))
     result = compare(pathlib.Path(args.model), config, pathlib.Path(args.out))

@@ -12,7 +12,7 @@ TINY = ["--trials", "2", "--duration", "1.5", "--sac-steps", "400", "--sac-envs"
 
 def test_compare_writes_every_method_on_every_task(tiny_run, tmp_path):
   out = tmp_path / "cmp"
-  assert compare.main(["--model", str(tiny_run), "--out", str(out)] + TINY) == 0
+  assert compare.main(["--model", str(tiny_run), "--out", str(out), "--table2"] + TINY) == 0
   result = json.loads((out / "compare.json").read_text())
   for method in compare.METHODS:
     for task in compare.TASK_NAMES:
@@ -23,7 +23,23 @@ def test_compare_writes_every_method_on_every_task(tiny_run, tmp_path):
                                  / abs(returns.mean()), rtol=1e-6)
   assert [r["iteration"] for r in result["pets_history"]] == [0, 1]
   assert (out / "compare.png").stat().st_size > 0
-  assert (out / "compare.md").read_text().count("\n") == 5  # header, rule, 3 methods
+  table = (out / "compare.md").read_text()
+  assert table.count("\n") == 5 + 1 + 2 + 2  # header, rule, 3 methods; blank; Table 2: 2 + tasks
+  for task in compare.TASK_NAMES:  # Table 2: SAC and PETS also trained on b
+    row = result["table2"][task]
+    assert row["MPVIC"] == 4 * (4 + 1 * 2)  # the tiny run's exploration transitions
+    for method in ("SAC", "PETS"):
+      curve = row[f"{method.lower()}_curve"]
+      assert curve and row[method] == compare.samples_to_match(curve, row["mpvic_return"])
+  assert {"sac_train_a_s", "sac_train_b_s", "pets_train_b_s"} <= set(result["timings_s"])
+
+
+def test_samples_to_match_is_the_first_curve_point_at_or_above_the_goal():
+  curve = [(100, -9.0), (200, float("nan")), (300, -4.0), (400, -5.0), (500, -3.0)]
+  assert compare.samples_to_match(curve, -4.5) == 300
+  assert compare.samples_to_match(curve, -3.0) == 500
+  assert compare.samples_to_match(curve, -1.0) is None
+  assert compare.samples_to_match([], -1.0) is None
 
 
 def test_compare_rejects_a_missing_model_and_bad_counts(tmp_path, capsys):
