@@ -5,7 +5,7 @@
 Deep MPVIC plans with the exploration run's generalised model (never trained on a task). SAC
 (brax's own) and PETS (the same PE model and CEM, learnt from task a's episodes with task a's
 cost) are trained on task a only, then all three run the identical trials (same reset keys) of
-task a (α_R = 0.1) and the other tasks asked (default b): the transfer test. With ``--table2``
+task a (α_R = 0.1) and the other tasks asked (default b, c): the transfer test. With ``--table2``
 SAC and PETS are also trained on each other task asked, and the training samples each needs to
 reach deep MPVIC's mean return there are reported (the paper's Table 2; MPVIC's are the
 exploration run's, the same for every task). Writes into ``--out``: ``compare.json`` (every
@@ -33,7 +33,7 @@ from mpvic_jax._checks import require_positive_int
 from mpvic_jax.checkpoint import CheckpointError
 
 METHODS = ("MPVIC", "SAC", "PETS")
-TASK_NAMES = ("a", "b")  # the default tasks
+TASK_NAMES = ("a", "b", "c")  # the default tasks: the paper trains on a and transfers to b and c
 
 
 @dataclasses.dataclass(frozen=True)

@@ -6,7 +6,7 @@ import numpy as np
 
 from mpvic_jax import compare
 
-TINY = ["--trials", "2", "--duration", "1.5", "--sac-steps", "400", "--sac-envs", "4",
+TINY = ["--trials", "2", "--duration", "2.0", "--sac-steps", "400", "--sac-envs", "4",
         "--pets-iterations", "2", "--pets-trials", "4", "--cem-preset", "real_robot"]
 
 
@@ -24,14 +24,15 @@ def test_compare_writes_every_method_on_every_task(tiny_run, tmp_path):
   assert [r["iteration"] for r in result["pets_history"]] == [0, 1]
   assert (out / "compare.png").stat().st_size > 0
   table = (out / "compare.md").read_text()
-  assert table.count("\n") == 5 + 1 + 2 + 2  # header, rule, 3 methods; blank; Table 2: 2 + tasks
-  for task in compare.TASK_NAMES:  # Table 2: SAC and PETS also trained on b
+  tasks_run = len(compare.TASK_NAMES)
+  assert table.count("\n") == 5 + 1 + 2 + tasks_run  # 2 + 3 methods; blank; Table 2: 2 + tasks
+  for task in compare.TASK_NAMES:  # Table 2: SAC and PETS also trained on b and c
     row = result["table2"][task]
     assert row["MPVIC"] == 4 * (4 + 1 * 2)  # the tiny run's exploration transitions
     for method in ("SAC", "PETS"):
       curve = row[f"{method.lower()}_curve"]
       assert curve and row[method] == compare.samples_to_match(curve, row["mpvic_return"])
-  assert {"sac_train_a_s", "sac_train_b_s", "pets_train_b_s"} <= set(result["timings_s"])
+  assert {"sac_train_a_s", "sac_train_c_s", "pets_train_c_s"} <= set(result["timings_s"])
 
 
 def test_samples_to_match_is_the_first_curve_point_at_or_above_the_goal():
