@@ -83,7 +83,7 @@ def print_table(rows: list[dict], columns: list[tuple[str, str, str]]) -> None:
   """Prints ``rows`` with ``columns`` = [(key, header, format spec), ...]."""
   def cell(row, key, spec):
     value = row.get(key, "")
-    return "" if value == "" else format(value, spec)
+    return "" if value is None or value == "" else format(value, spec)
   widths = [max([len(header)] + [len(cell(r, key, spec)) for r in rows])
             for key, header, spec in columns]
   print("  ".join(f"{header:>{w}s}" for (_, header, _), w in zip(columns, widths)))

@@ -166,7 +166,9 @@ class Explorer:
     self.config, self.env = config, ImpedanceEnv(env_config)
     self.ensemble = ProbabilisticEnsemble(config.ensemble_config())
     ec = env_config
-    cem_config = cem_config_for(config.cem_preset, ec)
+    # Loops kept rolled: a batched plan's iteration is large, so unrolling (CEMConfig's choice
+    # on accelerators, for single-plan latency) only multiplies the chunk's compile time.
+    cem_config = dataclasses.replace(cem_config_for(config.cem_preset, ec), unroll=False)
     self.planner = mpc.MPVICPlanner(self.ensemble, mpc.exploration_cost,
                                     mpc.PlannerConfig(cem=cem_config, propagation="mean",
                                                       apply=config.apply))
@@ -212,11 +214,15 @@ def heldout_sets(env_config: EnvConfig, config: ExploreConfig) -> dict[str, dict
   stiffness: ``free_space`` (the excitation of model learning), ``task_a`` (task a's schedule,
   ``tasks.TaskEnv``, with a random phase per robot and axis and force from the first step) and
   ``task_c`` (task c pushing from the first step, its 1 s path shortened to fit the set). Each:
-  dict of (n, dim) arrays of FIELDS."""
+  dict of (n, dim) arrays of FIELDS.
+
+  Always simulated by MuJoCo's C engine (``backend='c'``), whatever the run's backend: the
+  reference physics in float64, so a seed gives the same held-out sets on every machine, and on
+  a GPU this avoids compiling three more MJX programs (~25 s each) for a few thousand steps."""
   n, steps = config.heldout_envs, config.heldout_steps
   key = jax.random.fold_in(jax.random.PRNGKey(config.seed), 1_000_003)
   k_free, k_task, k_kfree, k_ktask = jax.random.split(key, 4)
-  ec = env_config
+  ec = dataclasses.replace(env_config, backend="c")
   stiffness = lambda k: jax.random.uniform(k, (steps, n, 3), minval=ec.stiffness_min,
                                            maxval=ec.stiffness_max)
   free_env = ImpedanceEnv(dataclasses.replace(ec, num_envs=n))

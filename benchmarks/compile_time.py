@@ -1,0 +1,123 @@
+"""Compile time and run time of each jitted piece of the main job (``python -m mpvic_jax.explore``).
+
+On a GPU the main job at its default scale is dominated by XLA compilation, so this reports, for
+the backend's default ``ExploreConfig`` (or the sizes given), every program the job compiles:
+the random-trial chunk (env rollout), the curiosity chunk (batched exploration plan + env step,
+scanned), the batched exploration plan alone, one training epoch and the holdout scoring at the
+first fit's size, and one single tracking plan (the evaluation planner, simulation preset,
+TS-inf P = 5). Compile = ``jit(...).lower(...).compile()`` wall time; run = median of
+``--repeats`` calls after a warm-up. ``--unroll`` chooses how the CEM loops are compiled.
+Run it twice with ``JAX_COMPILATION_CACHE_DIR`` set to see the persistent cache's effect.
+
+Prints a table, then one JSON line.
+  python benchmarks/compile_time.py
+  python benchmarks/compile_time.py --unroll false --num-envs 4096
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import time
+
+import mpvic_jax  # noqa: F401  (XLA flags first)
+
+import jax
+import jax.numpy as jnp
+
+from mpvic_jax import buffer as buffer_lib
+from mpvic_jax import cem, explore, mpc
+from mpvic_jax.benchmarking import compile_timed, device_info, print_table, time_calls
+from mpvic_jax.env import EnvConfig
+
+UNROLL = {"auto": None, "true": True, "false": False}
+
+
+def main():
+  defaults = explore.ExploreConfig.default_for(jax.default_backend())
+  parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+  parser.add_argument("--num-envs", type=int, default=defaults.num_envs)
+  parser.add_argument("--chunk-steps", type=int, default=defaults.chunk_steps)
+  parser.add_argument("--unroll", default="auto", choices=list(UNROLL),
+                      help="CEM iteration/horizon loops: auto (unrolled on accelerators)")
+  parser.add_argument("--repeats", type=int, default=5)
+  args = parser.parse_args()
+  if args.repeats < 1:
+    parser.error("--repeats must be >= 1")
+  try:
+    config = dataclasses.replace(defaults, num_envs=args.num_envs, chunk_steps=args.chunk_steps,
+                                 initial_steps=args.chunk_steps, round_steps=args.chunk_steps)
+  except ValueError as err:
+    parser.error(str(err))
+  unroll = UNROLL[args.unroll]
+  env_config = EnvConfig(num_envs=config.num_envs)
+  explorer = explore.Explorer(config, env_config)
+  explorer.planner = mpc.MPVICPlanner(  # before the chunk is first traced
+      explorer.ensemble, mpc.exploration_cost,
+      dataclasses.replace(explorer.planner.config, cem=dataclasses.replace(
+          explorer.planner.config.cem, unroll=unroll)))
+  env, ensemble, planner = explorer.env, explorer.ensemble, explorer.planner
+  keys = jax.random.split(jax.random.PRNGKey(0), 8)
+  model = ensemble.init(keys[0])
+  env_state = env.reset_batch(keys[1], config.num_envs)
+  plan_state = jax.tree.map(lambda a: jnp.broadcast_to(a, (config.num_envs, *a.shape)),
+                            planner.init())
+  buf = buffer_lib.create(4 * config.num_envs * config.chunk_steps)
+  rows = []
+
+  def measure(what, fn, *fargs):
+    compiled, compile_s = compile_timed(fn, *fargs)
+    timing = time_calls(compiled, fargs, args.repeats)
+    rows.append({"what": what, "compile_s": compile_s, "run_ms": 1e3 * timing["median_s"]})
+    print(rows[-1], flush=True)
+    return compiled(*fargs)
+
+  start = time.perf_counter()
+  explore.heldout_sets(env_config, config)
+  rows.append({"what": "held-out sets (compile + run, all)", "compile_s": None,
+               "run_ms": 1e3 * (time.perf_counter() - start)})
+  print(rows[-1], flush=True)
+  _, buf_filled, _ = measure("random-trial chunk (env rollout)", explorer.random_chunk,
+                             env_state, buf, keys[2])
+  measure("curiosity chunk (plan_batch + env step, scanned)", explorer.curious_chunk,
+          model, env_state, plan_state, buf, keys[3])
+  cost_params = mpc.ExplorationCostParams(output_scale=model.normaliser.target_std ** 2)
+  measure("exploration plan_batch alone", planner.plan_batch, model, plan_state, env_state.obs,
+          env_state.force, env_state.target, cost_params, keys[4])
+  measure("env step_batch alone", env.step_batch, env_state,
+          jnp.full((config.num_envs, 3), 500.0, jnp.float32))
+
+  data = buffer_lib.to_dataset(buf_filled)
+  n_train = len(data.inputs) - max(1, math.ceil(ensemble.config.holdout_fraction *
+                                                len(data.inputs)))
+  train = jax.tree.map(lambda a: a[:n_train], data)
+  hold = jax.tree.map(lambda a: a[n_train:], data)
+  bootstrap = ensemble.bootstrap_indices(keys[5], n_train)
+  measure(f"train epoch ({n_train} rows)", ensemble.train_epoch, model, train, bootstrap,
+          keys[6])
+  measure(f"holdout scoring ({len(hold.inputs)} rows)", ensemble.evaluate, model, hold)
+
+  tracking = mpc.MPVICPlanner(ensemble, mpc.tracking_cost, mpc.PlannerConfig(
+      cem=dataclasses.replace(explore.cem_config_for("simulation", env_config), unroll=unroll),
+      particles=5))
+  measure("single tracking plan (simulation preset, P = 5)", tracking.plan, model,
+          tracking.init(), env_state.obs[0], env_state.force[0], env_state.target[0],
+          mpc.TrackingCostParams(), keys[7])
+
+  info = device_info()
+  print(f"\nDevice: {info['device']} ({info['platform']}), jax {info['jax']}; "
+        f"{config.num_envs} robots, chunk {config.chunk_steps} steps, model "
+        f"{config.num_members} x {config.hidden_sizes}, CEM {config.cem_preset}, unroll "
+        f"{args.unroll} (-> {cem.CEMConfig(unroll=unroll).unroll_loops})")
+  print_table(rows, [("what", "what", "s"), ("compile_s", "compile s", ".1f"),
+                     ("run_ms", "run ms", ".1f")])
+  total = sum(r["compile_s"] for r in rows if r["compile_s"] is not None)
+  print(json.dumps({"benchmark": "compile_time", **info, "unroll": args.unroll,
+                    "config": dataclasses.asdict(config), "rows": rows,
+                    "compile_s_total": total}))
+
+
+if __name__ == "__main__":
+  main()
