@@ -11,6 +11,14 @@ same PE model and CEM planner as deep MPVIC, but the model learns from episodes 
 itself with the task's cost: a first round under uniformly random stiffness, then rounds of
 (fit -> deep-MPVIC episodes with the current model), every transition kept.
 
+Checkpoints: ``train_sac(..., checkpoint_dir=D)`` has brax save the policy (and observation
+normaliser) in ``D/<step>`` at every evaluation (brax's own orbax checkpoints); ``load_sac_policy(D)``
+reads the latest back. brax's checkpoints hold no Q networks, optimiser states or replay buffer,
+so an interrupted SAC run cannot continue where it stopped: callers restart it (same seed, same
+result). ``train_pets(..., checkpoint_dir=D)`` saves the model, its optimiser state and every
+transition after each round (``checkpoint.Checkpointer``) and, called again with the same ``D``
+and settings, continues after the last complete round: the result equals an uninterrupted run's.
+
 brax 0.14.2 (the newest) still calls ``jax.device_put_replicated``, which JAX removed;
 ``_install_jax_compat`` puts back an equivalent (replicate along a new leading device axis) before
 brax is used.
@@ -19,7 +27,11 @@ brax is used.
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
+import os
+import pathlib
+import time
 from typing import Callable
 
 import jax
@@ -28,6 +40,7 @@ import jax.numpy as jnp
 from mpvic_jax import buffer as buffer_lib
 from mpvic_jax import evaluate, tasks
 from mpvic_jax._checks import require_float, require_nonnegative_int, require_positive_int
+from mpvic_jax.checkpoint import Checkpointer, CheckpointError
 from mpvic_jax.ensemble import EnsembleConfig, ProbabilisticEnsemble
 from mpvic_jax.env import Transition
 from mpvic_jax.explore import check_cem_preset
@@ -87,10 +100,12 @@ class SACConfig:
 
 
 def train_sac(task_config: tasks.TaskConfig, config: SACConfig = SACConfig(),
-              progress_fn: Callable[[int, dict], None] = lambda step, metrics: None):
+              progress_fn: Callable[[int, dict], None] = lambda step, metrics: None,
+              checkpoint_dir: str | os.PathLike | None = None):
   """Trains brax's SAC on the task. Returns (policy, params, metrics): ``policy(obs (..., 12),
   key) -> action (..., 3)`` in [-1, 1] (deterministic: the tanh of the mean), brax's params and
-  its last metrics. ``progress_fn(step, metrics)`` is called at each evaluation."""
+  its last metrics. ``progress_fn(step, metrics)`` is called at each evaluation; with
+  ``checkpoint_dir`` brax saves the policy there at each evaluation (``load_sac_policy``)."""
   _install_jax_compat()
   from brax.training.agents.sac import train as sac_train  # pylint: disable=import-outside-toplevel
   env = tasks.TaskEnv(task_config)
@@ -101,9 +116,28 @@ def train_sac(task_config: tasks.TaskConfig, config: SACConfig = SACConfig(),
       max_replay_size=config.max_replay_size, learning_rate=config.learning_rate,
       discounting=config.discounting, reward_scaling=config.reward_scaling,
       grad_updates_per_step=config.grad_updates_per_step, num_evals=config.num_evals,
-      seed=config.seed, deterministic_eval=True, progress_fn=progress_fn)
+      seed=config.seed, deterministic_eval=True, progress_fn=progress_fn,
+      checkpoint_logdir=None if checkpoint_dir is None else str(pathlib.Path(checkpoint_dir).absolute()))
   inference = make_policy(params, deterministic=True)
   return (lambda obs, key: inference(obs, key)[0]), params, metrics
+
+
+def load_sac_policy(checkpoint_dir: str | os.PathLike):
+  """The deterministic policy ``policy(obs, key) -> action`` of the latest SAC checkpoint that
+  ``train_sac(..., checkpoint_dir)`` wrote (brax's ``load_policy``). Raises ``CheckpointError``
+  when there is none or it cannot be read."""
+  _install_jax_compat()
+  from brax.training.agents.sac import checkpoint as sac_checkpoint  # pylint: disable=import-outside-toplevel
+  directory = pathlib.Path(checkpoint_dir)
+  steps = sorted(p for p in directory.iterdir() if p.name.isdigit()) if directory.is_dir() else []
+  if not steps:
+    raise CheckpointError(f"no SAC checkpoint in {directory}")
+  try:
+    inference = sac_checkpoint.load_policy(steps[-1].absolute(), deterministic=True)
+  except Exception as err:  # orbax/tensorstore raise many types for damaged files
+    raise CheckpointError(f"SAC checkpoint {steps[-1]} is unreadable "
+                          f"({type(err).__name__}: {str(err)[:300]})") from err
+  return lambda obs, key: inference(obs, key)[0]
 
 
 def run_policy(task_env: tasks.TaskEnv, policy, trials: int, key: jax.Array) -> dict[str, jax.Array]:
@@ -167,9 +201,13 @@ def episode_transitions(task_env: tasks.TaskEnv, out: dict, key: jax.Array,
 
 
 def train_pets(task_config: tasks.TaskConfig, config: PETSConfig = PETSConfig(),
-               progress_fn: Callable[[dict], None] = lambda row: None):
+               progress_fn: Callable[[dict], None] = lambda row: None,
+               checkpoint_dir: str | os.PathLike | None = None):
   """PETS on one task. Returns (ensemble, model state, planner, history rows): each row holds the
-  round, its mean episode return, the transitions kept so far and the fit's epochs."""
+  round, its mean episode return, the transitions kept so far, the fit's epochs and the round's
+  wall time (s). With ``checkpoint_dir`` every round is checkpointed and a later call with the
+  same directory and settings continues after the last complete one (``progress_fn`` is called
+  only for the rounds it runs); other settings raise ``ValueError``."""
   first = config.trials * task_config.steps
   training = first - math.ceil(config.ensemble.holdout_fraction * first)
   if training < config.ensemble.batch_size:
@@ -190,15 +228,37 @@ def train_pets(task_config: tasks.TaskConfig, config: PETSConfig = PETSConfig(),
       b, episode_transitions(task_env, out, k, trials)))
   root = jax.random.PRNGKey(config.seed)
   model_state = ensemble.init(jax.random.fold_in(root, 0))
-  history = []
-  for it in range(config.iterations):
+  history, ckpt = [], None
+  settings = json.loads(json.dumps({"pets": dataclasses.asdict(config),
+                                    "task": dataclasses.asdict(task_config)}, default=str))
+  if checkpoint_dir is not None:
+    settings_path = pathlib.Path(checkpoint_dir) / "settings.json"
+    if settings_path.exists():  # checked before any array is read: shapes may differ
+      saved = json.loads(settings_path.read_text())
+      diff = sorted(f"{part}.{k}" for part in settings for k in settings[part]
+                    if saved.get(part, {}).get(k) != settings[part][k])
+      if diff:
+        raise ValueError(f"{checkpoint_dir} holds a PETS run with other settings {diff}; "
+                         f"use another directory")
+    ckpt = Checkpointer(checkpoint_dir, max_to_keep=2)
+    settings_path.write_text(json.dumps(settings, indent=2))
+    if ckpt.latest_step() is not None:
+      (model_state, buf), saved = ckpt.restore((model_state, buf))
+      history = saved["history"]
+  for it in range(len(history), config.iterations):
+    start = time.perf_counter()
     key = jax.random.fold_in(root, it + 1)
     out = run_random(key) if it == 0 else run_planned(model_state, key)
     buf = append(buf, out, key)
     model_state, fit = ensemble.fit(model_state, buffer_lib.to_dataset(buf),
                                     jax.random.fold_in(key, 7))
     row = {"iteration": it, "return_mean": float(jnp.mean(jnp.sum(out["reward"], axis=0))),
-           "transitions": int(buf.size), "rejected": int(buf.rejected), "epochs": fit["epochs"]}
+           "transitions": int(buf.size), "rejected": int(buf.rejected), "epochs": fit["epochs"],
+           "wall_s": time.perf_counter() - start}
     history.append(row)
+    if ckpt is not None:
+      ckpt.save(it, (model_state, buf), {"history": history})
     progress_fn(row)
+  if ckpt is not None:
+    ckpt.close()
   return ensemble, model_state, planner, history

@@ -12,6 +12,13 @@ exploration run's, the same for every task). Writes into ``--out``: ``compare.js
 return, the training curves), ``compare.md`` (a table of mean ± std returns and each method's
 return relative to deep MPVIC's: |R_MPVIC| / |R|, 1 = as good, < 1 worse; and the Table 2
 analogue) and ``compare.png`` (bars).
+
+Resume: ``--out`` also keeps ``settings.json``, ``progress.json`` (every evaluation's returns as
+it finishes) and ``training/<task>/`` (SAC: brax's policy checkpoints and ``sac_done.json`` once
+a training finished; PETS: a checkpoint per round). ``--resume`` continues a killed comparison
+with the same settings: finished evaluations and trainings are reloaded, PETS continues after its
+last complete round, and a SAC training that was cut short restarts (brax's checkpoints hold only
+the policy, not the Q networks or the replay buffer), so the numbers equal an uninterrupted run's.
 """
 
 from __future__ import annotations
@@ -19,7 +26,9 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import os
 import pathlib
+import shutil
 import sys
 import time
 
@@ -67,16 +76,22 @@ class CompareConfig:
 
 
 def compare(model_dir: pathlib.Path, config: CompareConfig, out_dir: pathlib.Path,
-            progress: bool = True) -> dict:
-  """Trains the baselines on task a, runs all methods on ``config.tasks``; returns the results."""
+            progress: bool = True, resume: bool = False) -> dict:
+  """Trains the baselines on task a, runs all methods on ``config.tasks``; returns the results.
+
+  ``resume``: continue the comparison in ``out_dir`` (see the module doc). Raises ``ValueError``
+  if ``out_dir`` holds a comparison and ``resume`` is off, or one with other settings."""
   ensemble, model_state, meta = explore.load_model(model_dir)
+  done = _prepare_out(out_dir, {"model": str(model_dir), "config": dataclasses.asdict(config)},
+                      resume)
   env_config = dataclasses.replace(meta["env_config"], num_envs=1, backend="auto")
   ev = config.evaluate
   task_configs = {t: tasks.TaskConfig(task=t, duration=ev.duration, env=env_config)
                   for t in dict.fromkeys(("a",) + config.tasks)}
   log = print if progress else (lambda *a, **k: None)
-  timings = {}
-  trained = {"a": _train_baselines(task_configs["a"], config, ensemble, timings, log)}
+  timings = done["timings_s"]
+  trained = {"a": _train_baselines(task_configs["a"], config, ensemble, timings, log,
+                                   out_dir / "training" / "a")}
   policy = trained["a"]["sac_policy"]
   pets_ensemble, pets_model = trained["a"]["pets_ensemble"], trained["a"]["pets_model"]
 
@@ -92,10 +107,17 @@ def compare(model_dir: pathlib.Path, config: CompareConfig, out_dir: pathlib.Pat
         "PETS": lambda: evaluate.run_variant(pets_ensemble, pets_model, task_env, ev, k,
                                              f"PETS {task}", progress)[0]}
     for method, run in runs.items():
+      if f"{method}/{task}" in done["returns"]:
+        returns[(method, task)] = np.asarray(done["returns"][f"{method}/{task}"])
+        log(f"{method} on task {task}: evaluated before, return "
+            f"{returns[(method, task)].mean():.3f}", flush=True)
+        continue
       start = time.perf_counter()
       out = jax.tree.map(np.asarray, run())
       returns[(method, task)] = out["reward"].sum(axis=0)
       timings[f"{method}_{task}_s"] = time.perf_counter() - start
+      done["returns"][f"{method}/{task}"] = returns[(method, task)].tolist()
+      _write_json(out_dir / "progress.json", done)
       log(f"{method} on task {task}: return {returns[(method, task)].mean():.3f} ± "
           f"{returns[(method, task)].std():.3f} ({timings[f'{method}_{task}_s']:.0f} s)",
           flush=True)
@@ -108,7 +130,8 @@ def compare(model_dir: pathlib.Path, config: CompareConfig, out_dir: pathlib.Pat
     table2 = {}
     for task in config.tasks:
       if task not in trained:
-        trained[task] = _train_baselines(task_configs[task], config, ensemble, timings, log)
+        trained[task] = _train_baselines(task_configs[task], config, ensemble, timings, log,
+                                         out_dir / "training" / task)
       goal = float(returns[("MPVIC", task)].mean())
       table2[task] = {"mpvic_return": goal, "MPVIC": mpvic_samples,
                       "SAC": samples_to_match(trained[task]["sac_curve"], goal),
@@ -125,21 +148,54 @@ def compare(model_dir: pathlib.Path, config: CompareConfig, out_dir: pathlib.Pat
             "relative_to_mpvic": {f"{m}/{t}": float(abs(returns[("MPVIC", t)].mean())
                                                     / abs(returns[(m, t)].mean()))
                                   for (m, t) in returns}}
-  out_dir.mkdir(parents=True, exist_ok=True)
-  (out_dir / "compare.json").write_text(json.dumps(result, indent=2))
+  _write_json(out_dir / "compare.json", result)
   (out_dir / "compare.md").write_text(_table(returns, result["relative_to_mpvic"], config.tasks)
                                        + ("" if table2 is None else "\n" + _table2(table2)))
   _plot(returns, config.tasks, out_dir / "compare.png")
   return result
 
 
+def _prepare_out(out_dir: pathlib.Path, settings: dict, resume: bool) -> dict:
+  """Creates ``out_dir`` for a new comparison, or checks a resumed one's settings; returns what
+  was done before: {"returns": {"METHOD/task": [...]}, "timings_s": {...}}."""
+  settings = json.loads(json.dumps(settings, default=str))
+  path = out_dir / "settings.json"
+  if path.exists():
+    if not resume:
+      raise ValueError(f"--out {out_dir} already holds a comparison; pass --resume to continue "
+                       f"it or choose another directory")
+    saved = json.loads(path.read_text())
+    diff = sorted({k for k in {**saved, **settings} if saved.get(k) != settings.get(k)}
+                  | {f"config.{k}" for k in settings["config"]
+                     if saved.get("config", {}).get(k) != settings["config"][k]})
+    if diff:
+      raise ValueError(f"--resume with settings that differ from {path}: {diff}")
+    progress = out_dir / "progress.json"
+    return json.loads(progress.read_text()) if progress.exists() else {"returns": {},
+                                                                        "timings_s": {}}
+  try:
+    out_dir.mkdir(parents=True, exist_ok=True)
+    _write_json(path, settings)
+  except OSError as err:
+    raise ValueError(f"--out {out_dir} is not writable: {err}") from err
+  return {"returns": {}, "timings_s": {}}
+
+
+def _write_json(path: pathlib.Path, value) -> None:
+  tmp = path.with_suffix(".tmp")
+  tmp.write_text(json.dumps(value, indent=2))
+  os.replace(tmp, path)  # never a half-written file under the final name
+
+
 def _train_baselines(task_config: tasks.TaskConfig, config: CompareConfig, ensemble,
-                     timings: dict, log) -> dict:
+                     timings: dict, log, directory: pathlib.Path) -> dict:
   """SAC and PETS trained on one task: the SAC policy, PETS's ensemble and model, and each
   one's learning curve as [(training samples, mean episode return)]: SAC's at its evaluations,
   PETS's per round (the return of round i's episodes, planned with the model fitted on the
-  transitions of the rounds before; round 0, random stiffness, is left out)."""
+  transitions of the rounds before; round 0, random stiffness, is left out). Checkpoints go to
+  ``directory``; what finished there before is reloaded (see the module doc)."""
   ev, task = config.evaluate, task_config.task
+  sac_dir, sac_done = directory / "sac", directory / "sac_done.json"
   start = time.perf_counter()
   sac_config = baselines.SACConfig(
       num_timesteps=config.sac_steps, num_envs=config.sac_envs,
@@ -153,15 +209,24 @@ def _train_baselines(task_config: tasks.TaskConfig, config: CompareConfig, ensem
     sac_curve.append((int(step), value))
     log(f"SAC on {task}, step {step}: eval return {value:.3f}", flush=True)
 
-  policy, _, _ = baselines.train_sac(task_config, sac_config, sac_progress)
-  timings[f"sac_train_{task}_s"] = time.perf_counter() - start
-  start = time.perf_counter()
+  if sac_done.exists():
+    record = json.loads(sac_done.read_text())
+    policy, sac_curve = baselines.load_sac_policy(sac_dir), [tuple(p) for p in record["curve"]]
+    timings[f"sac_train_{task}_s"] = record["train_s"]
+    log(f"SAC on {task}: trained before ({sac_curve[-1][0]} steps), reloaded", flush=True)
+  else:
+    if sac_dir.exists():  # cut short: brax cannot continue it, so it starts again
+      shutil.rmtree(sac_dir)
+    policy, _, _ = baselines.train_sac(task_config, sac_config, sac_progress, sac_dir)
+    timings[f"sac_train_{task}_s"] = time.perf_counter() - start
+    _write_json(sac_done, {"curve": sac_curve, "train_s": timings[f"sac_train_{task}_s"]})
   pets_config = baselines.PETSConfig(
       iterations=config.pets_iterations, trials=config.pets_trials,
       ensemble=ensemble.config, cem_preset=ev.cem_preset, particles=ev.particles, seed=ev.seed)
   pets_ensemble, pets_model, _, history = baselines.train_pets(
-      task_config, pets_config, lambda row: log(f"PETS on {task}: {row}", flush=True))
-  timings[f"pets_train_{task}_s"] = time.perf_counter() - start
+      task_config, pets_config, lambda row: log(f"PETS on {task}: {row}", flush=True),
+      directory / "pets")
+  timings[f"pets_train_{task}_s"] = sum(row["wall_s"] for row in history)
   pets_curve = [(history[i - 1]["transitions"], history[i]["return_mean"])
                 for i in range(1, len(history))]
   return {"sac_policy": policy, "sac_curve": sac_curve, "pets_ensemble": pets_ensemble,
@@ -246,6 +311,8 @@ def main(argv=None) -> int:
                  help="also train SAC and PETS on each task and report the samples they need to "
                       "match deep MPVIC there (the paper's Table 2)")
   p.add_argument("--out", default="runs/compare", help="output directory")
+  p.add_argument("--resume", action="store_true",
+                 help="continue the comparison in --out (same settings) after a kill")
   args = p.parse_args(sys.argv[1:] if argv is None else argv)
   try:
     config = CompareConfig(
@@ -254,7 +321,8 @@ def main(argv=None) -> int:
         table2=args.table2, evaluate=evaluate.EvaluateConfig(trials=args.trials, cem_preset=args.cem_preset,
                                          particles=args.particles, duration=args.duration,
                                          seed=args.seed))
-    result = compare(pathlib.Path(args.model), config, pathlib.Path(args.out))
+    result = compare(pathlib.Path(args.model), config, pathlib.Path(args.out),
+                     resume=args.resume)
   except (FileNotFoundError, ValueError, CheckpointError) as err:
     print(f"error: {err}", file=sys.stderr)
     return 2

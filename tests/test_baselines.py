@@ -1,11 +1,14 @@
 """brax's SAC on a task env, tiny: it trains, its policy runs on the very trials MPVIC runs, and
 bad settings are rejected."""
 
+import dataclasses
+
 import jax
 import numpy as np
 import pytest
 
 from mpvic_jax import analytic, baselines, cem, evaluate, mpc, tasks
+from mpvic_jax.checkpoint import CheckpointError
 from mpvic_jax.ensemble import EnsembleConfig
 from mpvic_jax.env import EnvConfig
 
@@ -15,20 +18,33 @@ TINY = baselines.SACConfig(num_timesteps=400, num_envs=4, batch_size=32, min_rep
 
 
 @pytest.fixture(scope="module")
-def trained():
-  seen = []
-  policy, _, metrics = baselines.train_sac(TASK, TINY, lambda step, m: seen.append(step))
-  return policy, metrics, seen
+def trained(tmp_path_factory):
+  seen, directory = [], tmp_path_factory.mktemp("sac") / "ckpt"
+  policy, _, metrics = baselines.train_sac(TASK, TINY, lambda step, m: seen.append(step),
+                                           checkpoint_dir=directory)
+  return policy, metrics, seen, directory
 
 
 def test_sac_trains_and_reports_progress(trained):
-  _, metrics, seen = trained
+  _, metrics, seen, _ = trained
   assert seen[0] == 0 and seen[-1] >= TINY.num_timesteps
   assert np.isfinite(float(metrics["eval/episode_reward"]))
 
 
+def test_sac_checkpoint_reloads_the_trained_policy(trained, tmp_path):
+  policy, _, _, directory = trained
+  obs = jax.random.normal(jax.random.PRNGKey(3), (16, 12))
+  key = jax.random.PRNGKey(4)
+  expected = np.asarray(policy(obs, key))
+  assert np.abs(expected).max() > 0  # a trained, non-trivial policy
+  np.testing.assert_array_equal(np.asarray(baselines.load_sac_policy(directory)(obs, key)),
+                                expected)
+  with pytest.raises(CheckpointError, match="no SAC checkpoint"):
+    baselines.load_sac_policy(tmp_path)
+
+
 def test_sac_policy_runs_on_mpvics_trials(trained):
-  policy, _, _ = trained
+  policy, _, _, _ = trained
   env = tasks.TaskEnv(TASK)
   key = jax.random.PRNGKey(7)
   sac_out = jax.tree.map(np.asarray, jax.jit(
@@ -59,9 +75,14 @@ PETS = baselines.PETSConfig(iterations=2, trials=2, cem_preset="real_robot", par
                                                     max_epochs=2, batch_size=8))
 
 
-def test_pets_learns_from_task_episodes_and_transfers_end_to_end():
+@pytest.fixture(scope="module")
+def pets_run():
   rows = []
-  ensemble, model, planner, history = baselines.train_pets(TASK, PETS, rows.append)
+  return (*baselines.train_pets(TASK, PETS, rows.append), rows)
+
+
+def test_pets_learns_from_task_episodes_and_transfers_end_to_end(pets_run):
+  ensemble, model, planner, history, rows = pets_run
   assert rows == history and [r["iteration"] for r in rows] == [0, 1]
   per_round = 2 * TASK.steps  # trials x steps, all valid unless a robot diverged
   assert [r["transitions"] + r["rejected"] for r in rows] == [per_round, 2 * per_round]
@@ -71,6 +92,30 @@ def test_pets_learns_from_task_episodes_and_transfers_end_to_end():
   out = jax.jit(lambda k: tasks.run_mpvic(tasks.TaskEnv(task_b), planner, model,
                                           task_b.cost_params(), 2, k))(jax.random.PRNGKey(1))
   assert np.isfinite(np.asarray(out["reward"])).all()
+
+
+class Killed(Exception):
+  pass
+
+
+def test_pets_killed_after_a_round_resumes_to_the_uninterrupted_result(pets_run, tmp_path):
+  _, model, _, history, _ = pets_run
+
+  def kill(row):
+    raise Killed  # after round 0's checkpoint, as a kill between rounds would
+  with pytest.raises(Killed):
+    baselines.train_pets(TASK, PETS, kill, checkpoint_dir=tmp_path)
+  rows = []
+  _, resumed, _, resumed_history = baselines.train_pets(TASK, PETS, rows.append,
+                                                        checkpoint_dir=tmp_path)
+  assert [r["iteration"] for r in rows] == [1]  # round 0 was not run again
+  drop_time = lambda hist: [{k: v for k, v in r.items() if k != "wall_s"} for r in hist]
+  assert drop_time(resumed_history) == drop_time(history)
+  for got, want in zip(jax.tree.leaves(resumed.params), jax.tree.leaves(model.params)):
+    np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
+  other = dataclasses.replace(PETS, trials=3)
+  with pytest.raises(ValueError, match="pets.trials"):
+    baselines.train_pets(TASK, other, checkpoint_dir=tmp_path)
 
 
 def test_episode_transitions_chain_the_observations():

@@ -1,8 +1,10 @@
 """``python -m mpvic_jax.compare`` end to end on the tiny exploration run (tiny SAC and PETS)."""
 
 import json
+import shutil
 
 import numpy as np
+import pytest
 
 from mpvic_jax import compare
 
@@ -10,9 +12,15 @@ TINY = ["--trials", "2", "--duration", "2.0", "--sac-steps", "400", "--sac-envs"
         "--pets-iterations", "2", "--pets-trials", "4", "--cem-preset", "real_robot"]
 
 
-def test_compare_writes_every_method_on_every_task(tiny_run, tmp_path):
-  out = tmp_path / "cmp"
+@pytest.fixture(scope="module")
+def compared(tiny_run, tmp_path_factory):
+  out = tmp_path_factory.mktemp("compare") / "cmp"
   assert compare.main(["--model", str(tiny_run), "--out", str(out), "--table2"] + TINY) == 0
+  return out
+
+
+def test_compare_writes_every_method_on_every_task(compared):
+  out = compared
   result = json.loads((out / "compare.json").read_text())
   for method in compare.METHODS:
     for task in compare.TASK_NAMES:
@@ -33,6 +41,32 @@ def test_compare_writes_every_method_on_every_task(tiny_run, tmp_path):
       curve = row[f"{method.lower()}_curve"]
       assert curve and row[method] == compare.samples_to_match(curve, row["mpvic_return"])
   assert {"sac_train_a_s", "sac_train_c_s", "pets_train_c_s"} <= set(result["timings_s"])
+
+
+def test_compare_resumes_a_cut_short_run_to_the_same_numbers(compared, tiny_run, tmp_path,
+                                                             capsys):
+  out = tmp_path / "cmp"
+  shutil.copytree(compared, out)
+  args = ["--model", str(tiny_run), "--out", str(out), "--table2"] + TINY
+  assert compare.main(args) == 2  # a finished comparison is not overwritten without --resume
+  assert "--resume" in capsys.readouterr().err
+  before = json.loads((out / "compare.json").read_text())
+  # as if killed during SAC's training on b, before SAC and PETS were evaluated on c
+  progress = json.loads((out / "progress.json").read_text())
+  for name in ("SAC/c", "PETS/c"):
+    del progress["returns"][name]
+  (out / "progress.json").write_text(json.dumps(progress))
+  (out / "training" / "b" / "sac_done.json").unlink()
+  (out / "compare.json").unlink()
+  assert compare.main(args + ["--resume"]) == 0
+  log = capsys.readouterr().out
+  assert "MPVIC on task c: evaluated before" in log and "SAC on a: trained before" in log
+  assert "SAC on b, step 0" in log  # trained again from the start
+  after = json.loads((out / "compare.json").read_text())
+  assert after["returns"] == before["returns"]
+  assert after["table2"]["b"]["sac_curve"] == before["table2"]["b"]["sac_curve"]
+  assert compare.main(args + ["--trials", "3", "--resume"]) == 2
+  assert "config.evaluate" in capsys.readouterr().err
 
 
 def test_samples_to_match_is_the_first_curve_point_at_or_above_the_goal():
