@@ -46,6 +46,11 @@ class EnvConfig:
     force_range: excitation force bound, N (force ~ U[-r, r]^3).
     target_range: excitation target bound around home, m.
     excitation: resample force and target after every step (model learning).
+    rest_start, rest_stay: quiet phases of the excitation: after an excited step the next one is
+      quiet (no force, target at home) with probability ``rest_start``; after a quiet step it
+      stays quiet with probability ``rest_stay`` (phases of 1 / (1 - rest_stay) steps on
+      average). The paper's excitation has none (0, 0): its data then hold almost no robot at
+      rest, where the tasks start.
     backend: 'auto' (C engine on CPU, MJX elsewhere), 'mjx' or 'c'.
     sense_contact_force: report, in ``Transition.force`` (mean over the step's VIC updates), the
       applied force plus the force that contacts and equality constraints exert on the TCP,
@@ -70,6 +75,8 @@ class EnvConfig:
   force_range: float = 20.0
   target_range: float = 0.1
   excitation: bool = True
+  rest_start: float = 0.0
+  rest_stay: float = 0.0
   backend: str = "auto"
   sense_contact_force: bool = False
   solver_iterations: int = 1
@@ -87,6 +94,8 @@ class EnvConfig:
     _ratio("env_dt", self.env_dt, "control_dt", self.control_dt)
     for name in ("stiffness_min", "stiffness_max", "force_range", "target_range"):
       require_float(name, getattr(self, name), 0.0)
+    require_float("rest_start", self.rest_start, 0.0, 1.0)
+    require_float("rest_stay", self.rest_stay, 0.0, 0.99)
     if self.stiffness_min > self.stiffness_max:
       raise ValueError(f"stiffness_min={self.stiffness_min} must be <= "
                        f"stiffness_max={self.stiffness_max}")
@@ -205,13 +214,19 @@ class ImpedanceEnv:
     clean = jnp.where(finite, stiffness, cfg.stiffness_min)
     return jnp.clip(clean, cfg.stiffness_min, cfg.stiffness_max), ~jnp.all(finite)
 
-  def _sample_command(self, key: jax.Array) -> tuple[jax.Array, jax.Array]:
+  def _sample_command(self, key: jax.Array, quiet_now: jax.Array | bool = False
+                      ) -> tuple[jax.Array, jax.Array]:
+    """The next step's (force, target): uniform, or zeros in a quiet phase (``rest_start``,
+    ``rest_stay``; ``quiet_now``: this step was quiet)."""
     cfg = self.config
     k_force, k_target = jax.random.split(key)
     force = jax.random.uniform(k_force, (3,), minval=-cfg.force_range, maxval=cfg.force_range)
     target = jax.random.uniform(k_target, (3,), minval=-cfg.target_range,
                                 maxval=cfg.target_range)
-    return force, target
+    if cfg.rest_start == 0.0 and cfg.rest_stay == 0.0:
+      return force, target  # the paper's excitation (and its random stream) unchanged
+    quiet = jax.random.uniform(jax.random.fold_in(key, 7)) < jnp.where(quiet_now, cfg.rest_stay, cfg.rest_start)
+    return jnp.where(quiet, 0.0, force), jnp.where(quiet, 0.0, target)
 
   def sensed_force(self, arm: ArmState, applied: jax.Array) -> jax.Array:
     """(3,) N: the applied force, plus the contact estimate with ``sense_contact_force``."""
@@ -268,7 +283,8 @@ class ImpedanceEnv:
     stepped = state.replace(physics=phys, arm=arm, obs=self._observe(arm), key=key,
                             steps=state.steps + 1)
     if self.config.excitation:
-      force_next, target_next = self._sample_command(k_cmd)
+      quiet_now = jnp.all(state.force == 0.0) & jnp.all(state.target == 0.0)
+      force_next, target_next = self._sample_command(k_cmd, quiet_now)
       stepped = stepped.replace(force=force_next, target=target_next)
     fresh = self.reset(k_reset)
     fresh = fresh.replace(key=key, diverged=state.diverged + 1, body_mass=mass)

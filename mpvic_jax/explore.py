@@ -564,6 +564,11 @@ def parse_args(argv):
   p.add_argument("--backend", default=env_defaults.backend, choices=["auto", "mjx", "c"],
                  help="physics: auto = MuJoCo's C engine on a CPU-only JAX, MJX otherwise")
   p.add_argument("--stiffness-max", type=float, default=env_defaults.stiffness_max, help="N/m")
+  p.add_argument("--rest-start", type=float, default=env_defaults.rest_start,
+                 help="probability that an excited step is followed by a quiet one (no force, "
+                      "target at home; see EnvConfig)")
+  p.add_argument("--rest-stay", type=float, default=env_defaults.rest_stay,
+                 help="probability that a quiet step is followed by another")
   p.add_argument("--devices", default="1",
                  help="devices to shard the robots over: a count or 'all' (JAX devices of this "
                       "host; num-envs must divide evenly)")
@@ -582,7 +587,8 @@ def _configs(args, exploration):
                          heldout_envs=args.heldout_envs, heldout_steps=args.heldout_steps,
                          chunk_steps=args.chunk_steps, seed=args.seed)
   env_config = EnvConfig(num_envs=args.num_envs, backend=args.backend,
-                         stiffness_max=args.stiffness_max)
+                         stiffness_max=args.stiffness_max, rest_start=args.rest_start,
+                         rest_stay=args.rest_stay)
   return config, env_config
 
 
@@ -607,9 +613,12 @@ def main(argv=None) -> int:
             file=sys.stderr)
       return 2
     if args.resume and held:
-      saved = json.loads((out / "config.json").read_text())["explore"]
-      wanted = dataclasses.asdict(configs[name][0])
-      diff = {k for k in wanted if json.dumps(saved.get(k)) != json.dumps(wanted[k])}
+      saved = json.loads((out / "config.json").read_text())
+      diff = set()
+      for part, config in zip(("explore", "env"), configs[name]):
+        wanted = dataclasses.asdict(config)
+        diff |= {k for k in wanted
+                 if json.dumps(saved.get(part, {}).get(k)) != json.dumps(wanted[k])}
       if diff:
         print(f"error: --resume with settings that differ from the run's config.json: "
               f"{sorted(diff)}", file=sys.stderr)

@@ -163,6 +163,7 @@ def test_mjx_and_c_engine_agree():
     ("num_envs", 0), ("num_envs", -4), ("scene", "moon"), ("physics_dt", 0.0),
     ("physics_dt", 0.005), ("control_dt", -0.01), ("env_dt", 0.105), ("force_range", -1.0),
     ("backend", "gpu-please"), ("solver_iterations", 0), ("ls_iterations", 2.5),
+    ("rest_start", 1.5), ("rest_stay", 1.0), ("rest_stay", -0.1),
 ])
 def test_bad_config_names_the_field(field, value):
   with pytest.raises(ValueError, match=field):
@@ -175,3 +176,34 @@ def test_min_above_max_and_empty_horizon_rejected(env):
   state = env.reset_batch(jax.random.PRNGKey(0), 2)
   with pytest.raises(ValueError, match="T >= 1"):
     env.rollout(state, jnp.zeros((0, 2, 3)))
+
+
+def test_quiet_phases_are_exact_rests_of_the_expected_frequency_and_length():
+  """rest_start p, rest_stay q: a two-state Markov chain, stationary quiet fraction
+  p / (p + 1 - q), mean quiet-phase length 1 / (1 - q); in a phase the arm settles at home."""
+  p, q, n, steps = 0.3, 0.8, 16, 60
+  env = ImpedanceEnv(EnvConfig(backend="c", rest_start=p, rest_stay=q))
+  _, tr = jax.jit(env.rollout)(env.reset_batch(jax.random.PRNGKey(3), n),
+                               jnp.full((steps, n, 3), 1500.0))
+  force, target, valid = np.asarray(tr.force), np.asarray(tr.target), np.asarray(tr.valid)
+  quiet = np.all(force == 0.0, axis=-1) & np.all(target == 0.0, axis=-1)  # (T, N)
+  assert (quiet == np.any((force == 0.0) | (target == 0.0), axis=-1)).all()  # all or nothing
+  np.testing.assert_allclose(quiet[1:].mean(), p / (p + 1 - q), atol=0.08)
+  stays = quiet[1:][quiet[:-1]]
+  np.testing.assert_allclose(stays.mean(), q, atol=0.06)
+  # after 5 quiet steps (0.5 s, ~19 time constants of K = 1500 N/m, M = 1 kg) the arm rests home
+  run = np.zeros(n, int)
+  settled = []
+  obs = np.asarray(tr.next_obs)
+  for t in range(steps):
+    run = np.where(quiet[t], run + 1, 0)
+    settled += list(obs[t][(run >= 5) & valid[t]])
+  assert len(settled) > 10
+  settled = np.asarray(settled)
+  assert np.abs(settled[:, :3]).max() < 1e-3 and np.abs(settled[:, 3:]).max() < 1e-2
+
+
+def test_default_excitation_has_no_quiet_steps():
+  env = ImpedanceEnv(EnvConfig(backend="c"))
+  _, tr = jax.jit(env.rollout)(env.reset_batch(jax.random.PRNGKey(3), 4), jnp.full((5, 4, 3), 500.0))
+  assert (np.abs(np.asarray(tr.force)) > 0).all()

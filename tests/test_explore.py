@@ -86,7 +86,8 @@ def test_tensorboard_events_match_metrics_csv(reference):
         float(row["free_space_mse_pos"]), rel=1e-6)
 
 
-def test_killed_run_resumes_with_nothing_lost_or_duplicated(tmp_path, reference, monkeypatch):
+def test_killed_run_resumes_with_nothing_lost_or_duplicated(tmp_path, reference, monkeypatch,
+                                                           capsys):
   out = tmp_path / "run"
   original_fit, calls = ProbabilisticEnsemble.fit, []
 
@@ -117,6 +118,8 @@ def test_killed_run_resumes_with_nothing_lost_or_duplicated(tmp_path, reference,
   # a resume with different settings is refused
   assert explore.main(TINY[:-2] + ["--backend", "c", "--seed", "3", "--out", str(out),
                                    "--resume"]) == 2
+  assert explore.main(TINY + ["--rest-start", "0.1", "--out", str(out), "--resume"]) == 2
+  assert "rest_start" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize("flags, message", [
@@ -125,6 +128,7 @@ def test_killed_run_resumes_with_nothing_lost_or_duplicated(tmp_path, reference,
     (["--initial-steps", "5"], "initial_steps=5 must be a multiple of chunk_steps=2"),
     (["--batch-size", "64"], "batch_size=64"),
     (["--stiffness-max", "-3"], "stiffness_max"),
+    (["--rest-stay", "1"], "rest_stay"),
     (["--hidden", "0"], "hidden_sizes"),
 ])
 def test_bad_flags_are_rejected_before_anything_runs(tmp_path, capsys, flags, message):
