@@ -251,7 +251,7 @@ def train_pets(task_config: tasks.TaskConfig, config: PETSConfig = PETSConfig(),
     out = run_random(key) if it == 0 else run_planned(model_state, key)
     buf = append(buf, out, key)
     model_state, fit = ensemble.fit(model_state, buffer_lib.to_dataset(buf),
-                                    jax.random.fold_in(key, 7))
+                                    jax.random.fold_in(key, 7), capacity=buf.obs.shape[0])
     row = {"iteration": it, "return_mean": float(jnp.mean(jnp.sum(out["reward"], axis=0))),
            "transitions": int(buf.size), "rejected": int(buf.rejected), "epochs": fit["epochs"],
            "wall_s": time.perf_counter() - start}

@@ -13,7 +13,7 @@ during training, refitted by ``fit``); ``predict`` returns means and variances i
 Training (``train_epoch``): Gaussian NLL (PETS form, ``(μ - y)² e^{-log σ²} + log σ²`` averaged
 over samples and outputs, per member) + ``logvar_bound_weight · Σ(max_logvar - min_logvar)`` +
 ``weight_decay · Σ‖W‖²``, minimised with optax Adam; each member draws minibatches from its own
-bootstrap resample; one epoch (shuffle + all minibatches) is one ``lax.scan``. A minibatch whose
+bootstrap resample; one epoch (shuffle + all minibatches) is one loop in one jit. A minibatch whose
 loss or gradient is not finite is skipped (parameters and optimiser state unchanged) and counted.
 ``fit`` splits off a holdout set, refits the normaliser, and runs epochs until no member's holdout
 MSE improved by ``improvement_threshold`` (relative) for ``patience`` epochs, keeping each member's
@@ -221,7 +221,8 @@ class ProbabilisticEnsemble:
     self.network = EnsembleMLP(config.num_members, config.hidden_sizes, config.output_dim,
                                config.matmul_precision)
     self.optimizer = optax.adam(config.learning_rate)
-    self._jit_train_epoch = jax.jit(self.train_epoch)
+    self._jit_epoch_batches = jax.jit(self.epoch_batches)
+    self._jit_train_steps = jax.jit(self.train_steps)
     self._jit_evaluate = jax.jit(self.evaluate)
     self._jit_keep_best = jax.jit(_keep_best)
 
@@ -294,9 +295,53 @@ class ProbabilisticEnsemble:
     loss = loss + self.config.weight_decay * l2
     return loss, (nll_member, jnp.mean(sq, axis=(1, 2)))
 
+  def epoch_batches(self, bootstrap: jax.Array, key: jax.Array) -> jax.Array:
+    """(steps, B, batch) int32 row indices of one epoch: every member shuffles its bootstrap
+    indices (B, n) and takes all full minibatches (steps = n // batch_size)."""
+    c = self.config
+    steps = bootstrap.shape[1] // c.batch_size
+    shuffled = jax.vmap(jax.random.permutation)(jax.random.split(key, c.num_members), bootstrap)
+    batches = shuffled[:, :steps * c.batch_size].reshape(c.num_members, steps, c.batch_size)
+    return jnp.swapaxes(batches, 0, 1)
+
+  def train_steps(self, state: EnsembleState, data: Dataset, batches: jax.Array,
+                  steps: jax.Array) -> tuple[EnsembleState, dict]:
+    """Adam steps on the first ``steps`` minibatches of ``batches`` (S, B, batch) of ``data``
+    (any rows past those indexed are ignored). ``steps`` is traced, so one compile serves every
+    data size up to ``data``'s and S: ``fit`` pads both to a capacity. Returns (new state,
+    metrics as ``train_epoch``)."""
+    grad_fn = jax.value_and_grad(self._loss, has_aux=True)
+    b = self.config.num_members
+
+    def minibatch(i, carry):
+      params, opt_state, skipped, sums = carry
+      idx = batches[i]
+      (loss, (nll, mse)), grads = grad_fn(params, state.normaliser, data.inputs[idx],
+                                          data.targets[idx])
+      updates, new_opt_state = self.optimizer.update(grads, opt_state, params)
+      new_params = optax.apply_updates(params, updates)
+      finite = jnp.isfinite(loss) & _all_finite(grads)
+      keep = lambda new, old: jax.tree.map(lambda a, b: jnp.where(finite, a, b), new, old)
+      sums = jax.tree.map(lambda total, value: total + jnp.where(finite, value, 0), sums,
+                          (loss, nll, mse, jnp.ones((), jnp.int32)))
+      return (keep(new_params, params), keep(new_opt_state, opt_state),
+              skipped + (~finite).astype(jnp.int32), sums)
+
+    zeros = (jnp.zeros(()), jnp.zeros(b), jnp.zeros(b), jnp.zeros((), jnp.int32))
+    params, opt_state, skipped, (loss, nll, mse, used) = jax.lax.fori_loop(
+        0, steps, minibatch, (state.params, state.opt_state, jnp.zeros((), jnp.int32), zeros))
+    used = jnp.maximum(used, 1)
+    metrics = {"loss": loss / used, "train_nll": nll / used, "train_mse": mse / used,
+               "skipped": skipped}
+    new_state = state.replace(params=params, opt_state=opt_state,
+                              steps=state.steps + steps - skipped,
+                              skipped_steps=state.skipped_steps + skipped, epochs=state.epochs + 1)
+    return new_state, metrics
+
   def train_epoch(self, state: EnsembleState, data: Dataset, bootstrap: jax.Array,
                   key: jax.Array) -> tuple[EnsembleState, dict]:
-    """One epoch: every member shuffles its bootstrap indices and takes all full minibatches.
+    """One epoch: every member shuffles its bootstrap indices and takes all full minibatches
+    (``epoch_batches`` then ``train_steps``, one loop in one jit).
 
     Args:
       state: current ``EnsembleState`` (its normaliser is used, not changed).
@@ -307,36 +352,8 @@ class ProbabilisticEnsemble:
       (new state, metrics): ``loss`` (mean over minibatches), ``train_nll``/``train_mse`` (B,)
       (normalised units, means over minibatches), ``skipped`` (minibatches skipped this epoch).
     """
-    c = self.config
-    n = bootstrap.shape[1]
-    steps = n // c.batch_size
-    shuffled = jax.vmap(jax.random.permutation)(jax.random.split(key, c.num_members), bootstrap)
-    batches = shuffled[:, :steps * c.batch_size].reshape(c.num_members, steps, c.batch_size)
-    batches = jnp.swapaxes(batches, 0, 1)  # (steps, B, batch)
-    grad_fn = jax.value_and_grad(self._loss, has_aux=True)
-
-    def minibatch(carry, idx):
-      params, opt_state, skipped = carry
-      (loss, (nll, mse)), grads = grad_fn(params, state.normaliser, data.inputs[idx],
-                                          data.targets[idx])
-      updates, new_opt_state = self.optimizer.update(grads, opt_state, params)
-      new_params = optax.apply_updates(params, updates)
-      finite = jnp.isfinite(loss) & _all_finite(grads)
-      keep = lambda new, old: jax.tree.map(lambda a, b: jnp.where(finite, a, b), new, old)
-      carry = (keep(new_params, params), keep(new_opt_state, opt_state),
-               skipped + (~finite).astype(jnp.int32))
-      return carry, (jnp.where(finite, loss, 0.0), jnp.where(finite, nll, 0.0),
-                     jnp.where(finite, mse, 0.0), finite)
-
-    (params, opt_state, skipped), (loss, nll, mse, finite) = jax.lax.scan(
-        minibatch, (state.params, state.opt_state, jnp.zeros((), jnp.int32)), batches)
-    used = jnp.maximum(jnp.sum(finite), 1)
-    metrics = {"loss": jnp.sum(loss) / used, "train_nll": jnp.sum(nll, 0) / used,
-               "train_mse": jnp.sum(mse, 0) / used, "skipped": skipped}
-    new_state = state.replace(params=params, opt_state=opt_state,
-                              steps=state.steps + steps - skipped,
-                              skipped_steps=state.skipped_steps + skipped, epochs=state.epochs + 1)
-    return new_state, metrics
+    batches = self.epoch_batches(bootstrap, key)
+    return self.train_steps(state, data, batches, jnp.int32(batches.shape[0]))
 
   def evaluate(self, state: EnsembleState, data: Dataset) -> dict:
     """Per-member scores on ``data``: ``mse`` (normalised units), ``nll`` (full Gaussian NLL per
@@ -384,7 +401,8 @@ class ProbabilisticEnsemble:
 
   def fit(self, state: EnsembleState, data: Dataset, key: jax.Array,
           progress: Callable[[int, dict], None] | None = None,
-          max_epochs: int | None = None) -> tuple[EnsembleState, dict]:
+          max_epochs: int | None = None,
+          capacity: int | None = None) -> tuple[EnsembleState, dict]:
     """Trains to early stop on a holdout split of ``data`` (see module doc).
 
     Args:
@@ -393,6 +411,9 @@ class ProbabilisticEnsemble:
       key: PRNG key; same key and data give the same result.
       progress: optional ``progress(epoch, metrics)`` called after every epoch (host floats).
       max_epochs: overrides ``config.max_epochs`` for this call.
+      capacity: the most transitions later fits will see (e.g. the buffer's): the training data
+        and minibatch indices are padded to it, so every fit up to it reuses one compiled
+        training loop (the padding is never read). None: exactly this data's size.
     Returns:
       (state with each member's best parameters, summary dict: epochs, best holdout mse/nll per
       member, skipped minibatches, history of per-epoch means).
@@ -407,16 +428,25 @@ class ProbabilisticEnsemble:
     if n_train < c.batch_size:
       raise ValueError(f"batch_size={c.batch_size} is larger than the {n_train} training "
                        f"transitions left after holding out {c.holdout_fraction:.0%} of {n}")
+    if capacity is not None and capacity < n:
+      raise ValueError(f"capacity={capacity} is smaller than the {n} transitions given")
     key_split, key_boot, key_epochs = jax.random.split(key, 3)
     train, hold = self.split_holdout(data, key_split)
     state = state.replace(normaliser=Normaliser.from_data(train))
     bootstrap = self.bootstrap_indices(key_boot, n_train)
+    rows = n_train if capacity is None else capacity
+    max_steps = rows // c.batch_size
+    padded = Dataset(*(jnp.zeros((rows, a.shape[1]), a.dtype).at[:n_train].set(a)
+                       for a in (train.inputs, train.targets)))
     best_params = state.params
     best = self._jit_evaluate(state, hold)
     best_mse = best["mse"]
     history, since_improved, skipped = [], 0, 0
     for epoch, epoch_key in enumerate(jax.random.split(key_epochs, max_epochs)):
-      state, train_metrics = self._jit_train_epoch(state, train, bootstrap, epoch_key)
+      batches = self._jit_epoch_batches(bootstrap, epoch_key)
+      steps = batches.shape[0]
+      batches = jnp.zeros((max_steps, *batches.shape[1:]), jnp.int32).at[:steps].set(batches)
+      state, train_metrics = self._jit_train_steps(state, padded, batches, jnp.int32(steps))
       scores = self._jit_evaluate(state, hold)
       best_params, best_mse, improved = self._jit_keep_best(
           state.params, best_params, scores["mse"], best_mse, c.improvement_threshold)

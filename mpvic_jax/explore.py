@@ -416,7 +416,7 @@ def run(config: ExploreConfig, env_config: EnvConfig, out: pathlib.Path, resume:
       bar.set_postfix_str(f"stage {stage}/{total_stages - 1}: training")
       fit_key = jax.random.fold_in(state["key"], stage)
       state["model"], fit = ensemble.fit(state["model"], buffer_lib.to_dataset(state["buffer"]),
-                                         fit_key)
+                                         fit_key, capacity=config.budget)
       row.update(fit_s=time.perf_counter() - start, epochs=fit["epochs"],
                  skipped_minibatches=fit["skipped_minibatches"],
                  holdout_mse_norm=float(np.mean(fit["holdout_mse"])))

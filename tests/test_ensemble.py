@@ -167,5 +167,5 @@ def test_bad_data_rejected_before_compile():
   for data, match in cases:
     with pytest.raises(ValueError, match=match):
       ensemble.fit(state, data, key)
-  assert ensemble._jit_train_epoch._cache_size() == 0  # nothing was compiled
+  assert ensemble._jit_train_steps._cache_size() == 0  # nothing was compiled
   assert ensemble._jit_evaluate._cache_size() == 0
