@@ -1,22 +1,44 @@
 #!/usr/bin/env bash
 # Sample efficiency of curiosity-driven vs random exploration (issue 5): both on the same budget
 # and seed, for several seeds; each seed's OUT/seedS/comparison.{png,json} holds the curves, and
-# the script prints the final held-out errors per seed and their mean.
+# the script prints the final held-out errors per seed and their mean, and the transitions
+# curiosity needed to reach random exploration's final free-space error (linear interpolation
+# between curiosity's fits) as a fraction of random's (the issue asks <= 1/3).
 #   bash experiments/curiosity_vs_random.sh [OUT] [SEEDS...]    (default: runs/sample_efficiency 0 1 2)
+#   EXPLORE_FLAGS="--num-envs 128 --initial-steps 25 --round-steps 25 --rounds 7 --chunk-steps 5" \
+#     bash experiments/curiosity_vs_random.sh runs/sample_efficiency_25k    # a 4x larger budget
 set -euo pipefail
 out=${1:-runs/sample_efficiency}
 shift || true
 seeds=("$@")
 [ ${#seeds[@]} -gt 0 ] || seeds=(0 1 2)
 for seed in "${seeds[@]}"; do
-  python -m mpvic_jax.explore --exploration both --seed "$seed" --out "$out/seed$seed"
+  # shellcheck disable=SC2086  # EXPLORE_FLAGS is a list of flags
+  python -m mpvic_jax.explore --exploration both --seed "$seed" --out "$out/seed$seed" ${EXPLORE_FLAGS:-}
 done
 python - "$out" "${seeds[@]}" <<'PY'
-import json, pathlib, sys
+import csv, json, pathlib, sys
 import numpy as np
 out, seeds = pathlib.Path(sys.argv[1]), sys.argv[2:]
-keys = ("free_space_mse_pos", "free_space_mse_vel", "free_space_nll", "task_a_mse_pos")
+keys = ("free_space_mse_pos", "free_space_mse_vel", "free_space_nll", "task_a_mse_pos",
+        "task_c_mse_pos")
 rows = {s: json.loads((out / f"seed{s}" / "comparison.json").read_text()) for s in seeds}
+
+
+def curve(seed, name):
+  with open(out / f"seed{seed}" / name / "metrics.csv") as f:
+    fits = [r for r in csv.DictReader(f) if r.get("transitions")]
+  return [(float(r["transitions"]), float(r["free_space_mse_pos"])) for r in fits]
+
+
+def transitions_to_reach(points, goal):
+  """First crossing of goal by the piecewise-linear curve, or None."""
+  for (t0, e0), (t1, e1) in zip(points, points[1:]):
+    if e1 <= goal:
+      return t0 if e0 <= goal else t0 + (t1 - t0) * (e0 - goal) / (e0 - e1)
+  return points[0][0] if points and points[0][1] <= goal else None
+
+
 print("seed  exploration  transitions  " + "  ".join(keys))
 for s, runs in rows.items():
   for name, summary in runs.items():
@@ -25,4 +47,17 @@ for s, runs in rows.items():
 for name in ("curiosity", "random"):
   print(f"mean  {name:>11}  " + " " * 11 + "  "
         + "  ".join(f"{np.mean([rows[s][name][k] for s in seeds]):.3e}" for k in keys))
+fractions = []
+for s in seeds:
+  random_curve = curve(s, "random")
+  goal, budget = random_curve[-1][1], random_curve[-1][0]
+  reached = transitions_to_reach(curve(s, "curiosity"), goal)
+  fraction = None if reached is None else reached / budget
+  fractions.append(fraction)
+  print(f"seed {s}: curiosity reaches random's final free-space MSE {goal:.3e} ({budget:.0f} "
+        f"transitions) after " + ("never" if reached is None else
+                                  f"{reached:.0f} transitions = {fraction:.2f} of random's"))
+done = [f for f in fractions if f is not None]
+print(json.dumps({"fractions": fractions,
+                  "mean_fraction": float(np.mean(done)) if len(done) == len(fractions) else None}))
 PY

@@ -40,6 +40,7 @@ import numpy as np
 from mpvic_jax import baselines, evaluate, explore, tasks
 from mpvic_jax._checks import require_positive_int
 from mpvic_jax.checkpoint import CheckpointError
+from mpvic_jax.compilation_cache import enable_compilation_cache
 
 METHODS = ("MPVIC", "SAC", "PETS")
 TASK_NAMES = ("a", "b", "c")  # the default tasks: the paper trains on a and transfers to b and c
@@ -314,6 +315,7 @@ def main(argv=None) -> int:
   p.add_argument("--resume", action="store_true",
                  help="continue the comparison in --out (same settings) after a kill")
   args = p.parse_args(sys.argv[1:] if argv is None else argv)
+  enable_compilation_cache()
   try:
     config = CompareConfig(
         tasks=tuple(args.tasks), sac_steps=args.sac_steps, sac_envs=args.sac_envs,

@@ -40,6 +40,7 @@ from tqdm import tqdm
 from mpvic_jax import explore, mpc, render, tasks
 from mpvic_jax._checks import require_nonnegative_int, require_positive_int
 from mpvic_jax.checkpoint import CheckpointError
+from mpvic_jax.compilation_cache import enable_compilation_cache
 
 CHUNK_STEPS = 10  # env steps per jitted call (progress granularity)
 VARIANTS = {"a": (("a_high", {"alpha_r": 0.1}), ("a_low", {"alpha_r": 0.01})),
@@ -326,6 +327,7 @@ def parse_args(argv):
 
 def main(argv=None) -> int:
   args = parse_args(sys.argv[1:] if argv is None else argv)
+  enable_compilation_cache()
   try:
     config = EvaluateConfig(trials=args.trials, cem_preset=args.cem_preset,
                             particles=args.particles, seed=args.seed, duration=args.duration)

@@ -52,6 +52,7 @@ from mpvic_jax import buffer as buffer_lib
 from mpvic_jax import cem, mpc, tasks
 from mpvic_jax._checks import require_nonnegative_int, require_positive_int
 from mpvic_jax.checkpoint import Checkpointer
+from mpvic_jax.compilation_cache import enable_compilation_cache
 from mpvic_jax.ensemble import (EnsembleConfig, ProbabilisticEnsemble, dataset_from_transitions,
                                 total_variance)
 from mpvic_jax.env import EnvConfig, ImpedanceEnv
@@ -594,6 +595,7 @@ def _configs(args, exploration):
 
 def main(argv=None) -> int:
   args = parse_args(sys.argv[1:] if argv is None else argv)
+  enable_compilation_cache()
   explorations = list(EXPLORATIONS) if args.exploration == "both" else [args.exploration]
   try:
     configs = {name: _configs(args, name) for name in explorations}

@@ -7,6 +7,9 @@ import os
 import hypothesis
 import pytest
 
+# Tests stay hermetic: the CLIs' persistent compilation cache (mpvic_jax.compilation_cache) off.
+os.environ["MPVIC_JAX_COMPILATION_CACHE"] = "0"
+
 hypothesis.settings.register_profile("ci", max_examples=30, deadline=None, derandomize=True)
 hypothesis.settings.register_profile("dev", max_examples=15, deadline=None)
 hypothesis.settings.load_profile("ci" if os.environ.get("CI") else "dev")
