@@ -81,6 +81,8 @@ class TaskConfig:
     task: a name in ``TASKS``.
     duration: episode length, s (a whole number of 10 Hz env steps).
     alpha_r: compliance weight α_R of the cost (eq. (7)).
+    q_linear: 1/m; the state weight grows as 1 + q_linear ‖δp‖ (the paper's Q "linear in ‖δs‖"
+      for reference-tracking tasks; ``mpc.TrackingCostParams``); 0: constant Q.
     force_amplitude: A, N.
     force_noise: n, N (uniform noise in [-n, n] per step and axis).
     force_frequency: ν, Hz.
@@ -98,6 +100,7 @@ class TaskConfig:
   task: str = "a"
   duration: float = 10.0
   alpha_r: float = 0.1
+  q_linear: float = 0.0
   force_amplitude: float = 10.0
   force_noise: float = 5.0
   force_frequency: float = 0.2
@@ -114,6 +117,7 @@ class TaskConfig:
       raise ValueError(f"task={self.task!r} is unknown; allowed: {TASKS}")
     require_float("duration", self.duration, 0.0, low_open=True, unit=" (seconds)")
     require_float("alpha_r", self.alpha_r, 0.0)
+    require_float("q_linear", self.q_linear, 0.0, unit=" (1/m)")
     require_float("force_amplitude", self.force_amplitude, 0.0, unit=" (N)")
     require_float("force_noise", self.force_noise, 0.0, unit=" (N)")
     require_float("force_frequency", self.force_frequency, 0.0, unit=" (Hz)")
@@ -169,7 +173,8 @@ class TaskConfig:
     return env
 
   def cost_params(self) -> mpc.TrackingCostParams:
-    return mpc.TrackingCostParams(alpha_r=jnp.float32(self.alpha_r))
+    return mpc.TrackingCostParams(alpha_r=jnp.float32(self.alpha_r),
+                                  q_linear=jnp.float32(self.q_linear))
 
 
 class TaskEnv(Env):

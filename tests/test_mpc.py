@@ -178,3 +178,15 @@ def test_exploration_planner_with_a_real_ensemble_runs_batched():
 def test_bad_config_rejected(make, match):
   with pytest.raises(ValueError, match=match):
     make()
+
+
+def test_linear_state_weight_scales_the_state_cost_by_one_plus_q_times_deviation():
+  """Eq. (7) with Q linear in ||δp|| (the paper's choice for reference tracking), by hand:
+  δp = 3 cm on x at rest -> state cost 100 * 0.03² = 0.09, compliance 0.1 * 3 * (1500/3000)²."""
+  step = mpc.StepInfo(obs=jnp.zeros(6), next_obs=jnp.array([0.03, 0, 0, 0, 0, 0.0]),
+                      stiffness=jnp.full(3, 1500.0), force=jnp.zeros(3), target=jnp.zeros(3),
+                      epistemic=None, step=jnp.int32(0))
+  compliance = 0.1 * 3 * 0.5 ** 2
+  for q in (0.0, 50.0):
+    cost = float(mpc.tracking_cost(mpc.TrackingCostParams(q_linear=q), step))
+    np.testing.assert_allclose(cost, (1 + q * 0.03) * 0.09 + compliance, rtol=1e-6)
