@@ -124,6 +124,22 @@ def test_same_seed_gives_bitwise_same_parameters(tiny):
   assert not all(np.array_equal(a, b) for a, b in zip(leaves[0], leaves[2]))
 
 
+def test_fits_padded_to_a_capacity_compile_once_and_change_nothing(tiny):
+  config, data = tiny[0].config, tiny[1]
+  subsets = [jax.tree.map(lambda a, n=n: a[:n], data) for n in (600, 1000)]
+  padded, exact = ProbabilisticEnsemble(config), ProbabilisticEnsemble(config)
+  for subset in subsets:
+    start = padded.init(jax.random.PRNGKey(4))
+    a, _ = padded.fit(start, subset, jax.random.PRNGKey(9), capacity=1000)
+    b, _ = exact.fit(start, subset, jax.random.PRNGKey(9))
+    for x, y in zip(jax.tree.leaves(a.params), jax.tree.leaves(b.params)):
+      np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+  assert padded._jit_train_steps._cache_size() == 1  # one training program for both sizes
+  assert exact._jit_train_steps._cache_size() == 2
+  with pytest.raises(ValueError, match="capacity=500"):
+    padded.fit(padded.init(jax.random.PRNGKey(4)), data, jax.random.PRNGKey(9), capacity=500)
+
+
 def test_nonfinite_minibatches_are_skipped_and_counted(tiny):
   ensemble, data = tiny
   state = ensemble.init(jax.random.PRNGKey(0))
