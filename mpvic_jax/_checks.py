@@ -1,7 +1,9 @@
-"""Argument checks shared by the configs: each raises ValueError naming the field and its range."""
+"""Argument checks shared by the configs: each raises ValueError naming the field and its range;
+and ``changed_settings``, which resumable jobs use to refuse a resume with other settings."""
 
 from __future__ import annotations
 
+import json
 import math
 from typing import Any
 
@@ -33,3 +35,17 @@ def require_float(name: str, value: Any, low: float = -math.inf, high: float = m
   else:
     bound = f"in {'(' if low_open else '['}{low}, {high}]"
   raise ValueError(f"{name}={value!r} must be a finite number {bound}{unit}")
+
+
+def changed_settings(saved: dict, wanted: dict, prefix: str = "") -> list[str]:
+  """Dotted names of the entries of ``wanted`` (e.g. ``{"env": dataclasses.asdict(config)}``)
+  whose value ``saved`` (the same, read back from JSON) lacks or holds differently; nested dicts
+  are compared entry by entry, values as JSON (a tuple equals the list it was saved as)."""
+  changed = []
+  for key, value in wanted.items():
+    old = saved.get(key) if isinstance(saved, dict) else None
+    if isinstance(value, dict) and isinstance(old, dict):
+      changed += changed_settings(old, value, f"{prefix}{key}.")
+    elif json.dumps(old, default=str) != json.dumps(value, default=str):
+      changed.append(prefix + key)
+  return sorted(changed)

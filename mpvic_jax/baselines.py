@@ -39,7 +39,8 @@ import jax.numpy as jnp
 
 from mpvic_jax import buffer as buffer_lib
 from mpvic_jax import evaluate, tasks
-from mpvic_jax._checks import require_float, require_nonnegative_int, require_positive_int
+from mpvic_jax._checks import (changed_settings, require_float, require_nonnegative_int,
+                               require_positive_int)
 from mpvic_jax.checkpoint import Checkpointer, CheckpointError
 from mpvic_jax.ensemble import EnsembleConfig, ProbabilisticEnsemble
 from mpvic_jax.env import Transition
@@ -229,19 +230,16 @@ def train_pets(task_config: tasks.TaskConfig, config: PETSConfig = PETSConfig(),
   root = jax.random.PRNGKey(config.seed)
   model_state = ensemble.init(jax.random.fold_in(root, 0))
   history, ckpt = [], None
-  settings = json.loads(json.dumps({"pets": dataclasses.asdict(config),
-                                    "task": dataclasses.asdict(task_config)}, default=str))
+  settings = {"pets": dataclasses.asdict(config), "task": dataclasses.asdict(task_config)}
   if checkpoint_dir is not None:
     settings_path = pathlib.Path(checkpoint_dir) / "settings.json"
     if settings_path.exists():  # checked before any array is read: shapes may differ
-      saved = json.loads(settings_path.read_text())
-      diff = sorted(f"{part}.{k}" for part in settings for k in settings[part]
-                    if saved.get(part, {}).get(k) != settings[part][k])
+      diff = changed_settings(json.loads(settings_path.read_text()), settings)
       if diff:
         raise ValueError(f"{checkpoint_dir} holds a PETS run with other settings {diff}; "
                          f"use another directory")
     ckpt = Checkpointer(checkpoint_dir, max_to_keep=2)
-    settings_path.write_text(json.dumps(settings, indent=2))
+    settings_path.write_text(json.dumps(settings, indent=2, default=str))
     if ckpt.latest_step() is not None:
       (model_state, buf), saved = ckpt.restore((model_state, buf))
       history = saved["history"]

@@ -38,7 +38,7 @@ import jax
 import numpy as np
 
 from mpvic_jax import baselines, evaluate, explore, tasks
-from mpvic_jax._checks import require_positive_int
+from mpvic_jax._checks import changed_settings, require_positive_int
 from mpvic_jax.checkpoint import CheckpointError
 from mpvic_jax.compilation_cache import enable_compilation_cache
 
@@ -159,16 +159,12 @@ def compare(model_dir: pathlib.Path, config: CompareConfig, out_dir: pathlib.Pat
 def _prepare_out(out_dir: pathlib.Path, settings: dict, resume: bool) -> dict:
   """Creates ``out_dir`` for a new comparison, or checks a resumed one's settings; returns what
   was done before: {"returns": {"METHOD/task": [...]}, "timings_s": {...}}."""
-  settings = json.loads(json.dumps(settings, default=str))
   path = out_dir / "settings.json"
   if path.exists():
     if not resume:
       raise ValueError(f"--out {out_dir} already holds a comparison; pass --resume to continue "
                        f"it or choose another directory")
-    saved = json.loads(path.read_text())
-    diff = sorted({k for k in {**saved, **settings} if saved.get(k) != settings.get(k)}
-                  | {f"config.{k}" for k in settings["config"]
-                     if saved.get("config", {}).get(k) != settings["config"][k]})
+    diff = changed_settings(json.loads(path.read_text()), settings)
     if diff:
       raise ValueError(f"--resume with settings that differ from {path}: {diff}")
     progress = out_dir / "progress.json"
@@ -184,7 +180,7 @@ def _prepare_out(out_dir: pathlib.Path, settings: dict, resume: bool) -> dict:
 
 def _write_json(path: pathlib.Path, value) -> None:
   tmp = path.with_suffix(".tmp")
-  tmp.write_text(json.dumps(value, indent=2))
+  tmp.write_text(json.dumps(value, indent=2, default=str))
   os.replace(tmp, path)  # never a half-written file under the final name
 
 

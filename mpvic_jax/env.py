@@ -225,7 +225,8 @@ class ImpedanceEnv:
                                 maxval=cfg.target_range)
     if cfg.rest_start == 0.0 and cfg.rest_stay == 0.0:
       return force, target  # the paper's excitation (and its random stream) unchanged
-    quiet = jax.random.uniform(jax.random.fold_in(key, 7)) < jnp.where(quiet_now, cfg.rest_stay, cfg.rest_start)
+    stay_or_start = jnp.where(quiet_now, cfg.rest_stay, cfg.rest_start)
+    quiet = jax.random.uniform(jax.random.fold_in(key, 7)) < stay_or_start
     return jnp.where(quiet, 0.0, force), jnp.where(quiet, 0.0, target)
 
   def sensed_force(self, arm: ArmState, applied: jax.Array) -> jax.Array:

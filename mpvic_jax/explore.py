@@ -50,7 +50,8 @@ from tqdm import tqdm
 
 from mpvic_jax import buffer as buffer_lib
 from mpvic_jax import cem, mpc, tasks
-from mpvic_jax._checks import require_nonnegative_int, require_positive_int
+from mpvic_jax._checks import (changed_settings, require_nonnegative_int,
+                               require_positive_int)
 from mpvic_jax.checkpoint import Checkpointer
 from mpvic_jax.compilation_cache import enable_compilation_cache
 from mpvic_jax.ensemble import (EnsembleConfig, ProbabilisticEnsemble, dataset_from_transitions,
@@ -615,15 +616,13 @@ def main(argv=None) -> int:
             file=sys.stderr)
       return 2
     if args.resume and held:
-      saved = json.loads((out / "config.json").read_text())
-      diff = set()
-      for part, config in zip(("explore", "env"), configs[name]):
-        wanted = dataclasses.asdict(config)
-        diff |= {k for k in wanted
-                 if json.dumps(saved.get(part, {}).get(k)) != json.dumps(wanted[k])}
+      explore_config, env_config = configs[name]
+      diff = changed_settings(json.loads((out / "config.json").read_text()),
+                              {"explore": dataclasses.asdict(explore_config),
+                               "env": dataclasses.asdict(env_config)})
       if diff:
         print(f"error: --resume with settings that differ from the run's config.json: "
-              f"{sorted(diff)}", file=sys.stderr)
+              f"{diff}", file=sys.stderr)
         return 2
     try:
       out.mkdir(parents=True, exist_ok=True)
