@@ -71,7 +71,15 @@ def _check_mass_bodies(model: mujoco.MjModel, mass_bodies: tuple[int, ...]) -> t
 
 
 class MjxPhysics:
-  """MJX backend: the state is an ``mjx.Data``."""
+  """MJX backend: the state is an ``mjx.Data``.
+
+  Without per-robot masses the state's position and velocity stages (kinematics, mass matrix,
+  bias forces, constraint Jacobian) are kept current for its qpos/qvel: ``init`` and ``advance``
+  end by computing them, ``sense`` only reads them, and the first physics step of ``advance``
+  starts from them instead of recomputing. That is one forward position/velocity pass fewer per
+  VIC update (1 in 6 of the ones an update runs); with ``mass_bodies`` (masses set per call, so a
+  state may have been computed with others) every call recomputes, as ``mjx.step`` does.
+  """
 
   name = "mjx"
 
@@ -84,10 +92,13 @@ class MjxPhysics:
     self._tcp_site = model.site(robot.TCP_SITE).id
     self._tcp_body = int(model.site_bodyid[self._tcp_site])
     self._template = mjx.make_data(model)
+    self.stages_current = (not self.mass_bodies
+                           and model.opt.integrator == mujoco.mjtIntegrator.mjINT_EULER)
 
   def init(self, qpos: jax.Array, qvel: jax.Array) -> mjx.Data:
-    return self._template.replace(qpos=jnp.asarray(qpos, jnp.float32),
+    data = self._template.replace(qpos=jnp.asarray(qpos, jnp.float32),
                                   qvel=jnp.asarray(qvel, jnp.float32))
+    return _position_velocity(self.model, data) if self.stages_current else data
 
   def _model(self, mass: jax.Array | None) -> mjx.Model:
     """The model with this robot's body masses (a batched model under vmap)."""
@@ -98,7 +109,8 @@ class MjxPhysics:
 
   def sense(self, data: mjx.Data, mass: jax.Array | None = None) -> ArmState:
     model = self._model(mass)
-    data = mjx.fwd_velocity(model, mjx.fwd_position(model, data))
+    if not self.stages_current:
+      data = _position_velocity(model, data)
     n = robot.N_JOINTS
     jacp, jacr = mjx.jac(model, data, data.site_xpos[self._tcp_site], self._tcp_body)
     return ArmState(
@@ -114,7 +126,11 @@ class MjxPhysics:
               mass: jax.Array | None = None) -> mjx.Data:
     model = self._model(mass)
     data = data.replace(ctrl=ctrl, qfrc_applied=qfrc)
-    return jax.lax.fori_loop(0, self.substeps, lambda _, d: mjx.step(model, d), data)
+    if not self.stages_current:
+      return jax.lax.fori_loop(0, self.substeps, lambda _, d: mjx.step(model, d), data)
+    data = _euler_step_from_velocity_stage(model, data)
+    data = jax.lax.fori_loop(1, self.substeps, lambda _, d: mjx.step(model, d), data)
+    return _position_velocity(model, data)
 
   @staticmethod
   def qpos(data: mjx.Data) -> jax.Array:
@@ -123,6 +139,23 @@ class MjxPhysics:
   @staticmethod
   def qvel(data: mjx.Data) -> jax.Array:
     return data.qvel
+
+
+def _position_velocity(model: mjx.Model, data: mjx.Data) -> mjx.Data:
+  """MJX's forward position and velocity stages (sensors are disabled, see ``robot``)."""
+  return mjx.fwd_velocity(model, mjx.fwd_position(model, data))
+
+
+def _euler_step_from_velocity_stage(model: mjx.Model, data: mjx.Data) -> mjx.Data:
+  """``mjx.step`` (Euler) for data whose position and velocity stages are current: the rest of
+  ``mjx.forward`` (actuation, acceleration, constraint solve) and the integration."""
+  data = mjx.fwd_acceleration(model, mjx.fwd_actuation(model, data))
+  # As mjx.forward: no constraint rows (a scene without limits or contacts) -> no solve.
+  if data._impl.efc_J.size == 0:  # pylint: disable=protected-access
+    data = data.replace(qacc=data.qacc_smooth)
+  else:
+    data = mjx.solve(model, data)
+  return mjx.euler(model, data)
 
 
 class CState(NamedTuple):

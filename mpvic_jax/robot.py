@@ -105,9 +105,13 @@ def build_spec(scene: str = "free_space", end_effector: str | None = None,
   arm.option.timestep = physics_dt
   # Few solver iterations suffice: free space has only joint limits, the task scenes a handful of
   # contacts. Euler damping is off (cheap in MJX; joint damping is small). See DESIGN.md section 5.
+  # The wrist F/T sensors stay in the model but are not computed: nothing reads sensordata (the
+  # wrist force is estimated from qfrc_constraint), and MuJoCo/MJX would otherwise run an extra
+  # post-constraint RNE pass in every physics step. Set the flag back to read them.
   arm.option.iterations = solver_iterations
   arm.option.ls_iterations = ls_iterations
-  arm.option.disableflags |= mujoco.mjtDisableBit.mjDSBL_EULERDAMP
+  arm.option.disableflags |= (mujoco.mjtDisableBit.mjDSBL_EULERDAMP
+                              | mujoco.mjtDisableBit.mjDSBL_SENSOR)
   return arm
 
 
