@@ -190,6 +190,10 @@ class ImpedanceEnv:
                                             sense_constraints=config.sense_contact_force,
                                             mass_bodies=tuple(mass_bodies))
     self.default_body_mass = jnp.asarray(self.mj_model.body_mass[mass_bodies], jnp.float32)
+    # XLA's CPU code for a vmapped MJX step is several times slower per robot than its code for
+    # one robot (measured: 8 robots 7.2 s per env step vmapped, 0.94 s one after another; README
+    # "CPU speed"), so on the CPU ``step_batch`` runs MJX robots one after another (lax.map).
+    self.batch_by_map = self.backend == "mjx" and jax.default_backend() == "cpu"
     qpos0 = robot.home_qpos(self.mj_model)
     # The posture the null space holds is the scene's home (flange up for the cup and tray).
     self.vic_params = vic_params or VICParams.default().replace(
@@ -305,7 +309,10 @@ class ImpedanceEnv:
     return jax.vmap(self.reset)(jax.random.split(key, num))
 
   def step_batch(self, state: EnvState, stiffness: jax.Array) -> tuple[EnvState, Transition]:
-    """``step`` over a leading env axis: stiffness (N, 3)."""
+    """``step`` over a leading env axis: stiffness (N, 3) (vmapped; MJX on the CPU: mapped, see
+    ``batch_by_map``)."""
+    if self.batch_by_map:
+      return jax.lax.map(lambda args: self.step(*args), (state, stiffness))
     return jax.vmap(self.step)(state, stiffness)
 
   def rollout(self, state: EnvState, stiffness: jax.Array) -> tuple[EnvState, Transition]:

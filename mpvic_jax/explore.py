@@ -482,8 +482,11 @@ def _write_csv(path: pathlib.Path, rows: list[dict]) -> None:
 
 
 def _write_video(env: ImpedanceEnv, stiffness: np.ndarray, path: pathlib.Path, seed: int) -> None:
-  """Robot 0's last chosen stiffness sequence replayed from home under the excitation."""
+  """Robot 0's last chosen stiffness sequence replayed from home under the excitation, simulated
+  by the C engine whatever the run's backend (as the held-out sets: on a GPU an MJX replay would
+  compile one more program, ~25 s, for 50 steps of one robot)."""
   from mpvic_jax import render  # pylint: disable=import-outside-toplevel
+  env = ImpedanceEnv(dataclasses.replace(env.config, num_envs=1, backend="c"))
   state = env.reset(jax.random.PRNGKey(seed + 1))
   render.write_mp4_or_warn(env.mj_model, render.record_qpos(env, state, stiffness), path)
 

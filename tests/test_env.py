@@ -146,14 +146,18 @@ def test_nonfinite_stiffness_is_replaced_and_counted(env):
 
 
 def test_mjx_and_c_engine_agree():
-  """The same step simulated by MJX and by MuJoCo's C engine (two implementations)."""
+  """The same step of two different robots simulated by MJX (on the CPU robot by robot, see
+  ``ImpedanceEnv.batch_by_map``) and by MuJoCo's C engine (two implementations)."""
   def one_step(backend):
     e = ImpedanceEnv(EnvConfig(backend=backend, excitation=False))
-    s = e.reset_batch(jax.random.PRNGKey(0), 1)
-    s = s.replace(force=jnp.array([[8.0, -5.0, 3.0]]), target=jnp.array([[0.03, 0.02, -0.04]]))
-    _, tr = jax.jit(e.step_batch)(s, jnp.array([[300.0, 900.0, 1500.0]]))
+    s = e.reset_batch(jax.random.PRNGKey(0), 2)
+    s = s.replace(force=jnp.array([[8.0, -5.0, 3.0], [-12.0, 4.0, 9.0]]),
+                  target=jnp.array([[0.03, 0.02, -0.04], [-0.05, 0.06, 0.01]]))
+    _, tr = jax.jit(e.step_batch)(s, jnp.array([[300.0, 900.0, 1500.0], [2500.0, 100.0, 700.0]]))
+    assert e.batch_by_map == (backend == "mjx" and jax.default_backend() == "cpu")
     return np.asarray(tr.next_obs)
   c, m = one_step("c"), one_step("mjx")
+  assert np.abs(c[0] - c[1]).max() > 0.01  # two different motions
   np.testing.assert_allclose(m[:, :3], c[:, :3], atol=2e-4)
   np.testing.assert_allclose(m[:, 3:], c[:, 3:], atol=5e-3)
 
