@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import pathlib
 import time
 
 import mpvic_jax  # noqa: F401  (XLA flags first)
@@ -48,6 +49,8 @@ def main():
   parser.add_argument("--heldout-steps", type=int, default=20)
   parser.add_argument("--seed", type=int, default=0)
   args = parser.parse_args()
+  if not pathlib.Path(args.data).is_file():
+    parser.error(f"--data {args.data} is not a file (a run's transitions.npz)")
   with np.load(args.data) as f:
     missing = set(buffer_lib.FIELDS) - set(f.files)
     if missing:
@@ -72,9 +75,7 @@ def main():
     row = {"batch_size": config.batch_size, "learning_rate": config.learning_rate,
            "epochs": fit["epochs"], "adam_steps": int(state.steps),
            "fit_s": time.perf_counter() - start}
-    for name, sets in heldout.items():
-      for metric, value in explore.score(predict, state, sets).items():
-        row[f"{name}_{metric}"] = value
+    row.update(explore.score_sets(predict, state, heldout))
     rows.append(row)
     print(f"batch {config.batch_size}, lr {config.learning_rate:g}: {row['epochs']} epochs, "
           f"{row['fit_s']:.0f} s, free-space pos MSE {row['free_space_mse_pos']:.3e}", flush=True)

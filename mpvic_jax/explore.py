@@ -280,6 +280,12 @@ def score(predict, model_state, data: dict[str, np.ndarray]) -> dict:
           "nll": float(jnp.mean(nll))}
 
 
+def score_sets(predict, model_state, heldout: dict[str, dict[str, np.ndarray]]) -> dict:
+  """``score`` on every held-out set: {"<set>_<metric>": value} (e.g. ``free_space_mse_pos``)."""
+  return {f"{name}_{metric}": value for name, data in heldout.items()
+          for metric, value in score(predict, model_state, data).items()}
+
+
 def load_model(run_dir: str | os.PathLike) -> tuple[ProbabilisticEnsemble, Any, dict]:
   """The final model of a finished run directory, for reuse (e.g. ``mpvic_jax.evaluate``).
 
@@ -422,9 +428,7 @@ def run(config: ExploreConfig, env_config: EnvConfig, out: pathlib.Path, resume:
       row.update(fit_s=time.perf_counter() - start, epochs=fit["epochs"],
                  skipped_minibatches=fit["skipped_minibatches"],
                  holdout_mse_norm=float(np.mean(fit["holdout_mse"])))
-      for name, data in heldout.items():
-        for metric, value in score(explorer.predict, state["model"], data).items():
-          row[f"{name}_{metric}"] = value
+      row.update(score_sets(explorer.predict, state["model"], heldout))
       row["transitions"] = int(state["buffer"].size)
       bar.set_postfix_str(f"stage {stage}: free-space pos MSE {row['free_space_mse_pos']:.2e}")
       if stage <= config.rounds:
@@ -486,7 +490,8 @@ def _write_video(env: ImpedanceEnv, stiffness: np.ndarray, path: pathlib.Path, s
   by the C engine whatever the run's backend (as the held-out sets: on a GPU an MJX replay would
   compile one more program, ~25 s, for 50 steps of one robot)."""
   from mpvic_jax import render  # pylint: disable=import-outside-toplevel
-  env = ImpedanceEnv(dataclasses.replace(env.config, num_envs=1, backend="c"))
+  if env.backend != "c":
+    env = ImpedanceEnv(dataclasses.replace(env.config, num_envs=1, backend="c"))
   state = env.reset(jax.random.PRNGKey(seed + 1))
   render.write_mp4_or_warn(env.mj_model, render.record_qpos(env, state, stiffness), path)
 

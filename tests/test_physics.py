@@ -1,4 +1,7 @@
-"""The MJX backend's fused physics step against plain ``mjx.step`` (a second implementation)."""
+"""The MJX backend's fused physics step against plain ``mjx.step`` (a second implementation),
+and the skipped wrist sensors against a model that computes them."""
+
+import copy
 
 import jax
 import jax.numpy as jnp
@@ -51,4 +54,21 @@ def test_mass_randomised_mjx_backend_recomputes_every_call():
   model = robot.load_model("push")
   cube = model.body("scene/cube").id
   assert not physics.MjxPhysics(model, substeps=5, mass_bodies=(cube,)).stages_current
-  assert mujoco.mjtDisableBit.mjDSBL_SENSOR & model.opt.disableflags
+
+
+def test_wrist_sensors_are_not_computed_and_dynamics_unchanged():
+  """The scenes' models skip the F/T sensors; enabling them again changes only sensordata."""
+  model = robot.load_model("free_space")
+  with_sensors = copy.copy(model)
+  with_sensors.opt.disableflags &= ~int(mujoco.mjtDisableBit.mjDSBL_SENSOR)
+  finals = []
+  for m in (model, with_sensors):
+    data = mujoco.MjData(m)
+    mujoco.mj_resetDataKeyframe(m, data, m.key("home").id)
+    data.ctrl[:] = 2.0
+    for _ in range(50):
+      mujoco.mj_step(m, data)
+    finals.append((data.qpos.copy(), data.qvel.copy(), data.sensordata.copy()))
+  np.testing.assert_array_equal(finals[0][0], finals[1][0])
+  np.testing.assert_array_equal(finals[0][1], finals[1][1])
+  assert not finals[0][2].any() and np.abs(finals[1][2]).max() > 0.1
