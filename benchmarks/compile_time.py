@@ -3,8 +3,9 @@
 On a GPU the main job at its default scale is dominated by XLA compilation, so this reports, for
 the backend's default ``ExploreConfig`` (or the sizes given), every program the job compiles:
 the random-trial chunk (env rollout), the curiosity chunk (batched exploration plan + env step,
-scanned), the batched exploration plan alone, one training epoch and the holdout scoring at the
-first fit's size, and one single tracking plan (the evaluation planner, simulation preset,
+scanned), the batched exploration plan alone, the fit's two programs (split + normaliser +
+bootstrap; one epoch + holdout scoring) at the first fit's size padded to the run's budget, and
+one single tracking plan (the evaluation planner, simulation preset,
 TS-inf P = 5). Compile = ``jit(...).lower(...).compile()`` wall time; run = median of
 ``--repeats`` calls after a warm-up. ``--unroll`` chooses how the CEM loops are compiled.
 Run it twice with ``JAX_COMPILATION_CACHE_DIR`` set to see the persistent cache's effect.
@@ -19,13 +20,13 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import math
 import time
 
 import mpvic_jax  # noqa: F401  (XLA flags first)
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from mpvic_jax import buffer as buffer_lib
 from mpvic_jax import cem, explore, mpc
@@ -59,7 +60,7 @@ def main():
       dataclasses.replace(explorer.planner.config, cem=dataclasses.replace(
           explorer.planner.config.cem, unroll=unroll)))
   env, ensemble, planner = explorer.env, explorer.ensemble, explorer.planner
-  keys = jax.random.split(jax.random.PRNGKey(0), 8)
+  keys = jax.random.split(jax.random.PRNGKey(0), 9)
   model = ensemble.init(keys[0])
   env_state = env.reset_batch(keys[1], config.num_envs)
   plan_state = jax.tree.map(lambda a: jnp.broadcast_to(a, (config.num_envs, *a.shape)),
@@ -89,22 +90,26 @@ def main():
   measure("env step_batch alone", env.step_batch, env_state,
           jnp.full((config.num_envs, 3), 500.0, jnp.float32))
 
+  # The fit's two programs, at the data size of the first fit padded to the run's capacity
+  # (``ProbabilisticEnsemble.fit(..., capacity=config.budget)`` compiles each once per run).
   data = buffer_lib.to_dataset(buf_filled)
-  n_train = len(data.inputs) - max(1, math.ceil(ensemble.config.holdout_fraction *
-                                                len(data.inputs)))
-  train = jax.tree.map(lambda a: a[:n_train], data)
-  hold = jax.tree.map(lambda a: a[n_train:], data)
-  bootstrap = ensemble.bootstrap_indices(keys[5], n_train)
-  measure(f"train epoch ({n_train} rows)", ensemble.train_epoch, model, train, bootstrap,
-          keys[6])
-  measure(f"holdout scoring ({len(hold.inputs)} rows)", ensemble.evaluate, model, hold)
+  n = len(data.inputs)
+  n_hold = jnp.int32(ensemble.holdout_size(n))
+  padded = jax.tree.map(lambda a: jnp.asarray(np.pad(a, ((0, config.budget - n), (0, 0)))), data)
+  train, hold, normaliser, bootstrap = measure(
+      f"fit: split + normaliser + bootstrap ({config.budget} rows)", ensemble._prepare_fit,
+      padded, jnp.int32(n), n_hold, keys[5], keys[6])
+  model = model.replace(normaliser=normaliser)
+  measure(f"fit: one epoch + holdout scoring ({n} of {config.budget} rows)",
+          ensemble._fit_epoch, model, model.params, jnp.full(ensemble.num_members, jnp.inf),
+          train, bootstrap, jnp.int32(n) - n_hold, hold, n_hold, keys[7])
 
   tracking = mpc.MPVICPlanner(ensemble, mpc.tracking_cost, mpc.PlannerConfig(
       cem=dataclasses.replace(explore.cem_config_for("simulation", env_config), unroll=unroll),
       particles=5))
   measure("single tracking plan (simulation preset, P = 5)", tracking.plan, model,
           tracking.init(), env_state.obs[0], env_state.force[0], env_state.target[0],
-          mpc.TrackingCostParams(), keys[7])
+          mpc.TrackingCostParams(), keys[8])
 
   info = device_info()
   print(f"\nDevice: {info['device']} ({info['platform']}), jax {info['jax']}; "

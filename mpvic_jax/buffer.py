@@ -77,14 +77,15 @@ def append(buffer: TransitionBuffer, transitions) -> TransitionBuffer:
 
 
 def to_dataset(buffer: TransitionBuffer) -> Dataset:
-  """The stored rows as a model ``Dataset`` (host call: the size must be concrete)."""
-  size = int(buffer.size)
-  if size == 0:
+  """The stored rows as a model ``Dataset`` of host (numpy) arrays: built on the host so that a
+  new size compiles nothing (``ProbabilisticEnsemble.fit`` pads it to a capacity)."""
+  data = as_numpy(buffer)
+  if len(data["obs"]) == 0:
     raise ValueError("the buffer is empty (size 0)")
-  return dataset_from_transitions(*(getattr(buffer, name)[:size] for name in FIELDS))
+  return dataset_from_transitions(*(data[name] for name in FIELDS), xp=np)
 
 
 def as_numpy(buffer: TransitionBuffer) -> dict[str, np.ndarray]:
   """The stored rows of each field as numpy arrays (e.g. for ``np.savez``)."""
   size = int(buffer.size)
-  return {name: np.asarray(getattr(buffer, name)[:size]) for name in FIELDS}
+  return {name: np.asarray(getattr(buffer, name))[:size] for name in FIELDS}  # slice on the host

@@ -104,17 +104,18 @@ class Dataset(NamedTuple):
   targets: jax.Array
 
 
-def model_inputs(obs, stiffness, force, target) -> jax.Array:
-  """Concatenates (..., 6), (..., 3), (..., 3), (..., 3) into the model input (..., 15)."""
-  return jnp.concatenate([obs, stiffness, force, target], axis=-1)
+def model_inputs(obs, stiffness, force, target, xp=jnp) -> jax.Array:
+  """Concatenates (..., 6), (..., 3), (..., 3), (..., 3) into the model input (..., 15).
+  ``xp``: the array module (``numpy`` builds it on the host, compiling nothing)."""
+  return xp.concatenate([obs, stiffness, force, target], axis=-1)
 
 
-def dataset_from_transitions(obs, stiffness, force, target, next_obs) -> Dataset:
-  """A ``Dataset`` from transition arrays of shape (n, ...) (e.g. ``env.Transition`` fields)."""
-  obs = jnp.asarray(obs, jnp.float32)
-  inputs = model_inputs(obs, jnp.asarray(stiffness, jnp.float32), jnp.asarray(force, jnp.float32),
-                        jnp.asarray(target, jnp.float32))
-  return Dataset(inputs, jnp.asarray(next_obs, jnp.float32) - obs)
+def dataset_from_transitions(obs, stiffness, force, target, next_obs, xp=jnp) -> Dataset:
+  """A ``Dataset`` from transition arrays of shape (n, ...) (e.g. ``env.Transition`` fields);
+  ``xp`` as in ``model_inputs``."""
+  obs, stiffness, force, target, next_obs = (xp.asarray(a, xp.float32) for a in
+                                             (obs, stiffness, force, target, next_obs))
+  return Dataset(model_inputs(obs, stiffness, force, target, xp), next_obs - obs)
 
 
 @flax.struct.dataclass
@@ -130,10 +131,16 @@ class Normaliser:
     return cls(jnp.zeros(input_dim), jnp.ones(input_dim), jnp.zeros(output_dim), jnp.ones(output_dim))
 
   @classmethod
-  def from_data(cls, data: Dataset) -> "Normaliser":
-    """Mean and std of each feature; a (near-)constant feature gets std 1."""
+  def from_data(cls, data: Dataset, n: jax.Array | int | None = None) -> "Normaliser":
+    """Mean and std of each feature over the first ``n`` rows (default: all; may be traced);
+    a (near-)constant feature gets std 1."""
+    rows = data.inputs.shape[0]
+    valid = (jnp.arange(rows) < (rows if n is None else n))[:, None]
+    count = jnp.sum(valid)
+
     def stats(a):
-      mean, std = jnp.mean(a, axis=0), jnp.std(a, axis=0)
+      mean = jnp.sum(jnp.where(valid, a, 0.0), axis=0) / count
+      std = jnp.sqrt(jnp.sum(jnp.where(valid, (a - mean) ** 2, 0.0), axis=0) / count)
       return mean, jnp.where(std < 1e-6, 1.0, std)
     return cls(*stats(data.inputs), *stats(data.targets))
 
@@ -221,10 +228,9 @@ class ProbabilisticEnsemble:
     self.network = EnsembleMLP(config.num_members, config.hidden_sizes, config.output_dim,
                                config.matmul_precision)
     self.optimizer = optax.adam(config.learning_rate)
-    self._jit_epoch_batches = jax.jit(self.epoch_batches)
-    self._jit_train_steps = jax.jit(self.train_steps)
+    self._jit_prepare_fit = jax.jit(self._prepare_fit)
+    self._jit_fit_epoch = jax.jit(self._fit_epoch)
     self._jit_evaluate = jax.jit(self.evaluate)
-    self._jit_keep_best = jax.jit(_keep_best)
 
   @property
   def num_members(self) -> int:
@@ -295,21 +301,27 @@ class ProbabilisticEnsemble:
     loss = loss + self.config.weight_decay * l2
     return loss, (nll_member, jnp.mean(sq, axis=(1, 2)))
 
-  def epoch_batches(self, bootstrap: jax.Array, key: jax.Array) -> jax.Array:
-    """(steps, B, batch) int32 row indices of one epoch: every member shuffles its bootstrap
-    indices (B, n) and takes all full minibatches (steps = n // batch_size)."""
+  def epoch_batches(self, bootstrap: jax.Array, key: jax.Array,
+                    n: jax.Array | int | None = None) -> jax.Array:
+    """(S, B, batch) int32 row indices of one epoch, S = rows // batch_size: every member
+    shuffles the first ``n`` (default: all; may be traced) of its bootstrap indices (B, rows);
+    the first ``n // batch_size`` minibatches hold only those. Padding entries past ``n`` never
+    change the order of the first ``n`` (``_row_order``)."""
     c = self.config
-    steps = bootstrap.shape[1] // c.batch_size
-    shuffled = jax.vmap(jax.random.permutation)(jax.random.split(key, c.num_members), bootstrap)
+    rows = bootstrap.shape[1]
+    n = rows if n is None else n
+    order = jax.vmap(lambda k: _row_order(k, rows, n))(jax.random.split(key, c.num_members))
+    shuffled = jnp.take_along_axis(bootstrap, order, axis=1)
+    steps = rows // c.batch_size
     batches = shuffled[:, :steps * c.batch_size].reshape(c.num_members, steps, c.batch_size)
     return jnp.swapaxes(batches, 0, 1)
 
   def train_steps(self, state: EnsembleState, data: Dataset, batches: jax.Array,
                   steps: jax.Array) -> tuple[EnsembleState, dict]:
     """Adam steps on the first ``steps`` minibatches of ``batches`` (S, B, batch) of ``data``
-    (any rows past those indexed are ignored). ``steps`` is traced, so one compile serves every
-    data size up to ``data``'s and S: ``fit`` pads both to a capacity. Returns (new state,
-    metrics as ``train_epoch``)."""
+    (any rows past those indexed are ignored). ``steps`` may be traced, so one compile serves
+    every data size up to ``data``'s: ``fit`` pads to a capacity. Returns (new state, metrics as
+    ``train_epoch``)."""
     grad_fn = jax.value_and_grad(self._loss, has_aux=True)
     b = self.config.num_members
 
@@ -339,38 +351,51 @@ class ProbabilisticEnsemble:
     return new_state, metrics
 
   def train_epoch(self, state: EnsembleState, data: Dataset, bootstrap: jax.Array,
-                  key: jax.Array) -> tuple[EnsembleState, dict]:
+                  key: jax.Array, n: jax.Array | int | None = None) -> tuple[EnsembleState, dict]:
     """One epoch: every member shuffles its bootstrap indices and takes all full minibatches
     (``epoch_batches`` then ``train_steps``, one loop in one jit).
 
     Args:
       state: current ``EnsembleState`` (its normaliser is used, not changed).
-      data: training ``Dataset`` with n rows.
-      bootstrap: (B, n) int32 row indices of each member's resample (``bootstrap_indices``).
+      data: training ``Dataset`` with rows >= n rows.
+      bootstrap: (B, rows) int32 row indices of each member's resample (``bootstrap_indices``).
       key: PRNG key of this epoch's shuffles.
+      n: how many leading bootstrap entries are real (default: all; may be traced).
     Returns:
       (new state, metrics): ``loss`` (mean over minibatches), ``train_nll``/``train_mse`` (B,)
       (normalised units, means over minibatches), ``skipped`` (minibatches skipped this epoch).
     """
-    batches = self.epoch_batches(bootstrap, key)
-    return self.train_steps(state, data, batches, jnp.int32(batches.shape[0]))
+    n = bootstrap.shape[1] if n is None else n
+    batches = self.epoch_batches(bootstrap, key, n)
+    return self.train_steps(state, data, batches, n // self.config.batch_size)
 
-  def evaluate(self, state: EnsembleState, data: Dataset) -> dict:
-    """Per-member scores on ``data``: ``mse`` (normalised units), ``nll`` (full Gaussian NLL per
-    output, normalised units) and ``mse_physical`` (B, output_dim) in physical units²."""
-    b = self.config.num_members
+  def evaluate(self, state: EnsembleState, data: Dataset,
+               n: jax.Array | int | None = None) -> dict:
+    """Per-member scores on the first ``n`` rows of ``data`` (default: all; may be traced):
+    ``mse`` (normalised units), ``nll`` (full Gaussian NLL per output, normalised units) and
+    ``mse_physical`` (B, output_dim) in physical units²."""
+    b, rows = self.config.num_members, data.inputs.shape[0]
     x = jnp.broadcast_to(data.inputs, (b, *data.inputs.shape))
     mean_n, logvar_n = self.predict_normalised(state.params, state.normaliser, x)
     nz = state.normaliser
     yn = (data.targets - nz.target_mean) / nz.target_std
+    valid = (jnp.arange(rows) < (rows if n is None else n))[None, :, None]
+    count = jnp.sum(valid)
+    row_mean = lambda a, axis: jnp.sum(jnp.where(valid, a, 0.0), axis=axis) / (
+        count * (a.shape[-1] if axis == (1, 2) else 1))
     sq = (mean_n - yn) ** 2
-    nll = 0.5 * jnp.mean(sq * jnp.exp(-logvar_n) + logvar_n + LOG_2PI, axis=(1, 2))
-    return {"mse": jnp.mean(sq, axis=(1, 2)), "nll": nll,
-            "mse_physical": jnp.mean(sq, axis=1) * nz.target_std ** 2}
+    nll = 0.5 * row_mean(sq * jnp.exp(-logvar_n) + logvar_n + LOG_2PI, (1, 2))
+    return {"mse": row_mean(sq, (1, 2)), "nll": nll,
+            "mse_physical": row_mean(sq, 1) * nz.target_std ** 2}
 
-  def bootstrap_indices(self, key: jax.Array, n: int) -> jax.Array:
-    """(B, n) int32: each member's resample of n rows with replacement."""
-    return jax.random.randint(key, (self.config.num_members, n), 0, n, dtype=jnp.int32)
+  def bootstrap_indices(self, key: jax.Array, n: jax.Array | int,
+                        rows: int | None = None) -> jax.Array:
+    """(B, rows) int32 (rows defaults to n): each member's resample of n rows with replacement;
+    entries past n are padding. Entry i of member b depends only on (key, b, i), so the first n
+    are the same for every rows >= n."""
+    rows = n if rows is None else rows
+    return jax.vmap(lambda k: jax.random.randint(k, (rows,), 0, n, dtype=jnp.int32))(
+        jax.random.split(key, self.config.num_members))
 
   def check_data(self, data: Dataset, name: str = "data") -> None:
     """Raises ValueError (before any compile) for data the model cannot train on."""
@@ -391,13 +416,45 @@ class ProbabilisticEnsemble:
         raise ValueError(f"{name}.{field} has {len(rows)} row(s) with non-finite values "
                          f"(first: row {rows[0]}); drop them before training")
 
-  def split_holdout(self, data: Dataset, key: jax.Array) -> tuple[Dataset, Dataset]:
-    """Random (train, holdout) split; holdout has ceil(holdout_fraction * n) >= 1 rows."""
-    n = len(data.inputs)
-    n_hold = max(1, math.ceil(self.config.holdout_fraction * n))
-    perm = jax.random.permutation(key, n)
+  def holdout_size(self, n: int) -> int:
+    """Rows ``fit`` holds out of n: ceil(holdout_fraction * n), at least 1."""
+    return max(1, math.ceil(self.config.holdout_fraction * n))
+
+  def split_holdout(self, data: Dataset, key: jax.Array, n: jax.Array | int | None = None,
+                    n_hold: jax.Array | int | None = None) -> tuple[Dataset, Dataset]:
+    """Random (train, holdout) split of the first ``n`` rows of ``data`` (default: all) with
+    ``n_hold`` (default ``holdout_size(n)``) held out; both may be traced. Without ``n``:
+    train has n - n_hold rows, holdout n_hold. With ``n``: train keeps ``data``'s row count
+    (its first n - n_hold rows are the split) and holdout has ``holdout_size(rows)`` (its first
+    n_hold). Padding rows past n never change the split of the first n."""
+    rows = data.inputs.shape[0]
     take = lambda idx: Dataset(data.inputs[idx], data.targets[idx])
-    return take(perm[n_hold:]), take(perm[:n_hold])
+    if n is None:
+      n_hold = self.holdout_size(rows) if n_hold is None else n_hold
+      order = _row_order(key, rows, rows)
+      return take(order[n_hold:]), take(order[:n_hold])
+    order = _row_order(key, rows, n)
+    return take(jnp.roll(order, -n_hold)), take(order[:self.holdout_size(rows)])
+
+  def _prepare_fit(self, data: Dataset, n: jax.Array, n_hold: jax.Array, key_split: jax.Array,
+                   key_boot: jax.Array):
+    """The first n of ``data``'s rows split, normalised and resampled (``fit``, in one jit)."""
+    train, hold = self.split_holdout(data, key_split, n, n_hold)
+    normaliser = Normaliser.from_data(train, n - n_hold)
+    bootstrap = self.bootstrap_indices(key_boot, n - n_hold, data.inputs.shape[0])
+    return train, hold, normaliser, bootstrap
+
+  def _fit_epoch(self, state, best_params, best_mse, train, bootstrap, n_train, hold, n_hold,
+                 key):
+    """One epoch of ``fit``: train, score the holdout, keep each member's best (one jit)."""
+    state, metrics = self.train_epoch(state, train, bootstrap, key, n_train)
+    scores = self.evaluate(state, hold, n_hold)
+    best_params, best_mse, improved = _keep_best(state.params, best_params, scores["mse"],
+                                                 best_mse, self.config.improvement_threshold)
+    row = {"loss": metrics["loss"], "train_mse": jnp.mean(metrics["train_mse"]),
+           "holdout_mse": jnp.mean(scores["mse"]), "holdout_nll": jnp.mean(scores["nll"]),
+           "skipped": metrics["skipped"], "improved": jnp.any(improved)}
+    return state, best_params, best_mse, row
 
   def fit(self, state: EnsembleState, data: Dataset, key: jax.Array,
           progress: Callable[[int, dict], None] | None = None,
@@ -411,9 +468,11 @@ class ProbabilisticEnsemble:
       key: PRNG key; same key and data give the same result.
       progress: optional ``progress(epoch, metrics)`` called after every epoch (host floats).
       max_epochs: overrides ``config.max_epochs`` for this call.
-      capacity: the most transitions later fits will see (e.g. the buffer's): the training data
-        and minibatch indices are padded to it, so every fit up to it reuses one compiled
-        training loop (the padding is never read). None: exactly this data's size.
+      capacity: the most transitions later fits will see (e.g. the buffer's): the data is
+        padded to it on the host, so every fit up to it runs the same two compiled programs
+        (split + normaliser + bootstrap, and one epoch); the padding is never trained on or
+        scored. The split, bootstrap and shuffles do not depend on the padding; only the float
+        sums' order does. None: exactly this data's size.
     Returns:
       (state with each member's best parameters, summary dict: epochs, best holdout mse/nll per
       member, skipped minibatches, history of per-epoch means).
@@ -422,53 +481,55 @@ class ProbabilisticEnsemble:
     max_epochs = c.max_epochs if max_epochs is None else max_epochs
     require_positive_int("max_epochs", max_epochs)
     self.check_data(data)
-    data = Dataset(jnp.asarray(data.inputs, jnp.float32), jnp.asarray(data.targets, jnp.float32))
     n = len(data.inputs)
-    n_train = n - max(1, math.ceil(c.holdout_fraction * n))
+    n_hold = self.holdout_size(n)
+    n_train = n - n_hold
     if n_train < c.batch_size:
       raise ValueError(f"batch_size={c.batch_size} is larger than the {n_train} training "
                        f"transitions left after holding out {c.holdout_fraction:.0%} of {n}")
     if capacity is not None and capacity < n:
       raise ValueError(f"capacity={capacity} is smaller than the {n} transitions given")
+    rows = n if capacity is None else capacity
+    padded = Dataset(*(jnp.asarray(np.pad(np.asarray(a, np.float32), ((0, rows - n), (0, 0))))
+                       for a in data))
     key_split, key_boot, key_epochs = jax.random.split(key, 3)
-    train, hold = self.split_holdout(data, key_split)
-    state = state.replace(normaliser=Normaliser.from_data(train))
-    bootstrap = self.bootstrap_indices(key_boot, n_train)
-    rows = n_train if capacity is None else capacity
-    max_steps = rows // c.batch_size
-    padded = Dataset(*(jnp.zeros((rows, a.shape[1]), a.dtype).at[:n_train].set(a)
-                       for a in (train.inputs, train.targets)))
+    n_train, n_hold = jnp.int32(n_train), jnp.int32(n_hold)
+    train, hold, normaliser, bootstrap = self._jit_prepare_fit(padded, jnp.int32(n), n_hold,
+                                                               key_split, key_boot)
+    state = state.replace(normaliser=normaliser)
     best_params = state.params
-    best = self._jit_evaluate(state, hold)
-    best_mse = best["mse"]
+    best_mse = self._jit_evaluate(state, hold, n_hold)["mse"]
     history, since_improved, skipped = [], 0, 0
     for epoch, epoch_key in enumerate(jax.random.split(key_epochs, max_epochs)):
-      batches = self._jit_epoch_batches(bootstrap, epoch_key)
-      steps = batches.shape[0]
-      batches = jnp.zeros((max_steps, *batches.shape[1:]), jnp.int32).at[:steps].set(batches)
-      state, train_metrics = self._jit_train_steps(state, padded, batches, jnp.int32(steps))
-      scores = self._jit_evaluate(state, hold)
-      best_params, best_mse, improved = self._jit_keep_best(
-          state.params, best_params, scores["mse"], best_mse, c.improvement_threshold)
-      row = {"epoch": epoch + 1, "loss": float(train_metrics["loss"]),
-             "train_mse": float(jnp.mean(train_metrics["train_mse"])),
-             "holdout_mse": float(jnp.mean(scores["mse"])),
-             "holdout_nll": float(jnp.mean(scores["nll"])),
-             "skipped": int(train_metrics["skipped"])}
+      state, best_params, best_mse, row = self._jit_fit_epoch(
+          state, best_params, best_mse, train, bootstrap, n_train, hold, n_hold, epoch_key)
+      row = jax.device_get(row)  # the one host sync of an epoch
+      improved = bool(row.pop("improved"))
+      row = {"epoch": epoch + 1, **{k: float(v) for k, v in row.items() if k != "skipped"},
+             "skipped": int(row["skipped"])}
       skipped += row["skipped"]
       history.append(row)
       if progress is not None:
         progress(epoch + 1, row)
-      since_improved = 0 if bool(jnp.any(improved)) else since_improved + 1
+      since_improved = 0 if improved else since_improved + 1
       if since_improved >= c.patience:
         break
     state = state.replace(params=best_params)
-    final = self._jit_evaluate(state, hold)
-    summary = {"epochs": len(history), "train_size": n_train, "holdout_size": n - n_train,
+    final = self._jit_evaluate(state, hold, n_hold)
+    summary = {"epochs": len(history), "train_size": int(n_train), "holdout_size": int(n_hold),
                "holdout_mse": np.asarray(final["mse"]).tolist(),
                "holdout_nll": np.asarray(final["nll"]).tolist(),
                "skipped_minibatches": skipped, "history": history}
     return state, summary
+
+
+def _row_order(key: jax.Array, rows: int, n: jax.Array | int) -> jax.Array:
+  """(rows,) int32: a random order of the rows 0..n-1, then the rows n..rows-1 (any order).
+  Row i's random draw depends only on (key, i) (threefry is counter-based), and ties fall to the
+  lower index, so the first n entries are the same for every rows >= n."""
+  index = jnp.arange(rows, dtype=jnp.int32)
+  bits = jax.random.bits(key, (rows,), jnp.uint32)
+  return jnp.lexsort((index, bits, index >= n)).astype(jnp.int32)
 
 
 def _keep_best(params, best_params, mse, best_mse, threshold):

@@ -124,18 +124,50 @@ def test_same_seed_gives_bitwise_same_parameters(tiny):
   assert not all(np.array_equal(a, b) for a, b in zip(leaves[0], leaves[2]))
 
 
-def test_fits_padded_to_a_capacity_compile_once_and_change_nothing(tiny):
+def test_padding_never_changes_the_split_bootstrap_or_shuffle(tiny):
+  ensemble, data = tiny[0], tiny[1]
+  n, rows, key = 600, 1000, jax.random.PRNGKey(3)
+  exact = jax.tree.map(lambda a: a[:n], data)
+  padded = jax.tree.map(lambda a: jnp.zeros_like(a).at[:n].set(a[:n]), data)  # rows 600+ zero
+  n_hold = ensemble.holdout_size(n)
+  train, hold = ensemble.split_holdout(exact, key)
+  train_p, hold_p = ensemble.split_holdout(padded, key, jnp.int32(n), jnp.int32(n_hold))
+  assert len(train.inputs) == n - n_hold and len(hold.inputs) == n_hold
+  np.testing.assert_array_equal(train_p.inputs[:n - n_hold], train.inputs)
+  np.testing.assert_array_equal(hold_p.inputs[:n_hold], hold.inputs)
+  # every row of the first n exactly once, in train or holdout
+  used = np.concatenate([np.asarray(train.inputs), np.asarray(hold.inputs)])
+  assert sorted(map(tuple, used)) == sorted(map(tuple, np.asarray(exact.inputs)))
+  boot = ensemble.bootstrap_indices(key, n - n_hold)
+  boot_p = ensemble.bootstrap_indices(key, jnp.int32(n - n_hold), rows)
+  np.testing.assert_array_equal(boot_p[:, :n - n_hold], boot)
+  assert int(boot.max()) < n - n_hold and int(boot.min()) >= 0
+  batches = ensemble.epoch_batches(boot, key)
+  batches_p = ensemble.epoch_batches(boot_p, key, jnp.int32(n - n_hold))
+  np.testing.assert_array_equal(batches_p[:len(batches)], batches)
+  for member in range(ensemble.num_members):  # a shuffle: the same multiset per member
+    steps = len(batches) * ensemble.config.batch_size
+    order = np.sort(np.asarray(batches[:, member]).ravel())
+    assert np.all(np.isin(order, np.asarray(boot[member])))
+    assert len(order) == steps
+
+
+def test_fits_padded_to_a_capacity_compile_once_and_match_unpadded_fits(tiny):
   config, data = tiny[0].config, tiny[1]
   subsets = [jax.tree.map(lambda a, n=n: a[:n], data) for n in (600, 1000)]
   padded, exact = ProbabilisticEnsemble(config), ProbabilisticEnsemble(config)
   for subset in subsets:
     start = padded.init(jax.random.PRNGKey(4))
-    a, _ = padded.fit(start, subset, jax.random.PRNGKey(9), capacity=1000)
-    b, _ = exact.fit(start, subset, jax.random.PRNGKey(9))
+    a, summary_a = padded.fit(start, subset, jax.random.PRNGKey(9), capacity=1000)
+    b, summary_b = exact.fit(start, subset, jax.random.PRNGKey(9))
+    # The same split, resamples and minibatches; only float sums over padded arrays (normaliser,
+    # holdout means) are ordered differently, a rounding-level difference.
+    assert summary_a["epochs"] == summary_b["epochs"]
     for x, y in zip(jax.tree.leaves(a.params), jax.tree.leaves(b.params)):
-      np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
-  assert padded._jit_train_steps._cache_size() == 1  # one training program for both sizes
-  assert exact._jit_train_steps._cache_size() == 2
+      np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-3, atol=1e-5)
+  for program in ("_jit_prepare_fit", "_jit_fit_epoch"):  # one of each for both sizes
+    assert getattr(padded, program)._cache_size() == 1
+    assert getattr(exact, program)._cache_size() == 2
   with pytest.raises(ValueError, match="capacity=500"):
     padded.fit(padded.init(jax.random.PRNGKey(4)), data, jax.random.PRNGKey(9), capacity=500)
 
@@ -183,5 +215,5 @@ def test_bad_data_rejected_before_compile():
   for data, match in cases:
     with pytest.raises(ValueError, match=match):
       ensemble.fit(state, data, key)
-  assert ensemble._jit_train_steps._cache_size() == 0  # nothing was compiled
-  assert ensemble._jit_evaluate._cache_size() == 0
+  for program in ("_jit_prepare_fit", "_jit_fit_epoch", "_jit_evaluate"):  # nothing compiled
+    assert getattr(ensemble, program)._cache_size() == 0
