@@ -100,9 +100,10 @@ def main():
       f"fit: split + normaliser + bootstrap ({config.budget} rows)", ensemble._prepare_fit,
       padded, jnp.int32(n), n_hold, keys[5], keys[6])
   model = model.replace(normaliser=normaliser)
+  inf = jnp.full(ensemble.num_members, jnp.inf, jnp.float32)
   measure(f"fit: one epoch + holdout scoring ({n} of {config.budget} rows)",
-          ensemble._fit_epoch, model, model.params, jnp.full(ensemble.num_members, jnp.inf),
-          train, bootstrap, jnp.int32(n) - n_hold, hold, n_hold, keys[7])
+          ensemble._fit_epoch, model, (model.params, inf, inf), train, bootstrap,
+          jnp.int32(n) - n_hold, hold, n_hold, keys[7])
 
   tracking = mpc.MPVICPlanner(ensemble, mpc.tracking_cost, mpc.PlannerConfig(
       cem=dataclasses.replace(explore.cem_config_for("simulation", env_config), unroll=unroll),

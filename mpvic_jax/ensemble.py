@@ -230,7 +230,6 @@ class ProbabilisticEnsemble:
     self.optimizer = optax.adam(config.learning_rate)
     self._jit_prepare_fit = jax.jit(self._prepare_fit)
     self._jit_fit_epoch = jax.jit(self._fit_epoch)
-    self._jit_evaluate = jax.jit(self.evaluate)
 
   @property
   def num_members(self) -> int:
@@ -444,17 +443,19 @@ class ProbabilisticEnsemble:
     bootstrap = self.bootstrap_indices(key_boot, n - n_hold, data.inputs.shape[0])
     return train, hold, normaliser, bootstrap
 
-  def _fit_epoch(self, state, best_params, best_mse, train, bootstrap, n_train, hold, n_hold,
-                 key):
-    """One epoch of ``fit``: train, score the holdout, keep each member's best (one jit)."""
+  def _fit_epoch(self, state, best, train, bootstrap, n_train, hold, n_hold, key):
+    """One epoch of ``fit`` (one jit): train on the first ``n_train`` rows (0: no step, to
+    score the starting parameters with the same program), score the holdout, and keep each
+    member's best. ``best`` = (params, holdout mse (B,), holdout nll (B,))."""
     state, metrics = self.train_epoch(state, train, bootstrap, key, n_train)
     scores = self.evaluate(state, hold, n_hold)
-    best_params, best_mse, improved = _keep_best(state.params, best_params, scores["mse"],
-                                                 best_mse, self.config.improvement_threshold)
+    best_params, best_mse, improved = _keep_best(state.params, best[0], scores["mse"], best[1],
+                                                 self.config.improvement_threshold)
+    best = (best_params, best_mse, jnp.where(improved, scores["nll"], best[2]))
     row = {"loss": metrics["loss"], "train_mse": jnp.mean(metrics["train_mse"]),
            "holdout_mse": jnp.mean(scores["mse"]), "holdout_nll": jnp.mean(scores["nll"]),
            "skipped": metrics["skipped"], "improved": jnp.any(improved)}
-    return state, best_params, best_mse, row
+    return state, best, row
 
   def fit(self, state: EnsembleState, data: Dataset, key: jax.Array,
           progress: Callable[[int, dict], None] | None = None,
@@ -497,12 +498,14 @@ class ProbabilisticEnsemble:
     train, hold, normaliser, bootstrap = self._jit_prepare_fit(padded, jnp.int32(n), n_hold,
                                                                key_split, key_boot)
     state = state.replace(normaliser=normaliser)
-    best_params = state.params
-    best_mse = self._jit_evaluate(state, hold, n_hold)["mse"]
+    inf = jnp.full(c.num_members, jnp.inf, jnp.float32)  # not weak-typed: one compile
+    epoch_keys = jax.random.split(key_epochs, max_epochs)
+    _, best, _ = self._jit_fit_epoch(state, (state.params, inf, inf), train, bootstrap,
+                                     jnp.int32(0), hold, n_hold, epoch_keys[0])  # the start
     history, since_improved, skipped = [], 0, 0
-    for epoch, epoch_key in enumerate(jax.random.split(key_epochs, max_epochs)):
-      state, best_params, best_mse, row = self._jit_fit_epoch(
-          state, best_params, best_mse, train, bootstrap, n_train, hold, n_hold, epoch_key)
+    for epoch, epoch_key in enumerate(epoch_keys):
+      state, best, row = self._jit_fit_epoch(state, best, train, bootstrap, n_train, hold,
+                                             n_hold, epoch_key)
       row = jax.device_get(row)  # the one host sync of an epoch
       improved = bool(row.pop("improved"))
       row = {"epoch": epoch + 1, **{k: float(v) for k, v in row.items() if k != "skipped"},
@@ -514,11 +517,10 @@ class ProbabilisticEnsemble:
       since_improved = 0 if improved else since_improved + 1
       if since_improved >= c.patience:
         break
-    state = state.replace(params=best_params)
-    final = self._jit_evaluate(state, hold, n_hold)
+    state = state.replace(params=best[0])
     summary = {"epochs": len(history), "train_size": int(n_train), "holdout_size": int(n_hold),
-               "holdout_mse": np.asarray(final["mse"]).tolist(),
-               "holdout_nll": np.asarray(final["nll"]).tolist(),
+               "holdout_mse": np.asarray(best[1]).tolist(),
+               "holdout_nll": np.asarray(best[2]).tolist(),
                "skipped_minibatches": skipped, "history": history}
     return state, summary
 

@@ -205,10 +205,15 @@ class ImpedanceEnv:
     self._q_lo = jnp.asarray(robot.Q_MIN - JOINT_LIMIT_MARGIN, jnp.float32)
     self._q_hi = jnp.asarray(robot.Q_MAX + JOINT_LIMIT_MARGIN, jnp.float32)
     self._qd_max = jnp.asarray(robot.QD_MAX * VELOCITY_LIMIT_FACTOR, jnp.float32)
-    # The rest state at home is the same for every reset: simulate and sense it once.
-    self._home_physics = self.physics.init(self.home_qpos,
-                                           jnp.zeros(self.mj_model.nv, jnp.float32))
-    self._home_arm = self.physics.sense(self._home_physics)
+    # The rest state at home is the same for every reset: simulate and sense it once (jitted:
+    # run eagerly, MJX's forward pass compiles hundreds of one-op programs, ~30 s on a GPU).
+    self._home_physics, self._home_arm = jax.jit(self._rest_at)(
+        self.home_qpos, jnp.zeros(self.mj_model.nv, jnp.float32))
+    self._reset_many = jax.jit(jax.vmap(self.reset))  # one program, not one per eager op
+
+  def _rest_at(self, qpos: jax.Array, qvel: jax.Array):
+    physics = self.physics.init(qpos, qvel)
+    return physics, self.physics.sense(physics)
 
   # ----------------------------------------------------------------------------------------------
   def clip_stiffness(self, stiffness: jax.Array) -> tuple[jax.Array, jax.Array]:
@@ -306,7 +311,7 @@ class ImpedanceEnv:
     """``num_envs`` (default config.num_envs) independent robots."""
     num = self.config.num_envs if num_envs is None else num_envs
     require_positive_int("num_envs", num)
-    return jax.vmap(self.reset)(jax.random.split(key, num))
+    return self._reset_many(jax.random.split(key, num))
 
   def step_batch(self, state: EnvState, stiffness: jax.Array) -> tuple[EnvState, Transition]:
     """``step`` over a leading env axis: stiffness (N, 3) (vmapped; MJX on the CPU: mapped, see

@@ -33,6 +33,7 @@ from __future__ import annotations
 import argparse
 import csv
 import dataclasses
+import functools
 import json
 import math
 import os
@@ -267,23 +268,40 @@ def _task_transitions(task_config: tasks.TaskConfig, key: jax.Array,
           "target": obs[..., 9:12], "next_obs": next_obs[..., :6], "valid": diverged == 0}
 
 
-def score(predict, model_state, data: dict[str, np.ndarray]) -> dict:
+def score(predict, model_state, data: dict[str, np.ndarray], rows: int | None = None) -> dict:
   """Held-out error of ``predict`` (a jitted ``ProbabilisticEnsemble.predict``) in physical
   units: MSE of the ensemble-mean Δs (position m², velocity
-  (m/s)²) and the mean Gaussian NLL (nats per transition) of the moment-matched mixture."""
-  ds = dataset_from_transitions(*(data[f] for f in buffer_lib.FIELDS))
-  mean, var = predict(model_state, ds.inputs)
+  (m/s)²) and the mean Gaussian NLL (nats per transition) of the moment-matched mixture. The
+  n transitions are padded to ``rows`` (default n; the padding is not scored), so sets of
+  different sizes can share one compiled program."""
+  ds = dataset_from_transitions(*(data[f] for f in buffer_lib.FIELDS), xp=np)
+  n = len(ds.inputs)
+  rows = n if rows is None else rows
+  if rows < n:
+    raise ValueError(f"rows={rows} is smaller than the {n} transitions given")
+  pad = lambda a: np.pad(a, ((0, rows - n), (0, 0)))
+  scores = _masked_scores(predict, model_state, pad(ds.inputs), pad(ds.targets), n)
+  return {name: float(value) for name, value in jax.device_get(scores).items()}
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def _masked_scores(predict, model_state, inputs, targets, n):
+  """``score``'s statistics over the first n rows (one jit)."""
+  mean, var = predict(model_state, inputs)
   mu, total = jnp.mean(mean, axis=0), total_variance(mean, var)
-  err = (mu - ds.targets) ** 2
-  nll = 0.5 * jnp.sum(err / total + jnp.log(2 * jnp.pi * total), axis=-1)
-  return {"mse_pos": float(jnp.mean(err[:, :3])), "mse_vel": float(jnp.mean(err[:, 3:])),
-          "nll": float(jnp.mean(nll))}
+  valid = (jnp.arange(inputs.shape[0]) < n)[:, None]
+  err = jnp.where(valid, (mu - targets) ** 2, 0.0)
+  nll = jnp.where(valid, 0.5 * (err / total + jnp.log(2 * jnp.pi * total)), 0.0)
+  return {"mse_pos": jnp.sum(err[:, :3]) / (3 * n), "mse_vel": jnp.sum(err[:, 3:]) / (3 * n),
+          "nll": jnp.sum(nll) / n}
 
 
 def score_sets(predict, model_state, heldout: dict[str, dict[str, np.ndarray]]) -> dict:
-  """``score`` on every held-out set: {"<set>_<metric>": value} (e.g. ``free_space_mse_pos``)."""
+  """``score`` on every held-out set: {"<set>_<metric>": value} (e.g. ``free_space_mse_pos``);
+  all sets padded to the largest, one compiled program."""
+  rows = max(len(data["obs"]) for data in heldout.values())
   return {f"{name}_{metric}": value for name, data in heldout.items()
-          for metric, value in score(predict, model_state, data).items()}
+          for metric, value in score(predict, model_state, data, rows).items()}
 
 
 def load_model(run_dir: str | os.PathLike) -> tuple[ProbabilisticEnsemble, Any, dict]:
@@ -390,6 +408,9 @@ def run(config: ExploreConfig, env_config: EnvConfig, out: pathlib.Path, resume:
     print(f"resuming {out} after stage {completed} ({int(state['buffer'].size)} transitions)")
   if len(device_list) > 1:
     state = shard_envs(state, device_list)
+  else:  # every array committed to the device, so that the chunks' first calls (fresh arrays,
+    # uncommitted) and later ones (jit outputs, committed) share one compiled program
+    state = jax.device_put(state, device_list[0])
 
   total_stages = config.rounds + 2  # random trials, rounds, final fit
   from tensorboardX import SummaryWriter  # pylint: disable=import-outside-toplevel

@@ -215,5 +215,5 @@ def test_bad_data_rejected_before_compile():
   for data, match in cases:
     with pytest.raises(ValueError, match=match):
       ensemble.fit(state, data, key)
-  for program in ("_jit_prepare_fit", "_jit_fit_epoch", "_jit_evaluate"):  # nothing compiled
+  for program in ("_jit_prepare_fit", "_jit_fit_epoch"):  # nothing compiled
     assert getattr(ensemble, program)._cache_size() == 0
