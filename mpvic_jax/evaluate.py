@@ -95,18 +95,31 @@ def make_planner(ensemble, task_env: tasks.TaskEnv, config: EvaluateConfig) -> m
 
 
 def run_variant(ensemble, model_state, task_env: tasks.TaskEnv, config: EvaluateConfig,
-                key, name: str = "", progress: bool = True) -> tuple[dict[str, np.ndarray], dict]:
+                key, name: str = "", progress: bool = True,
+                cost_params: mpc.TrackingCostParams | None = None,
+                programs: dict | None = None) -> tuple[dict[str, np.ndarray], dict]:
   """All trials of one task variant, in jitted chunks of up to ``CHUNK_STEPS`` steps (a progress
-  bar between them). Returns ((steps, trials, ...) arrays, timing dict)."""
+  bar between them). ``cost_params`` (default: the task config's) weight both the plans and the
+  reward, so variants that differ only in them (task a's α_R) share one compiled program
+  through ``programs`` (a dict the caller keeps, keyed by task env). Returns ((steps, trials,
+  ...) arrays, timing dict)."""
   task_config = task_env.config
-  planner = make_planner(ensemble, task_env, config)
   steps = task_config.steps
   chunk = math.gcd(steps, CHUNK_STEPS)
-  carry = jax.jit(lambda k: tasks.mpvic_start(task_env, planner, config.trials, k))(key)
-  advance = jax.jit(lambda m, p, c: tasks.mpvic_steps(task_env, planner, m, p, c, chunk))
-  cost_params = task_config.cost_params()
+  cost_params = task_config.cost_params() if cost_params is None else cost_params
+  programs = {} if programs is None else programs
   start = time.perf_counter()
-  compiled = advance.lower(model_state, cost_params, carry).compile()
+  if task_env not in programs:
+    planner = make_planner(ensemble, task_env, config)
+    def start_trials(k, c):
+      carry = tasks.mpvic_start(task_env, planner, config.trials, k)
+      return carry._replace(state=tasks.with_cost_params(carry.state, c))
+    begin = jax.jit(start_trials)
+    advance = jax.jit(lambda m, p, c: tasks.mpvic_steps(task_env, planner, m, p, c, chunk))
+    programs[task_env] = (begin, advance.lower(
+        model_state, cost_params, jax.eval_shape(begin, key, cost_params)).compile())
+  begin, compiled = programs[task_env]
+  carry = begin(key, cost_params)
   compile_s = time.perf_counter() - start
   pieces = []
   with tqdm(total=steps, unit="step", desc=name, disable=not progress) as bar:
@@ -268,15 +281,18 @@ def evaluate(model_dir: pathlib.Path, task_names: list[str], config: EvaluateCon
   summary = {"model": str(model_dir), "config": dataclasses.asdict(config),
              "jax_backend": jax.default_backend(), "variants": {}}
   key = jax.random.PRNGKey(config.seed)
+  programs = {}
   for task in task_names:
+    # The variants of a task differ only in cost weights, traced: one env and one compile
+    task_env = tasks.TaskEnv(tasks.TaskConfig(task=task, env=env_config,
+                                              duration=config.duration))
     for name, overrides in VARIANTS[task]:
-      task_config = tasks.TaskConfig(task=task, env=env_config, duration=config.duration,
-                                     **overrides)
+      task_config = dataclasses.replace(task_env.config, **overrides)
       print(f"{name}: {config.trials} trials x {task_config.steps} steps "
             f"({config.cem_preset} CEM, P = {config.particles}) ...", flush=True)
-      task_env = tasks.TaskEnv(task_config)
       out, timing = run_variant(ensemble, model_state, task_env, config,
-                                jax.random.fold_in(key, len(summary["variants"])), name)
+                                jax.random.fold_in(key, len(summary["variants"])), name,
+                                cost_params=task_config.cost_params(), programs=programs)
       result = {**summarise(out, task_config), **timing, "alpha_r": task_config.alpha_r}
       print(f"  return {result['return_mean']:.3f} ± {result['return_std']:.3f}, mean deviation "
             f"{100 * result['deviation_mean_m']:.2f} cm, K at rest / under force "

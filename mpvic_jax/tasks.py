@@ -13,7 +13,9 @@ unchanged, and deep MPVIC runs on it through ``step_stiffness`` (the same step, 
 * ``reward``: minus the task's eq. (7) cost (``mpc.tracking_cost`` with the task's weights) of the
   real transition, the very cost deep MPVIC plans with, so rewards compare across methods.
 * ``done``: 1.0 at the end of the episode (``TaskConfig.duration``).
-* ``info['t']``: steps taken; ``metrics``: the per-step quantities the paper plots.
+* ``info['t']``: steps taken; ``info['cost_params']``: the reward's ``mpc.TrackingCostParams``
+  (the config's at reset; ``with_cost_params`` swaps them, e.g. task a's α_R, without a new
+  env or compile); ``metrics``: the per-step quantities the paper plots.
 
 Tasks (``TASKS``):
   a: Cartesian compliance (paper Fig. 6 a, b). Free space, hold the home pose (target 0) while an
@@ -224,6 +226,8 @@ class TaskEnv(Env):
     spots = jnp.asarray(DROP_SPOTS.get(task, DROP_SPOTS["b"]), jnp.float32)
     n = len(spots)
     info = {"t": jnp.zeros((), jnp.int32),
+            "cost_params": jax.tree.map(lambda v: jnp.asarray(v, jnp.float32),
+                                        self.config.cost_params()),  # see with_cost_params
             "phase": (jax.random.uniform(k_phase, (3,), maxval=2 * math.pi)
                       if self.config.random_phase else jnp.zeros(3)),
             "noise_key": k_noise,
@@ -258,7 +262,7 @@ class TaskEnv(Env):
       after = self._drop(after, info)
     step = mpc.StepInfo(transition.obs, transition.next_obs, transition.stiffness,
                         transition.force, transition.target, None, jnp.zeros((), jnp.int32))
-    reward = -mpc.tracking_cost(self.config.cost_params(), step)
+    reward = -mpc.tracking_cost(state.info["cost_params"], step)
     done = (info["t"] >= self.config.steps).astype(jnp.float32)
     obs = self._obs(after)
     # Keep every metric already there (brax's wrappers add their own to the reset state).
@@ -373,6 +377,15 @@ def mpvic_start(task_env: TaskEnv, planner: mpc.MPVICPlanner, trials: int,
   states = jax.vmap(task_env.reset)(jax.random.split(k_reset, trials))
   plan_states = jax.tree.map(lambda a: jnp.broadcast_to(a, (trials, *a.shape)), planner.init())
   return MPVICCarry(states, plan_states, jax.random.split(k_plan, trials))
+
+
+def with_cost_params(state: State, cost_params: mpc.TrackingCostParams) -> State:
+  """``state`` (any leading batch axes) with the reward's cost weights replaced by
+  ``cost_params`` (scalars, broadcast over the batch)."""
+  old = state.info["cost_params"]
+  new = jax.tree.map(lambda o, v: jnp.broadcast_to(jnp.asarray(v, jnp.float32), jnp.shape(o)),
+                     old, cost_params)
+  return state.replace(info={**state.info, "cost_params": new})
 
 
 def mpvic_steps(task_env: TaskEnv, planner: mpc.MPVICPlanner, model_state, cost_params,

@@ -84,6 +84,25 @@ def test_reward_is_minus_eq7_of_the_real_transition(constant_k_episodes):
   np.testing.assert_allclose(np.asarray(states.reward), expected, rtol=1e-4, atol=1e-7)
 
 
+def test_swapped_cost_params_reward_as_an_env_configured_with_them(task_env):
+  """``with_cost_params`` (traced, one env) gives the rewards of an env built with those weights."""
+  low = tasks.TaskEnv(dataclasses.replace(CONFIG, alpha_r=0.01))
+  action = task_env.stiffness_to_action(jnp.full(3, K_CONST))
+
+  def rewards(env, swap):
+    def episode(key):
+      state = env.reset(key)
+      state = tasks.with_cost_params(state, low.config.cost_params()) if swap else state
+      step = lambda s, _: (env.step(s, action),) * 2
+      return jax.lax.scan(step, state, None, length=5)[1].reward
+    return np.asarray(jax.jit(jax.vmap(episode))(jax.random.split(jax.random.PRNGKey(1), 2)))
+
+  swapped, configured, original = rewards(task_env, True), rewards(low, False), rewards(task_env, False)
+  np.testing.assert_allclose(swapped, configured, rtol=1e-6, atol=1e-9)
+  # α_R 0.1 -> 0.01 removes 0.09 · Σ(K / K_max)² from the cost of every step
+  np.testing.assert_allclose(swapped - original, 0.09 * 3 * (K_CONST / 3000.0) ** 2, rtol=1e-4)
+
+
 def test_displacement_is_the_springs_f_over_k(constant_k_episodes):
   states = constant_k_episodes
   obs = np.asarray(states.obs)
