@@ -134,13 +134,9 @@ class Normaliser:
   def from_data(cls, data: Dataset, n: jax.Array | int | None = None) -> "Normaliser":
     """Mean and std of each feature over the first ``n`` rows (default: all; may be traced);
     a (near-)constant feature gets std 1."""
-    rows = data.inputs.shape[0]
-    valid = (jnp.arange(rows) < (rows if n is None else n))[:, None]
-    count = jnp.sum(valid)
-
     def stats(a):
-      mean = jnp.sum(jnp.where(valid, a, 0.0), axis=0) / count
-      std = jnp.sqrt(jnp.sum(jnp.where(valid, (a - mean) ** 2, 0.0), axis=0) / count)
+      mean = leading_rows_mean(a, n, axis=0)
+      std = jnp.sqrt(leading_rows_mean((a - mean) ** 2, n, axis=0))
       return mean, jnp.where(std < 1e-6, 1.0, std)
     return cls(*stats(data.inputs), *stats(data.targets))
 
@@ -373,16 +369,13 @@ class ProbabilisticEnsemble:
     """Per-member scores on the first ``n`` rows of ``data`` (default: all; may be traced):
     ``mse`` (normalised units), ``nll`` (full Gaussian NLL per output, normalised units) and
     ``mse_physical`` (B, output_dim) in physical units²."""
-    b, rows = self.config.num_members, data.inputs.shape[0]
+    b = self.config.num_members
     x = jnp.broadcast_to(data.inputs, (b, *data.inputs.shape))
     mean_n, logvar_n = self.predict_normalised(state.params, state.normaliser, x)
     nz = state.normaliser
     yn = (data.targets - nz.target_mean) / nz.target_std
-    valid = (jnp.arange(rows) < (rows if n is None else n))[None, :, None]
-    count = jnp.sum(valid)
-    row_mean = lambda a, axis: jnp.sum(jnp.where(valid, a, 0.0), axis=axis) / (
-        count * (a.shape[-1] if axis == (1, 2) else 1))
-    sq = (mean_n - yn) ** 2
+    sq = (mean_n - yn) ** 2  # (B, rows, out)
+    row_mean = lambda a, axis: leading_rows_mean(a, n, axis, row_axis=1)
     nll = 0.5 * row_mean(sq * jnp.exp(-logvar_n) + logvar_n + LOG_2PI, (1, 2))
     return {"mse": row_mean(sq, (1, 2)), "nll": nll,
             "mse_physical": row_mean(sq, 1) * nz.target_std ** 2}
@@ -523,6 +516,16 @@ class ProbabilisticEnsemble:
                "holdout_nll": np.asarray(best[2]).tolist(),
                "skipped_minibatches": skipped, "history": history}
     return state, summary
+
+
+def leading_rows_mean(a: jax.Array, n: jax.Array | int | None, axis, row_axis: int = 0):
+  """Mean of ``a`` over ``axis`` counting only the first ``n`` entries along ``row_axis``
+  (default: all; ``n`` may be traced): the padding rows past n are ignored."""
+  rows = a.shape[row_axis]
+  shape = [1] * a.ndim
+  shape[row_axis] = rows
+  valid = jnp.broadcast_to((jnp.arange(rows) < (rows if n is None else n)).reshape(shape), a.shape)
+  return jnp.sum(jnp.where(valid, a, 0.0), axis=axis) / jnp.sum(valid, axis=axis)
 
 
 def _row_order(key: jax.Array, rows: int, n: jax.Array | int) -> jax.Array:

@@ -56,7 +56,7 @@ from mpvic_jax._checks import (changed_settings, require_nonnegative_int,
 from mpvic_jax.checkpoint import Checkpointer
 from mpvic_jax.compilation_cache import enable_compilation_cache
 from mpvic_jax.ensemble import (EnsembleConfig, ProbabilisticEnsemble, dataset_from_transitions,
-                                total_variance)
+                                leading_rows_mean, total_variance)
 from mpvic_jax.env import EnvConfig, ImpedanceEnv
 
 EXPLORATIONS = ("curiosity", "random")
@@ -289,11 +289,11 @@ def _masked_scores(predict, model_state, inputs, targets, n):
   """``score``'s statistics over the first n rows (one jit)."""
   mean, var = predict(model_state, inputs)
   mu, total = jnp.mean(mean, axis=0), total_variance(mean, var)
-  valid = (jnp.arange(inputs.shape[0]) < n)[:, None]
-  err = jnp.where(valid, (mu - targets) ** 2, 0.0)
-  nll = jnp.where(valid, 0.5 * (err / total + jnp.log(2 * jnp.pi * total)), 0.0)
-  return {"mse_pos": jnp.sum(err[:, :3]) / (3 * n), "mse_vel": jnp.sum(err[:, 3:]) / (3 * n),
-          "nll": jnp.sum(nll) / n}
+  err = (mu - targets) ** 2
+  nll = jnp.sum(0.5 * (err / total + jnp.log(2 * jnp.pi * total)), axis=-1)
+  return {"mse_pos": leading_rows_mean(err[:, :3], n, None),
+          "mse_vel": leading_rows_mean(err[:, 3:], n, None),
+          "nll": leading_rows_mean(nll, n, None)}
 
 
 def score_sets(predict, model_state, heldout: dict[str, dict[str, np.ndarray]]) -> dict:
