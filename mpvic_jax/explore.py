@@ -72,10 +72,15 @@ def check_cem_preset(preset: str) -> None:
 def cem_config_for(preset: str, env_config: EnvConfig,
                    fixed: tuple[float | None, ...] | None = None) -> cem.CEMConfig:
   """The CEM preset (a key of ``CEM_PRESETS``) over the env's stiffness bounds on every axis,
-  holding the ``fixed`` axes (N/m, None = optimised)."""
+  holding the ``fixed`` axes (N/m, None = optimised), for plans batched over robots inside a
+  jitted episode or chunk (exploration, task evaluation, PETS).
+
+  Its loops stay rolled on every backend: a batched plan's iteration is large, so unrolling
+  (``CEMConfig``'s choice on accelerators, which pays off for one robot's plan latency) only
+  multiplies the compile time of the program around it."""
   check_cem_preset(preset)
   return CEM_PRESETS[preset](lower=(env_config.stiffness_min,) * 3,
-                             upper=(env_config.stiffness_max,) * 3, fixed=fixed)
+                             upper=(env_config.stiffness_max,) * 3, fixed=fixed, unroll=False)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -168,14 +173,11 @@ class Explorer:
   def __init__(self, config: ExploreConfig, env_config: EnvConfig):
     self.config, self.env = config, ImpedanceEnv(env_config)
     self.ensemble = ProbabilisticEnsemble(config.ensemble_config())
-    ec = env_config
-    # Loops kept rolled: a batched plan's iteration is large, so unrolling (CEMConfig's choice
-    # on accelerators, for single-plan latency) only multiplies the chunk's compile time.
-    cem_config = dataclasses.replace(cem_config_for(config.cem_preset, ec), unroll=False)
-    self.planner = mpc.MPVICPlanner(self.ensemble, mpc.exploration_cost,
-                                    mpc.PlannerConfig(cem=cem_config, propagation="mean",
-                                                      apply=config.apply))
-    self.predict = jax.jit(self.ensemble.predict)  # one compile per held-out set size
+    self.planner = mpc.MPVICPlanner(
+        self.ensemble, mpc.exploration_cost,
+        mpc.PlannerConfig(cem=cem_config_for(config.cem_preset, env_config), propagation="mean",
+                          apply=config.apply))
+    self.predict = jax.jit(self.ensemble.predict)
     self.random_chunk = jax.jit(self._random_chunk)
     self.curious_chunk = jax.jit(self._curious_chunk)
 
