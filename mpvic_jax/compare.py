@@ -54,6 +54,9 @@ class CompareConfig:
     tasks: the tasks every method runs on (``tasks.TASKS``; the baselines train on a).
     sac_steps: SAC training env steps on task a (the paper: 500 000).
     sac_envs: SAC's parallel training envs.
+    sac_updates_per_step: SAC's gradient updates per training step of all ``sac_envs`` envs
+      (brax's ``grad_updates_per_step``; updates per sample = this / sac_envs).
+    sac_evals: SAC's evaluations during training (the points of its learning curve).
     pets_iterations, pets_trials: PETS rounds on task a and episodes per round.
     evaluate: the evaluation episodes (trials per method and task, duration, the one seed) and
       the planner settings of MPVIC and PETS (``evaluate.EvaluateConfig``).
@@ -63,13 +66,16 @@ class CompareConfig:
   tasks: tuple[str, ...] = TASK_NAMES
   sac_steps: int = 20_000
   sac_envs: int = 16
+  sac_updates_per_step: int = 1
+  sac_evals: int = 5
   pets_iterations: int = 3
   pets_trials: int = 10
   evaluate: evaluate.EvaluateConfig = evaluate.EvaluateConfig(trials=10)
   table2: bool = False
 
   def __post_init__(self):
-    for name in ("sac_steps", "sac_envs", "pets_iterations", "pets_trials"):
+    for name in ("sac_steps", "sac_envs", "sac_updates_per_step", "sac_evals", "pets_iterations",
+                 "pets_trials"):
       require_positive_int(name, getattr(self, name))
     if (not self.tasks or len(set(self.tasks)) != len(self.tasks)
         or any(t not in tasks.TASKS for t in self.tasks)):
@@ -150,8 +156,13 @@ def compare(model_dir: pathlib.Path, config: CompareConfig, out_dir: pathlib.Pat
                                                     / abs(returns[(m, t)].mean()))
                                   for (m, t) in returns}}
   _write_json(out_dir / "compare.json", result)
-  (out_dir / "compare.md").write_text(_table(returns, result["relative_to_mpvic"], config.tasks)
-                                       + ("" if table2 is None else "\n" + _table2(table2)))
+  sac_rates = ", ".join(f"task {t} {timings[f'sac_steps_per_s_{t}']:,.0f}" for t in trained
+                        if timings.get(f"sac_steps_per_s_{t}"))
+  (out_dir / "compare.md").write_text(
+      _table(returns, result["relative_to_mpvic"], config.tasks)
+      + ("" if table2 is None else "\n" + _table2(table2))
+      + f"\nSAC training throughput ({jax.devices()[0].device_kind}, {config.sac_envs} envs, "
+        f"env steps/s, compile excluded): {sac_rates or 'not measured'}\n")
   _plot(returns, config.tasks, out_dir / "compare.png")
   return result
 
@@ -198,25 +209,37 @@ def _train_baselines(task_config: tasks.TaskConfig, config: CompareConfig, ensem
       num_timesteps=config.sac_steps, num_envs=config.sac_envs,
       batch_size=min(256, config.sac_envs * task_config.steps),
       min_replay_size=min(1_000, config.sac_steps // 2), max_replay_size=max(config.sac_steps, 1),
-      num_evals=5, num_eval_envs=4, seed=ev.seed)
-  sac_curve = []
+      grad_updates_per_step=config.sac_updates_per_step, num_evals=config.sac_evals,
+      num_eval_envs=4, seed=ev.seed)
+  sac_curve, sac_sps = [], []
 
   def sac_progress(step, metrics):
     value = float(metrics.get("eval/episode_reward", np.nan))
     sac_curve.append((int(step), value))
+    if "training/sps" in metrics:  # brax's env steps/s over the training epoch before this eval
+      sac_sps.append(float(metrics["training/sps"]))
     log(f"SAC on {task}, step {step}: eval return {value:.3f}", flush=True)
 
   if sac_done.exists():
     record = json.loads(sac_done.read_text())
     policy, sac_curve = baselines.load_sac_policy(sac_dir), [tuple(p) for p in record["curve"]]
     timings[f"sac_train_{task}_s"] = record["train_s"]
+    timings[f"sac_steps_per_s_{task}"] = record.get("steps_per_s")
     log(f"SAC on {task}: trained before ({sac_curve[-1][0]} steps), reloaded", flush=True)
   else:
     if sac_dir.exists():  # cut short: brax cannot continue it, so it starts again
       shutil.rmtree(sac_dir)
     policy, _, _ = baselines.train_sac(task_config, sac_config, sac_progress, sac_dir)
     timings[f"sac_train_{task}_s"] = time.perf_counter() - start
-    _write_json(sac_done, {"curve": sac_curve, "train_s": timings[f"sac_train_{task}_s"]})
+    # Training throughput without compile: the first epoch's rate includes it, so it is left
+    # out whenever there are later ones.
+    timings[f"sac_steps_per_s_{task}"] = (float(np.median(sac_sps[1:] or sac_sps))
+                                          if sac_sps else None)
+    _write_json(sac_done, {"curve": sac_curve, "train_s": timings[f"sac_train_{task}_s"],
+                           "steps_per_s": timings[f"sac_steps_per_s_{task}"]})
+    log(f"SAC on {task}: {config.sac_steps} steps in {timings[f'sac_train_{task}_s']:.0f} s "
+        f"(compile included), {timings[f'sac_steps_per_s_{task}'] or float('nan'):,.0f} env "
+        f"steps/s without it", flush=True)
   pets_config = baselines.PETSConfig(
       iterations=config.pets_iterations, trials=config.pets_trials,
       ensemble=ensemble.config, cem_preset=ev.cem_preset, particles=ev.particles, seed=ev.seed)
@@ -295,6 +318,10 @@ def main(argv=None) -> int:
                  help="episode length, s")
   p.add_argument("--sac-steps", type=int, default=defaults.sac_steps, help="SAC env steps on task a")
   p.add_argument("--sac-envs", type=int, default=defaults.sac_envs, help="SAC parallel envs")
+  p.add_argument("--sac-updates-per-step", type=int, default=defaults.sac_updates_per_step,
+                 help="SAC gradient updates per training step of all --sac-envs envs")
+  p.add_argument("--sac-evals", type=int, default=defaults.sac_evals,
+                 help="SAC evaluations during training (its learning curve's points)")
   p.add_argument("--pets-iterations", type=int, default=defaults.pets_iterations,
                  help="PETS rounds on task a")
   p.add_argument("--pets-trials", type=int, default=defaults.pets_trials,
@@ -315,6 +342,7 @@ def main(argv=None) -> int:
   try:
     config = CompareConfig(
         tasks=tuple(args.tasks), sac_steps=args.sac_steps, sac_envs=args.sac_envs,
+        sac_updates_per_step=args.sac_updates_per_step, sac_evals=args.sac_evals,
         pets_iterations=args.pets_iterations, pets_trials=args.pets_trials,
         table2=args.table2, evaluate=evaluate.EvaluateConfig(trials=args.trials, cem_preset=args.cem_preset,
                                          particles=args.particles, duration=args.duration,

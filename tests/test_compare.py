@@ -33,7 +33,8 @@ def test_compare_writes_every_method_on_every_task(compared):
   assert (out / "compare.png").stat().st_size > 0
   table = (out / "compare.md").read_text()
   tasks_run = len(compare.TASK_NAMES)
-  assert table.count("\n") == 5 + 1 + 2 + tasks_run  # 2 + 3 methods; blank; Table 2: 2 + tasks
+  # 2 + 3 methods; blank; Table 2: 2 + tasks; blank; SAC throughput
+  assert table.count("\n") == 5 + 1 + 2 + tasks_run + 2
   for task in compare.TASK_NAMES:  # Table 2: SAC and PETS also trained on b and c
     row = result["table2"][task]
     assert row["MPVIC"] == 4 * (4 + 1 * 2)  # the tiny run's exploration transitions
@@ -41,6 +42,11 @@ def test_compare_writes_every_method_on_every_task(compared):
       curve = row[f"{method.lower()}_curve"]
       assert curve and row[method] == compare.samples_to_match(curve, row["mpvic_return"])
   assert {"sac_train_a_s", "sac_train_c_s", "pets_train_c_s"} <= set(result["timings_s"])
+  for task in compare.TASK_NAMES:  # brax's rate leaves compile and evaluations out
+    rate = result["timings_s"][f"sac_steps_per_s_{task}"]
+    steps = result["config"]["sac_steps"]
+    assert rate >= steps / result["timings_s"][f"sac_train_{task}_s"]
+    assert f"task {task} {rate:,.0f}" in table
 
 
 def test_compare_resumes_a_cut_short_run_to_the_same_numbers(compared, tiny_run, tmp_path,
