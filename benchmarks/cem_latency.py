@@ -30,8 +30,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from mpvic_jax import analytic, cem, mpc
-from mpvic_jax.benchmarking import (compile_timed, device_info, matmul_rate, print_table,
-                                    time_calls)
+from mpvic_jax.benchmarking import (compile_timed, device_info, device_profile, matmul_rate,
+                                    print_table, time_calls)
 from mpvic_jax.ensemble import EnsembleConfig, ProbabilisticEnsemble, dataset_from_transitions
 
 PRESETS = {
@@ -59,7 +59,7 @@ def random_situations(n, key):
   return obs, force, target
 
 
-def latency_row(name, config, precision, model_state, repeats, rate):
+def latency_row(name, config, precision, model_state, repeats, rate, profile_dir=None):
   ensemble = ProbabilisticEnsemble(EnsembleConfig(matmul_precision=precision))
   planner = mpc.MPVICPlanner(ensemble, mpc.tracking_cost, config)
   obs, force, target = random_situations(1, jax.random.PRNGKey(3))
@@ -69,10 +69,13 @@ def latency_row(name, config, precision, model_state, repeats, rate):
   timing = time_calls(compiled, args, repeats)
   flops = planner.flops_per_plan(ensemble.config.forward_flops())
   floor_s = flops / rate
-  return {"what": name, "precision": precision, "n": 1, "compile_s": compile_s,
-          "median_ms": 1e3 * timing["median_s"], "p90_ms": 1e3 * timing["p90_s"],
-          "plans_per_s": 1.0 / timing["median_s"], "gflop_per_plan": flops / 1e9,
-          "floor_ms": 1e3 * floor_s, "x_floor": timing["median_s"] / floor_s}
+  row = {"what": name, "precision": precision, "n": 1, "compile_s": compile_s,
+         "median_ms": 1e3 * timing["median_s"], "p90_ms": 1e3 * timing["p90_s"],
+         "plans_per_s": 1.0 / timing["median_s"], "gflop_per_plan": flops / 1e9,
+         "floor_ms": 1e3 * floor_s, "x_floor": timing["median_s"] / floor_s}
+  if profile_dir is not None:
+    row["profile"] = device_profile(compiled, args, 10, f"{profile_dir}/{name}-{precision}")
+  return row
 
 
 def exploration_row(n, precision, model_state, repeats, rate):
@@ -130,6 +133,9 @@ def main():
   parser.add_argument("--repeats", type=int, default=10 if on_cpu else 50)
   parser.add_argument("--fit-epochs", type=int, default=3,
                       help="epochs of the model fit before timing (0: random model)")
+  parser.add_argument("--profile", metavar="DIR",
+                      help="also trace 10 plans of each latency row into DIR and report kernels "
+                           "per plan and the device's busy time (jax.profiler)")
   parser.add_argument("--no-agreement", action="store_true",
                       help="skip the reduced-vs-full precision stiffness comparison")
   args = parser.parse_args()
@@ -146,7 +152,8 @@ def main():
           f"{rates[precision]['shape']}", flush=True)
     for flag in args.presets:
       name = PRESET_FLAGS[flag]
-      rows.append(latency_row(name, PRESETS[name], precision, model_state, args.repeats, rate))
+      rows.append(latency_row(name, PRESETS[name], precision, model_state, args.repeats, rate,
+                              args.profile))
       print(rows[-1], flush=True)
     for n in args.batch_sizes:
       rows.append(exploration_row(n, precision, model_state, max(3, args.repeats // 5), rate))
@@ -162,6 +169,14 @@ def main():
                      ("p90_ms", "p90 ms", ".3f"), ("plans_per_s", "plans/s", ",.0f"),
                      ("gflop_per_plan", "GFLOP/plan", ".2f"), ("floor_ms", "floor ms", ".3f"),
                      ("x_floor", "x floor", ".2f")])
+  for row in rows:
+    if "profile" in row and "kernels" in row["profile"]:
+      prof = row["profile"]
+      print(f"\n{row['what']} [{row['precision']}]: {prof['kernels']:.0f} device activities a "
+            f"plan, busy {prof['busy_ms']:.3f} ms of {row['median_ms']:.3f} ms "
+            f"(device span {prof['span_ms']:.3f} ms)")
+      for kernel, ms, count in prof["top"]:
+        print(f"  {ms:8.4f} ms  {count:6.1f}x  {kernel}")
   if agreement:
     print()
     print_table(agreement, [("precision", "precision", "s"),

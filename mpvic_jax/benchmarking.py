@@ -90,3 +90,45 @@ def print_table(rows: list[dict], columns: list[tuple[str, str, str]]) -> None:
   print("  ".join("-" * w for w in widths))
   for row in rows:
     print("  ".join(f"{cell(row, key, spec):>{w}s}" for (key, _, spec), w in zip(columns, widths)))
+
+
+def device_profile(fn: Callable, args: Sequence, calls: int, directory: str, top: int = 12) -> dict:
+  """Where the device time of ``fn(*args)`` goes: traces ``calls`` calls (after one untimed) with
+  ``jax.profiler`` into ``directory`` and sums the accelerator's activity per kernel name.
+
+  Returns, per call: ``kernels`` (device activities: kernels and copies), ``busy_ms`` (their
+  summed duration), ``span_ms`` (first start to last end on the device) and ``top`` = [(name,
+  ms, count)] by time. ``busy_ms`` far below the measured latency means the device waits on
+  launches or the host; a high kernel count with short kernels says the same. Without an
+  accelerator plane in the trace (e.g. on the CPU) returns only ``planes``, the planes found.
+  """
+  import glob  # pylint: disable=import-outside-toplevel
+  jax.block_until_ready(fn(*args))
+  jax.profiler.start_trace(directory)
+  for _ in range(calls):
+    jax.block_until_ready(fn(*args))
+  jax.profiler.stop_trace()
+  path = max(glob.glob(os.path.join(directory, "**", "*.xplane.pb"), recursive=True),
+             key=os.path.getmtime)
+  data = jax.profiler.ProfileData.from_file(path)
+  planes = [plane.name for plane in data.planes]
+  per_name: dict[str, list[float]] = {}
+  first, last = None, None
+  for plane in data.planes:
+    if not plane.name.startswith("/device:") or "CPU" in plane.name:
+      continue
+    for line in plane.lines:
+      if not line.name.startswith("Stream"):  # CUPTI's activities per stream (not op/module lines)
+        continue
+      for event in line.events:
+        per_name.setdefault(event.name, []).append(event.duration_ns)
+        end = event.start_ns + event.duration_ns
+        first = event.start_ns if first is None else min(first, event.start_ns)
+        last = end if last is None else max(last, end)
+  if not per_name:
+    return {"planes": planes}
+  ranked = sorted(per_name.items(), key=lambda item: -sum(item[1]))
+  return {"kernels": sum(len(v) for v in per_name.values()) / calls,
+          "busy_ms": sum(sum(v) for v in per_name.values()) / calls / 1e6,
+          "span_ms": (last - first) / calls / 1e6,
+          "top": [(name[:90], sum(v) / calls / 1e6, len(v) / calls) for name, v in ranked[:top]]}
