@@ -37,7 +37,7 @@ import jax
 import numpy as np
 from tqdm import tqdm
 
-from mpvic_jax import explore, mpc, render, tasks
+from mpvic_jax import cem, explore, mpc, render, tasks
 from mpvic_jax._checks import require_nonnegative_int, require_positive_int
 from mpvic_jax.checkpoint import CheckpointError
 from mpvic_jax.compilation_cache import enable_compilation_cache
@@ -60,12 +60,15 @@ class EvaluateConfig:
     particles: TS-inf particles per sequence (the paper's PETS setting is 20).
     seed: the one seed of the evaluation.
     duration: episode length, s (``tasks.TaskConfig.duration``).
+    bound_handling: the CEM sampler at the stiffness bounds, 'truncate' (default) or PETS's 'cap'
+      (``cem.CEMConfig``; 'cap' lets K settle lower at rest, see the README).
   """
   trials: int = 20
   cem_preset: str = "simulation"
   particles: int = 5
   seed: int = 0
   duration: float = tasks.TaskConfig.duration
+  bound_handling: str = "truncate"
 
   def __post_init__(self):
     require_positive_int("trials", self.trials)
@@ -73,6 +76,9 @@ class EvaluateConfig:
     require_positive_int("particles", self.particles)
     explore.check_cem_preset(self.cem_preset)
     require_nonnegative_int("seed", self.seed)
+    if self.bound_handling not in cem.BOUND_HANDLING:
+      raise ValueError(f"bound_handling={self.bound_handling!r} must be one of "
+                       f"{cem.BOUND_HANDLING}")
 
   @classmethod
   def default_for(cls, platform: str) -> "EvaluateConfig":
@@ -81,17 +87,20 @@ class EvaluateConfig:
 
 
 def tracking_planner(ensemble, env_config, cem_preset: str, particles: int,
-                     fixed: tuple[float | None, ...] | None = None) -> mpc.MPVICPlanner:
+                     fixed: tuple[float | None, ...] | None = None,
+                     bound_handling: str = "truncate") -> mpc.MPVICPlanner:
   """The task planner: eq. (7) cost, TS-inf with ``particles``, the CEM preset over the env's
-  stiffness bounds with the task's ``fixed`` axes (deep MPVIC's and PETS's)."""
+  stiffness bounds with the task's ``fixed`` axes and the sampler ``bound_handling`` (deep
+  MPVIC's and PETS's)."""
   return mpc.MPVICPlanner(ensemble, mpc.tracking_cost, mpc.PlannerConfig(
-      cem=explore.cem_config_for(cem_preset, env_config, fixed), particles=particles))
+      cem=explore.cem_config_for(cem_preset, env_config, fixed, bound_handling),
+      particles=particles))
 
 
 def make_planner(ensemble, task_env: tasks.TaskEnv, config: EvaluateConfig) -> mpc.MPVICPlanner:
   """The planner of ``config`` for one task (its robot's bounds and fixed axes)."""
   return tracking_planner(ensemble, task_env.robot.config, config.cem_preset, config.particles,
-                          task_env.config.fixed_stiffness)
+                          task_env.config.fixed_stiffness, config.bound_handling)
 
 
 def run_variant(ensemble, model_state, task_env: tasks.TaskEnv, config: EvaluateConfig,
@@ -337,6 +346,8 @@ def parse_args(argv):
                  help="TS-inf particles per sequence (default by backend: CPU 5, else 20)")
   p.add_argument("--seed", type=int, default=defaults.seed, help="the one seed of the evaluation")
   p.add_argument("--duration", type=float, default=defaults.duration, help="episode length, s")
+  p.add_argument("--bound-handling", default=defaults.bound_handling,
+                 help=f"CEM sampler at the stiffness bounds, one of {cem.BOUND_HANDLING}")
   p.add_argument("--out", default=None, help="output directory (default: MODEL/eval)")
   return p.parse_args(argv)
 
@@ -346,7 +357,8 @@ def main(argv=None) -> int:
   enable_compilation_cache()
   try:
     config = EvaluateConfig(trials=args.trials, cem_preset=args.cem_preset,
-                            particles=args.particles, seed=args.seed, duration=args.duration)
+                            particles=args.particles, seed=args.seed, duration=args.duration,
+                            bound_handling=args.bound_handling)
   except ValueError as err:
     print(f"error: {err}", file=sys.stderr)
     return 2

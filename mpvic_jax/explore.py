@@ -70,17 +70,20 @@ def check_cem_preset(preset: str) -> None:
 
 
 def cem_config_for(preset: str, env_config: EnvConfig,
-                   fixed: tuple[float | None, ...] | None = None) -> cem.CEMConfig:
+                   fixed: tuple[float | None, ...] | None = None,
+                   bound_handling: str = "truncate") -> cem.CEMConfig:
   """The CEM preset (a key of ``CEM_PRESETS``) over the env's stiffness bounds on every axis,
-  holding the ``fixed`` axes (N/m, None = optimised), for plans batched over robots inside a
-  jitted episode or chunk (exploration, task evaluation, PETS).
+  holding the ``fixed`` axes (N/m, None = optimised), with the sampler ``bound_handling``
+  (``cem.BOUND_HANDLING``), for plans batched over robots inside a jitted episode or chunk
+  (exploration, task evaluation, PETS).
 
   Its loops stay rolled on every backend: a batched plan's iteration is large, so unrolling
   (``CEMConfig``'s choice on accelerators, which pays off for one robot's plan latency) only
   multiplies the compile time of the program around it."""
   check_cem_preset(preset)
   return CEM_PRESETS[preset](lower=(env_config.stiffness_min,) * 3,
-                             upper=(env_config.stiffness_max,) * 3, fixed=fixed, unroll=False)
+                             upper=(env_config.stiffness_max,) * 3, fixed=fixed,
+                             bound_handling=bound_handling, unroll=False)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -79,7 +79,8 @@ def test_bad_model_directory_is_a_clear_error(tiny_run, tmp_path, capsys, damage
 
 @pytest.mark.parametrize("flags, field", [(["--trials", "0"], "trials"),
                                           (["--particles", "-1"], "particles"),
-                                          (["--duration", "-2"], "duration")])
+                                          (["--duration", "-2"], "duration"),
+                                          (["--bound-handling", "clip"], "bound_handling")])
 def test_bad_flags_rejected(tiny_run, tmp_path, capsys, flags, field):
   assert evaluate.main(["--model", str(tiny_run), "--out", str(tmp_path / "e")] + flags) == 2
   assert field in capsys.readouterr().err

@@ -51,6 +51,26 @@ def test_compliant_at_rest(closed_loops):
   assert np.all(k_rest < 0.1 * K_MAX), k_rest
 
 
+def test_capped_sampler_settles_closer_to_k_min_at_rest_and_still_reacts(closed_loops):
+  """At exact rest only the α_R term costs, so K's optimum is the bound K_min = 0. PETS's 'cap'
+  sampler shrinks σ with the distance to the bound and so approaches it further than the
+  default 'truncate' (whose σ restarts at (upper - lower) / 4 every plan); under a 10 N force it
+  still rises to the cost optimum's neighbourhood."""
+  capped = mpc.MPVICPlanner(analytic.IdealImpedanceModel(num_members=5), mpc.tracking_cost,
+                            mpc.PlannerConfig(cem=cem.CEMConfig.simulation(bound_handling="cap"),
+                                              particles=5))
+  force = jnp.zeros((T, 3)).at[T // 2:, 0].set(10.0)
+  run = jax.jit(lambda key: capped.closed_loop(None, analytic.ideal_impedance_step, jnp.zeros(6),
+                                               force, jnp.zeros((T, 3)),
+                                               mpc.TrackingCostParams(), key))(
+      jax.random.PRNGKey(0))
+  k = np.asarray(run["stiffness"])
+  k_rest_cap = k[T // 2 - 3:T // 2].mean()
+  k_rest_truncate = closed_loops[(0.0, 0.1, 0.0)]["stiffness"][T // 2 - 3:T // 2].mean()
+  assert 0.0 <= k_rest_cap < 0.5 * k_rest_truncate, (k_rest_cap, k_rest_truncate)
+  assert k[-3:, 0].mean() > 0.5 * (9e8 * 10.0 ** 2 / 0.1) ** 0.25, k[-3:, 0]  # K* = 970 N/m
+
+
 def test_stiffness_rises_with_force_and_matches_cost_optimum(closed_loops):
   k = {f: settled(closed_loops[(f, 0.1, 0.0)], "stiffness")[0] for f in (0.0, 2.0, 10.0)}
   assert k[0.0] < k[2.0] < k[10.0], k
