@@ -40,11 +40,9 @@ def task_a_at_rest(model_dir: str, handling: str) -> dict:
   ensemble, model_state, meta = explore.load_model(model_dir)
   env_config = dataclasses.replace(meta["env_config"], num_envs=1, backend="auto")
   task_config = tasks.TaskConfig(task="a", duration=6.0, rest_s=3.0, env=env_config)
-  config = evaluate.EvaluateConfig(trials=4, duration=6.0)
+  config = evaluate.EvaluateConfig(trials=4, duration=6.0, bound_handling=handling)
   task_env = tasks.TaskEnv(task_config)
   planner = evaluate.make_planner(ensemble, task_env, config)
-  planner = mpc.MPVICPlanner(ensemble, mpc.tracking_cost, dataclasses.replace(
-      planner.config, cem=dataclasses.replace(planner.config.cem, bound_handling=handling)))
   out = jax.device_get(jax.jit(lambda m, k: tasks.run_mpvic(
       task_env, planner, m, task_config.cost_params(), config.trials, k))(
           model_state, jax.random.PRNGKey(0)))
