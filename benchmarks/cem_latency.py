@@ -59,15 +59,8 @@ def random_situations(n, key):
   return obs, force, target
 
 
-def ensemble_config(precision):
-  """'highest' / 'tf32' / 'bf16' (XLA) or 'bf16-fused' (``fused_mlp`` kernel) for the default model."""
-  if precision == "bf16-fused":
-    return EnsembleConfig(matmul_precision="bf16", fused_inference=True)
-  return EnsembleConfig(matmul_precision=precision)
-
-
 def latency_row(name, config, precision, model_state, repeats, rate, profile_dir=None):
-  ensemble = ProbabilisticEnsemble(ensemble_config(precision))
+  ensemble = ProbabilisticEnsemble(EnsembleConfig(matmul_precision=precision))
   planner = mpc.MPVICPlanner(ensemble, mpc.tracking_cost, config)
   obs, force, target = random_situations(1, jax.random.PRNGKey(3))
   args = (model_state, planner.init(), obs[0], force[0], target[0], mpc.TrackingCostParams(),
@@ -86,7 +79,7 @@ def latency_row(name, config, precision, model_state, repeats, rate, profile_dir
 
 
 def exploration_row(n, precision, model_state, repeats, rate):
-  ensemble = ProbabilisticEnsemble(ensemble_config(precision))
+  ensemble = ProbabilisticEnsemble(EnsembleConfig(matmul_precision=precision))
   planner = mpc.MPVICPlanner(ensemble, mpc.exploration_cost, EXPLORATION)
   obs, force, target = random_situations(n, jax.random.PRNGKey(5))
   states = jax.tree.map(lambda a: jnp.broadcast_to(a, (n, *a.shape)), planner.init())
@@ -110,7 +103,7 @@ def precision_agreement(config, precision, model_state, situations=64):
   params = mpc.TrackingCostParams()
 
   def chosen(prec, key):
-    planner = mpc.MPVICPlanner(ProbabilisticEnsemble(ensemble_config(prec)),
+    planner = mpc.MPVICPlanner(ProbabilisticEnsemble(EnsembleConfig(matmul_precision=prec)),
                                mpc.tracking_cost, config)
     states = jax.tree.map(lambda a: jnp.broadcast_to(a, (situations, *a.shape)), planner.init())
     k, _, _ = jax.jit(planner.plan_batch)(model_state, states, obs, force, target, params, key)
@@ -132,9 +125,7 @@ def main():
   parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
   on_cpu = jax.default_backend() == "cpu"
   parser.add_argument("--precision", nargs="+", default=["highest"],
-                      choices=["highest", "tf32", "bf16", "bf16-fused"],
-                      help="matmul precisions (bf16-fused: bf16 in one Pallas kernel per "
-                           "forward pass, GPU only; see mpvic_jax.fused_mlp)")
+                      choices=["highest", "tf32", "bf16"])
   parser.add_argument("--batch-sizes", nargs="+", type=int,
                       default=[1, 64] if on_cpu else [1, 64, 1024, 4096])
   parser.add_argument("--presets", nargs="+", default=list(PRESET_FLAGS), choices=list(PRESET_FLAGS),
@@ -154,10 +145,8 @@ def main():
   model_state = (fitted_model(args.fit_epochs) if args.fit_epochs else
                  ProbabilisticEnsemble(EnsembleConfig()).init(jax.random.PRNGKey(1)))
   rows, agreement, rates = [], [], {}
-  if "bf16-fused" in args.precision and on_cpu:
-    parser.error("--precision bf16-fused needs a GPU (off it the XLA bf16 path runs)")
   for precision in args.precision:
-    rates[precision] = matmul_rate("bf16" if precision == "bf16-fused" else precision)
+    rates[precision] = matmul_rate(precision)
     rate = rates[precision]["flops_per_s"]
     print(f"matmul floor rate [{precision}]: {rate / 1e12:.3f} TFLOP/s at shape "
           f"{rates[precision]['shape']}", flush=True)

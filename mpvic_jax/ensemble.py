@@ -33,7 +33,6 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from mpvic_jax import fused_mlp
 from mpvic_jax._checks import require_float, require_positive_int
 
 PRECISIONS = ("highest", "tf32", "bf16")
@@ -61,9 +60,6 @@ class EnsembleConfig:
     matmul_precision: 'highest' (full float32), 'tf32' (XLA's default for float32 on GPU) or
       'bf16' (bfloat16 operands, float32 accumulation). Training uses it too; 'highest' is exact
       on every device.
-    fused_inference: ``predict`` (planning, scoring; not training) runs the whole MLP in one
-      Pallas kernel per block of rows on GPUs (``fused_mlp``); needs 'bf16' and hidden widths
-      that are powers of two in [16, 256]. Other backends keep the XLA path.
   """
   num_members: int = 5
   hidden_sizes: tuple[int, ...] = (256, 256, 256)
@@ -78,7 +74,6 @@ class EnsembleConfig:
   patience: int = 5
   improvement_threshold: float = 0.01
   matmul_precision: str = "highest"
-  fused_inference: bool = False
 
   def __post_init__(self):
     for name in ("num_members", "input_dim", "output_dim", "batch_size", "max_epochs", "patience"):
@@ -96,11 +91,6 @@ class EnsembleConfig:
     require_float("improvement_threshold", self.improvement_threshold, 0.0, 1.0)
     if self.matmul_precision not in PRECISIONS:
       raise ValueError(f"matmul_precision={self.matmul_precision!r} must be one of {PRECISIONS}")
-    if self.fused_inference:
-      if self.matmul_precision != "bf16":
-        raise ValueError(f"fused_inference=True needs matmul_precision='bf16' (the fused kernel's "
-                         f"arithmetic), got {self.matmul_precision!r}")
-      fused_mlp.check_hidden_sizes(self.hidden_sizes)
 
   def forward_flops(self) -> int:
     """Multiply-add FLOPs (2 per MAC) of one input through all members."""
@@ -213,20 +203,13 @@ class EnsembleMLP(nn.Module):
     for width in self.hidden_sizes:
       x = nn.silu(EnsembleDense(self.num_members, width, self.precision)(x))
     out = EnsembleDense(self.num_members, 2 * self.output_dim, self.precision)(x)
+    mean, raw_logvar = jnp.split(out, 2, axis=-1)
     shape = (self.num_members, self.output_dim)
-    return split_output(out, self.param("max_logvar", nn.initializers.constant(0.5), shape),
-                        self.param("min_logvar", nn.initializers.constant(-10.0), shape))
-
-
-def split_output(out: jax.Array, max_logvar: jax.Array,
-                 min_logvar: jax.Array) -> tuple[jax.Array, jax.Array]:
-  """The last layer's output (B, n, 2 out) -> mean and log-variance (B, n, out), the log-variance
-  soft-bounded between the members' learnt ``max_logvar`` and ``min_logvar`` (B, out) (PETS)."""
-  mean, raw_logvar = jnp.split(out, 2, axis=-1)
-  max_logvar, min_logvar = max_logvar[:, None, :], min_logvar[:, None, :]
-  logvar = max_logvar - nn.softplus(max_logvar - raw_logvar)
-  logvar = min_logvar + nn.softplus(logvar - min_logvar)
-  return mean, logvar
+    max_logvar = self.param("max_logvar", nn.initializers.constant(0.5), shape)[:, None, :]
+    min_logvar = self.param("min_logvar", nn.initializers.constant(-10.0), shape)[:, None, :]
+    logvar = max_logvar - nn.softplus(max_logvar - raw_logvar)
+    logvar = min_logvar + nn.softplus(logvar - min_logvar)
+    return mean, logvar
 
 
 class ProbabilisticEnsemble:
@@ -262,18 +245,9 @@ class ProbabilisticEnsemble:
       raise ValueError(f"model input has shape {x.shape}; its last axis must be input_dim="
                        f"{self.config.input_dim} ([s (6), K (3), f (3), s_r (3)])")
 
-  def fused_here(self) -> bool:
-    """Whether ``predict`` runs the fused kernel: ``fused_inference`` on a GPU backend."""
-    return self.config.fused_inference and jax.default_backend() == "gpu"
-
-  def predict_normalised(self, params, normaliser: Normaliser, x: jax.Array,
-                         fused: bool = False):
-    """x (B, n, in) in physical units -> normalised means and log-variances (B, n, out).
-    ``fused`` (static): through ``fused_mlp.apply`` (no gradient; x may then be (1, n, in))."""
+  def predict_normalised(self, params, normaliser: Normaliser, x: jax.Array):
+    """x (B, n, in) in physical units -> normalised means and log-variances (B, n, out)."""
     xn = (x - normaliser.input_mean) / normaliser.input_std
-    if fused:
-      p = params["params"]
-      return split_output(fused_mlp.apply(params, xn), p["max_logvar"], p["min_logvar"])
     return self.network.apply(params, xn)
 
   def predict(self, state: EnsembleState, x: jax.Array,
@@ -300,10 +274,7 @@ class ProbabilisticEnsemble:
       batch_shape = x.shape[:-1]
       flat = x.reshape(1, -1, x.shape[-1])
       xb = jnp.broadcast_to(flat, (b, *flat.shape[1:]))
-      if self.fused_here():
-        xb = flat  # the fused kernel reads one copy for every member
-    mean_n, logvar_n = self.predict_normalised(state.params, state.normaliser, xb,
-                                               fused=self.fused_here())
+    mean_n, logvar_n = self.predict_normalised(state.params, state.normaliser, xb)
     nz = state.normaliser
     mean = mean_n * nz.target_std + nz.target_mean
     var = jnp.exp(logvar_n) * nz.target_std ** 2

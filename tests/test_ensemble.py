@@ -5,18 +5,16 @@ a fine numerical integration below) with Gaussian noise of known standard deviat
 next state. One small ensemble is fitted once per module.
 """
 
-import dataclasses
-
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mpvic_jax import analytic, fused_mlp
+from mpvic_jax import analytic
 from mpvic_jax.analytic import ideal_impedance_step
 from mpvic_jax.ensemble import (Dataset, EnsembleConfig, ProbabilisticEnsemble,
                                 dataset_from_transitions, epistemic_variance, model_inputs,
-                                split_output, total_variance)
+                                total_variance)
 
 NOISE_STD = np.array([1e-2] * 3 + [1e-1] * 3, np.float32)  # m, m/s
 
@@ -200,45 +198,6 @@ def test_nonfinite_minibatches_are_skipped_and_counted(tiny):
 def test_bad_config_rejected(field, value, match):
   with pytest.raises(ValueError, match=match):
     EnsembleConfig(**{field: value})
-
-
-def test_fused_kernel_matches_the_xla_path_and_a_float64_forward(fitted):
-  """fused_mlp.apply (compiled on a GPU, Pallas's interpreter elsewhere) against the XLA bf16
-  network (same arithmetic) and a float64 numpy forward pass (bf16 rounding error only)."""
-  ensemble, state, _ = fitted
-  members = ensemble.config.num_members
-  xn = jax.random.normal(jax.random.PRNGKey(5), (members, 100, 15))  # 100: not a block multiple
-  interpret = jax.default_backend() != "gpu"
-  raw = np.asarray(fused_mlp.apply(state.params, xn, interpret=interpret))
-  bf16 = ProbabilisticEnsemble(dataclasses.replace(ensemble.config, matmul_precision="bf16"))
-  mean, logvar = bf16.network.apply(state.params, xn)
-  p = state.params["params"]
-  fused_mean, fused_logvar = split_output(jnp.asarray(raw), p["max_logvar"], p["min_logvar"])
-  np.testing.assert_allclose(fused_mean, mean, atol=2e-3)
-  np.testing.assert_allclose(fused_logvar, logvar, atol=2e-3)
-
-  h = np.asarray(xn, np.float64)
-  layers = fused_mlp.layers_of(state.params)
-  for i, (kernel, bias) in enumerate(layers):
-    h = np.einsum("bni,bio->bno", h, np.asarray(kernel, np.float64)) + np.asarray(bias)[:, None]
-    if i < len(layers) - 1:
-      h = h / (1.0 + np.exp(-h))
-  assert raw.shape == h.shape == (members, 100, 12)
-  scale = np.max(np.abs(h))
-  assert 0 < np.max(np.abs(raw - h)) < 0.03 * scale  # bf16 operands: ~3 significant digits
-
-  shared = fused_mlp.apply(state.params, xn[:1], interpret=interpret)
-  np.testing.assert_array_equal(np.asarray(shared), np.asarray(
-      fused_mlp.apply(state.params, jnp.broadcast_to(xn[:1], xn.shape), interpret=interpret)))
-
-
-def test_fused_inference_config_checked():
-  EnsembleConfig(matmul_precision="bf16", fused_inference=True, hidden_sizes=(16, 256))
-  with pytest.raises(ValueError, match="fused_inference=True needs matmul_precision='bf16'"):
-    EnsembleConfig(fused_inference=True)
-  for widths in ((100,), (512,), (8,)):
-    with pytest.raises(ValueError, match=r"hidden_sizes=.*power of two in \[16, 256\]"):
-      EnsembleConfig(matmul_precision="bf16", fused_inference=True, hidden_sizes=widths)
 
 
 def test_bad_data_rejected_before_compile():
