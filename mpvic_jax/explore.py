@@ -51,7 +51,7 @@ from tqdm import tqdm
 
 from mpvic_jax import buffer as buffer_lib
 from mpvic_jax import cem, mpc, tasks
-from mpvic_jax._checks import (changed_settings, require_nonnegative_int,
+from mpvic_jax._checks import (changed_settings, require_float, require_nonnegative_int,
                                require_positive_int)
 from mpvic_jax.checkpoint import Checkpointer
 from mpvic_jax.compilation_cache import enable_compilation_cache
@@ -105,6 +105,10 @@ class ExploreConfig:
       (cheapest sampled sequence, the default: on the CPU default run it reached random
       exploration's final held-out error with ~40% fewer transitions, 'mean' did not reach it);
       see ``mpc.PlannerConfig``.
+    position_bound: m, or None (the paper's cost): curiosity plans pay for predicted TCP
+      positions more than this from home on any axis (``mpc.ExplorationCostParams``), which
+      keeps robots out of the far, fast states where they leave their joint limits and their
+      transitions are lost.
     heldout_envs, heldout_steps: size of each held-out set (robots x steps).
     chunk_steps: env steps per jitted exploration call (progress granularity).
     seed: the one seed every random choice flows from.
@@ -121,6 +125,7 @@ class ExploreConfig:
   batch_size: int = 256
   cem_preset: str = "real_robot"
   apply: str = "best"
+  position_bound: float | None = None
   heldout_envs: int = 16
   heldout_steps: int = 50
   chunk_steps: int = 10
@@ -138,6 +143,8 @@ class ExploreConfig:
     if self.apply not in mpc.APPLY_MODES:
       raise ValueError(f"apply={self.apply!r} must be one of {mpc.APPLY_MODES}")
     check_cem_preset(self.cem_preset)
+    if self.position_bound is not None:
+      require_float("position_bound", self.position_bound, 0.0, low_open=True)
     for name in ("initial_steps", "round_steps"):
       if getattr(self, name) % self.chunk_steps:
         raise ValueError(f"{name}={getattr(self, name)} must be a multiple of chunk_steps="
@@ -198,7 +205,10 @@ class Explorer:
 
   def _curious_chunk(self, model_state, env_state, plan_state, buf, key):
     """chunk_steps env steps, each a batched exploration plan per robot then an env step."""
-    cost_params = mpc.ExplorationCostParams(output_scale=model_state.normaliser.target_std ** 2)
+    bound = self.config.position_bound
+    cost_params = mpc.ExplorationCostParams(
+        output_scale=model_state.normaliser.target_std ** 2,
+        position_bound=jnp.inf if bound is None else bound)
 
     def step(carry, k):
       env_state, plan_state, buf = carry
@@ -590,6 +600,9 @@ def parse_args(argv):
                       "real robot 64/32/0.5/5/5)")
   p.add_argument("--apply", default=defaults.apply, choices=list(mpc.APPLY_MODES),
                  help="exploration applies the refined CEM mean or the best sampled sequence")
+  p.add_argument("--position-bound", type=float, default=defaults.position_bound,
+                 help="m: curiosity plans pay for predicted TCP positions beyond this from home "
+                      "on any axis (default: none, the paper's cost)")
   p.add_argument("--heldout-envs", type=int, default=defaults.heldout_envs,
                  help="robots per held-out set")
   p.add_argument("--heldout-steps", type=int, default=defaults.heldout_steps,
@@ -619,7 +632,7 @@ def _configs(args, exploration):
                          round_steps=args.round_steps, rounds=args.rounds, exploration=exploration,
                          num_members=args.members, hidden_sizes=tuple(args.hidden),
                          max_epochs=args.max_epochs, batch_size=args.batch_size, cem_preset=args.cem_preset,
-                         apply=args.apply,
+                         apply=args.apply, position_bound=args.position_bound,
                          heldout_envs=args.heldout_envs, heldout_steps=args.heldout_steps,
                          chunk_steps=args.chunk_steps, seed=args.seed)
   env_config = EnvConfig(num_envs=args.num_envs, backend=args.backend,

@@ -98,17 +98,29 @@ def tracking_cost(params: TrackingCostParams, step: StepInfo) -> jax.Array:
 
 @flax.struct.dataclass
 class ExplorationCostParams:
-  """output_scale: (6,) divides the epistemic variance per output (e.g. the normaliser's
-  target_std², so position and velocity count alike)."""
+  """Traced parameters of ``exploration_cost``.
+
+  Attributes:
+    output_scale: (6,) divides the epistemic variance per output (e.g. the normaliser's
+      target_std², so position and velocity count alike).
+    position_bound: m; a predicted TCP position beyond it on an axis (|x_i| from home) costs
+      ``bound_weight`` x (excess, m)² per axis. inf (the default, the paper's cost): no bound.
+    bound_weight: 1/m²; 1e6 makes 1 cm of excess outweigh any variance the cost sees.
+  """
   output_scale: jax.Array = dataclasses.field(default_factory=lambda: jnp.ones(6))
+  position_bound: jax.Array = float("inf")
+  bound_weight: jax.Array = 1e6
 
 
 def exploration_cost(params: ExplorationCostParams, step: StepInfo) -> jax.Array:
-  """Algorithm 1: minus the (scaled) epistemic variance summed over outputs: (...,)."""
+  """Algorithm 1: minus the (scaled) epistemic variance summed over outputs, plus the workspace
+  penalty of predicted positions beyond ``position_bound``: (...,)."""
   if step.epistemic is None:
     raise ValueError("exploration_cost needs propagation='mean' (the epistemic variance of all "
                      "members at each step)")
-  return -jnp.sum(step.epistemic / params.output_scale, axis=-1)
+  excess = jnp.maximum(jnp.abs(step.next_obs[..., :3]) - params.position_bound, 0.0)
+  return (-jnp.sum(step.epistemic / params.output_scale, axis=-1)
+          + params.bound_weight * jnp.sum(excess ** 2, axis=-1))
 
 
 @dataclasses.dataclass(frozen=True)

@@ -130,6 +130,7 @@ def test_killed_run_resumes_with_nothing_lost_or_duplicated(tmp_path, reference,
     (["--stiffness-max", "-3"], "stiffness_max"),
     (["--rest-stay", "1"], "rest_stay"),
     (["--hidden", "0"], "hidden_sizes"),
+    (["--position-bound", "-0.1"], "position_bound=-0.1 must be a finite number > 0.0"),
 ])
 def test_bad_flags_are_rejected_before_anything_runs(tmp_path, capsys, flags, message):
   out = tmp_path / "never"

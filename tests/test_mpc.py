@@ -170,6 +170,38 @@ def test_exploration_cost_seeks_epistemic_variance(apply):
   assert float(stiffness[0]) > 0.8 * K_MAX and float(info.best_cost) < 0.0
 
 
+class DisagreeingAtLowStiffness(analytic.IdealImpedanceModel):
+  """Members disagree more the lower K_x: curiosity wants a compliant x axis."""
+
+  def predict(self, params, x, per_member=False):
+    mean, var = super().predict(params, x, per_member)
+    offsets = (jnp.arange(self.num_members) - 2.0).reshape((-1,) + (1,) * (mean.ndim - 1))
+    return mean + offsets * 1e-5 * (K_MAX - x[..., 6:7]), var
+
+
+def test_position_bound_keeps_predicted_positions_inside():
+  """20 N along x from rest: the compliant K_x that curiosity seeks lets the ideal impedance
+  travel more than 5 cm in the first 0.1 s step (up to 0.5 F/M t² = 10 cm at K = 0). With a 5 cm
+  bound the plan must stiffen x until the closed-form next position is within it."""
+  planner = mpc.MPVICPlanner(DisagreeingAtLowStiffness(num_members=5), mpc.exploration_cost,
+                             mpc.PlannerConfig(propagation="mean", apply="best"))
+  plan = jax.jit(planner.plan)
+  force, bound = jnp.array([20.0, 0.0, 0.0]), 0.05
+
+  def first_step_x(position_bound):
+    params = mpc.ExplorationCostParams(position_bound=position_bound)
+    k, _, info = plan(None, planner.init(), jnp.zeros(6), force, jnp.zeros(3), params,
+                      jax.random.PRNGKey(0))
+    x1 = analytic.ideal_impedance_step(jnp.zeros(6), k, force, jnp.zeros(3))[0]
+    return float(k[0]), float(x1), int(info.nonfinite_costs)
+
+  k_free, x_free, bad_free = first_step_x(jnp.inf)
+  k_bounded, x_bounded, bad_bounded = first_step_x(bound)
+  assert bad_free == bad_bounded == 0
+  assert k_free < 0.2 * K_MAX and x_free > bound  # the paper's cost: compliant, leaves the box
+  assert x_bounded <= bound * 1.05 and k_bounded > 2.0 * k_free
+
+
 def test_exploration_planner_with_a_real_ensemble_runs_batched():
   ensemble = ProbabilisticEnsemble(EnsembleConfig(num_members=3, hidden_sizes=(16,)))
   config = mpc.PlannerConfig(cem=cem.CEMConfig.real_robot(), propagation="mean")
