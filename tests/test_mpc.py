@@ -154,10 +154,13 @@ def test_same_key_same_plan_and_batch_equals_single(planner):
 class DisagreeingModel(analytic.IdealImpedanceModel):
   """Members agree at K_x = 0 and disagree more the higher K_x (epistemic grows with K_x)."""
 
+  def spread(self, k_x):
+    return k_x
+
   def predict(self, params, x, per_member=False):
     mean, var = super().predict(params, x, per_member)
     offsets = (jnp.arange(self.num_members) - 2.0).reshape((-1,) + (1,) * (mean.ndim - 1))
-    return mean + offsets * 1e-5 * x[..., 6:7], var
+    return mean + offsets * 1e-5 * self.spread(x[..., 6:7]), var
 
 
 @pytest.mark.parametrize("apply", ["mean", "best"])
@@ -170,13 +173,11 @@ def test_exploration_cost_seeks_epistemic_variance(apply):
   assert float(stiffness[0]) > 0.8 * K_MAX and float(info.best_cost) < 0.0
 
 
-class DisagreeingAtLowStiffness(analytic.IdealImpedanceModel):
+class DisagreeingAtLowStiffness(DisagreeingModel):
   """Members disagree more the lower K_x: curiosity wants a compliant x axis."""
 
-  def predict(self, params, x, per_member=False):
-    mean, var = super().predict(params, x, per_member)
-    offsets = (jnp.arange(self.num_members) - 2.0).reshape((-1,) + (1,) * (mean.ndim - 1))
-    return mean + offsets * 1e-5 * (K_MAX - x[..., 6:7]), var
+  def spread(self, k_x):
+    return K_MAX - k_x
 
 
 def test_position_bound_keeps_predicted_positions_inside():
