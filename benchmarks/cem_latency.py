@@ -22,6 +22,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import pathlib
 
 import mpvic_jax  # noqa: F401  (XLA flags first)
 
@@ -141,6 +142,14 @@ def main():
   args = parser.parse_args()
   if args.repeats < 1 or min(args.batch_sizes) < 1 or args.fit_epochs < 0:
     parser.error("--repeats and --batch-sizes must be >= 1, --fit-epochs >= 0")
+  if args.profile:  # before any fit or compile: a bad path must not cost the whole run
+    try:
+      pathlib.Path(args.profile).mkdir(parents=True, exist_ok=True)
+      probe = pathlib.Path(args.profile) / ".write_test"
+      probe.write_text("")
+      probe.unlink()
+    except OSError as err:
+      parser.error(f"--profile {args.profile} is not a writable directory: {err}")
 
   model_state = (fitted_model(args.fit_epochs) if args.fit_epochs else
                  ProbabilisticEnsemble(EnsembleConfig()).init(jax.random.PRNGKey(1)))
