@@ -1,5 +1,6 @@
-"""K at rest under the CEM's two samplers (``CEMConfig.bound_handling``): 'truncate' (the default)
-vs 'cap' (PETS's), on task a with 3 s of rest before the force, for the models given.
+"""K at rest under the CEM's two samplers (``CEMConfig.bound_handling``): 'truncate' (``CEMConfig``'s
+default) vs 'cap' (PETS's; the task planner's default), on task a with 3 s of rest before the
+force, for the models given.
 
 For each model directory: K over the last second of rest (t in [2, 3) s), K under force, corr(K,
 |f|), mean deviation and return (4 trials x 6 s, simulation preset, CPU-default particles), and

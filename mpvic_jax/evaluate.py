@@ -48,6 +48,8 @@ VARIANTS = {"a": (("a_high", {"alpha_r": 0.1}), ("a_low", {"alpha_r": 0.01})),
             "d": (("d", {"alpha_r": 0.1}),), "e": (("e", {"alpha_r": 0.1}),)}
 PUSH_AXES = {"c": (0, 1), "e": (0,)}  # the axes along which tasks c and e move their object
 AXES = "xyz"
+# The task planner's CEM sampler at the stiffness bounds (deep MPVIC's and PETS's): PETS's 'cap'.
+TASK_BOUND_HANDLING = "cap"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -60,15 +62,17 @@ class EvaluateConfig:
     particles: TS-inf particles per sequence (the paper's PETS setting is 20).
     seed: the one seed of the evaluation.
     duration: episode length, s (``tasks.TaskConfig.duration``).
-    bound_handling: the CEM sampler at the stiffness bounds, 'truncate' (default) or PETS's 'cap'
-      (``cem.CEMConfig``; 'cap' lets K settle lower at rest, see the README).
+    bound_handling: the CEM sampler at the stiffness bounds, PETS's 'cap' (default for the
+      tasks, ``TASK_BOUND_HANDLING``) or 'truncate' (``cem.CEMConfig``'s default); 'cap' lets K
+      settle lower at rest with no task worse by more than its trial spread (README, "Why K
+      stays up at rest").
   """
   trials: int = 20
   cem_preset: str = "simulation"
   particles: int = 5
   seed: int = 0
   duration: float = tasks.TaskConfig.duration
-  bound_handling: str = "truncate"
+  bound_handling: str = TASK_BOUND_HANDLING
 
   def __post_init__(self):
     require_positive_int("trials", self.trials)
@@ -88,7 +92,7 @@ class EvaluateConfig:
 
 def tracking_planner(ensemble, env_config, cem_preset: str, particles: int,
                      fixed: tuple[float | None, ...] | None = None,
-                     bound_handling: str = "truncate") -> mpc.MPVICPlanner:
+                     bound_handling: str = TASK_BOUND_HANDLING) -> mpc.MPVICPlanner:
   """The task planner: eq. (7) cost, TS-inf with ``particles``, the CEM preset over the env's
   stiffness bounds with the task's ``fixed`` axes and the sampler ``bound_handling`` (deep
   MPVIC's and PETS's)."""

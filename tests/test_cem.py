@@ -101,7 +101,7 @@ def test_same_key_same_result_and_fixed_axes_held():
 
 
 def test_cap_sampler_collapses_at_a_bound_truncate_does_not():
-  """Why 'truncate' is the default: PETS's cap leaves no spread once the mean sits on K_min."""
+  """Why 'truncate' is CEMConfig's default: PETS's cap leaves no spread once the mean sits on K_min."""
   at_bound = lambda config: cem.CEMState(jnp.zeros((2, 3)), cem.init(config).std)
   cap = small_config((0.0,) * 3, (3000.0,) * 3, bound_handling="cap")
   trunc = small_config((0.0,) * 3, (3000.0,) * 3)
