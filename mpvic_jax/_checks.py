@@ -37,6 +37,19 @@ def require_float(name: str, value: Any, low: float = -math.inf, high: float = m
   raise ValueError(f"{name}={value!r} must be a finite number {bound}{unit}")
 
 
+def with_legacy_default(saved: dict, dotted_key: str, value) -> dict:
+  """``saved`` settings (read back from JSON) with ``dotted_key`` (e.g. ``"pets.bound_handling"``)
+  set to ``value`` where a run saved before that setting existed lacks it: the value such runs
+  had, so ``changed_settings`` lets them resume. Parents missing too are left alone."""
+  *parents, last = dotted_key.split(".")
+  node = saved
+  for key in parents:
+    node = node.get(key) if isinstance(node, dict) else None
+  if isinstance(node, dict):
+    node.setdefault(last, value)
+  return saved
+
+
 def changed_settings(saved: dict, wanted: dict, prefix: str = "") -> list[str]:
   """Dotted names of the entries of ``wanted`` (e.g. ``{"env": dataclasses.asdict(config)}``)
   whose value ``saved`` (the same, read back from JSON) lacks or holds differently; nested dicts

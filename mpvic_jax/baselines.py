@@ -38,9 +38,9 @@ import jax
 import jax.numpy as jnp
 
 from mpvic_jax import buffer as buffer_lib
-from mpvic_jax import evaluate, tasks
+from mpvic_jax import cem, evaluate, tasks
 from mpvic_jax._checks import (changed_settings, require_float, require_nonnegative_int,
-                               require_positive_int)
+                               require_positive_int, with_legacy_default)
 from mpvic_jax.checkpoint import Checkpointer, CheckpointError
 from mpvic_jax.ensemble import EnsembleConfig, ProbabilisticEnsemble
 from mpvic_jax.env import Transition
@@ -170,6 +170,8 @@ class PETSConfig:
     ensemble: the PE model (the paper: the same as deep MPVIC's).
     cem_preset: 'simulation' or 'real_robot'.
     particles: TS-inf particles.
+    bound_handling: the CEM sampler at the stiffness bounds (``cem.BOUND_HANDLING``; default the
+      task planner's, ``evaluate.TASK_BOUND_HANDLING``: PETS's own 'cap').
     seed: the one seed.
   """
   iterations: int = 10
@@ -177,12 +179,16 @@ class PETSConfig:
   ensemble: EnsembleConfig = EnsembleConfig()
   cem_preset: str = "simulation"
   particles: int = 20
+  bound_handling: str = evaluate.TASK_BOUND_HANDLING
   seed: int = 0
 
   def __post_init__(self):
     for name in ("iterations", "trials", "particles"):
       require_positive_int(name, getattr(self, name))
     check_cem_preset(self.cem_preset)
+    if self.bound_handling not in cem.BOUND_HANDLING:
+      raise ValueError(f"bound_handling={self.bound_handling!r} must be one of "
+                       f"{cem.BOUND_HANDLING}")
     if not isinstance(self.ensemble, EnsembleConfig):
       raise ValueError(f"ensemble={self.ensemble!r} must be an EnsembleConfig")
     require_nonnegative_int("seed", self.seed)
@@ -218,7 +224,8 @@ def train_pets(task_config: tasks.TaskConfig, config: PETSConfig = PETSConfig(),
   task_env = tasks.TaskEnv(task_config)
   ensemble = ProbabilisticEnsemble(config.ensemble)
   planner = evaluate.tracking_planner(ensemble, task_env.robot.config, config.cem_preset,
-                                      config.particles, task_config.fixed_stiffness)
+                                      config.particles, task_config.fixed_stiffness,
+                                      config.bound_handling)
   cost_params = task_config.cost_params()
   trials = config.trials
   random_policy = lambda obs, key: jax.random.uniform(key, (3,), minval=-1.0, maxval=1.0)
@@ -234,7 +241,10 @@ def train_pets(task_config: tasks.TaskConfig, config: PETSConfig = PETSConfig(),
   if checkpoint_dir is not None:
     settings_path = pathlib.Path(checkpoint_dir) / "settings.json"
     if settings_path.exists():  # checked before any array is read: shapes may differ
-      diff = changed_settings(json.loads(settings_path.read_text()), settings)
+      # PETS runs saved before the sampler was a setting ran with 'truncate'.
+      saved = with_legacy_default(json.loads(settings_path.read_text()), "pets.bound_handling",
+                                  "truncate")
+      diff = changed_settings(saved, settings)
       if diff:
         raise ValueError(f"{checkpoint_dir} holds a PETS run with other settings {diff}; "
                          f"use another directory")

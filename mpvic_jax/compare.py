@@ -37,8 +37,8 @@ import mpvic_jax  # noqa: F401  (XLA flags before JAX starts)
 import jax
 import numpy as np
 
-from mpvic_jax import baselines, evaluate, explore, tasks
-from mpvic_jax._checks import changed_settings, require_positive_int
+from mpvic_jax import baselines, cem, evaluate, explore, tasks
+from mpvic_jax._checks import changed_settings, require_positive_int, with_legacy_default
 from mpvic_jax.checkpoint import CheckpointError
 from mpvic_jax.compilation_cache import enable_compilation_cache
 
@@ -175,7 +175,10 @@ def _prepare_out(out_dir: pathlib.Path, settings: dict, resume: bool) -> dict:
     if not resume:
       raise ValueError(f"--out {out_dir} already holds a comparison; pass --resume to continue "
                        f"it or choose another directory")
-    diff = changed_settings(json.loads(path.read_text()), settings)
+    # Comparisons saved before the task planner's sampler was a setting ran with 'truncate'.
+    saved = with_legacy_default(json.loads(path.read_text()), "config.evaluate.bound_handling",
+                                "truncate")
+    diff = changed_settings(saved, settings)
     if diff:
       raise ValueError(f"--resume with settings that differ from {path}: {diff}")
     progress = out_dir / "progress.json"
@@ -242,7 +245,8 @@ def _train_baselines(task_config: tasks.TaskConfig, config: CompareConfig, ensem
         f"steps/s without it", flush=True)
   pets_config = baselines.PETSConfig(
       iterations=config.pets_iterations, trials=config.pets_trials,
-      ensemble=ensemble.config, cem_preset=ev.cem_preset, particles=ev.particles, seed=ev.seed)
+      ensemble=ensemble.config, cem_preset=ev.cem_preset, particles=ev.particles,
+      bound_handling=ev.bound_handling, seed=ev.seed)
   pets_ensemble, pets_model, _, history = baselines.train_pets(
       task_config, pets_config, lambda row: log(f"PETS on {task}: {row}", flush=True),
       directory / "pets")
@@ -331,6 +335,9 @@ def main(argv=None) -> int:
   p.add_argument("--particles", type=int, default=defaults.evaluate.particles,
                  help="TS-inf particles")
   p.add_argument("--seed", type=int, default=defaults.evaluate.seed, help="the one seed")
+  p.add_argument("--bound-handling", default=defaults.evaluate.bound_handling,
+                 help=f"MPVIC's and PETS's CEM sampler at the stiffness bounds, one of "
+                      f"{cem.BOUND_HANDLING}")
   p.add_argument("--table2", action="store_true",
                  help="also train SAC and PETS on each task and report the samples they need to "
                       "match deep MPVIC there (the paper's Table 2)")
@@ -346,7 +353,7 @@ def main(argv=None) -> int:
         pets_iterations=args.pets_iterations, pets_trials=args.pets_trials,
         table2=args.table2, evaluate=evaluate.EvaluateConfig(trials=args.trials, cem_preset=args.cem_preset,
                                          particles=args.particles, duration=args.duration,
-                                         seed=args.seed))
+                                         seed=args.seed, bound_handling=args.bound_handling))
     result = compare(pathlib.Path(args.model), config, pathlib.Path(args.out),
                      resume=args.resume)
   except (FileNotFoundError, ValueError, CheckpointError) as err:

@@ -130,7 +130,8 @@ def test_episode_transitions_chain_the_observations():
 
 
 @pytest.mark.parametrize("field, value", [("iterations", 0), ("trials", -1),
-                                          ("cem_preset", "fast"), ("particles", 0)])
+                                          ("cem_preset", "fast"), ("particles", 0),
+                                          ("bound_handling", "clip")])
 def test_bad_pets_config_rejected(field, value):
   with pytest.raises(ValueError, match=field):
     baselines.PETSConfig(**{field: value})

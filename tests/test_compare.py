@@ -73,6 +73,13 @@ def test_compare_resumes_a_cut_short_run_to_the_same_numbers(compared, tiny_run,
   assert after["table2"]["b"]["sac_curve"] == before["table2"]["b"]["sac_curve"]
   assert compare.main(args + ["--trials", "3", "--resume"]) == 2
   assert "config.evaluate" in capsys.readouterr().err
+  settings = json.loads((out / "settings.json").read_text())
+  del settings["config"]["evaluate"]["bound_handling"]  # as saved before it was a setting
+  (out / "settings.json").write_text(json.dumps(settings))
+  assert compare.main(args + ["--resume"]) == 2  # such runs sampled with 'truncate', not 'cap'
+  assert "config.evaluate.bound_handling" in capsys.readouterr().err
+  settings["config"]["evaluate"]["bound_handling"] = "truncate"
+  assert compare._prepare_out(out, settings, resume=True)["returns"] == after["returns"]
 
 
 def test_samples_to_match_is_the_first_curve_point_at_or_above_the_goal():
