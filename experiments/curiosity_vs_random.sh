@@ -2,8 +2,9 @@
 # Sample efficiency of curiosity-driven vs random exploration (issue 5): both on the same budget
 # and seed, for several seeds; each seed's OUT/seedS/comparison.{png,json} holds the curves, and
 # the script prints the final held-out errors per seed and their mean, and the transitions
-# curiosity needed to reach random exploration's final free-space error (linear interpolation
-# between curiosity's fits) as a fraction of random's (the issue asks <= 1/3).
+# curiosity needed to reach random exploration's final position error on each held-out set
+# (free space, task a, task c; linear interpolation between curiosity's fits) as a fraction of
+# random's (the issue asks <= 1/3).
 #   bash experiments/curiosity_vs_random.sh [OUT] [SEEDS...]    (default: runs/sample_efficiency 0 1 2)
 #   EXPLORE_FLAGS="--num-envs 128 --initial-steps 25 --round-steps 25 --rounds 7 --chunk-steps 5" \
 #     bash experiments/curiosity_vs_random.sh runs/sample_efficiency_25k    # a 4x larger budget
@@ -25,10 +26,10 @@ keys = ("free_space_mse_pos", "free_space_mse_vel", "free_space_nll", "task_a_ms
 rows = {s: json.loads((out / f"seed{s}" / "comparison.json").read_text()) for s in seeds}
 
 
-def curve(seed, name):
+def curve(seed, name, key):
   with open(out / f"seed{seed}" / name / "metrics.csv") as f:
-    fits = [r for r in csv.DictReader(f) if r.get("transitions")]
-  return [(float(r["transitions"]), float(r["free_space_mse_pos"])) for r in fits]
+    fits = [r for r in csv.DictReader(f) if r.get("transitions") and r.get(key)]
+  return [(float(r["transitions"]), float(r[key])) for r in fits]
 
 
 def transitions_to_reach(points, goal):
@@ -47,17 +48,18 @@ for s, runs in rows.items():
 for name in ("curiosity", "random"):
   print(f"mean  {name:>11}  " + " " * 11 + "  "
         + "  ".join(f"{np.mean([rows[s][name][k] for s in seeds]):.3e}" for k in keys))
-fractions = []
-for s in seeds:
-  random_curve = curve(s, "random")
-  goal, budget = random_curve[-1][1], random_curve[-1][0]
-  reached = transitions_to_reach(curve(s, "curiosity"), goal)
-  fraction = None if reached is None else reached / budget
-  fractions.append(fraction)
-  print(f"seed {s}: curiosity reaches random's final free-space MSE {goal:.3e} ({budget:.0f} "
-        f"transitions) after " + ("never" if reached is None else
-                                  f"{reached:.0f} transitions = {fraction:.2f} of random's"))
-done = [f for f in fractions if f is not None]
-print(json.dumps({"fractions": fractions,
-                  "mean_fraction": float(np.mean(done)) if len(done) == len(fractions) else None}))
+fractions, means = {}, {}
+for key in ("free_space_mse_pos", "task_a_mse_pos", "task_c_mse_pos"):
+  fractions[key] = []
+  for s in seeds:
+    random_curve = curve(s, "random", key)
+    goal, budget = random_curve[-1][1], random_curve[-1][0]
+    reached = transitions_to_reach(curve(s, "curiosity", key), goal)
+    fractions[key].append(None if reached is None else reached / budget)
+    print(f"seed {s}: curiosity reaches random's final {key} {goal:.3e} ({budget:.0f} "
+          f"transitions) " + ("never" if reached is None else
+                              f"after {reached:.0f} transitions = {reached / budget:.2f} of random's"))
+  done = [f for f in fractions[key] if f is not None]
+  means[key] = float(np.mean(done)) if len(done) == len(seeds) else None
+print(json.dumps({"fractions": fractions, "mean_fraction": means}))
 PY
