@@ -22,7 +22,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import pathlib
 
 import mpvic_jax  # noqa: F401  (XLA flags first)
 
@@ -31,6 +30,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from mpvic_jax import analytic, cem, mpc
+from mpvic_jax._checks import require_writable_dir
 from mpvic_jax.benchmarking import (compile_timed, device_info, device_profile, matmul_rate,
                                     print_table, time_calls)
 from mpvic_jax.ensemble import EnsembleConfig, ProbabilisticEnsemble, dataset_from_transitions
@@ -144,12 +144,9 @@ def main():
     parser.error("--repeats and --batch-sizes must be >= 1, --fit-epochs >= 0")
   if args.profile:  # before any fit or compile: a bad path must not cost the whole run
     try:
-      pathlib.Path(args.profile).mkdir(parents=True, exist_ok=True)
-      probe = pathlib.Path(args.profile) / ".write_test"
-      probe.write_text("")
-      probe.unlink()
-    except OSError as err:
-      parser.error(f"--profile {args.profile} is not a writable directory: {err}")
+      require_writable_dir(args.profile, "--profile")
+    except ValueError as err:
+      parser.error(str(err))
 
   model_state = (fitted_model(args.fit_epochs) if args.fit_epochs else
                  ProbabilisticEnsemble(EnsembleConfig()).init(jax.random.PRNGKey(1)))

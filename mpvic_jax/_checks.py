@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import math
+import pathlib
 from typing import Any
 
 import numpy as np
@@ -35,6 +36,19 @@ def require_float(name: str, value: Any, low: float = -math.inf, high: float = m
   else:
     bound = f"in {'(' if low_open else '['}{low}, {high}]"
   raise ValueError(f"{name}={value!r} must be a finite number {bound}{unit}")
+
+
+def require_writable_dir(path, flag: str) -> None:
+  """Creates directory ``path`` (with its parents) and checks that a file can be written there;
+  raises ``ValueError`` naming the command-line ``flag`` otherwise."""
+  path = pathlib.Path(path)
+  try:
+    path.mkdir(parents=True, exist_ok=True)
+    probe = path / ".write_test"
+    probe.write_text("")
+    probe.unlink()
+  except OSError as err:
+    raise ValueError(f"{flag} {path} is not writable: {err}") from err
 
 
 def with_legacy_default(saved: dict, dotted_key: str, value) -> dict:

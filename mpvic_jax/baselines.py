@@ -186,9 +186,7 @@ class PETSConfig:
     for name in ("iterations", "trials", "particles"):
       require_positive_int(name, getattr(self, name))
     check_cem_preset(self.cem_preset)
-    if self.bound_handling not in cem.BOUND_HANDLING:
-      raise ValueError(f"bound_handling={self.bound_handling!r} must be one of "
-                       f"{cem.BOUND_HANDLING}")
+    cem.check_bound_handling(self.bound_handling)
     if not isinstance(self.ensemble, EnsembleConfig):
       raise ValueError(f"ensemble={self.ensemble!r} must be an EnsembleConfig")
     require_nonnegative_int("seed", self.seed)

@@ -36,6 +36,12 @@ from mpvic_jax._checks import require_positive_int
 BOUND_HANDLING = ("truncate", "cap")
 
 
+def check_bound_handling(bound_handling: str) -> None:
+  """Raises ``ValueError`` unless ``bound_handling`` is one of ``BOUND_HANDLING``."""
+  if bound_handling not in BOUND_HANDLING:
+    raise ValueError(f"bound_handling={bound_handling!r} must be one of {BOUND_HANDLING}")
+
+
 @dataclasses.dataclass(frozen=True)
 class CEMConfig:
   """Static CEM settings (validated on construction).
@@ -93,8 +99,7 @@ class CEMConfig:
       if len(self.initial_std) != len(lower) or not all(
           math.isfinite(s) and s > 0 for s in self.initial_std):
         raise ValueError(f"initial_std={self.initial_std} must be {len(lower)} finite numbers > 0")
-    if self.bound_handling not in BOUND_HANDLING:
-      raise ValueError(f"bound_handling={self.bound_handling!r} must be one of {BOUND_HANDLING}")
+    check_bound_handling(self.bound_handling)
 
   @property
   def unroll_loops(self) -> bool:

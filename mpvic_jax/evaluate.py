@@ -80,9 +80,7 @@ class EvaluateConfig:
     require_positive_int("particles", self.particles)
     explore.check_cem_preset(self.cem_preset)
     require_nonnegative_int("seed", self.seed)
-    if self.bound_handling not in cem.BOUND_HANDLING:
-      raise ValueError(f"bound_handling={self.bound_handling!r} must be one of "
-                       f"{cem.BOUND_HANDLING}")
+    cem.check_bound_handling(self.bound_handling)
 
   @classmethod
   def default_for(cls, platform: str) -> "EvaluateConfig":

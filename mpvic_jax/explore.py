@@ -52,7 +52,7 @@ from tqdm import tqdm
 from mpvic_jax import buffer as buffer_lib
 from mpvic_jax import cem, mpc, tasks
 from mpvic_jax._checks import (changed_settings, require_float, require_nonnegative_int,
-                               require_positive_int)
+                               require_positive_int, require_writable_dir)
 from mpvic_jax.checkpoint import Checkpointer
 from mpvic_jax.compilation_cache import enable_compilation_cache
 from mpvic_jax.ensemble import (EnsembleConfig, ProbabilisticEnsemble, dataset_from_transitions,
@@ -672,12 +672,9 @@ def main(argv=None) -> int:
               f"{diff}", file=sys.stderr)
         return 2
     try:
-      out.mkdir(parents=True, exist_ok=True)
-      probe = out / ".write_test"
-      probe.write_text("")
-      probe.unlink()
-    except OSError as err:
-      print(f"error: --out {out} is not writable: {err}", file=sys.stderr)
+      require_writable_dir(out, "--out")
+    except ValueError as err:
+      print(f"error: {err}", file=sys.stderr)
       return 2
 
   summaries, curves = {}, {}
