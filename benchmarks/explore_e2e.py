@@ -24,7 +24,7 @@ import mpvic_jax  # noqa: F401  (XLA flags first)
 
 import jax
 
-from mpvic_jax import explore
+from mpvic_jax import explore, sharding
 from mpvic_jax.benchmarking import device_info, print_table
 from mpvic_jax.env import EnvConfig
 
@@ -44,7 +44,7 @@ def main():
     config = dataclasses.replace(defaults, **{k: getattr(args, k) for k in (
         "num_envs", "initial_steps", "round_steps", "rounds", "chunk_steps", "exploration",
         "planning_precision")})
-    devices = len(explore.resolve_devices(args.devices, config.num_envs))
+    devices = len(sharding.resolve_devices(args.devices, config.num_envs, "num_envs"))
   except ValueError as err:
     parser.error(str(err))
   env_config = EnvConfig(num_envs=config.num_envs)

@@ -25,7 +25,7 @@ import jax
 import jax.numpy as jnp
 
 from mpvic_jax import buffer as buffer_lib
-from mpvic_jax import explore
+from mpvic_jax import explore, sharding
 from mpvic_jax.benchmarking import compile_timed, device_info, print_table, time_calls
 from mpvic_jax.env import EnvConfig
 
@@ -46,7 +46,7 @@ def main():
                                  initial_steps=args.chunk_steps, round_steps=args.chunk_steps,
                                  batch_size=1)  # no training here
     for d in counts:
-      explore.resolve_devices(d, config.num_envs)
+      sharding.resolve_devices(d, config.num_envs, "num_envs")
   except ValueError as err:
     parser.error(str(err))
 
@@ -59,7 +59,7 @@ def main():
           "buffer": buffer_lib.create(config.num_envs * config.chunk_steps), "key": keys[2]}
   rows = []
   for d in counts:
-    state = explore.shard_envs(base, explore.resolve_devices(d, config.num_envs))
+    state = explore.shard_envs(base, sharding.resolve_devices(d, config.num_envs, "num_envs"))
     fn = explorer._curious_chunk  # pylint: disable=protected-access
     call_args = (state["model"], state["env"], state["plan"], state["buffer"], state["key"])
     compiled, compile_s = compile_timed(fn, *call_args)

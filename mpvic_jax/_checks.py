@@ -1,5 +1,5 @@
 """Argument checks shared by the configs: each raises ValueError naming the field and its range;
-and ``changed_settings``, which resumable jobs use to refuse a resume with other settings."""
+and ``changed_saved_settings``, which resumable jobs use to refuse a resume with other settings."""
 
 from __future__ import annotations
 
@@ -62,6 +62,16 @@ def with_legacy_default(saved: dict, dotted_key: str, value) -> dict:
   if isinstance(node, dict):
     node.setdefault(last, value)
   return saved
+
+
+def changed_saved_settings(path, wanted: dict, legacy_defaults: dict | None = None) -> list[str]:
+  """``changed_settings`` of the settings JSON at ``path`` against ``wanted``, after
+  ``with_legacy_default`` for each ``{dotted_key: value}`` of ``legacy_defaults`` (settings added
+  since older runs were saved, with the value those runs had)."""
+  saved = json.loads(pathlib.Path(path).read_text())
+  for dotted_key, value in (legacy_defaults or {}).items():
+    saved = with_legacy_default(saved, dotted_key, value)
+  return changed_settings(saved, wanted)
 
 
 def changed_settings(saved: dict, wanted: dict, prefix: str = "") -> list[str]:

@@ -39,8 +39,8 @@ import jax.numpy as jnp
 
 from mpvic_jax import buffer as buffer_lib
 from mpvic_jax import cem, evaluate, tasks
-from mpvic_jax._checks import (changed_settings, require_float, require_nonnegative_int,
-                               require_positive_int, with_legacy_default)
+from mpvic_jax._checks import (changed_saved_settings, require_float, require_nonnegative_int,
+                               require_positive_int)
 from mpvic_jax.checkpoint import Checkpointer, CheckpointError
 from mpvic_jax.ensemble import EnsembleConfig, ProbabilisticEnsemble
 from mpvic_jax.env import Transition
@@ -240,9 +240,7 @@ def train_pets(task_config: tasks.TaskConfig, config: PETSConfig = PETSConfig(),
     settings_path = pathlib.Path(checkpoint_dir) / "settings.json"
     if settings_path.exists():  # checked before any array is read: shapes may differ
       # PETS runs saved before the sampler was a setting ran with 'truncate'.
-      saved = with_legacy_default(json.loads(settings_path.read_text()), "pets.bound_handling",
-                                  "truncate")
-      diff = changed_settings(saved, settings)
+      diff = changed_saved_settings(settings_path, settings, {"pets.bound_handling": "truncate"})
       if diff:
         raise ValueError(f"{checkpoint_dir} holds a PETS run with other settings {diff}; "
                          f"use another directory")

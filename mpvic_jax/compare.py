@@ -38,7 +38,7 @@ import jax
 import numpy as np
 
 from mpvic_jax import baselines, cem, evaluate, explore, tasks
-from mpvic_jax._checks import changed_settings, require_positive_int, with_legacy_default
+from mpvic_jax._checks import changed_saved_settings, require_positive_int
 from mpvic_jax.checkpoint import CheckpointError
 from mpvic_jax.compilation_cache import enable_compilation_cache
 
@@ -176,9 +176,7 @@ def _prepare_out(out_dir: pathlib.Path, settings: dict, resume: bool) -> dict:
       raise ValueError(f"--out {out_dir} already holds a comparison; pass --resume to continue "
                        f"it or choose another directory")
     # Comparisons saved before the task planner's sampler was a setting ran with 'truncate'.
-    saved = with_legacy_default(json.loads(path.read_text()), "config.evaluate.bound_handling",
-                                "truncate")
-    diff = changed_settings(saved, settings)
+    diff = changed_saved_settings(path, settings, {"config.evaluate.bound_handling": "truncate"})
     if diff:
       raise ValueError(f"--resume with settings that differ from {path}: {diff}")
     progress = out_dir / "progress.json"

@@ -37,7 +37,7 @@ import jax
 import numpy as np
 from tqdm import tqdm
 
-from mpvic_jax import cem, explore, mpc, render, tasks
+from mpvic_jax import cem, explore, mpc, render, sharding, tasks
 from mpvic_jax._checks import require_nonnegative_int, require_positive_int
 from mpvic_jax.checkpoint import CheckpointError
 from mpvic_jax.compilation_cache import enable_compilation_cache
@@ -108,29 +108,34 @@ def make_planner(ensemble, task_env: tasks.TaskEnv, config: EvaluateConfig) -> m
 def run_variant(ensemble, model_state, task_env: tasks.TaskEnv, config: EvaluateConfig,
                 key, name: str = "", progress: bool = True,
                 cost_params: mpc.TrackingCostParams | None = None,
-                programs: dict | None = None) -> tuple[dict[str, np.ndarray], dict]:
+                programs: dict | None = None,
+                devices: list | None = None) -> tuple[dict[str, np.ndarray], dict]:
   """All trials of one task variant, in jitted chunks of up to ``CHUNK_STEPS`` steps (a progress
   bar between them). ``cost_params`` (default: the task config's) weight both the plans and the
   reward, so variants that differ only in them (task a's α_R) share one compiled program
-  through ``programs`` (a dict the caller keeps, keyed by task env). Returns ((steps, trials,
+  through ``programs`` (a dict the caller keeps, keyed by task env). ``devices`` (default: the
+  first device): the trials are split over them (``sharding``; ``model_state`` and
+  ``cost_params`` must be replicated there, as ``evaluate`` does). Returns ((steps, trials,
   ...) arrays, timing dict)."""
   task_config = task_env.config
   steps = task_config.steps
   chunk = math.gcd(steps, CHUNK_STEPS)
   cost_params = task_config.cost_params() if cost_params is None else cost_params
   programs = {} if programs is None else programs
+  devices = jax.devices()[:1] if devices is None else devices
   start = time.perf_counter()
   if task_env not in programs:
     planner = make_planner(ensemble, task_env, config)
     def start_trials(k, c):
       carry = tasks.mpvic_start(task_env, planner, config.trials, k)
       return carry._replace(state=tasks.with_cost_params(carry.state, c))
-    begin = jax.jit(start_trials)
-    advance = jax.jit(lambda m, p, c: tasks.mpvic_steps(task_env, planner, m, p, c, chunk))
-    programs[task_env] = (begin, advance.lower(
-        model_state, cost_params, jax.eval_shape(begin, key, cost_params)).compile())
-  begin, compiled = programs[task_env]
-  carry = begin(key, cost_params)
+    programs[task_env] = {"begin": jax.jit(start_trials), "advance": jax.jit(
+        lambda m, p, c: tasks.mpvic_steps(task_env, planner, m, p, c, chunk))}
+  program = programs[task_env]
+  carry = sharding.split_batch(program["begin"](key, cost_params), devices)
+  if "compiled" not in program:  # compiled for the carry's placement (split over the devices)
+    program["compiled"] = program["advance"].lower(model_state, cost_params, carry).compile()
+  compiled = program["compiled"]
   compile_s = time.perf_counter() - start
   pieces = []
   with tqdm(total=steps, unit="step", desc=name, disable=not progress) as bar:
@@ -281,16 +286,20 @@ def plot_variant(out: dict[str, np.ndarray], dt: float, title: str, path: pathli
 
 
 def evaluate(model_dir: pathlib.Path, task_names: list[str], config: EvaluateConfig,
-             out_dir: pathlib.Path) -> dict:
+             out_dir: pathlib.Path, devices: int = 1) -> dict:
   """Runs every variant of ``task_names`` with the model of ``model_dir`` (loaded once; see
-  ``explore.load_model`` for the errors of a bad directory); returns the summary."""
+  ``explore.load_model`` for the errors of a bad directory); returns the summary. ``devices``:
+  split the trials over this many JAX devices (0 = all; ``config.trials`` must divide evenly),
+  the same numbers as one device's up to float rounding."""
+  device_list = sharding.resolve_devices(devices, config.trials, "trials")
   ensemble, model_state, meta = explore.load_model(model_dir)
+  model_state = sharding.replicate(model_state, device_list)
   env_config = dataclasses.replace(meta["env_config"], num_envs=1, backend="auto")
   # A bad particle count fails here, before compiling.
   tracking_planner(ensemble, env_config, config.cem_preset, config.particles)
   out_dir.mkdir(parents=True, exist_ok=True)
   summary = {"model": str(model_dir), "config": dataclasses.asdict(config),
-             "jax_backend": jax.default_backend(), "variants": {}}
+             "jax_backend": jax.default_backend(), "devices": len(device_list), "variants": {}}
   key = jax.random.PRNGKey(config.seed)
   programs = {}
   for task in task_names:
@@ -303,7 +312,9 @@ def evaluate(model_dir: pathlib.Path, task_names: list[str], config: EvaluateCon
             f"({config.cem_preset} CEM, P = {config.particles}) ...", flush=True)
       out, timing = run_variant(ensemble, model_state, task_env, config,
                                 jax.random.fold_in(key, len(summary["variants"])), name,
-                                cost_params=task_config.cost_params(), programs=programs)
+                                cost_params=sharding.replicate(task_config.cost_params(),
+                                                               device_list),
+                                programs=programs, devices=device_list)
       result = {**summarise(out, task_config), **timing, "alpha_r": task_config.alpha_r}
       print(f"  return {result['return_mean']:.3f} ± {result['return_std']:.3f}, mean deviation "
             f"{100 * result['deviation_mean_m']:.2f} cm, K at rest / under force "
@@ -350,6 +361,9 @@ def parse_args(argv):
   p.add_argument("--duration", type=float, default=defaults.duration, help="episode length, s")
   p.add_argument("--bound-handling", default=defaults.bound_handling,
                  help=f"CEM sampler at the stiffness bounds, one of {cem.BOUND_HANDLING}")
+  p.add_argument("--devices", default="1",
+                 help="devices to split the trials over: a count or 'all' (JAX devices of this "
+                      "host; --trials must divide evenly)")
   p.add_argument("--out", default=None, help="output directory (default: MODEL/eval)")
   return p.parse_args(argv)
 
@@ -361,6 +375,8 @@ def main(argv=None) -> int:
     config = EvaluateConfig(trials=args.trials, cem_preset=args.cem_preset,
                             particles=args.particles, seed=args.seed, duration=args.duration,
                             bound_handling=args.bound_handling)
+    devices = sharding.parse_devices(args.devices)
+    sharding.resolve_devices(devices, config.trials, "trials")
   except ValueError as err:
     print(f"error: {err}", file=sys.stderr)
     return 2
@@ -368,7 +384,7 @@ def main(argv=None) -> int:
   out_dir = pathlib.Path(args.out) if args.out else model_dir / "eval"
   task_names = list(tasks.TASKS) if args.task == "all" else [args.task]
   try:
-    summary = evaluate(model_dir, task_names, config, out_dir)
+    summary = evaluate(model_dir, task_names, config, out_dir, devices)
   except (FileNotFoundError, ValueError, CheckpointError) as err:
     print(f"error: {err}", file=sys.stderr)
     return 2

@@ -50,9 +50,9 @@ import numpy as np
 from tqdm import tqdm
 
 from mpvic_jax import buffer as buffer_lib
-from mpvic_jax import cem, mpc, tasks
-from mpvic_jax._checks import (changed_settings, require_float, require_nonnegative_int,
-                               require_positive_int, require_writable_dir, with_legacy_default)
+from mpvic_jax import cem, mpc, sharding, tasks
+from mpvic_jax._checks import (changed_saved_settings, require_float, require_nonnegative_int,
+                               require_positive_int, require_writable_dir)
 from mpvic_jax.checkpoint import Checkpointer
 from mpvic_jax.compilation_cache import enable_compilation_cache
 from mpvic_jax.ensemble import (PRECISIONS, EnsembleConfig, ProbabilisticEnsemble,
@@ -113,8 +113,9 @@ class ExploreConfig:
     planning_precision: matmul precision of the curiosity planner's model evaluations
       (``ensemble.PRECISIONS``); fitting and held-out scoring stay at full precision. 'bf16'
       planned 4x faster than 'highest' on an H100 at 4 096 robots with the chosen K within
-      sampling noise of float32's (README, "bf16 hidden activations"); the default 'highest'
-      is exact on every device.
+      sampling noise of float32's (README, "bf16 hidden activations"), and the GPU main job
+      collected 4.3x faster with the same held-out errors, so it is the accelerator default;
+      the CPU default stays 'highest' (bf16 matmuls are slower on the dev CPU).
     heldout_envs, heldout_steps: size of each held-out set (robots x steps).
     chunk_steps: env steps per jitted exploration call (progress granularity).
     seed: the one seed every random choice flows from.
@@ -166,11 +167,12 @@ class ExploreConfig:
   @classmethod
   def default_for(cls, platform: str) -> "ExploreConfig":
     """CPU: a run of a few minutes on 2 cores. Accelerators: the paper's scale (100 000
-    transitions, 5 x 3 x 256 model, simulation CEM preset) spread over 4 096 robots."""
+    transitions, 5 x 3 x 256 model, simulation CEM preset) spread over 4 096 robots, planned
+    in bf16."""
     if platform == "cpu":
       return cls()
     return cls(num_envs=4096, initial_steps=5, round_steps=5, rounds=4, chunk_steps=5,
-               cem_preset="simulation",
+               cem_preset="simulation", planning_precision="bf16",
                hidden_sizes=(256, 256, 256), max_epochs=100, heldout_envs=256, heldout_steps=20)
 
   @property
@@ -368,30 +370,11 @@ def load_model(run_dir: str | os.PathLike) -> tuple[ProbabilisticEnsemble, Any, 
 # ------------------------------------------------------------------------------------------------
 # The job
 # ------------------------------------------------------------------------------------------------
-def resolve_devices(devices: int, num_envs: int) -> list:
-  """The first ``devices`` JAX devices (0 = all of them), checked against the env count."""
-  available = jax.devices()
-  if not isinstance(devices, int) or devices < 0:
-    raise ValueError(f"devices={devices!r} must be an integer >= 0 (0 = all {len(available)})")
-  count = devices or len(available)
-  if count > len(available):
-    raise ValueError(f"devices={devices} but only {len(available)} "
-                     f"{available[0].platform} device(s) are visible")
-  if num_envs % count:
-    raise ValueError(f"num_envs={num_envs} must be divisible by the {count} devices it is "
-                     f"sharded over")
-  return available[:count]
-
-
 def shard_envs(state: dict, devices: list) -> dict:
   """Places the run state on ``devices``: the env and planner states split along their env axis,
-  everything else (model, buffer, key) replicated. jit then partitions every chunk the same way
-  (GSPMD); the numbers equal one device's, up to float rounding."""
-  mesh = jax.sharding.Mesh(np.asarray(devices), ("envs",))
-  split = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("envs"))
-  whole = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
-  return {name: jax.device_put(value, split if name in ("env", "plan") else whole)
-          for name, value in state.items()}
+  everything else (model, buffer, key) replicated (``sharding``)."""
+  return {name: (sharding.split_batch if name in ("env", "plan") else sharding.replicate)(
+      value, devices) for name, value in state.items()}
 
 
 def run(config: ExploreConfig, env_config: EnvConfig, out: pathlib.Path, resume: bool,
@@ -402,7 +385,7 @@ def run(config: ExploreConfig, env_config: EnvConfig, out: pathlib.Path, resume:
   ``devices``: shard the robots over this many devices (0 = all; ``shard_envs``); a run may be
   resumed on another device count.
   """
-  device_list = resolve_devices(devices, config.num_envs)
+  device_list = sharding.resolve_devices(devices, config.num_envs, "num_envs")
   explorer = explorer or Explorer(config, env_config)
   env, ensemble = explorer.env, explorer.ensemble
   meta = {"explore": dataclasses.asdict(config), "env": dataclasses.asdict(env_config),
@@ -433,11 +416,7 @@ def run(config: ExploreConfig, env_config: EnvConfig, out: pathlib.Path, resume:
     state, saved = ckpt.restore(state)
     rows, completed = saved["rows"], saved["completed"]
     print(f"resuming {out} after stage {completed} ({int(state['buffer'].size)} transitions)")
-  if len(device_list) > 1:
-    state = shard_envs(state, device_list)
-  else:  # every array committed to the device, so that the chunks' first calls (fresh arrays,
-    # uncommitted) and later ones (jit outputs, committed) share one compiled program
-    state = jax.device_put(state, device_list[0])
+  state = shard_envs(state, device_list)
 
   total_stages = config.rounds + 2  # random trials, rounds, final fit
   from tensorboardX import SummaryWriter  # pylint: disable=import-outside-toplevel
@@ -663,10 +642,8 @@ def main(argv=None) -> int:
   explorations = list(EXPLORATIONS) if args.exploration == "both" else [args.exploration]
   try:
     configs = {name: _configs(args, name) for name in explorations}
-    if args.devices != "all" and not (args.devices.isdigit() and int(args.devices) >= 1):
-      raise ValueError(f"--devices={args.devices!r} must be a count >= 1 or 'all'")
-    args.devices = 0 if args.devices == "all" else int(args.devices)
-    resolve_devices(args.devices, args.num_envs)
+    args.devices = sharding.parse_devices(args.devices)
+    sharding.resolve_devices(args.devices, args.num_envs, "num_envs")
   except ValueError as err:
     print(f"error: {err}", file=sys.stderr)
     return 2
@@ -680,14 +657,13 @@ def main(argv=None) -> int:
       return 2
     if args.resume and held:
       explore_config, env_config = configs[name]
-      saved = with_legacy_default(json.loads((out / "config.json").read_text()),
-                                  "explore.planning_precision", "highest")  # older runs
-      diff = changed_settings(saved,
-                              {"explore": dataclasses.asdict(explore_config),
-                               "env": dataclasses.asdict(env_config)})
+      diff = changed_saved_settings(
+          out / "config.json", {"explore": dataclasses.asdict(explore_config),
+                                "env": dataclasses.asdict(env_config)},
+          {"explore.planning_precision": "highest"})  # runs saved before the setting existed
       if diff:
         print(f"error: --resume with settings that differ from the run's config.json: "
-              f"{diff}", file=sys.stderr)
+              f"{diff}; pass the run's values (see config.json) as flags", file=sys.stderr)
         return 2
     try:
       require_writable_dir(out, "--out")

@@ -142,9 +142,12 @@ def test_bad_flags_are_rejected_before_anything_runs(tmp_path, capsys, flags, me
   assert not out.exists()
 
 
-def test_planning_precision_applies_to_the_planner_only(reference, tmp_path):
+def test_planning_precision_applies_to_the_planner_only(reference, tmp_path, capsys):
   """bf16 planning evaluates the same parameters at bf16 while fitting stays full precision; a
-  run saved before the setting existed resumes (it planned at 'highest')."""
+  run saved before the setting existed resumes (it planned at 'highest'). Accelerators plan in
+  bf16 by default, the CPU at full precision."""
+  assert explore.ExploreConfig.default_for("gpu").planning_precision == "bf16"
+  assert explore.ExploreConfig.default_for("cpu").planning_precision == "highest"
   config, env_config = explore._configs(explore.parse_args(TINY + ["--planning-precision",
                                                                    "bf16"]), "curiosity")
   explorer = explore.Explorer(config, env_config)
@@ -158,7 +161,10 @@ def test_planning_precision_applies_to_the_planner_only(reference, tmp_path):
   del meta["explore"]["planning_precision"]
   (old / "config.json").write_text(json.dumps(meta))
   assert explore.main(TINY + ["--out", str(old), "--resume"]) == 0
+  capsys.readouterr()
   assert explore.main(TINY + ["--planning-precision", "bf16", "--out", str(old), "--resume"]) == 2
+  err = capsys.readouterr().err
+  assert "['explore.planning_precision']" in err and "pass the run's values" in err
 
 
 def test_unwritable_output_is_reported(tmp_path, capsys):

@@ -1,5 +1,6 @@
-"""Robots sharded over 4 (forced host) CPU devices: the same run as on one device, and device
-counts that do not fit rejected. Runs in subprocesses: the device count is fixed when JAX starts."""
+"""Robots (exploration envs, evaluation trials) sharded over 4 (forced host) CPU devices: the
+same run as on one device, and device counts that do not fit rejected. Runs in subprocesses: the
+device count is fixed when JAX starts."""
 
 import json
 import os
@@ -9,16 +10,22 @@ import sys
 import numpy as np
 import pytest
 
-from mpvic_jax import explore
+from mpvic_jax import evaluate, explore, sharding
 
 from conftest import TINY_EXPLORE
 
 
-def explore_with_devices(out, devices, device_count=4):
+def with_devices(module, args, device_count=4):
   env = {**os.environ, "XLA_FLAGS": f"--xla_force_host_platform_device_count={device_count}"}
-  return subprocess.run([sys.executable, "-m", "mpvic_jax.explore", *TINY_EXPLORE,
-                         "--devices", devices, "--out", str(out)],
-                        env=env, capture_output=True, text=True, timeout=600)
+  return subprocess.run([sys.executable, "-m", module, *args], env=env, capture_output=True,
+                        text=True, timeout=600)
+
+
+def explore_with_devices(out, devices):
+  return with_devices("mpvic_jax.explore", [*TINY_EXPLORE, "--devices", devices, "--out", str(out)])
+
+
+EVAL_FAST = ["--task", "a", "--trials", "4", "--duration", "1", "--cem-preset", "real_robot"]
 
 
 @pytest.fixture(scope="module")
@@ -50,3 +57,34 @@ def test_device_counts_that_do_not_fit_are_rejected(tmp_path, capsys):
   assert "only 1" in capsys.readouterr().err
   assert explore.main(TINY_EXPLORE + ["--devices", "none", "--out", str(tmp_path / "x")]) == 2
   assert "--devices" in capsys.readouterr().err
+
+
+def test_sharded_evaluation_equals_one_device(runs, tmp_path):
+  """Task a's 4 trials split over 4 devices: the same time series as on one (same process
+  setup), and the summary says how many devices ran it."""
+  results = {d: with_devices("mpvic_jax.evaluate", ["--model", str(runs / "1"), *EVAL_FAST,
+                                                    "--devices", d, "--out", str(tmp_path / d)])
+             for d in ("1", "all")}
+  for result in results.values():
+    assert result.returncode == 0, result.stderr[-2000:]
+  for variant in ("a_high", "a_low"):
+    one, four = (np.genfromtxt(tmp_path / d / f"{variant}.csv", delimiter=",", names=True)
+                 for d in ("1", "all"))
+    assert one.shape == four.shape == (4 * 10,)
+    for name in one.dtype.names:
+      np.testing.assert_allclose(four[name], one[name], rtol=1e-3, atol=1e-3, err_msg=name)
+  summaries = [json.loads((tmp_path / d / "summary.json").read_text()) for d in ("1", "all")]
+  assert [s["devices"] for s in summaries] == [1, 4]
+
+
+def test_trial_counts_that_do_not_fit_are_rejected(runs, tmp_path):
+  result = with_devices("mpvic_jax.evaluate", ["--model", str(runs / "1"), *EVAL_FAST,
+                                               "--trials", "3", "--devices", "4",
+                                               "--out", str(tmp_path / "e")])
+  assert result.returncode == 2 and "trials=3 must be divisible by the 4 devices" in result.stderr
+  assert not (tmp_path / "e").exists()
+  with pytest.raises(ValueError, match="--devices='0' must be a count >= 1 or 'all'"):
+    sharding.parse_devices("0")
+  with pytest.raises(ValueError, match="only 1 cpu device"):
+    evaluate.evaluate(runs / "1", ["a"], evaluate.EvaluateConfig(trials=2), tmp_path / "x",
+                      devices=2)

@@ -1,0 +1,65 @@
+"""Spreading a batch of robots (exploration envs, evaluation trials) over the host's JAX devices.
+
+One 1-D mesh over the chosen devices, axis ``"batch"``: per-robot state is split along its
+leading axis, everything else (model, buffer, keys) replicated; jit then partitions every call
+the same way (GSPMD), so the numbers equal one device's up to float rounding. One device gets plain committed arrays (so that the
+first call of a jitted chunk, on fresh arrays, and later ones, on its outputs, share one compiled
+program). Used by
+``python -m mpvic_jax.explore --devices`` and ``python -m mpvic_jax.evaluate --devices``.
+
+  devices = resolve_devices(parse_devices("all"), num_envs, "num_envs")
+  env_state = split_batch(env_state, devices)      # (num_envs, ...) leaves, split
+  model_state = replicate(model_state, devices)    # whole on every device
+"""
+
+from __future__ import annotations
+
+import jax
+import numpy as np
+
+AXIS = "batch"
+
+
+def parse_devices(text: str, flag: str = "--devices") -> int:
+  """A command-line device count: 'all' -> 0 (every device), 'N' -> N >= 1."""
+  if text != "all" and not (text.isdigit() and int(text) >= 1):
+    raise ValueError(f"{flag}={text!r} must be a count >= 1 or 'all'")
+  return 0 if text == "all" else int(text)
+
+
+def resolve_devices(devices: int, batch: int, batch_name: str) -> list:
+  """The first ``devices`` JAX devices (0 = all of them), checked against the ``batch`` size
+  (named ``batch_name`` in the error) that is split over them."""
+  available = jax.devices()
+  if not isinstance(devices, int) or isinstance(devices, bool) or devices < 0:
+    raise ValueError(f"devices={devices!r} must be an integer >= 0 (0 = all {len(available)})")
+  count = devices or len(available)
+  if count > len(available):
+    raise ValueError(f"devices={devices} but only {len(available)} "
+                     f"{available[0].platform} device(s) are visible")
+  if batch % count:
+    raise ValueError(f"{batch_name}={batch} must be divisible by the {count} devices it is "
+                     f"sharded over")
+  return available[:count]
+
+
+def _mesh(devices: list) -> jax.sharding.Mesh:
+  return jax.sharding.Mesh(np.asarray(devices), (AXIS,))
+
+
+def split_batch(tree, devices: list):
+  """``tree`` with every leaf split along its leading (batch) axis over ``devices`` (committed
+  to the device where there is one)."""
+  if len(devices) == 1:
+    return jax.device_put(tree, devices[0])
+  return jax.device_put(tree, jax.sharding.NamedSharding(_mesh(devices),
+                                                         jax.sharding.PartitionSpec(AXIS)))
+
+
+def replicate(tree, devices: list):
+  """``tree`` whole on every device of ``devices`` (committed to the device where there is
+  one)."""
+  if len(devices) == 1:
+    return jax.device_put(tree, devices[0])
+  return jax.device_put(tree, jax.sharding.NamedSharding(_mesh(devices),
+                                                         jax.sharding.PartitionSpec()))
