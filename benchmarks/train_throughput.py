@@ -7,11 +7,15 @@ floor(0.9 n / batch) minibatches of ``batch`` rows from its bootstrap resample. 
 3x the forward pass (forward + backward) of every member's rows; the floor is those FLOPs divided
 by the fastest matmul rate measured on the same device in the same run
 (``mpvic_jax.benchmarking.matmul_rate``). ``--fit`` also times a full ``fit`` to early stop on
-100 000 transitions of the ideal-impedance system with noise.
+100 000 transitions of the ideal-impedance system with noise. ``--devices 1 2 4 8`` also times the
+epoch data-parallel over that many devices (each minibatch's rows split over them, gradients
+summed by XLA; ``ProbabilisticEnsemble(batch_devices=...)``) against one device's, which is
+what every device runs when the model is fitted replicated (the main job's default).
 
 Prints a table, then one JSON line.
   python benchmarks/train_throughput.py                      # 10k, 100k, 1M; default model
   python benchmarks/train_throughput.py --sizes 10000 100000 --fit
+  python benchmarks/train_throughput.py --sizes 100000 --devices 1 2 4 8   # a multi-GPU host
 """
 
 from __future__ import annotations
@@ -24,7 +28,7 @@ import mpvic_jax  # noqa: F401  (XLA flags first)
 
 import jax
 
-from mpvic_jax import analytic
+from mpvic_jax import analytic, sharding
 from mpvic_jax._checks import require_writable_dir
 from mpvic_jax.benchmarking import (compile_timed, device_info, device_profile, matmul_rate,
                                     print_table, time_calls)
@@ -39,21 +43,23 @@ def make_data(n, seed):
   return dataset_from_transitions(*transitions)
 
 
-def bench_epoch(config, n, repeats, rate, profile_dir=None):
-  ensemble = ProbabilisticEnsemble(config)
+def bench_epoch(config, n, repeats, rate, profile_dir=None, devices=1):
+  device_list = jax.devices()[:devices]
+  ensemble = ProbabilisticEnsemble(config, batch_devices=device_list)
   data = make_data(n, seed=n)
   train, _ = ensemble.split_holdout(data, jax.random.PRNGKey(0))
   state = ensemble.init(jax.random.PRNGKey(1))
   state = state.replace(normaliser=Normaliser.from_data(train))
   bootstrap = ensemble.bootstrap_indices(jax.random.PRNGKey(2), len(train.inputs))
   key = jax.random.PRNGKey(3)
+  state, train, bootstrap, key = sharding.replicate((state, train, bootstrap, key), device_list)
   compiled, compile_s = compile_timed(ensemble.train_epoch, state, train, bootstrap, key)
   timing = time_calls(compiled, (state, train, bootstrap, key), repeats)
   steps = len(train.inputs) // config.batch_size
   rows_per_epoch = steps * config.batch_size  # per member
   flops = 3 * config.forward_flops() * rows_per_epoch
-  floor_s = flops / rate
-  row = {"n": n, "train_rows": len(train.inputs), "steps": steps, "compile_s": compile_s,
+  floor_s = flops / (rate * devices)  # every device at the measured matmul rate
+  row = {"n": n, "devices": devices, "train_rows": len(train.inputs), "steps": steps, "compile_s": compile_s,
          "epoch_s": timing["median_s"], "epoch_p90_s": timing["p90_s"],
          "samples_per_s": rows_per_epoch / timing["median_s"],
          "gflop_per_epoch": flops / 1e9, "floor_s": floor_s,
@@ -61,7 +67,7 @@ def bench_epoch(config, n, repeats, rate, profile_dir=None):
          "achieved_tflops": flops / timing["median_s"] / 1e12}
   if profile_dir is not None:
     profile = device_profile(compiled, (state, train, bootstrap, key), 3,
-                             f"{profile_dir}/epoch-{n}-{config.matmul_precision}")
+                             f"{profile_dir}/epoch-{n}-{config.matmul_precision}-{devices}")
     if "kernels" in profile:
       profile["kernels_per_step"] = profile["kernels"] / steps
       profile["busy_us_per_step"] = 1e3 * profile["busy_ms"] / steps
@@ -92,6 +98,8 @@ def main():
   parser.add_argument("--batch-size", type=int, default=EnsembleConfig.batch_size)
   parser.add_argument("--precision", nargs="+", default=["highest"],
                       choices=["highest", "tf32", "bf16"])
+  parser.add_argument("--devices", nargs="+", type=int, default=[1],
+                      help="device counts to time the epoch data-parallel over (1: one device)")
   parser.add_argument("--fit", action="store_true", help="also time fit() to early stop on 100k")
   parser.add_argument("--profile", default=None, metavar="DIR",
                       help="also trace 3 epochs per row into DIR and print the device's kernels "
@@ -99,6 +107,13 @@ def main():
   args = parser.parse_args()
   if args.repeats < 1 or args.batch_size < 1 or min(args.sizes) < 1:
     parser.error("--repeats, --batch-size and --sizes must be >= 1")
+  for d in args.devices:
+    try:
+      sharding.resolve_devices(d, args.batch_size, "--batch-size")
+      if d < 1:
+        raise ValueError(f"--devices {d} must be >= 1")
+    except ValueError as error:
+      parser.error(str(error))
   if args.profile is not None:
     try:
       require_writable_dir(args.profile, "--profile")
@@ -114,10 +129,11 @@ def main():
           f"at shape {rates[precision]['shape']}", flush=True)
     config = EnsembleConfig(batch_size=args.batch_size, matmul_precision=precision)
     for n in args.sizes:
-      rows.append({"precision": precision, **bench_epoch(config, n, args.repeats,
-                                                         rates[precision]["flops_per_s"],
-                                                         args.profile)})
-      print(rows[-1], flush=True)
+      for d in args.devices:
+        rows.append({"precision": precision, **bench_epoch(config, n, args.repeats,
+                                                           rates[precision]["flops_per_s"],
+                                                           args.profile, d)})
+        print(rows[-1], flush=True)
     if args.fit:
       fits.append({"precision": precision, **bench_fit(config, 100_000)})
       print(fits[-1], flush=True)
@@ -126,6 +142,7 @@ def main():
   print(f"\nDevice: {info['device']} ({info['platform']}), jax {info['jax']}; model "
         f"{EnsembleConfig.num_members} x {EnsembleConfig.hidden_sizes}, batch {args.batch_size}")
   print_table(rows, [("precision", "precision", "s"), ("n", "transitions", "d"),
+                     ("devices", "devices", "d"),
                      ("steps", "steps/epoch", "d"), ("compile_s", "compile s", ".1f"),
                      ("epoch_s", "epoch s", ".4f"), ("samples_per_s", "samples/s", ",.0f"),
                      ("floor_s", "floor s", ".4f"), ("x_floor", "x floor", ".2f"),
@@ -133,7 +150,7 @@ def main():
   for row in rows:
     profile = row.get("profile", {})
     if "kernels" in profile:
-      print(f"\n{row['precision']} n={row['n']}: "
+      print(f"\n{row['precision']} n={row['n']} devices={row['devices']}: "
             f"{profile['kernels_per_step']:.1f} device activities and "
             f"{profile['busy_us_per_step']:.1f} us busy per Adam step "
             f"({1e6 * row['epoch_s'] / row['steps']:.1f} us measured); costliest per epoch:")

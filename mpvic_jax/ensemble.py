@@ -33,6 +33,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from mpvic_jax import sharding
 from mpvic_jax._checks import require_float, require_positive_int
 
 PRECISIONS = ("highest", "tf32", "bf16")
@@ -232,10 +233,23 @@ class ProbabilisticEnsemble:
 
   The methods are pure functions of their array arguments; jit them (``fit`` does) with the
   ensemble closed over: ``jax.jit(ensemble.predict)``.
+
+  ``batch_devices``: train data-parallel over these JAX devices: every minibatch's rows are split
+  over them (``config.batch_size`` must divide evenly) and XLA sums the gradients across them;
+  the parameters, optimiser state and data must then be replicated there
+  (``sharding.replicate``). The numbers equal one device's up to float rounding. None or one
+  device: no split.
   """
 
-  def __init__(self, config: EnsembleConfig = EnsembleConfig()):
+  def __init__(self, config: EnsembleConfig = EnsembleConfig(),
+               batch_devices: list | None = None):
     self.config = config
+    self._minibatch_sharding = None
+    if batch_devices is not None and len(batch_devices) > 1:
+      if config.batch_size % len(batch_devices):
+        raise ValueError(f"batch_size={config.batch_size} must be divisible by the "
+                         f"{len(batch_devices)} devices each minibatch is split over")
+      self._minibatch_sharding = sharding.axis_sharding(list(batch_devices), axis=1, ndim=3)
     self.network = EnsembleMLP(config.num_members, config.hidden_sizes, config.output_dim,
                                config.matmul_precision)
     self.optimizer = optax.adam(config.learning_rate)
@@ -337,9 +351,10 @@ class ProbabilisticEnsemble:
 
     def minibatch(i, carry):
       params, opt_state, skipped, sums = carry
-      idx = batches[i]
-      (loss, (nll, mse)), grads = grad_fn(params, state.normaliser, data.inputs[idx],
-                                          data.targets[idx])
+      x, y = data.inputs[batches[i]], data.targets[batches[i]]  # (B, batch, in / out)
+      if self._minibatch_sharding is not None:  # data-parallel: rows split over the devices
+        x, y = (jax.lax.with_sharding_constraint(a, self._minibatch_sharding) for a in (x, y))
+      (loss, (nll, mse)), grads = grad_fn(params, state.normaliser, x, y)
       updates, new_opt_state = self.optimizer.update(grads, opt_state, params)
       new_params = optax.apply_updates(params, updates)
       finite = jnp.isfinite(loss) & _all_finite(grads)

@@ -188,11 +188,13 @@ class ExploreConfig:
 # Jitted pieces
 # ------------------------------------------------------------------------------------------------
 class Explorer:
-  """The env, model, planner and the jitted chunk functions of one run."""
+  """The env, model, planner and the jitted chunk functions of one run. ``fit_devices``: fit the
+  model data-parallel over these devices (``ProbabilisticEnsemble``'s ``batch_devices``)."""
 
-  def __init__(self, config: ExploreConfig, env_config: EnvConfig):
+  def __init__(self, config: ExploreConfig, env_config: EnvConfig,
+               fit_devices: list | None = None):
     self.config, self.env = config, ImpedanceEnv(env_config)
-    self.ensemble = ProbabilisticEnsemble(config.ensemble_config())
+    self.ensemble = ProbabilisticEnsemble(config.ensemble_config(), batch_devices=fit_devices)
     planning_model = self.ensemble  # the same parameters, evaluated at planning_precision
     if config.planning_precision != self.ensemble.config.matmul_precision:
       planning_model = ProbabilisticEnsemble(dataclasses.replace(
@@ -378,19 +380,24 @@ def shard_envs(state: dict, devices: list) -> dict:
 
 
 def run(config: ExploreConfig, env_config: EnvConfig, out: pathlib.Path, resume: bool,
-        progress_bar: bool = True, explorer: Explorer | None = None, devices: int = 1) -> dict:
+        progress_bar: bool = True, explorer: Explorer | None = None, devices: int = 1,
+        data_parallel_fit: bool = False) -> dict:
   """Runs (or resumes) one exploration run into ``out``; returns the summary dict.
 
   ``explorer``: reuse one built for the same configs (its compiled functions are kept).
   ``devices``: shard the robots over this many devices (0 = all; ``shard_envs``); a run may be
-  resumed on another device count.
+  resumed on another device count. ``data_parallel_fit``: with several devices, split each
+  training minibatch over them instead of every device fitting all of it (same numbers up to
+  float rounding; ignored where ``explorer`` is given: build it with ``fit_devices``).
   """
   device_list = sharding.resolve_devices(devices, config.num_envs, "num_envs")
-  explorer = explorer or Explorer(config, env_config)
+  explorer = explorer or Explorer(config, env_config,
+                                  fit_devices=device_list if data_parallel_fit else None)
   env, ensemble = explorer.env, explorer.ensemble
   meta = {"explore": dataclasses.asdict(config), "env": dataclasses.asdict(env_config),
           "resolved_backend": env.backend, "jax_backend": jax.default_backend(),
-          "device": jax.devices()[0].device_kind}
+          "device": jax.devices()[0].device_kind,
+          "run": {"devices": len(device_list), "data_parallel_fit": bool(data_parallel_fit)}}
   if not resume:
     (out / "config.json").write_text(json.dumps(meta, indent=2))
 
@@ -616,6 +623,9 @@ def parse_args(argv):
   p.add_argument("--devices", default="1",
                  help="devices to shard the robots over: a count or 'all' (JAX devices of this "
                       "host; num-envs must divide evenly)")
+  p.add_argument("--data-parallel-fit", action="store_true",
+                 help="with --devices > 1: split each training minibatch over the devices "
+                      "(gradients summed across them) instead of every device fitting all of it")
   p.add_argument("--out", default="runs/explore", help="run directory")
   p.add_argument("--resume", action="store_true",
                  help="continue the run in --out from its last complete stage")
@@ -643,7 +653,9 @@ def main(argv=None) -> int:
   try:
     configs = {name: _configs(args, name) for name in explorations}
     args.devices = sharding.parse_devices(args.devices)
-    sharding.resolve_devices(args.devices, args.num_envs, "num_envs")
+    device_list = sharding.resolve_devices(args.devices, args.num_envs, "num_envs")
+    if args.data_parallel_fit:  # checks that the minibatch splits over the devices
+      ProbabilisticEnsemble(configs[explorations[0]][0].ensemble_config(), device_list)
   except ValueError as err:
     print(f"error: {err}", file=sys.stderr)
     return 2
@@ -678,7 +690,7 @@ def main(argv=None) -> int:
           f"{jax.default_backend()} into {outs[name]}")
     summaries[name] = run(config, env_config, outs[name],
                           resume=args.resume and (outs[name] / "config.json").exists(),
-                          devices=args.devices)
+                          devices=args.devices, data_parallel_fit=args.data_parallel_fit)
     with open(outs[name] / "metrics.csv") as f:
       curves[name] = [{k: _number(v) for k, v in r.items()} for r in csv.DictReader(f)]
     print(json.dumps(summaries[name]))

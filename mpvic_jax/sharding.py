@@ -10,6 +10,9 @@ program). Used by
   devices = resolve_devices(parse_devices("all"), num_envs, "num_envs")
   env_state = split_batch(env_state, devices)      # (num_envs, ...) leaves, split
   model_state = replicate(model_state, devices)    # whole on every device
+
+``ProbabilisticEnsemble(config, batch_devices=devices)`` trains data-parallel instead: each
+minibatch's rows split over the devices, the gradients summed across them by XLA.
 """
 
 from __future__ import annotations
@@ -54,6 +57,14 @@ def split_batch(tree, devices: list):
     return jax.device_put(tree, devices[0])
   return jax.device_put(tree, jax.sharding.NamedSharding(_mesh(devices),
                                                          jax.sharding.PartitionSpec(AXIS)))
+
+
+def axis_sharding(devices: list, axis: int, ndim: int) -> jax.sharding.NamedSharding:
+  """The sharding that splits ``axis`` of an ``ndim``-d array over ``devices`` (e.g. a
+  minibatch's rows, for ``jax.lax.with_sharding_constraint`` inside a jitted function)."""
+  spec = [None] * ndim
+  spec[axis] = AXIS
+  return jax.sharding.NamedSharding(_mesh(devices), jax.sharding.PartitionSpec(*spec))
 
 
 def replicate(tree, devices: list):

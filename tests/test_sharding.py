@@ -21,8 +21,9 @@ def with_devices(module, args, device_count=4):
                         text=True, timeout=600)
 
 
-def explore_with_devices(out, devices):
-  return with_devices("mpvic_jax.explore", [*TINY_EXPLORE, "--devices", devices, "--out", str(out)])
+def explore_with_devices(out, devices, *flags):
+  return with_devices("mpvic_jax.explore", [*TINY_EXPLORE, "--devices", devices, *flags,
+                                            "--out", str(out)])
 
 
 EVAL_FAST = ["--task", "a", "--trials", "4", "--duration", "1", "--cem-preset", "real_robot"]
@@ -32,26 +33,74 @@ EVAL_FAST = ["--task", "a", "--trials", "4", "--duration", "1", "--cem-preset", 
 def runs(tmp_path_factory):
   root = tmp_path_factory.mktemp("sharded")
   results = {d: explore_with_devices(root / d, d) for d in ("1", "4")}
+  results["4dp"] = explore_with_devices(root / "4dp", "4", "--data-parallel-fit")
   for d, result in results.items():
     assert result.returncode == 0, result.stderr[-2000:]
   return root
 
 
-def test_sharded_run_equals_one_device(runs):
-  one, four = (np.load(runs / d / "transitions.npz") for d in ("1", "4"))
+@pytest.mark.parametrize("sharded", ["4", "4dp"])
+def test_sharded_run_equals_one_device(runs, sharded):
+  """Robots over 4 devices, the model fitted on each (4) or data-parallel (4dp)."""
+  one, four = (np.load(runs / d / "transitions.npz") for d in ("1", sharded))
   assert one.files == four.files
   for name in one.files:  # same transitions, to float32 rounding compounded over the rollout
     np.testing.assert_allclose(four[name], one[name], rtol=1e-3, atol=1e-3)
-  summaries = [json.loads((runs / d / "summary.json").read_text()) for d in ("1", "4")]
+  summaries = [json.loads((runs / d / "summary.json").read_text()) for d in ("1", sharded)]
   assert summaries[0]["transitions"] == summaries[1]["transitions"]
   np.testing.assert_allclose(summaries[1]["free_space_mse_pos"], summaries[0]["free_space_mse_pos"],
                              rtol=1e-2)
+  run = json.loads((runs / sharded / "config.json").read_text())["run"]
+  assert run == {"devices": 4, "data_parallel_fit": sharded == "4dp"}
+
+
+DATA_PARALLEL_FIT = """
+import json, jax, numpy as np
+from mpvic_jax import sharding
+from mpvic_jax.ensemble import Dataset, EnsembleConfig, ProbabilisticEnsemble
+devices = jax.devices()
+config = EnsembleConfig(hidden_sizes=(16, 16), batch_size=8, max_epochs=3)
+rng = np.random.default_rng(0)
+data = Dataset(rng.normal(size=(200, 15)).astype(np.float32),
+               rng.normal(size=(200, 6)).astype(np.float32))
+out = {}
+for name, batch_devices in (("replicated", None), ("data_parallel", devices)):
+  ensemble = ProbabilisticEnsemble(config, batch_devices=batch_devices)
+  state = sharding.replicate(ensemble.init(jax.random.PRNGKey(0)), devices)
+  fitted, _ = ensemble.fit(state, data, jax.random.PRNGKey(1))
+  bootstrap = sharding.replicate(ensemble.bootstrap_indices(jax.random.PRNGKey(2), 200), devices)
+  hlo = jax.jit(ensemble.train_epoch).lower(
+      state, sharding.replicate(data, devices), bootstrap, jax.random.PRNGKey(3)).compile().as_text()
+  out[name] = {"params": [np.asarray(a).tolist() for a in jax.tree.leaves(fitted.params)],
+               "all_reduce": "all-reduce" in hlo}
+print(json.dumps(out))
+"""
+
+
+def test_data_parallel_fit_splits_minibatches_and_matches(tmp_path):
+  """The data-parallel fit sums gradients across the 4 devices (an all-reduce in its program,
+  none in the replicated one) and reaches the replicated fit's parameters to float rounding."""
+  script = tmp_path / "fit.py"
+  script.write_text(DATA_PARALLEL_FIT)
+  env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=4"}
+  result = subprocess.run([sys.executable, str(script)], env=env, capture_output=True, text=True,
+                          timeout=600)
+  assert result.returncode == 0, result.stderr[-2000:]
+  out = json.loads(result.stdout.strip().splitlines()[-1])
+  assert out["data_parallel"]["all_reduce"] and not out["replicated"]["all_reduce"]
+  for dp, rep in zip(out["data_parallel"]["params"], out["replicated"]["params"]):
+    np.testing.assert_allclose(dp, rep, rtol=1e-4, atol=1e-5)
 
 
 def test_device_counts_that_do_not_fit_are_rejected(tmp_path, capsys):
   result = explore_with_devices(tmp_path / "three", "3")  # 4 robots over 3 devices
   assert result.returncode == 2 and "divisible" in result.stderr
   assert not (tmp_path / "three").exists()
+  result = explore_with_devices(tmp_path / "dp", "4", "--data-parallel-fit", "--batch-size", "6")
+  assert result.returncode == 2
+  assert "batch_size=6 must be divisible by the 4 devices each minibatch is split over" in \
+      result.stderr
+  assert not (tmp_path / "dp").exists()
   # in this process JAX sees one CPU device
   assert explore.main(TINY_EXPLORE + ["--devices", "2", "--out", str(tmp_path / "two")]) == 2
   assert "only 1" in capsys.readouterr().err
