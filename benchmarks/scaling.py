@@ -1,10 +1,11 @@
-"""Multi-device scaling of exploration: transitions/s (= exploration plans/s) for 1, 2, 4, 8 devices.
+"""Multi-device scaling of exploration: transitions/s and CEM plans/s for 1, 2, 4, 8 devices.
 
 For each device count D (``--devices``, those the host has): the robots (``--num-envs``, divisible
 by every D) are sharded over D devices (``explore.shard_envs``) and one jitted curiosity chunk
 (``--chunk-steps`` env steps, each a batched exploration plan and an env step) is timed, median of
-``--repeats`` calls after a warm-up call that compiles (compile time reported apart). Scaling
-efficiency = rate(D) / (D x rate(1)). The model is a freshly initialised ensemble of the default
+``--repeats`` calls after a warm-up call that compiles (compile time reported apart); so is the
+batched exploration planner alone (``MPVICPlanner.plan_batch``, one plan per robot). Scaling
+efficiency = rate(D) / (D x rate(1)), of the chunk's transitions/s. The model is a freshly initialised ensemble of the default
 size for the backend (planning cost does not depend on its weights).
 
 Prints a table, then one JSON line.
@@ -25,7 +26,7 @@ import jax
 import jax.numpy as jnp
 
 from mpvic_jax import buffer as buffer_lib
-from mpvic_jax import explore, sharding
+from mpvic_jax import explore, mpc, sharding
 from mpvic_jax.benchmarking import compile_timed, device_info, print_table, time_calls
 from mpvic_jax.env import EnvConfig
 
@@ -57,6 +58,10 @@ def main():
           "plan": jax.tree.map(lambda a: jnp.broadcast_to(a, (config.num_envs, *a.shape)),
                                explorer.planner.init()),
           "buffer": buffer_lib.create(config.num_envs * config.chunk_steps), "key": keys[2]}
+  def plan_batch(model, plan_state, obs, force, target, key):  # the chunk's planner call
+    cost_params = mpc.ExplorationCostParams(output_scale=model.normaliser.target_std ** 2)
+    return explorer.planner.plan_batch(model, plan_state, obs, force, target, cost_params, key)
+
   rows = []
   for d in counts:
     state = explore.shard_envs(base, sharding.resolve_devices(d, config.num_envs, "num_envs"))
@@ -65,9 +70,14 @@ def main():
     compiled, compile_s = compile_timed(fn, *call_args)
     timing = time_calls(compiled, call_args, args.repeats)
     transitions = config.num_envs * config.chunk_steps
+    plan_args = (state["model"], state["plan"], state["env"].obs, state["env"].force,
+                 state["env"].target, state["key"])
+    compiled_plan, _ = compile_timed(plan_batch, *plan_args)
+    plan_timing = time_calls(compiled_plan, plan_args, args.repeats)
     rows.append({"devices": d, "num_envs": config.num_envs, "compile_s": compile_s,
                  "median_s": timing["median_s"],
-                 "transitions_per_s": transitions / timing["median_s"]})
+                 "transitions_per_s": transitions / timing["median_s"],
+                 "plans_per_s": config.num_envs / plan_timing["median_s"]})
     print(rows[-1], flush=True)
   single = rows[0]["transitions_per_s"] / rows[0]["devices"]
   for row in rows:
@@ -78,6 +88,7 @@ def main():
   print_table(rows, [("devices", "devices", "d"), ("num_envs", "robots", "d"),
                      ("compile_s", "compile s", ".1f"), ("median_s", "chunk s", ".3f"),
                      ("transitions_per_s", "transitions/s", ",.0f"),
+                     ("plans_per_s", "plans/s (planner alone)", ",.0f"),
                      ("efficiency", "efficiency", ".2f")])
   print(json.dumps({"benchmark": "scaling", **info, "rows": rows,
                     "chunk_steps": config.chunk_steps}))
