@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import pathlib
 from typing import Any
 
@@ -44,7 +45,7 @@ def require_writable_dir(path, flag: str) -> None:
   path = pathlib.Path(path)
   try:
     path.mkdir(parents=True, exist_ok=True)
-    probe = path / ".write_test"
+    probe = path / f".write_test{os.getpid()}"  # one per process (several may share path)
     probe.write_text("")
     probe.unlink()
   except OSError as err:

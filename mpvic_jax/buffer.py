@@ -13,6 +13,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from mpvic_jax import sharding
 from mpvic_jax._checks import require_positive_int
 from mpvic_jax.ensemble import Dataset, dataset_from_transitions
 
@@ -87,5 +88,6 @@ def to_dataset(buffer: TransitionBuffer) -> Dataset:
 
 def as_numpy(buffer: TransitionBuffer) -> dict[str, np.ndarray]:
   """The stored rows of each field as numpy arrays (e.g. for ``np.savez``)."""
-  size = int(buffer.size)
-  return {name: np.asarray(getattr(buffer, name))[:size] for name in FIELDS}  # slice on the host
+  size = int(sharding.to_host(buffer.size))
+  fields = sharding.to_host({name: getattr(buffer, name) for name in FIELDS})  # also multi-host
+  return {name: fields[name][:size] for name in FIELDS}  # slice on the host

@@ -19,6 +19,7 @@ import jax
 import numpy as np
 import orbax.checkpoint as ocp
 
+from mpvic_jax import sharding
 from mpvic_jax._checks import require_positive_int
 
 
@@ -75,7 +76,7 @@ class Checkpointer:
     until the step is complete on disk."""
     if not isinstance(step, (int, np.integer)) or step < 0:
       raise ValueError(f"step={step!r} must be an integer >= 0")
-    state = jax.device_get(state)
+    state = sharding.to_host(state)  # also arrays spread over several hosts
     integrity = {"sha256": tree_digest(state), "leaves": len(jax.tree.leaves(state))}
     self._manager.save(int(step), args=ocp.args.Composite(
         state=ocp.args.StandardSave(_stored_leaves(state)), config=ocp.args.JsonSave(config),

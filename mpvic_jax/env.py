@@ -101,7 +101,7 @@ class EnvConfig:
                        f"stiffness_max={self.stiffness_max}")
     if self.stiffness_max <= 0:
       raise ValueError(f"stiffness_max={self.stiffness_max} must be > 0 N/m")
-    physics_lib.resolve_backend(self.backend)
+    physics_lib.check_backend(self.backend)  # resolved when the env is built (JAX may not be up)
     require_positive_int("solver_iterations", self.solver_iterations)
     require_positive_int("ls_iterations", self.ls_iterations)
     if isinstance(self.mass_bodies, list):  # as read back from a run's config.json

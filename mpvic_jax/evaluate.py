@@ -138,11 +138,12 @@ def run_variant(ensemble, model_state, task_env: tasks.TaskEnv, config: Evaluate
   compiled = program["compiled"]
   compile_s = time.perf_counter() - start
   pieces = []
-  with tqdm(total=steps, unit="step", desc=name, disable=not progress) as bar:
+  with tqdm(total=steps, unit="step", desc=name,
+            disable=not (progress and sharding.is_primary())) as bar:
     start = time.perf_counter()
     for _ in range(steps // chunk):
       carry, out = compiled(model_state, cost_params, carry)
-      pieces.append(jax.device_get(out))
+      pieces.append(sharding.to_host(out))  # also trials spread over several hosts
       bar.update(chunk)
     run_s = time.perf_counter() - start
   out = jax.tree.map(lambda *a: np.concatenate(a, axis=0), *pieces)
@@ -328,6 +329,8 @@ def evaluate(model_dir: pathlib.Path, task_names: list[str], config: EvaluateCon
         print(f"  drawer open {100 * result['drawer_opening_mean_m']:.2f} ± "
               f"{100 * result['drawer_opening_std_m']:.2f} cm", flush=True)
       summary["variants"][name] = result
+      if not sharding.is_primary():  # several hosts: process 0 writes the files
+        continue
       dt = task_config.env.env_dt
       write_csv(out, dt, out_dir / f"{name}.csv")
       plot_variant(out, dt, f"task {name} (α_R = {task_config.alpha_r}), "
@@ -341,7 +344,8 @@ def evaluate(model_dir: pathlib.Path, task_names: list[str], config: EvaluateCon
     summary["check_high_compliance_deviates_more"] = bool(
         summary["variants"]["a_high"]["deviation_mean_m"]
         > summary["variants"]["a_low"]["deviation_mean_m"])
-  (out_dir / "summary.json").write_text(json.dumps(summary, indent=2))
+  if sharding.is_primary():
+    (out_dir / "summary.json").write_text(json.dumps(summary, indent=2))
   return summary
 
 
@@ -363,13 +367,19 @@ def parse_args(argv):
                  help=f"CEM sampler at the stiffness bounds, one of {cem.BOUND_HANDLING}")
   p.add_argument("--devices", default="1",
                  help="devices to split the trials over: a count or 'all' (JAX devices of this "
-                      "host; --trials must divide evenly)")
+                      "host, or of every host with --distributed; --trials must divide evenly)")
+  p.add_argument("--distributed", action="store_true",
+                 help="one process of a multi-host run (jax.distributed), as for "
+                      "`python -m mpvic_jax.explore --distributed`")
   p.add_argument("--out", default=None, help="output directory (default: MODEL/eval)")
   return p.parse_args(argv)
 
 
 def main(argv=None) -> int:
-  args = parse_args(sys.argv[1:] if argv is None else argv)
+  argv = sys.argv[1:] if argv is None else argv
+  if "--distributed" in argv:  # before parse_args: its defaults start JAX's backends
+    sharding.initialize_distributed()
+  args = parse_args(argv)
   enable_compilation_cache()
   try:
     config = EvaluateConfig(trials=args.trials, cem_preset=args.cem_preset,

@@ -398,7 +398,8 @@ def run(config: ExploreConfig, env_config: EnvConfig, out: pathlib.Path, resume:
           "resolved_backend": env.backend, "jax_backend": jax.default_backend(),
           "device": jax.devices()[0].device_kind,
           "run": {"devices": len(device_list), "data_parallel_fit": bool(data_parallel_fit)}}
-  if not resume:
+  primary = sharding.is_primary()  # the one process that writes files (several hosts)
+  if not resume and primary:
     (out / "config.json").write_text(json.dumps(meta, indent=2))
 
   heldout_path = out / "heldout.npz"
@@ -408,7 +409,8 @@ def run(config: ExploreConfig, env_config: EnvConfig, out: pathlib.Path, resume:
                  for name in HELDOUT_SETS}
   else:
     heldout = heldout_sets(env_config, config)
-    _save_npz(heldout_path, {f"{name}/{k}": v for name, d in heldout.items() for k, v in d.items()})
+    if primary:
+      _save_npz(heldout_path, {f"{name}/{k}": v for name, d in heldout.items() for k, v in d.items()})
 
   key_env, key_model, key_loop = jax.random.split(jax.random.PRNGKey(config.seed), 3)
   state = {"model": ensemble.init(key_model),
@@ -427,7 +429,8 @@ def run(config: ExploreConfig, env_config: EnvConfig, out: pathlib.Path, resume:
 
   total_stages = config.rounds + 2  # random trials, rounds, final fit
   from tensorboardX import SummaryWriter  # pylint: disable=import-outside-toplevel
-  bar = tqdm(total=config.budget, unit="tr", desc=config.exploration, disable=not progress_bar,
+  bar = tqdm(total=config.budget, unit="tr", desc=config.exploration,
+             disable=not (progress_bar and primary),
              initial=int(state["buffer"].added) + int(state["buffer"].rejected))
   chosen_k = []
 
@@ -444,7 +447,7 @@ def run(config: ExploreConfig, env_config: EnvConfig, out: pathlib.Path, resume:
         state["plan"] = plan
       state.update(env=env_state, buffer=buf, key=key)
       nonfinite += int(info["nonfinite_costs"])
-      chosen_k.append(np.asarray(info["stiffness"][:, 0]))
+      chosen_k.append(sharding.to_host(info["stiffness"][:, 0]))
       bar.n = int(buf.added) + int(buf.rejected)
       bar.refresh()
     return nonfinite, time.perf_counter() - start
@@ -472,6 +475,8 @@ def run(config: ExploreConfig, env_config: EnvConfig, out: pathlib.Path, resume:
                diverged_total=int(jnp.sum(state["env"].diverged)))
     rows.append(row)
     ckpt.save(stage, state, {"rows": rows, "completed": stage + 1, "config": meta})
+    if not primary:
+      continue
     # After the checkpoint (a kill in between loses this stage's events, never duplicates them);
     # one closed writer per stage, as close() is what waits for tensorboardX's writer thread.
     events = SummaryWriter(str(out / "tensorboard"), filename_suffix=f".stage{stage}")
@@ -482,11 +487,12 @@ def run(config: ExploreConfig, env_config: EnvConfig, out: pathlib.Path, resume:
   bar.close()
   ckpt.close()
 
-  _write_csv(out / "metrics.csv", rows)
   data = buffer_lib.as_numpy(state["buffer"])
-  _save_npz(out / "transitions.npz", data)
-  plot_learning_curves({config.exploration: rows}, out / "learning_curve.png")
-  plot_visited(data, out / "visited.png")
+  if primary:
+    _write_csv(out / "metrics.csv", rows)
+    _save_npz(out / "transitions.npz", data)
+    plot_learning_curves({config.exploration: rows}, out / "learning_curve.png")
+    plot_visited(data, out / "visited.png")
   final = rows[-1]
   summary = {"exploration": config.exploration, "transitions": int(state["buffer"].size),
              "rejected_diverged": int(state["buffer"].rejected),
@@ -496,12 +502,13 @@ def run(config: ExploreConfig, env_config: EnvConfig, out: pathlib.Path, resume:
                 if k.startswith(tuple(f"{name}_" for name in HELDOUT_SETS))},
              "wall_s": {phase: float(sum(r.get(phase, 0.0) for r in rows))
                         for phase in ("collect_s", "fit_s")}}
-  (out / "summary.json").write_text(json.dumps(summary, indent=2))
+  if primary:
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
   with Checkpointer(out / MODEL_DIR, max_to_keep=1) as model_ckpt:
     if model_ckpt.latest_step() != total_stages - 1:  # else a resumed finished run: saved
       model_ckpt.save(total_stages - 1, state["model"], {"explore": meta["explore"],
                                                          "env": meta["env"]})
-  if chosen_k:
+  if chosen_k and primary:
     _write_video(env, np.concatenate(chosen_k)[-50:], out / "robot0.mp4", config.seed)
   return summary
 
@@ -623,6 +630,10 @@ def parse_args(argv):
   p.add_argument("--devices", default="1",
                  help="devices to shard the robots over: a count or 'all' (JAX devices of this "
                       "host; num-envs must divide evenly)")
+  p.add_argument("--distributed", action="store_true",
+                 help="one process of a multi-host run (jax.distributed): set JAX_COORDINATOR_"
+                      "ADDRESS, JAX_NUM_PROCESSES and JAX_PROCESS_ID or run under SLURM / MPI; "
+                      "--devices then counts every host's devices; process 0 writes the files")
   p.add_argument("--data-parallel-fit", action="store_true",
                  help="with --devices > 1: split each training minibatch over the devices "
                       "(gradients summed across them) instead of every device fitting all of it")
@@ -647,7 +658,10 @@ def _configs(args, exploration):
 
 
 def main(argv=None) -> int:
-  args = parse_args(sys.argv[1:] if argv is None else argv)
+  argv = sys.argv[1:] if argv is None else argv
+  if "--distributed" in argv:  # before parse_args: its defaults start JAX's backends
+    sharding.initialize_distributed()
+  args = parse_args(argv)
   enable_compilation_cache()
   explorations = list(EXPLORATIONS) if args.exploration == "both" else [args.exploration]
   try:
@@ -661,8 +675,10 @@ def main(argv=None) -> int:
     return 2
   root = pathlib.Path(args.out)
   outs = {name: (root / name if len(explorations) > 1 else root) for name in explorations}
+  resumes = {}  # read before any process writes: the same answer on every host
   for name, out in outs.items():
     held = (out / "config.json").exists()
+    resumes[name] = args.resume and held
     if held and not args.resume:
       print(f"error: --out {out} already holds a run; choose another directory or pass --resume",
             file=sys.stderr)
@@ -682,6 +698,7 @@ def main(argv=None) -> int:
     except ValueError as err:
       print(f"error: {err}", file=sys.stderr)
       return 2
+  sharding.barrier("explore: --out checked")  # before any process writes into it
 
   summaries, curves = {}, {}
   for name in explorations:
@@ -689,12 +706,13 @@ def main(argv=None) -> int:
     print(f"{name} exploration: {config.budget} transitions from {config.num_envs} robots on "
           f"{jax.default_backend()} into {outs[name]}")
     summaries[name] = run(config, env_config, outs[name],
-                          resume=args.resume and (outs[name] / "config.json").exists(),
-                          devices=args.devices, data_parallel_fit=args.data_parallel_fit)
-    with open(outs[name] / "metrics.csv") as f:
-      curves[name] = [{k: _number(v) for k, v in r.items()} for r in csv.DictReader(f)]
-    print(json.dumps(summaries[name]))
-  if len(explorations) > 1:
+                          resume=resumes[name], devices=args.devices,
+                          data_parallel_fit=args.data_parallel_fit)
+    if sharding.is_primary():
+      with open(outs[name] / "metrics.csv") as f:
+        curves[name] = [{k: _number(v) for k, v in r.items()} for r in csv.DictReader(f)]
+      print(json.dumps(summaries[name]))
+  if len(explorations) > 1 and sharding.is_primary():
     plot_learning_curves(curves, root / "comparison.png")
     (root / "comparison.json").write_text(json.dumps(summaries, indent=2))
   return 0

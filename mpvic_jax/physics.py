@@ -43,10 +43,15 @@ def _sensed_fields(n: int):
           ("bias", (n,)), ("tcp_pos", (3,)), ("tcp_rot", (3, 3)))
 
 
-def resolve_backend(name: str) -> str:
-  """'auto' -> 'c' on a CPU-only JAX, 'mjx' otherwise."""
+def check_backend(name: str) -> None:
+  """``name`` must be one of ``BACKENDS`` (checked without starting JAX's backends)."""
   if name not in BACKENDS:
     raise ValueError(f"backend={name!r} is unknown; allowed: {list(BACKENDS)}")
+
+
+def resolve_backend(name: str) -> str:
+  """'auto' -> 'c' on a CPU-only JAX, 'mjx' otherwise."""
+  check_backend(name)
   if name == "auto":
     return "c" if jax.default_backend() == "cpu" else "mjx"
   return name

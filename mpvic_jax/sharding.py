@@ -13,9 +13,16 @@ program). Used by
 
 ``ProbabilisticEnsemble(config, batch_devices=devices)`` trains data-parallel instead: each
 minibatch's rows split over the devices, the gradients summed across them by XLA.
+
+Several hosts (``--distributed``): every process runs the same program on the same seed;
+``initialize_distributed`` joins them (``jax.distributed``), after which ``jax.devices()`` lists
+every host's devices and the mesh spans them. Host copies then go through ``to_host`` (a
+collective: every process calls it), and only the primary process writes files.
 """
 
 from __future__ import annotations
+
+import os
 
 import jax
 import numpy as np
@@ -74,3 +81,41 @@ def replicate(tree, devices: list):
     return jax.device_put(tree, devices[0])
   return jax.device_put(tree, jax.sharding.NamedSharding(_mesh(devices),
                                                          jax.sharding.PartitionSpec()))
+
+
+def initialize_distributed() -> None:
+  """Joins this process to a multi-host run (``jax.distributed.initialize``) before any JAX
+  computation: the coordinator, process count and index from ``JAX_COORDINATOR_ADDRESS``
+  (host:port), ``JAX_NUM_PROCESSES`` and ``JAX_PROCESS_ID`` where set, else from the cluster's
+  own environment (SLURM, Open MPI, ...). CPU processes exchange data through gloo."""
+  jax.config.update("jax_cpu_collectives_implementation", "gloo")
+  count, index = os.environ.get("JAX_NUM_PROCESSES"), os.environ.get("JAX_PROCESS_ID")
+  jax.distributed.initialize(num_processes=None if count is None else int(count),
+                             process_id=None if index is None else int(index))
+
+
+def is_primary() -> bool:
+  """Whether this process writes the run's files (process 0; always true on one host)."""
+  return jax.process_index() == 0
+
+
+def barrier(name: str) -> None:
+  """Waits for every process (a no-op on one host)."""
+  if jax.process_count() > 1:
+    from jax.experimental import multihost_utils  # pylint: disable=import-outside-toplevel
+    multihost_utils.sync_global_devices(name)
+
+
+def to_host(tree):
+  """``tree`` with every ``jax.Array`` leaf as a NumPy array on this host, also where the array
+  spans other hosts' devices (gathered: a collective that every process must call)."""
+  def one(leaf):
+    if not isinstance(leaf, jax.Array):
+      return leaf
+    if leaf.is_fully_addressable:
+      return np.asarray(leaf)
+    if leaf.is_fully_replicated:
+      return np.asarray(leaf.addressable_data(0))
+    from jax.experimental import multihost_utils  # pylint: disable=import-outside-toplevel
+    return np.asarray(multihost_utils.process_allgather(leaf, tiled=True))
+  return jax.tree.map(one, tree)

@@ -1,9 +1,11 @@
-"""Robots (exploration envs, evaluation trials) sharded over 4 (forced host) CPU devices: the
-same run as on one device, and device counts that do not fit rejected. Runs in subprocesses: the
-device count is fixed when JAX starts."""
+"""Robots (exploration envs, evaluation trials) sharded over 4 (forced host) CPU devices, in one
+process or in two processes of 2 devices each (jax.distributed, as on two hosts): the same run as
+on one device, and device counts that do not fit rejected. Runs in subprocesses: the device
+count is fixed when JAX starts."""
 
 import json
 import os
+import socket
 import subprocess
 import sys
 
@@ -24,6 +26,29 @@ def with_devices(module, args, device_count=4):
 def explore_with_devices(out, devices, *flags):
   return with_devices("mpvic_jax.explore", [*TINY_EXPLORE, "--devices", devices, *flags,
                                             "--out", str(out)])
+
+
+def on_two_hosts(module, args, log_dir):
+  """``python -m module args --distributed`` as 2 processes of 2 CPU devices each, joined
+  through a coordinator on localhost; returns their exit codes (logs in ``log_dir``)."""
+  with socket.socket() as probe:
+    probe.bind(("localhost", 0))
+    port = probe.getsockname()[1]
+  procs = []
+  for index in range(2):
+    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2",
+           "JAX_COORDINATOR_ADDRESS": f"localhost:{port}", "JAX_NUM_PROCESSES": "2",
+           "JAX_PROCESS_ID": str(index)}
+    log = open(log_dir / f"process{index}.log", "w")  # files, not pipes: no blocked writer
+    procs.append((subprocess.Popen([sys.executable, "-m", module, *args, "--distributed"],
+                                   env=env, stdout=log, stderr=subprocess.STDOUT), log))
+  codes = []
+  for proc, log in procs:
+    try:
+      codes.append(proc.wait(timeout=600))
+    finally:
+      log.close()
+  return codes
 
 
 EVAL_FAST = ["--task", "a", "--trials", "4", "--duration", "1", "--cem-preset", "real_robot"]
@@ -137,3 +162,36 @@ def test_trial_counts_that_do_not_fit_are_rejected(runs, tmp_path):
   with pytest.raises(ValueError, match="only 1 cpu device"):
     evaluate.evaluate(runs / "1", ["a"], evaluate.EvaluateConfig(trials=2), tmp_path / "x",
                       devices=2)
+
+
+def test_two_hosts_run_equals_one_device(runs, tmp_path):
+  """The main job as two processes (jax.distributed, 2 + 2 CPU devices, robots over all 4):
+  one device's transitions to float rounding; only process 0 writes the run's files."""
+  out = tmp_path / "two_hosts"
+  codes = on_two_hosts("mpvic_jax.explore", [*TINY_EXPLORE, "--devices", "all", "--out", str(out)],
+                       tmp_path)
+  logs = "\n".join((tmp_path / f"process{i}.log").read_text()[-1500:] for i in range(2))
+  assert codes == [0, 0], logs
+  one, two = (np.load(d / "transitions.npz") for d in (runs / "1", out))
+  for name in one.files:
+    np.testing.assert_allclose(two[name], one[name], rtol=1e-3, atol=1e-3)
+  assert json.loads((out / "config.json").read_text())["run"]["devices"] == 4
+  assert '"transitions"' in (tmp_path / "process0.log").read_text()  # the summary line
+  assert '"transitions"' not in (tmp_path / "process1.log").read_text()
+
+
+@pytest.mark.slow
+def test_two_hosts_evaluation_equals_one_device(runs, tmp_path):
+  """Task a's 4 trials over two processes of 2 CPU devices: one device's time series."""
+  codes = on_two_hosts("mpvic_jax.evaluate", ["--model", str(runs / "1"), *EVAL_FAST,
+                                              "--devices", "all", "--out", str(tmp_path / "two")],
+                       tmp_path)
+  assert codes == [0, 0], (tmp_path / "process0.log").read_text()[-2000:]
+  single = with_devices("mpvic_jax.evaluate", ["--model", str(runs / "1"), *EVAL_FAST,
+                                               "--out", str(tmp_path / "one")])
+  assert single.returncode == 0, single.stderr[-2000:]
+  for variant in ("a_high", "a_low"):
+    one, two = (np.genfromtxt(tmp_path / d / f"{variant}.csv", delimiter=",", names=True)
+                for d in ("one", "two"))
+    for name in one.dtype.names:
+      np.testing.assert_allclose(two[name], one[name], rtol=1e-3, atol=1e-3, err_msg=name)
