@@ -1,11 +1,11 @@
-"""Spreading a batch of robots (exploration envs, evaluation trials) over the host's JAX devices.
+"""Spreading a batch of robots (exploration envs, evaluation trials) over JAX devices.
 
 One 1-D mesh over the chosen devices, axis ``"batch"``: per-robot state is split along its
 leading axis, everything else (model, buffer, keys) replicated; jit then partitions every call
-the same way (GSPMD), so the numbers equal one device's up to float rounding. One device gets plain committed arrays (so that the
-first call of a jitted chunk, on fresh arrays, and later ones, on its outputs, share one compiled
-program). Used by
-``python -m mpvic_jax.explore --devices`` and ``python -m mpvic_jax.evaluate --devices``.
+the same way (GSPMD), so the numbers equal one device's up to float rounding. One device gets
+plain committed arrays (so that the first call of a jitted chunk, on fresh arrays, and later
+ones, on its outputs, share one compiled program). Used by ``python -m mpvic_jax.explore
+--devices`` and ``python -m mpvic_jax.evaluate --devices``.
 
   devices = resolve_devices(parse_devices("all"), num_envs, "num_envs")
   env_state = split_batch(env_state, devices)      # (num_envs, ...) leaves, split
