@@ -25,7 +25,9 @@ NLL per set, epochs, skipped steps, diverged envs, non-finite costs, wall time p
 ``python -m mpvic_jax.evaluate --model RUN_DIR`` does), ``heldout.npz``, ``transitions.npz``,
 ``learning_curve.png``, ``visited.png``, ``summary.json`` and ``robot0.mp4``. ``--exploration both`` runs curiosity and random on the same budget and seed
 into ``OUT/curiosity`` and ``OUT/random`` and plots both curves in ``OUT/comparison.png``.
-``--resume`` continues a killed run from its last complete round.
+``--resume`` continues a killed run from its last complete round. ``--devices N|all`` shards the
+robots over JAX devices (``sharding``), ``--data-parallel-fit`` splits each training minibatch
+over them too, and ``--distributed`` makes this one process of a multi-host run.
 """
 
 from __future__ import annotations
