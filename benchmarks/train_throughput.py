@@ -43,23 +43,23 @@ def make_data(n, seed):
   return dataset_from_transitions(*transitions)
 
 
-def bench_epoch(config, n, repeats, rate, profile_dir=None, devices=1):
-  device_list = jax.devices()[:devices]
-  ensemble = ProbabilisticEnsemble(config, batch_devices=device_list)
+def bench_epoch(config, n, repeats, rate, devices, profile_dir=None):
+  """One row: the epoch on ``n`` transitions, data-parallel over ``devices`` (a list)."""
+  ensemble = ProbabilisticEnsemble(config, batch_devices=devices)
   data = make_data(n, seed=n)
   train, _ = ensemble.split_holdout(data, jax.random.PRNGKey(0))
   state = ensemble.init(jax.random.PRNGKey(1))
   state = state.replace(normaliser=Normaliser.from_data(train))
   bootstrap = ensemble.bootstrap_indices(jax.random.PRNGKey(2), len(train.inputs))
   key = jax.random.PRNGKey(3)
-  state, train, bootstrap, key = sharding.replicate((state, train, bootstrap, key), device_list)
+  state, train, bootstrap, key = sharding.replicate((state, train, bootstrap, key), devices)
   compiled, compile_s = compile_timed(ensemble.train_epoch, state, train, bootstrap, key)
   timing = time_calls(compiled, (state, train, bootstrap, key), repeats)
   steps = len(train.inputs) // config.batch_size
   rows_per_epoch = steps * config.batch_size  # per member
   flops = 3 * config.forward_flops() * rows_per_epoch
-  floor_s = flops / (rate * devices)  # every device at the measured matmul rate
-  row = {"n": n, "devices": devices, "train_rows": len(train.inputs), "steps": steps, "compile_s": compile_s,
+  floor_s = flops / (rate * len(devices))  # every device at the measured matmul rate
+  row = {"n": n, "devices": len(devices), "train_rows": len(train.inputs), "steps": steps, "compile_s": compile_s,
          "epoch_s": timing["median_s"], "epoch_p90_s": timing["p90_s"],
          "samples_per_s": rows_per_epoch / timing["median_s"],
          "gflop_per_epoch": flops / 1e9, "floor_s": floor_s,
@@ -67,7 +67,7 @@ def bench_epoch(config, n, repeats, rate, profile_dir=None, devices=1):
          "achieved_tflops": flops / timing["median_s"] / 1e12}
   if profile_dir is not None:
     profile = device_profile(compiled, (state, train, bootstrap, key), 3,
-                             f"{profile_dir}/epoch-{n}-{config.matmul_precision}-{devices}")
+                             f"{profile_dir}/epoch-{n}-{config.matmul_precision}-{len(devices)}")
     if "kernels" in profile:
       profile["kernels_per_step"] = profile["kernels"] / steps
       profile["busy_us_per_step"] = 1e3 * profile["busy_ms"] / steps
@@ -107,11 +107,12 @@ def main():
   args = parser.parse_args()
   if args.repeats < 1 or args.batch_size < 1 or min(args.sizes) < 1:
     parser.error("--repeats, --batch-size and --sizes must be >= 1")
+  device_lists = []
   for d in args.devices:
+    if d < 1:
+      parser.error(f"--devices {d} must be >= 1")
     try:
-      sharding.resolve_devices(d, args.batch_size, "--batch-size")
-      if d < 1:
-        raise ValueError(f"--devices {d} must be >= 1")
+      device_lists.append(sharding.resolve_devices(d, args.batch_size, "--batch-size"))
     except ValueError as error:
       parser.error(str(error))
   if args.profile is not None:
@@ -129,10 +130,10 @@ def main():
           f"at shape {rates[precision]['shape']}", flush=True)
     config = EnsembleConfig(batch_size=args.batch_size, matmul_precision=precision)
     for n in args.sizes:
-      for d in args.devices:
+      for devices in device_lists:
         rows.append({"precision": precision, **bench_epoch(config, n, args.repeats,
                                                            rates[precision]["flops_per_s"],
-                                                           args.profile, d)})
+                                                           devices, args.profile)})
         print(rows[-1], flush=True)
     if args.fit:
       fits.append({"precision": precision, **bench_fit(config, 100_000)})

@@ -88,6 +88,5 @@ def to_dataset(buffer: TransitionBuffer) -> Dataset:
 
 def as_numpy(buffer: TransitionBuffer) -> dict[str, np.ndarray]:
   """The stored rows of each field as numpy arrays (e.g. for ``np.savez``)."""
-  size = int(sharding.to_host(buffer.size))
-  fields = sharding.to_host({name: getattr(buffer, name) for name in FIELDS})  # also multi-host
-  return {name: fields[name][:size] for name in FIELDS}  # slice on the host
+  host = sharding.to_host({"size": buffer.size, **{name: getattr(buffer, name) for name in FIELDS}})
+  return {name: host[name][:int(host["size"])] for name in FIELDS}  # sliced on the host

@@ -57,13 +57,16 @@ def _mesh(devices: list) -> jax.sharding.Mesh:
   return jax.sharding.Mesh(np.asarray(devices), (AXIS,))
 
 
-def split_batch(tree, devices: list):
-  """``tree`` with every leaf split along its leading (batch) axis over ``devices`` (committed
-  to the device where there is one)."""
+def _place(tree, devices: list, spec: jax.sharding.PartitionSpec):
+  """``tree`` on ``devices`` as ``spec`` says; one device: plainly committed to it."""
   if len(devices) == 1:
     return jax.device_put(tree, devices[0])
-  return jax.device_put(tree, jax.sharding.NamedSharding(_mesh(devices),
-                                                         jax.sharding.PartitionSpec(AXIS)))
+  return jax.device_put(tree, jax.sharding.NamedSharding(_mesh(devices), spec))
+
+
+def split_batch(tree, devices: list):
+  """``tree`` with every leaf split along its leading (batch) axis over ``devices``."""
+  return _place(tree, devices, jax.sharding.PartitionSpec(AXIS))
 
 
 def axis_sharding(devices: list, axis: int, ndim: int) -> jax.sharding.NamedSharding:
@@ -75,12 +78,8 @@ def axis_sharding(devices: list, axis: int, ndim: int) -> jax.sharding.NamedShar
 
 
 def replicate(tree, devices: list):
-  """``tree`` whole on every device of ``devices`` (committed to the device where there is
-  one)."""
-  if len(devices) == 1:
-    return jax.device_put(tree, devices[0])
-  return jax.device_put(tree, jax.sharding.NamedSharding(_mesh(devices),
-                                                         jax.sharding.PartitionSpec()))
+  """``tree`` whole on every device of ``devices``."""
+  return _place(tree, devices, jax.sharding.PartitionSpec())
 
 
 def initialize_distributed() -> None:
