@@ -8,6 +8,10 @@ apart). Shapes, rows per member of the 5 x 3 x 256 model:
   * real:    256 rows a member (real-robot preset, P = 20);
   * batched: 204 800 rows seen by every member (exploration planning of 1 024 robots, 'mean'
              propagation).
+``--rollout`` times the whole-horizon TS-inf kernel (``fused_mlp.rollout``, H = 5) instead, at
+the single-plan shapes (sim, real and sim-p1: 40 rows a member), as a chain of 10 dependent
+rollouts (one per CEM iteration), reported per model step, against XLA's bf16 step-by-step
+rollout (``mpc.MPVICPlanner.rollout_ts_inf``); with ``--sweep`` over block rows, warps and stages.
 ``--sweep`` also times a grid of kernel settings (block rows, chunk, warps, stages) per shape;
 the defaults of ``mpvic_jax.fused_mlp`` came from it. Each row's error is the largest |Δ mean| of
 its first pass against XLA's bf16 (normalised units). Needs a GPU for the kernel (elsewhere the
@@ -16,6 +20,7 @@ interpreter would be timed, so the script refuses).
 Prints a table, then one JSON line.
   python benchmarks/mlp_forward.py
   python benchmarks/mlp_forward.py --shapes sim real --sweep
+  python benchmarks/mlp_forward.py --rollout --sweep
 """
 
 from __future__ import annotations
@@ -29,12 +34,14 @@ import mpvic_jax  # noqa: F401  (XLA flags first)
 import jax
 import jax.numpy as jnp
 
-from mpvic_jax import fused_mlp
+from mpvic_jax import fused_mlp, mpc
 from mpvic_jax.benchmarking import compile_timed, device_info, print_table, time_calls
-from mpvic_jax.ensemble import EnsembleConfig, ProbabilisticEnsemble
+from mpvic_jax.ensemble import EnsembleConfig, Normaliser, ProbabilisticEnsemble
 
 SHAPES = {"sim": (5, 800, 15), "real": (5, 256, 15), "batched": (1, 204_800, 15)}
+ROLLOUT_SHAPES = {"sim": (5, 800), "real": (5, 256), "sim-p1": (5, 40)}  # (members, rows each)
 CHAIN = 50
+ROLLOUT_CHAIN, HORIZON = 10, 5
 
 
 def chained(forward):
@@ -55,9 +62,56 @@ def time_forward(forward, params, x, repeats):
   return {"us_per_forward": 1e6 * timing["median_s"] / CHAIN, "compile_s": compile_s}
 
 
+def chained_rollout(rollout):
+  """jit of ROLLOUT_CHAIN dependent rollouts: each starts from 1e-3 x the last one's end."""
+  def run(state, obs, stiffness, force, target, noise):
+    def body(_, obs):
+      return obs + 1e-3 * rollout(state, obs, stiffness, force, target, noise)[-1]
+    return jax.lax.fori_loop(0, ROLLOUT_CHAIN, body, obs, unroll=True)
+  return run
+
+
+def rollout_rows(state, args, repeats):
+  """Rows of the ``--rollout`` table for one shape: XLA bf16, the kernel with its defaults and,
+  with ``args.sweep``, a settings grid; µs per model step."""
+  xla = mpc.MPVICPlanner(ProbabilisticEnsemble(EnsembleConfig(matmul_precision="bf16")),
+                         mpc.tracking_cost)
+  rows = []
+  for shape in args.shapes:
+    b, n = ROLLOUT_SHAPES[shape]
+    keys = jax.random.split(jax.random.PRNGKey(2), 3)
+    obs = 0.01 * jax.random.normal(keys[0], (b, n, 6))
+    stiffness = jax.random.uniform(keys[1], (HORIZON, b, n, 3), maxval=3000.0)
+    force, target = jnp.zeros((HORIZON, b, n, 3)), jnp.zeros((HORIZON, b, n, 3))
+    noise = jax.random.normal(keys[2], (HORIZON, b, n, 6))
+    inputs = (state, obs, stiffness, force, target, noise)
+    stats = (state.normaliser.input_mean, state.normaliser.input_std,
+             state.normaliser.target_mean, state.normaliser.target_std)
+    settings = [("XLA bf16 (step by step)", xla.rollout_ts_inf),
+                ("fused rollout (defaults)", lambda st, *a: fused_mlp.rollout(st.params, stats, *a))]
+    if args.sweep:
+      for r, warps, stages in itertools.product((16, 32, 64, 128), (4, 8), (2, 3)):
+        settings.append((f"rows {r} warps {warps} stages {stages}",
+                         lambda st, *a, r=r, w=warps, s=stages: fused_mlp.rollout(
+                             st.params, stats, *a, block_rows=r, num_warps=w, num_stages=s)))
+    reference = xla.rollout_ts_inf(*inputs)
+    motion = jnp.max(jnp.abs(reference - obs))
+    for name, rollout in settings:
+      error = float(jnp.max(jnp.abs(rollout(*inputs) - reference)) / motion)
+      compiled, compile_s = compile_timed(chained_rollout(rollout), *inputs)
+      timing = time_calls(compiled, inputs, repeats)
+      rows.append({"shape": shape, "path": name, "error": error, "compile_s": compile_s,
+                   "us_per_forward": 1e6 * timing["median_s"] / (ROLLOUT_CHAIN * HORIZON)})
+      print(rows[-1], flush=True)
+  return rows
+
+
 def main():
   parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-  parser.add_argument("--shapes", nargs="+", default=list(SHAPES), choices=list(SHAPES))
+  parser.add_argument("--shapes", nargs="+", choices=sorted({*SHAPES, *ROLLOUT_SHAPES}),
+                      help=f"default: {list(SHAPES)}; with --rollout {list(ROLLOUT_SHAPES)}")
+  parser.add_argument("--rollout", action="store_true",
+                      help="time the whole-horizon TS-inf kernel (fused_mlp.rollout)")
   parser.add_argument("--sweep", action="store_true", help="also time a grid of kernel settings")
   parser.add_argument("--repeats", type=int, default=30)
   args = parser.parse_args()
@@ -65,6 +119,11 @@ def main():
     parser.error("--repeats must be >= 1")
   if not fused_mlp.available():
     parser.error("the fused kernel needs a GPU backend (here it would run interpreted)")
+  shapes = ROLLOUT_SHAPES if args.rollout else SHAPES
+  args.shapes = args.shapes or list(shapes)
+  if not set(args.shapes) <= set(shapes):
+    parser.error(f"--shapes {args.shapes}: {'with' if args.rollout else 'without'} --rollout "
+                 f"choose from {list(shapes)}")
 
   xla = ProbabilisticEnsemble(EnsembleConfig(matmul_precision="bf16"))
   params = xla.init(jax.random.PRNGKey(0)).params
@@ -73,6 +132,13 @@ def main():
     x = jnp.broadcast_to(x, (xla.num_members, *x.shape[1:]))
     return jnp.concatenate(xla.network.apply(params, x), axis=-1)
 
+  if args.rollout:  # inputs at the scale of the data: s ~ 1 cm, cm/s; K ~ 1 000 N/m; Δs ~ 1 mm
+    scale = jnp.array([0.01] * 6 + [1000.0] * 3 + [1.0] * 3 + [0.01] * 3)
+    state = xla.init(jax.random.PRNGKey(0)).replace(normaliser=Normaliser(
+        jnp.zeros(15).at[6:9].set(1500.0), scale, jnp.zeros(6), jnp.full(6, 1e-3)))
+    return report(rollout_rows(state, args, args.repeats),
+                  f"{ROLLOUT_CHAIN} chained {HORIZON}-step rollouts, µs per step; error: max "
+                  "|Δ state| / max |motion|")
   rows = []
   for shape in args.shapes:
     x = jax.random.normal(jax.random.PRNGKey(1), SHAPES[shape])
@@ -94,13 +160,17 @@ def main():
                    **time_forward(forward, params, x, repeats)})
       print(rows[-1], flush=True)
 
+  report(rows, f"{CHAIN} chained passes")
+
+
+def report(rows, what):
   info = device_info()
   print(f"\nDevice: {info['device']} ({info['platform']}), jax {info['jax']}; model 5 x 3 x 256, "
-        f"{CHAIN} chained passes")
+        f"{what}")
   print_table(rows, [("shape", "shape", "s"), ("path", "path", "s"),
                      ("us_per_forward", "µs / pass", ".1f"), ("compile_s", "compile s", ".1f"),
-                     ("error", "max |Δ mean|", ".2e")])
-  print(json.dumps({"benchmark": "mlp_forward", **info, "rows": rows}))
+                     ("error", "max |Δ| vs XLA", ".2e")])
+  print(json.dumps({"benchmark": "mlp_forward", **info, "what": what, "rows": rows}))
 
 
 if __name__ == "__main__":

@@ -1,4 +1,5 @@
-"""The ensemble MLP's forward pass as one GPU kernel (Pallas on Triton), for planning.
+"""The ensemble MLP's forward pass, and a whole TS-inf rollout, as one GPU kernel (Pallas on
+Triton), for planning.
 
 XLA runs each layer of ``ensemble.EnsembleMLP`` as its own matmul followed by a separate bias +
 SiLU kernel. A CEM plan is a chain of small dependent forward passes (simulation preset: 10
@@ -22,6 +23,13 @@ float32 sums and where the bias is rounded. Inference only (no gradient); off th
 runs in Pallas's interpreter (``interpret=True``; slow, for tests). One device: XLA does not
 partition the kernel, so with the rows sharded over several devices it would run all of them on
 each (``explore.Explorer`` plans in 'bf16' there).
+
+``rollout``: trajectory sampling (TS-inf, ``mpc``) for the whole horizon in one kernel. Each
+block of one member's particles keeps its states in registers and loops over the H steps:
+normalise [s, K, f, s_r], the MLP as above (the last layer as a mean head and a log-variance
+head), the log-variance bounds, s' = s + μ + σ ε with ε drawn beforehand. A simulation-preset
+plan is then 10 kernel launches for the model instead of 50 passes and the small kernels between
+them (README, "The fused rollout kernel").
 """
 
 from __future__ import annotations
@@ -59,33 +67,38 @@ def _silu(y):
   return y / (1.0 + jnp.exp(-y))
 
 
-def _kernel(num_layers, chunk, x_ref, *refs):
-  """One block of rows of one member: x (block_rows, in_p) bf16 -> out (block_rows, out_p) f32."""
-  out_ref = refs[-1]
-  weight = lambda layer: refs[2 * layer]
-  bias = lambda layer: refs[2 * layer + 1]
-  h = x_ref[...]
-  layer = 0
-  while layer < num_layers:
-    if layer + 1 < num_layers:
-      w_a, b_a, w_b = weight(layer), bias(layer), weight(layer + 1)
+def _mlp(h, layers, chunk):
+  """h (rows, in_p) bf16 through ``layers`` (each a list of (weight ref, bias ref) heads; hidden
+  layers have one, the last may have several): the last layer's head outputs, float32."""
+  i = 0
+  while i < len(layers):
+    if i + 1 < len(layers):
+      ((w_a, b_a),), heads = layers[i], layers[i + 1]
       step = min(chunk, w_a.shape[1])
 
-      def body(c, acc, h=h, w_a=w_a, b_a=b_a, w_b=w_b, step=step):
+      def body(c, accs, h=h, w_a=w_a, b_a=b_a, heads=heads, step=step):
         cols = pl.ds(pl.multiple_of(c * step, step), step)
         a = jnp.dot(h, w_a[:, cols], preferred_element_type=jnp.float32) + b_a[:, cols]
         a = _silu(a).astype(jnp.bfloat16)
-        return acc + jnp.dot(a, w_b[cols, :], preferred_element_type=jnp.float32)
+        return tuple(acc + jnp.dot(a, w[cols, :], preferred_element_type=jnp.float32)
+                     for acc, (w, _) in zip(accs, heads))
 
-      acc = jnp.zeros((h.shape[0], w_b.shape[1]), jnp.float32)
-      y = jax.lax.fori_loop(0, w_a.shape[1] // step, body, acc) + bias(layer + 1)[...]
-      layer += 2
+      accs = tuple(jnp.zeros((h.shape[0], w.shape[1]), jnp.float32) for w, _ in heads)
+      accs = jax.lax.fori_loop(0, w_a.shape[1] // step, body, accs)
+      ys = [acc + b[...] for acc, (_, b) in zip(accs, heads)]
+      i += 2
     else:
-      y = jnp.dot(h, weight(layer)[...], preferred_element_type=jnp.float32) + bias(layer)[...]
-      layer += 1
-    if layer < num_layers:
-      h = _silu(y).astype(jnp.bfloat16)
-  out_ref[...] = y
+      ys = [jnp.dot(h, w[...], preferred_element_type=jnp.float32) + b[...] for w, b in layers[i]]
+      i += 1
+    if i < len(layers):
+      h = _silu(ys[0]).astype(jnp.bfloat16)
+  return ys
+
+
+def _kernel(num_layers, chunk, x_ref, *refs):
+  """One block of rows of one member: x (block_rows, in_p) bf16 -> out (block_rows, out_p) f32."""
+  layers = [[(refs[2 * i], refs[2 * i + 1])] for i in range(num_layers)]
+  refs[-1][...] = _mlp(x_ref[...], layers, chunk)[0]
 
 
 def layers_of(params) -> list[tuple[jax.Array, jax.Array]]:
@@ -114,6 +127,7 @@ def prepare(params) -> list[tuple[jax.Array, jax.Array]]:
 # 64-row blocks from LARGE_ROWS rows (204 800 shared rows: 1.21 ms, XLA's 1.85 ms).
 SMALL_BLOCK_ROWS, LARGE_BLOCK_ROWS, LARGE_ROWS = 32, 64, 16384
 CHUNK, NUM_WARPS, NUM_STAGES = 64, 4, 3
+ROLLOUT_BLOCK_ROWS = 32
 
 
 def available() -> bool:
@@ -197,3 +211,167 @@ def apply(params, x: jax.Array, block_rows: int = SMALL_BLOCK_ROWS, chunk: int =
       name="ensemble_mlp_fused",
   )(x, *operands)
   return out[:, :n, :d_out]
+
+
+# ---------------------------------------------------------------- trajectory-sampling rollout
+STATE_DIM = 6  # model inputs are [s (6), K (3), f (3), s_r (3)]; outputs Δs (6) and its logvar
+
+
+def _softplus(x):
+  return jnp.maximum(x, 0.0) + jnp.log1p(jnp.exp(-jnp.abs(x)))
+
+
+def _rollout_kernel(num_hidden, chunk, horizon, obs_ref, inputs_ref, noise_ref, in_mean_ref,
+                    in_std_ref, out_mean_ref, out_std_ref, max_logvar_ref, min_logvar_ref, *refs):
+  """One block of rows (particles) of one member through ``horizon`` model steps.
+
+  Rows are laid out as the model input, padded to W columns: state in columns 0-5, the step's
+  stiffness, force and target in 6-14 (``inputs_ref``; 0-5 there are zero). obs (rows, W),
+  inputs / noise / out (H_p, rows, W) float32; the last layer comes as two heads (mean and raw
+  log-variance of Δs, each in columns 0-5 of W)."""
+  out_ref = refs[-1]
+  pairs = [(refs[2 * i], refs[2 * i + 1]) for i in range(num_hidden + 2)]
+  layers = [[pair] for pair in pairs[:num_hidden]] + [pairs[num_hidden:]]
+  is_state = jnp.arange(obs_ref.shape[-1])[None, :] < STATE_DIM
+  in_mean, in_std = in_mean_ref[...], in_std_ref[...]
+  out_mean, out_std = out_mean_ref[...], out_std_ref[...]
+  max_logvar, min_logvar = max_logvar_ref[...], min_logvar_ref[...]
+
+  def step(t, state):
+    x = jnp.where(is_state, state, inputs_ref[t])
+    mean, raw_logvar = _mlp(((x - in_mean) / in_std).astype(jnp.bfloat16), layers, chunk)
+    logvar = max_logvar - _softplus(max_logvar - raw_logvar)  # ensemble.bounded_output
+    logvar = min_logvar + _softplus(logvar - min_logvar)
+    delta = mean * out_std + out_mean + jnp.exp(0.5 * logvar) * out_std * noise_ref[t]
+    state = jnp.where(is_state, state + delta, 0.0)
+    out_ref[t] = state
+    return state
+
+  jax.lax.fori_loop(0, horizon, step, obs_ref[...])
+
+
+@functools.lru_cache(maxsize=None)
+def _rollout_rows(horizon: int, settings: tuple):
+  """``_rollout_call`` for one horizon and (block_rows, num_warps, num_stages), with a batching
+  rule that folds a mapped axis into the rows (as ``forward``'s)."""
+
+  @jax.custom_batching.custom_vmap
+  def rollout_rows(params, stats, obs, inputs, noise):
+    block_rows, num_warps, num_stages = settings
+    if block_rows is None:
+      block_rows = LARGE_BLOCK_ROWS if obs.shape[1] >= LARGE_ROWS else ROLLOUT_BLOCK_ROWS
+    return _rollout_call(params, stats, obs, inputs, noise, horizon=horizon,
+                         block_rows=block_rows, num_warps=num_warps, num_stages=num_stages,
+                         interpret=jax.default_backend() != "gpu")
+
+  @rollout_rows.def_vmap
+  def _vmap(axis_size, in_batched, params, stats, obs, inputs, noise):
+    if any(jax.tree.leaves(in_batched[:2])):
+      raise NotImplementedError("fused_mlp.rollout maps over states and inputs only: vmap it "
+                                "with the parameters and normaliser unmapped (in_axes=None)")
+    obs, inputs, noise = (a if batched else jnp.broadcast_to(a, (axis_size, *a.shape))
+                          for a, batched in zip((obs, inputs, noise), in_batched[2:]))
+    _, b, rows, width = obs.shape
+    steps = inputs.shape[2]
+    fold = lambda a: jnp.transpose(a, (1, 2, 0, 3, 4)).reshape(b, steps, axis_size * rows, width)
+    out = rollout_rows(params, stats, jnp.swapaxes(obs, 0, 1).reshape(b, axis_size * rows, width),
+                       fold(inputs), fold(noise))
+    return jnp.transpose(out.reshape(b, steps, axis_size, rows, width), (2, 0, 1, 3, 4)), True
+
+  return rollout_rows
+
+
+def _rollout_operands(params, stats):
+  """Kernel operands: the hidden layers as ``prepare``'s; the last layer split into a mean head
+  and a log-variance head of W columns; normaliser statistics (1, W) and the members' logvar
+  bounds (B, 1, W), zero-padded (std padded with ones)."""
+  layers = prepare(params)[:-1]
+  kernel, bias = layers_of(params)[-1]
+  p = params["params"]
+  d_in = layers_of(params)[0][0].shape[1]
+  width = padded_width(d_in)
+  out_dim = kernel.shape[-1] // 2
+  pad = lambda a, value=0.0: jnp.pad(a.astype(jnp.float32), [(0, 0)] * (a.ndim - 1) +
+                                     [(0, width - a.shape[-1])], constant_values=value)
+  for head in (slice(0, out_dim), slice(out_dim, 2 * out_dim)):
+    layers.append((pad(kernel[..., head]).astype(jnp.bfloat16), pad(bias[..., head])[:, None, :]))
+  in_mean, in_std, out_mean, out_std = stats
+  vectors = [pad(in_mean[None]), pad(in_std[None], 1.0), pad(out_mean[None]),
+             pad(out_std[None], 1.0)]
+  bounds = [pad(p["max_logvar"])[:, None, :], pad(p["min_logvar"])[:, None, :]]
+  return layers, vectors, bounds
+
+
+@functools.partial(jax.jit, static_argnames=("horizon", "block_rows", "chunk", "num_warps",
+                                             "num_stages", "interpret"))
+def _rollout_call(params, stats, obs, inputs, noise, horizon: int,
+                  block_rows: int = SMALL_BLOCK_ROWS, chunk: int = CHUNK,
+                  num_warps: int = NUM_WARPS, num_stages: int = NUM_STAGES,
+                  interpret: bool = False) -> jax.Array:
+  """obs (B, n, W), inputs / noise (B, H_p, n, W) in the kernel's layout -> (B, H_p, n, W)."""
+  layers, vectors, bounds = _rollout_operands(params, stats)
+  b, n, width = obs.shape
+  steps = inputs.shape[1]
+  n_p = pl.cdiv(n, block_rows) * block_rows
+  pad_rows = lambda a, axis: jnp.pad(a, [(0, n_p - n) if i == axis else (0, 0)
+                                         for i in range(a.ndim)])
+  obs, inputs, noise = pad_rows(obs, 1), pad_rows(inputs, 2), pad_rows(noise, 2)
+  rows_spec = pl.BlockSpec((None, block_rows, width), lambda m, r: (m, r, 0))
+  steps_spec = pl.BlockSpec((None, steps, block_rows, width), lambda m, r: (m, 0, r, 0))
+  vector_spec = pl.BlockSpec((1, width), lambda m, r: (0, 0))
+  member_spec = pl.BlockSpec((None, 1, width), lambda m, r: (m, 0, 0))
+  operands, specs = [], []
+  for kernel, bias in layers:
+    operands += [kernel, bias]
+    specs += [pl.BlockSpec((None, *kernel.shape[1:]), lambda m, r: (m, 0, 0)),
+              pl.BlockSpec((None, 1, kernel.shape[2]), lambda m, r: (m, 0, 0))]
+  out = pl.pallas_call(
+      functools.partial(_rollout_kernel, len(layers) - 2, chunk, horizon),
+      out_shape=jax.ShapeDtypeStruct((b, steps, n_p, width), jnp.float32),
+      grid=(b, n_p // block_rows),
+      in_specs=[rows_spec, steps_spec, steps_spec, *[vector_spec] * 4, *[member_spec] * 2,
+                *specs],
+      out_specs=steps_spec,
+      compiler_params=pl_triton.CompilerParams(num_warps=num_warps, num_stages=num_stages),
+      interpret=interpret,
+      name="ensemble_rollout_fused",
+  )(obs, inputs, noise, *vectors, *bounds, *operands)
+  return out[:, :, :n]
+
+
+def rollout(params, stats, obs: jax.Array, stiffness: jax.Array, force: jax.Array,
+            target: jax.Array, noise: jax.Array, block_rows: int | None = None,
+            num_warps: int = NUM_WARPS, num_stages: int = NUM_STAGES) -> jax.Array:
+  """Trajectory sampling (TS-inf) through the ensemble as one kernel: member b carries its own
+  particles for H steps, s' = s + μ_b(x) + σ_b(x) ε, without leaving the kernel between steps
+  (one launch for the whole horizon instead of one pass and a few small kernels a step).
+
+  Args:
+    params: ``EnsembleMLP`` parameters (widths as ``check_hidden_sizes`` allows).
+    stats: normaliser (input_mean (15,), input_std (15,), target_mean (6,), target_std (6,)).
+    obs: (B, n, 6) starting state of member b's n particles (m, m/s).
+    stiffness, force, target: (H, B, n, 3) per step (N/m, N, m; broadcastable to that shape).
+    noise: (H, B, n, 6) standard normal draws ε.
+    block_rows, num_warps, num_stages: kernel settings (static; block_rows None: by row count,
+      ``ROLLOUT_BLOCK_ROWS``, or ``LARGE_BLOCK_ROWS`` from ``LARGE_ROWS`` rows a member).
+  Returns:
+    (H, B, n, 6) the state after each step; vmap folds mapped axes into the rows.
+  """
+  steps, b, n, _ = noise.shape
+  width = padded_width(STATE_DIM + 9)
+  if layers_of(params)[0][0].shape[1] != STATE_DIM + 9:
+    raise ValueError(f"fused_mlp.rollout needs the model input [s (6), K, f, s_r (3 each)]; the "
+                     f"model takes {layers_of(params)[0][0].shape[1]} features")
+  shape = (steps, b, n, 3)
+  inputs = jnp.concatenate([jnp.zeros((steps, b, n, STATE_DIM), jnp.float32)] + [
+      jnp.broadcast_to(jnp.asarray(a, jnp.float32), shape) for a in (stiffness, force, target)],
+      axis=-1)
+  steps_p = 1 << (steps - 1).bit_length()
+  to_kernel = lambda a: jnp.pad(jnp.transpose(a, (1, 0, 2, 3)),
+                                ((0, 0), (0, steps_p - steps), (0, 0),
+                                 (0, width - a.shape[-1])))
+  obs = jnp.pad(jnp.asarray(obs, jnp.float32), ((0, 0), (0, 0), (0, width - STATE_DIM)))
+  settings = (block_rows, num_warps, num_stages)
+  out = _rollout_rows(steps, settings)(params, tuple(stats), obs, to_kernel(inputs),
+                                       to_kernel(jnp.asarray(noise, jnp.float32)))
+  return jnp.transpose(out[:, :steps, :, :STATE_DIM], (1, 0, 2, 3))

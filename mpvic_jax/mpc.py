@@ -9,13 +9,15 @@ Propagation (``PlannerConfig.propagation``):
     member for the whole horizon, the next state sampled from that member's Gaussian; a sequence
     costs the mean over its particles. If B divides P each sequence gets P/B particles of every
     member; otherwise (e.g. P = 1) particles are dealt to members by a random permutation, which
-    needs B to divide population x P. Each member evaluates only its own particles.
+    needs B to divide population x P. Each member evaluates only its own particles. The whole
+    horizon is rolled out first (``rollout_ts_inf``: one kernel with a 'bf16-fused' ensemble on
+    a GPU), then every step is costed.
   * ``'mean'``: one rollout per sequence on the mean of the members' predictions; every member
     evaluates every sequence, so the step also yields the ensemble's epistemic variance (eq. (6)),
     which the exploration cost maximises (Algorithm 1).
 
 Costs are plain functions ``cost(params, step: StepInfo) -> (...)`` of one predicted step, summed
-over the horizon; ``params`` is any pytree of traced values (weights you can change without
+over the horizon (called once per step, or vmapped over the steps); ``params`` is any pytree of traced values (weights you can change without
 recompiling). ``tracking_cost`` is eq. (7); ``exploration_cost`` is Algorithm 1's. To write a task
 cost, write such a function, e.g. a cost on z only::
 
@@ -227,35 +229,49 @@ class MPVICPlanner:
 
   def _costs_ts_inf(self, model_params, obs, force, target, cost_params, actions, key):
     pop, p, b = actions.shape[0], self.config.particles, self.model.num_members
-    n = pop * p // b
+    h, n = self.config.cem.horizon, pop * p // b
     key_assign, key_noise = jax.random.split(key)
     balanced = p % b == 0  # P/B particles of every member per sequence
     if balanced:  # particle j of every member follows sequence j // (P/B): no gather/scatter
       candidate = None
+      k = jnp.broadcast_to(jnp.swapaxes(jnp.repeat(actions, p // b, axis=0), 0, 1)[:, None],
+                           (h, b, n, 3))
     else:
       candidate = jax.random.permutation(key_assign, pop * p).reshape(b, n) // p
-
-    def step(carry, inputs):
-      state, total = carry
-      h, noise_key = inputs
-      if balanced:
-        k = jnp.broadcast_to(jnp.repeat(actions[:, h], p // b, axis=0), (b, n, 3))
-      else:
-        k = actions[candidate, h]  # (B, n, 3)
-      x = model_inputs(state, k, jnp.broadcast_to(force[h], (b, n, 3)),
-                       jnp.broadcast_to(target[h], (b, n, 3)))
-      mean, var = self.model.predict(model_params, x, per_member=True)
-      next_state = state + mean + jnp.sqrt(var) * jax.random.normal(noise_key, state.shape)
-      info = StepInfo(state, next_state, k, force[h], target[h], None, h)
-      return (next_state, total + self.cost_fn(cost_params, info)), None
-
-    h = self.config.cem.horizon
-    start = (jnp.broadcast_to(obs, (b, n, 6)), jnp.zeros((b, n)))
-    (_, total), _ = jax.lax.scan(step, start, (jnp.arange(h), jax.random.split(key_noise, h)),
-                                 unroll=self.config.cem.unroll_loops)
+      k = jnp.moveaxis(actions[candidate], 2, 0)  # (H, B, n, 3)
+    noise = jax.random.normal(key_noise, (h, b, n, 6))
+    start = jnp.broadcast_to(obs, (b, n, 6))
+    force_b, target_b = (jnp.broadcast_to(a[:, None, None], (h, b, n, 3)) for a in (force, target))
+    states = self.rollout_ts_inf(model_params, start, k, force_b, target_b, noise)
+    before = jnp.concatenate([start[None], states[:-1]], axis=0)
+    step_cost = lambda *a: self.cost_fn(cost_params, StepInfo(*a[:5], None, a[5]))
+    total = jnp.sum(jax.vmap(step_cost)(before, states, k, force, target, jnp.arange(h)), axis=0)
     if balanced:
       return jnp.sum(total.reshape(b, pop, p // b), axis=(0, 2)) / p
     return jnp.zeros(pop).at[candidate.reshape(-1)].add(total.reshape(-1)) / p
+
+  def rollout_ts_inf(self, model_params, obs, stiffness, force, target, noise):
+    """TS-inf propagation: member b carries its particles obs[b] (B, n, 6) for H steps, the next
+    state sampled from its Gaussian: s' = s + μ_b + sqrt(var_b) ε.
+
+    Args:
+      stiffness, force, target: (H, B, n, 3) per step; noise: (H, B, n, 6) standard normal ε.
+    Returns:
+      (H, B, n, 6) the state after each step. A model with a fused rollout (``fused``, e.g. a
+      'bf16-fused' ``ProbabilisticEnsemble`` on a GPU) runs it as one kernel.
+    """
+    if getattr(self.model, "fused", False):
+      return self.model.fused_rollout(model_params, obs, stiffness, force, target, noise)
+
+    def step(state, inputs):
+      k, f, t, eps = inputs
+      mean, var = self.model.predict(model_params, model_inputs(state, k, f, t), per_member=True)
+      state = state + mean + jnp.sqrt(var) * eps
+      return state, state
+
+    _, states = jax.lax.scan(step, obs, (stiffness, force, target, noise),
+                             unroll=self.config.cem.unroll_loops)
+    return states
 
   def plan(self, model_params, plan_state: PlanState, obs, force, target, cost_params,
            key) -> tuple[jax.Array, PlanState, PlanInfo]:

@@ -12,7 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mpvic_jax import analytic, fused_mlp
+from mpvic_jax import analytic, fused_mlp, mpc
 from mpvic_jax.analytic import ideal_impedance_step
 from mpvic_jax.ensemble import (Dataset, EnsembleConfig, ProbabilisticEnsemble,
                                 dataset_from_transitions, epistemic_variance, model_inputs,
@@ -171,6 +171,57 @@ def test_fused_predict_under_vmap_matches_the_xla_path(fitted, monkeypatch):
     error = np.abs(np.asarray(mapped[0]) - np.asarray(reference[0]))
     assert np.all(np.sqrt(np.mean(error ** 2, axis=(0, 1, 2))) < 0.05 * NOISE_STD)
     np.testing.assert_allclose(mapped[1], reference[1], rtol=0.1)
+
+
+def _float64_rollout(state, obs, stiffness, force, target, noise):
+  """TS-inf in float64 numpy: member b's particles obs[b] through H steps of its Gaussian."""
+  nz = jax.tree.map(lambda a: np.asarray(a, np.float64), state.normaliser)
+  p = state.params["params"]
+  max_lv, min_lv = (np.asarray(p[k], np.float64)[:, None] for k in ("max_logvar", "min_logvar"))
+  softplus = lambda a: np.logaddexp(a, 0.0)
+  s, out = np.asarray(obs, np.float64), []
+  for h in range(noise.shape[0]):
+    x = np.concatenate([s, stiffness[h], force[h], target[h]], -1)
+    raw = _float64_forward(state.params, (x - nz.input_mean) / nz.input_std)
+    logvar = max_lv - softplus(max_lv - raw[..., 6:])
+    logvar = min_lv + softplus(logvar - min_lv)
+    s = (s + raw[..., :6] * nz.target_std + nz.target_mean
+         + np.sqrt(np.exp(logvar)) * nz.target_std * noise[h])
+    out.append(s)
+  return np.stack(out)
+
+
+def test_fused_rollout_matches_a_float64_rollout(fitted, monkeypatch):
+  """fused_mlp.rollout (the whole TS-inf horizon in one kernel; interpreted here) against a
+  float64 rollout: bf16 error only, no more than the XLA bf16 path's step-by-step rollout; 45
+  particles (not a multiple of the block) over 3 steps (padded to 4); under vmap the numbers of
+  rolling out robot by robot."""
+  ensemble, state, _ = fitted
+  monkeypatch.setattr(fused_mlp, "available", lambda: True)
+  b, n, h = ensemble.num_members, 45, 3
+  obs, stiffness, force, target = sample_inputs(10, h * b * n)
+  obs = np.asarray(obs[:b * n]).reshape(b, n, 6)
+  stiffness, force, target = (np.asarray(a).reshape(h, b, n, 3) for a in (stiffness, force, target))
+  noise = np.asarray(jax.random.normal(jax.random.PRNGKey(11), (h, b, n, 6)))
+  exact = _float64_rollout(state, obs, stiffness, force, target, noise)
+  planners = {precision: mpc.MPVICPlanner(ProbabilisticEnsemble(dataclasses.replace(
+      ensemble.config, matmul_precision=precision)), mpc.tracking_cost,
+      mpc.PlannerConfig(particles=ensemble.num_members)) for precision in ("bf16", "bf16-fused")}
+  assert planners["bf16-fused"].model.fused
+  args = (obs, stiffness, force, target, noise)
+  got = {k: np.asarray(jax.jit(p.rollout_ts_inf)(state, *args)) for k, p in planners.items()}
+  assert got["bf16-fused"].shape == exact.shape == (h, b, n, 6)
+  error = {k: np.sqrt(np.mean((v - exact) ** 2)) for k, v in got.items()}
+  scale = np.sqrt(np.mean((exact - obs) ** 2))  # the motion over the horizon
+  assert 1e-5 * scale < error["bf16-fused"] < 0.01 * scale, error["bf16-fused"] / scale
+  assert error["bf16-fused"] < 1.5 * error["bf16"], error
+  robots = [tuple(np.roll(a, i, axis=-2) for a in args) for i in range(3)]  # 3 robots' inputs
+  batched = tuple(np.stack(a) for a in zip(*robots))
+  rollout = planners["bf16-fused"].rollout_ts_inf
+  mapped = np.asarray(jax.jit(jax.vmap(rollout, in_axes=(None, 0, 0, 0, 0, 0)))(state, *batched))
+  for i, robot in enumerate(robots):
+    np.testing.assert_allclose(mapped[i], np.asarray(jax.jit(rollout)(state, *robot)),
+                               rtol=1e-6, atol=1e-7)
 
 
 def test_fused_precision_trains_through_the_xla_path(monkeypatch):
