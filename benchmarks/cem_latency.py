@@ -12,7 +12,8 @@ device in the same run at that precision. For reduced precisions it also reports
 chosen stiffness moves from full precision's (same states and keys) next to how far it moves
 between two keys at full precision (sampling noise), and the relative change of sequence costs,
 for the simulation P = 20 planner and the exploration planner. ``--profile DIR`` traces the
-calls and prints the GPU's kernels and busy time per call.
+calls and prints the GPU's kernels and busy time per call, and the host's own activities (where a
+call's time goes while the GPU idles).
 
 Prints a table, then one JSON line.
   python benchmarks/cem_latency.py                                   # CPU: N in {1, 64}
@@ -202,6 +203,9 @@ def main():
             f"(device span {prof['span_ms']:.3f} ms)")
       for kernel, ms, count in prof["top"]:
         print(f"  {ms:8.4f} ms  {count:6.1f}x  {kernel}")
+      print("  host activities a call (nested ones each counted):")
+      for name, ms, count in prof["host_top"]:
+        print(f"  {ms:8.4f} ms  {count:6.1f}x  {name}")
   if agreement:
     print()
     print_table(agreement, [("what", "planner", "s"), ("precision", "precision", "s"),

@@ -44,11 +44,12 @@ def main():
     config = dataclasses.replace(defaults, **{k: getattr(args, k) for k in (
         "num_envs", "initial_steps", "round_steps", "rounds", "chunk_steps", "exploration",
         "planning_precision")})
-    devices = len(sharding.resolve_devices(args.devices, config.num_envs, "num_envs"))
+    device_list = sharding.resolve_devices(args.devices, config.num_envs, "num_envs")
   except ValueError as err:
     parser.error(str(err))
   env_config = EnvConfig(num_envs=config.num_envs)
-  explorer = explore.Explorer(config, env_config, devices=devices)
+  explorer = explore.Explorer(config, env_config, devices=device_list)
+  devices = len(device_list)
   walls, summaries = [], []
   for attempt in range(2):
     with tempfile.TemporaryDirectory() as tmp:

@@ -51,22 +51,24 @@ def main():
   except ValueError as err:
     parser.error(str(err))
 
-  # One planner for every count (the same program partitioned): 'bf16-fused' plans as 'bf16'
-  # where any count shards the robots (Explorer's ``devices``), so all rows compare alike.
-  explorer = explore.Explorer(config, EnvConfig(num_envs=config.num_envs), devices=max(counts))
+  explorer = explore.Explorer(config, EnvConfig(num_envs=config.num_envs))
   keys = jax.random.split(jax.random.PRNGKey(0), 3)
   base = {"model": explorer.ensemble.init(keys[0]),
           "env": explorer.env.reset_batch(keys[1], config.num_envs),
           "plan": jax.tree.map(lambda a: jnp.broadcast_to(a, (config.num_envs, *a.shape)),
                                explorer.planner.init()),
           "buffer": buffer_lib.create(config.num_envs * config.chunk_steps), "key": keys[2]}
-  def plan_batch(model, plan_state, obs, force, target, key):  # the chunk's planner call
-    cost_params = mpc.ExplorationCostParams(output_scale=model.normaliser.target_std ** 2)
-    return explorer.planner.plan_batch(model, plan_state, obs, force, target, cost_params, key)
-
   rows = []
   for d in counts:
-    state = explore.shard_envs(base, sharding.resolve_devices(d, config.num_envs, "num_envs"))
+    devices = sharding.resolve_devices(d, config.num_envs, "num_envs")
+    explorer = explore.Explorer(config, EnvConfig(num_envs=config.num_envs), devices=devices)
+    state = explore.shard_envs(base, devices)
+
+    def plan_batch(model, plan_state, obs, force, target, key):  # the chunk's planner call
+      cost_params = mpc.ExplorationCostParams(output_scale=model.normaliser.target_std ** 2)
+      return explorer.planner.plan_batch(model, plan_state, obs, force, target, cost_params, key,
+                                         devices=explorer.devices)
+
     fn = explorer._curious_chunk  # pylint: disable=protected-access
     call_args = (state["model"], state["env"], state["plan"], state["buffer"], state["key"])
     compiled, compile_s = compile_timed(fn, *call_args)

@@ -98,9 +98,12 @@ def device_profile(fn: Callable, args: Sequence, calls: int, directory: str, top
 
   Returns, per call: ``kernels`` (device activities: kernels and copies), ``busy_ms`` (their
   summed duration), ``span_ms`` (first start to last end on the device) and ``top`` = [(name,
-  ms, count)] by time. ``busy_ms`` far below the measured latency means the device waits on
+  ms, count)] by time; ``host_top`` the same for the host's own traced activities (the jitted
+  call's dispatch, XLA's runtime: where a call's time goes while the device idles; nested
+  activities each count). ``busy_ms`` far below the measured latency means the device waits on
   launches or the host; a high kernel count with short kernels says the same. Without an
-  accelerator plane in the trace (e.g. on the CPU) returns only ``planes``, the planes found.
+  accelerator plane in the trace (e.g. on the CPU) returns only ``planes``, the planes found, and
+  ``host_top``.
   """
   import glob  # pylint: disable=import-outside-toplevel
   jax.block_until_ready(fn(*args))
@@ -113,8 +116,14 @@ def device_profile(fn: Callable, args: Sequence, calls: int, directory: str, top
   data = jax.profiler.ProfileData.from_file(path)
   planes = [plane.name for plane in data.planes]
   per_name: dict[str, list[float]] = {}
+  host: dict[str, list[float]] = {}  # the host's own activities (dispatch, XLA's runtime), by name
   first, last = None, None
   for plane in data.planes:
+    if plane.name == "/host:CPU":
+      for line in plane.lines:
+        for event in line.events:
+          if not event.name.startswith("$profiler.py"):  # start_trace / stop_trace themselves
+            host.setdefault(event.name, []).append(event.duration_ns)
     if not plane.name.startswith("/device:") or "CPU" in plane.name:
       continue
     for line in plane.lines:
@@ -125,10 +134,11 @@ def device_profile(fn: Callable, args: Sequence, calls: int, directory: str, top
         end = event.start_ns + event.duration_ns
         first = event.start_ns if first is None else min(first, event.start_ns)
         last = end if last is None else max(last, end)
+  ranked = lambda by_name: [(name[:90], sum(v) / calls / 1e6, len(v) / calls) for name, v in
+                            sorted(by_name.items(), key=lambda item: -sum(item[1]))[:top]]
   if not per_name:
-    return {"planes": planes}
-  ranked = sorted(per_name.items(), key=lambda item: -sum(item[1]))
+    return {"planes": planes, "host_top": ranked(host)}
   return {"kernels": sum(len(v) for v in per_name.values()) / calls,
           "busy_ms": sum(sum(v) for v in per_name.values()) / calls / 1e6,
-          "span_ms": (last - first) / calls / 1e6,
-          "top": [(name[:90], sum(v) / calls / 1e6, len(v) / calls) for name, v in ranked[:top]]}
+          "span_ms": (last - first) / calls / 1e6, "top": ranked(per_name),
+          "host_top": ranked(host)}

@@ -200,17 +200,17 @@ class ExploreConfig:
 class Explorer:
   """The env, model, planner and the jitted chunk functions of one run. ``fit_devices``: fit the
   model data-parallel over these devices (``ProbabilisticEnsemble``'s ``batch_devices``).
-  ``devices``: how many devices the robots (and so the planner's rows) are sharded over; above
-  one, 'bf16-fused' planning runs as 'bf16' (``planning_precision`` says which): XLA does not
-  partition the Pallas kernel over devices, it would run every robot's rows on each of them."""
+  ``devices``: the JAX devices the robots are sharded over (None: one); with several, each
+  device plans its own robots (``mpc.MPVICPlanner.plan_batch``'s ``devices``, a ``shard_map``),
+  so 'bf16-fused' planning runs its kernel per device (XLA would not partition it).
+  ``planning_precision``: the precision the planner runs at (the config's)."""
 
   def __init__(self, config: ExploreConfig, env_config: EnvConfig,
-               fit_devices: list | None = None, devices: int = 1):
+               fit_devices: list | None = None, devices: list | None = None):
     self.config, self.env = config, ImpedanceEnv(env_config)
     self.ensemble = ProbabilisticEnsemble(config.ensemble_config(), batch_devices=fit_devices)
+    self.devices = list(devices) if devices is not None and len(devices) > 1 else None
     self.planning_precision = config.planning_precision
-    if self.planning_precision == "bf16-fused" and devices > 1:
-      self.planning_precision = "bf16"
     planning_model = self.ensemble  # the same parameters, evaluated at planning_precision
     if self.planning_precision != self.ensemble.config.matmul_precision:
       planning_model = ProbabilisticEnsemble(dataclasses.replace(
@@ -245,7 +245,8 @@ class Explorer:
     def step(carry, k):
       env_state, plan_state, buf = carry
       stiffness, plan_state, info = self.planner.plan_batch(
-          model_state, plan_state, env_state.obs, env_state.force, env_state.target, cost_params, k)
+          model_state, plan_state, env_state.obs, env_state.force, env_state.target, cost_params, k,
+          devices=self.devices)
       env_state, tr = self.env.step_batch(env_state, stiffness)
       return (env_state, plan_state, buffer_lib.append(buf, tr)), (
           jnp.sum(info.nonfinite_costs), tr.stiffness)
@@ -400,7 +401,7 @@ def run(config: ExploreConfig, env_config: EnvConfig, out: pathlib.Path, resume:
         data_parallel_fit: bool = False) -> dict:
   """Runs (or resumes) one exploration run into ``out``; returns the summary dict.
 
-  ``explorer``: reuse one built for the same configs (its compiled functions are kept).
+  ``explorer``: reuse one built for the same configs and devices (its compiled functions are kept).
   ``devices``: shard the robots over this many devices (0 = all; ``shard_envs``); a run may be
   resumed on another device count. ``data_parallel_fit``: with several devices, split each
   training minibatch over them instead of every device fitting all of it (same numbers up to
@@ -409,10 +410,7 @@ def run(config: ExploreConfig, env_config: EnvConfig, out: pathlib.Path, resume:
   device_list = sharding.resolve_devices(devices, config.num_envs, "num_envs")
   explorer = explorer or Explorer(config, env_config,
                                   fit_devices=device_list if data_parallel_fit else None,
-                                  devices=len(device_list))
-  if explorer.planning_precision != config.planning_precision and sharding.is_primary():
-    print(f"planning at {explorer.planning_precision!r}, not {config.planning_precision!r}: the "
-          f"fused kernel runs on one device, the robots are on {len(device_list)}", flush=True)
+                                  devices=device_list)
   env, ensemble = explorer.env, explorer.ensemble
   meta = {"explore": dataclasses.asdict(config), "env": dataclasses.asdict(env_config),
           "resolved_backend": env.backend, "jax_backend": jax.default_backend(),

@@ -20,9 +20,10 @@ weights while the current one multiplies (``num_stages``). An odd last layer run
 Arithmetic: bf16 operands, float32 accumulation, bias and SiLU in float32 and rounded to bf16
 once per hidden layer: the XLA path's at ``matmul_precision='bf16'`` up to the order of the
 float32 sums and where the bias is rounded. Inference only (no gradient); off the GPU the kernel
-runs in Pallas's interpreter (``interpret=True``; slow, for tests). One device: XLA does not
-partition the kernel, so with the rows sharded over several devices it would run all of them on
-each (``explore.Explorer`` plans in 'bf16' there).
+runs in Pallas's interpreter (``interpret=True``; slow, for tests). XLA does not partition the
+kernel: with the rows sharded over several devices it would run all of them on each, so
+sharded planning maps the planner over the devices instead (``mpc.MPVICPlanner.plan_batch``'s
+``devices``, ``jax.shard_map``), each device's kernel taking its own robots' rows.
 
 ``rollout``: trajectory sampling (TS-inf, ``mpc``) for the whole horizon in one kernel. Each
 block of one member's particles keeps its states in registers and loops over the H steps:
@@ -121,6 +122,17 @@ def prepare(params) -> list[tuple[jax.Array, jax.Array]]:
   return out
 
 
+def _member_weights(layers):
+  """(operands, block specs) of prepared layers [(weight (B, in, out), bias (B, 1, out))]: each
+  grid cell (member m, row block r) sees member m's whole weights."""
+  operands, specs = [], []
+  for kernel, bias in layers:
+    operands += [kernel, bias]
+    specs += [pl.BlockSpec((None, *kernel.shape[1:]), lambda m, r: (m, 0, 0)),
+              pl.BlockSpec((None, 1, kernel.shape[2]), lambda m, r: (m, 0, 0))]
+  return operands, specs
+
+
 # Tuned on an H200 (a probe of benchmarks/mlp_forward.py's --sweep grid: 50 chained passes,
 # 5 x 3 x 256 model):
 # 32-row blocks for planning-sized calls (800 rows a member: 23.9 µs a pass, XLA's bf16 24.3 µs),
@@ -193,11 +205,7 @@ def apply(params, x: jax.Array, block_rows: int = SMALL_BLOCK_ROWS, chunk: int =
   in_p, out_p = layers[0][0].shape[1], layers[-1][0].shape[2]
   n_p = pl.cdiv(n, block_rows) * block_rows
   x = jnp.pad(x.astype(jnp.bfloat16), ((0, 0), (0, n_p - n), (0, in_p - d_in)))
-  operands, specs = [], []
-  for kernel, bias in layers:
-    operands += [kernel, bias]
-    specs += [pl.BlockSpec((None, *kernel.shape[1:]), lambda m, r: (m, 0, 0)),
-              pl.BlockSpec((None, 1, kernel.shape[2]), lambda m, r: (m, 0, 0))]
+  operands, specs = _member_weights(layers)
   out = pl.pallas_call(
       functools.partial(_kernel, len(layers), chunk),
       out_shape=jax.ShapeDtypeStruct((b, n_p, out_p), jnp.float32),
@@ -320,11 +328,7 @@ def _rollout_call(params, stats, obs, inputs, noise, horizon: int,
   steps_spec = pl.BlockSpec((None, steps, block_rows, width), lambda m, r: (m, 0, r, 0))
   vector_spec = pl.BlockSpec((1, width), lambda m, r: (0, 0))
   member_spec = pl.BlockSpec((None, 1, width), lambda m, r: (m, 0, 0))
-  operands, specs = [], []
-  for kernel, bias in layers:
-    operands += [kernel, bias]
-    specs += [pl.BlockSpec((None, *kernel.shape[1:]), lambda m, r: (m, 0, 0)),
-              pl.BlockSpec((None, 1, kernel.shape[2]), lambda m, r: (m, 0, 0))]
+  operands, specs = _member_weights(layers)
   out = pl.pallas_call(
       functools.partial(_rollout_kernel, len(layers) - 2, chunk, horizon),
       out_shape=jax.ShapeDtypeStruct((b, steps, n_p, width), jnp.float32),

@@ -17,9 +17,10 @@ Propagation (``PlannerConfig.propagation``):
     which the exploration cost maximises (Algorithm 1).
 
 Costs are plain functions ``cost(params, step: StepInfo) -> (...)`` of one predicted step, summed
-over the horizon (called once per step, or vmapped over the steps); ``params`` is any pytree of traced values (weights you can change without
-recompiling). ``tracking_cost`` is eq. (7); ``exploration_cost`` is Algorithm 1's. To write a task
-cost, write such a function, e.g. a cost on z only::
+over the horizon (called once per step, or vmapped over the steps); ``params`` is any pytree of
+traced values (weights you can change without recompiling). ``tracking_cost`` is eq. (7);
+``exploration_cost`` is Algorithm 1's. To write a task cost, write such a function, e.g. a cost
+on z only::
 
   def hold_height(params, step):
     return params["q"] * (step.target[..., 2] - step.next_obs[..., 2]) ** 2
@@ -38,7 +39,7 @@ import flax.struct
 import jax
 import jax.numpy as jnp
 
-from mpvic_jax import cem
+from mpvic_jax import cem, sharding
 from mpvic_jax._checks import require_positive_int
 from mpvic_jax.ensemble import epistemic_variance, model_inputs
 
@@ -241,10 +242,13 @@ class MPVICPlanner:
       k = jnp.moveaxis(actions[candidate], 2, 0)  # (H, B, n, 3)
     noise = jax.random.normal(key_noise, (h, b, n, 6))
     start = jnp.broadcast_to(obs, (b, n, 6))
-    force_b, target_b = (jnp.broadcast_to(a[:, None, None], (h, b, n, 3)) for a in (force, target))
-    states = self.rollout_ts_inf(model_params, start, k, force_b, target_b, noise)
+    states = self.rollout_ts_inf(model_params, start, k, force[:, None, None],
+                                 target[:, None, None], noise)
     before = jnp.concatenate([start[None], states[:-1]], axis=0)
-    step_cost = lambda *a: self.cost_fn(cost_params, StepInfo(*a[:5], None, a[5]))
+
+    def step_cost(before, after, k, force, target, step):
+      return self.cost_fn(cost_params, StepInfo(before, after, k, force, target, None, step))
+
     total = jnp.sum(jax.vmap(step_cost)(before, states, k, force, target, jnp.arange(h)), axis=0)
     if balanced:
       return jnp.sum(total.reshape(b, pop, p // b), axis=(0, 2)) / p
@@ -255,7 +259,8 @@ class MPVICPlanner:
     state sampled from its Gaussian: s' = s + μ_b + sqrt(var_b) ε.
 
     Args:
-      stiffness, force, target: (H, B, n, 3) per step; noise: (H, B, n, 6) standard normal ε.
+      stiffness: (H, B, n, 3) per step; force, target: the same or broadcastable to it (e.g.
+        (H, 1, 1, 3), one per step for all particles); noise: (H, B, n, 6) standard normal ε.
     Returns:
       (H, B, n, 6) the state after each step. A model with a fused rollout (``fused``, e.g. a
       'bf16-fused' ``ProbabilisticEnsemble`` on a GPU) runs it as one kernel.
@@ -265,6 +270,7 @@ class MPVICPlanner:
 
     def step(state, inputs):
       k, f, t, eps = inputs
+      f, t = jnp.broadcast_to(f, k.shape), jnp.broadcast_to(t, k.shape)
       mean, var = self.model.predict(model_params, model_inputs(state, k, f, t), per_member=True)
       state = state + mean + jnp.sqrt(var) * eps
       return state, state
@@ -296,12 +302,18 @@ class MPVICPlanner:
     return chosen, next_state, PlanInfo(info.nonfinite_costs, info.best_cost,
                                                  info.elite_cost, refined.mean)
 
-  def plan_batch(self, model_params, plan_state, obs, force, target, cost_params, key):
+  def plan_batch(self, model_params, plan_state, obs, force, target, cost_params, key,
+                 devices: list | None = None):
     """``plan`` for N robots: plan_state/obs/force/target with a leading N axis, one model and
-    cost_params for all; key is split per robot."""
+    cost_params for all; key is split per robot. ``devices`` (static): split the robots over
+    these JAX devices, each planning its own share (``sharding.map_batch``; N divisible by their
+    count; the arrays best already split so, ``sharding.split_batch``): the numbers of one
+    device, and a 'bf16-fused' model's kernels run per device (XLA cannot partition them)."""
     keys = jax.random.split(key, obs.shape[0])
-    return jax.vmap(self.plan, in_axes=(None, 0, 0, 0, 0, None, 0))(
-        model_params, plan_state, obs, force, target, cost_params, keys)
+    plan_all = jax.vmap(self.plan, in_axes=(None, 0, 0, 0, 0, None, 0))
+    if devices is not None:
+      plan_all = sharding.map_batch(plan_all, devices, (False, True, True, True, True, False, True))
+    return plan_all(model_params, plan_state, obs, force, target, cost_params, keys)
 
   def closed_loop(self, model_params, plant_step, obs, forces, targets, cost_params, key):
     """Runs the MPC against a plant for T steps (one ``lax.scan``).

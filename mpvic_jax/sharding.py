@@ -77,6 +77,20 @@ def axis_sharding(devices: list, axis: int, ndim: int) -> jax.sharding.NamedShar
   return jax.sharding.NamedSharding(_mesh(devices), jax.sharding.PartitionSpec(*spec))
 
 
+def map_batch(fn, devices: list, batched: tuple[bool, ...]):
+  """``fn`` run by every device of ``devices`` on its own share of the batch (``jax.shard_map``):
+  positional arguments marked True in ``batched`` are split along their leading axis, the others
+  replicated, and every output is split along its leading axis. For work that XLA does not
+  partition itself (a Pallas kernel would run the whole batch on every device). One device:
+  ``fn`` itself."""
+  if len(devices) == 1:
+    return fn
+  spec = jax.sharding.PartitionSpec
+  return jax.shard_map(fn, mesh=_mesh(devices), in_specs=tuple(spec(AXIS) if b else spec()
+                                                               for b in batched),
+                       out_specs=spec(AXIS), check_vma=False)
+
+
 def replicate(tree, devices: list):
   """``tree`` whole on every device of ``devices``."""
   return _place(tree, devices, jax.sharding.PartitionSpec())

@@ -159,9 +159,8 @@ def test_planning_precision_applies_to_the_planner_only(reference, tmp_path, cap
   assert explorer.planner.model.config == dataclasses.replace(explorer.ensemble.config,
                                                               matmul_precision="bf16")
   fused = dataclasses.replace(config, planning_precision="bf16-fused")
-  for devices, planning in ((1, "bf16-fused"), (2, "bf16")):  # the kernel is one device's
-    explorer = explore.Explorer(fused, env_config, devices=devices)
-    assert explorer.planning_precision == explorer.planner.model.config.matmul_precision == planning
+  explorer = explore.Explorer(fused, env_config)  # sharded: test_sharding
+  assert explorer.planning_precision == explorer.planner.model.config.matmul_precision == "bf16-fused"
   old = tmp_path / "old"
   shutil.copytree(reference, old)
   meta = json.loads((old / "config.json").read_text())

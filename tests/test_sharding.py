@@ -118,6 +118,55 @@ def test_data_parallel_fit_splits_minibatches_and_matches(tmp_path):
     np.testing.assert_allclose(dp, rep, rtol=1e-4, atol=1e-5)
 
 
+PLAN_ON_DEVICES = """
+import functools, json, jax, jax.numpy as jnp, numpy as np
+from mpvic_jax import analytic, cem, fused_mlp, mpc, sharding
+from mpvic_jax.ensemble import EnsembleConfig, ProbabilisticEnsemble
+fused_mlp.available = lambda: True  # 'bf16-fused' takes the kernels (interpreted on the CPU)
+devices = jax.devices()
+ensemble = ProbabilisticEnsemble(EnsembleConfig(num_members=3, hidden_sizes=(32, 32),
+                                                matmul_precision="bf16-fused"))
+model = ensemble.init(jax.random.PRNGKey(0))
+n = 8
+obs, _, force, target = analytic.random_inputs(jax.random.PRNGKey(1), n)
+out = {}
+for propagation, cost, cost_params in (("ts_inf", mpc.tracking_cost, mpc.TrackingCostParams()),
+                                       ("mean", mpc.exploration_cost, mpc.ExplorationCostParams())):
+  planner = mpc.MPVICPlanner(ensemble, cost, mpc.PlannerConfig(
+      cem=cem.CEMConfig(population=12, elites=4, iterations=2, horizon=3), particles=3,
+      propagation=propagation))
+  states = jax.tree.map(lambda a: jnp.stack([a] * n), planner.init())
+  args = (states, obs, force, target)
+  plans = {}
+  for name, on in (("one", None), ("four", devices)):
+    placed = args if on is None else sharding.split_batch(args, devices)
+    fn = jax.jit(functools.partial(planner.plan_batch, devices=on))
+    k, _, info = fn(model, placed[0], *placed[1:], cost_params, jax.random.PRNGKey(2))
+    plans[name] = {"k": np.asarray(k).tolist(), "cost": np.asarray(info.best_cost).tolist(),
+                   "spread": len(k.sharding.device_set)}
+  out[propagation] = plans
+print(json.dumps(out))
+"""
+
+
+def test_planner_mapped_over_devices_equals_one_device(tmp_path):
+  """plan_batch(devices=4 CPU devices) with 'bf16-fused' (the kernels interpreted): each device
+  plans its 2 of 8 robots (shard_map), the result stays split over the 4, and the stiffness and
+  costs are one device's (the keys are split per robot first), for TS-inf and 'mean'."""
+  script = tmp_path / "plan.py"
+  script.write_text(PLAN_ON_DEVICES)
+  env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=4"}
+  result = subprocess.run([sys.executable, str(script)], env=env, capture_output=True, text=True,
+                          timeout=600)
+  assert result.returncode == 0, result.stderr[-2000:]
+  out = json.loads(result.stdout.strip().splitlines()[-1])
+  for propagation, plans in out.items():
+    assert plans["one"]["spread"] == 1 and plans["four"]["spread"] == 4, propagation
+    np.testing.assert_allclose(plans["four"]["k"], plans["one"]["k"], rtol=1e-4, atol=1e-2)
+    np.testing.assert_allclose(plans["four"]["cost"], plans["one"]["cost"], rtol=1e-4)
+    assert len({tuple(k) for k in plans["one"]["k"]}) == 8  # robots planned apart
+
+
 def test_device_counts_that_do_not_fit_are_rejected(tmp_path, capsys):
   result = explore_with_devices(tmp_path / "three", "3")  # 4 robots over 3 devices
   assert result.returncode == 2 and "divisible" in result.stderr
