@@ -23,6 +23,17 @@ def with_devices(module, args, device_count=4):
                         text=True, timeout=600)
 
 
+def script_on_devices(path, text, device_count=4):
+  """Runs the Python script ``text`` (written to ``path``) on ``device_count`` forced CPU devices;
+  returns the JSON of its last output line."""
+  path.write_text(text)
+  env = {**os.environ, "XLA_FLAGS": f"--xla_force_host_platform_device_count={device_count}"}
+  result = subprocess.run([sys.executable, str(path)], env=env, capture_output=True, text=True,
+                          timeout=600)
+  assert result.returncode == 0, result.stderr[-2000:]
+  return json.loads(result.stdout.strip().splitlines()[-1])
+
+
 def explore_with_devices(out, devices, *flags):
   return with_devices("mpvic_jax.explore", [*TINY_EXPLORE, "--devices", devices, *flags,
                                             "--out", str(out)])
@@ -106,13 +117,7 @@ print(json.dumps(out))
 def test_data_parallel_fit_splits_minibatches_and_matches(tmp_path):
   """The data-parallel fit sums gradients across the 4 devices (an all-reduce in its program,
   none in the replicated one) and reaches the replicated fit's parameters to float rounding."""
-  script = tmp_path / "fit.py"
-  script.write_text(DATA_PARALLEL_FIT)
-  env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=4"}
-  result = subprocess.run([sys.executable, str(script)], env=env, capture_output=True, text=True,
-                          timeout=600)
-  assert result.returncode == 0, result.stderr[-2000:]
-  out = json.loads(result.stdout.strip().splitlines()[-1])
+  out = script_on_devices(tmp_path / "fit.py", DATA_PARALLEL_FIT)
   assert out["data_parallel"]["all_reduce"] and not out["replicated"]["all_reduce"]
   for dp, rep in zip(out["data_parallel"]["params"], out["replicated"]["params"]):
     np.testing.assert_allclose(dp, rep, rtol=1e-4, atol=1e-5)
@@ -153,13 +158,7 @@ def test_planner_mapped_over_devices_equals_one_device(tmp_path):
   """plan_batch(devices=4 CPU devices) with 'bf16-fused' (the kernels interpreted): each device
   plans its 2 of 8 robots (shard_map), the result stays split over the 4, and the stiffness and
   costs are one device's (the keys are split per robot first), for TS-inf and 'mean'."""
-  script = tmp_path / "plan.py"
-  script.write_text(PLAN_ON_DEVICES)
-  env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=4"}
-  result = subprocess.run([sys.executable, str(script)], env=env, capture_output=True, text=True,
-                          timeout=600)
-  assert result.returncode == 0, result.stderr[-2000:]
-  out = json.loads(result.stdout.strip().splitlines()[-1])
+  out = script_on_devices(tmp_path / "plan.py", PLAN_ON_DEVICES)
   for propagation, plans in out.items():
     assert plans["one"]["spread"] == 1 and plans["four"]["spread"] == 4, propagation
     np.testing.assert_allclose(plans["four"]["k"], plans["one"]["k"], rtol=1e-4, atol=1e-2)
