@@ -196,14 +196,16 @@ def main():
                      ("gflop_per_plan", "GFLOP/plan", ".2f"), ("floor_ms", "floor ms", ".3f"),
                      ("x_floor", "x floor", ".2f")])
   for row in rows:
-    if "profile" in row and "kernels" in row["profile"]:
-      prof = row["profile"]
+    prof = row.get("profile", {})
+    if "kernels" in prof:
       print(f"\n{row['what']} [{row['precision']}, N = {row['n']}]: {prof['kernels']:.0f} device "
             f"activities a call, busy {prof['busy_ms']:.3f} ms of {row['median_ms']:.3f} ms "
             f"(device span {prof['span_ms']:.3f} ms)")
       for kernel, ms, count in prof["top"]:
         print(f"  {ms:8.4f} ms  {count:6.1f}x  {kernel}")
-      print("  host activities a call (nested ones each counted):")
+    if "host_top" in prof:
+      print(f"\n{row['what']} [{row['precision']}, N = {row['n']}], {row['median_ms']:.3f} ms: "
+            "host activities a call (nested ones each counted):")
       for name, ms, count in prof["host_top"]:
         print(f"  {ms:8.4f} ms  {count:6.1f}x  {name}")
   if agreement:
