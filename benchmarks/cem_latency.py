@@ -69,8 +69,8 @@ def latency_row(name, config, precision, model_state, repeats, rate, profile_dir
   ensemble = ProbabilisticEnsemble(EnsembleConfig(matmul_precision=precision))
   planner = mpc.MPVICPlanner(ensemble, mpc.tracking_cost, config)
   obs, force, target = random_situations(1, jax.random.PRNGKey(3))
-  args = (model_state, planner.init(), obs[0], force[0], target[0], mpc.TrackingCostParams(),
-          jax.random.PRNGKey(4))
+  args = jax.device_put((model_state, planner.init(), obs[0], force[0], target[0],
+                         mpc.TrackingCostParams(), jax.random.PRNGKey(4)))  # no per-call copies
   compiled, compile_s = compile_timed(planner.plan, *args)
   timing = time_calls(compiled, args, repeats)
   flops = planner.flops_per_plan(ensemble.config.forward_flops())
@@ -90,7 +90,8 @@ def exploration_row(n, precision, model_state, repeats, rate, profile_dir=None):
   obs, force, target = random_situations(n, jax.random.PRNGKey(5))
   states = jax.tree.map(lambda a: jnp.broadcast_to(a, (n, *a.shape)), planner.init())
   cost_params = mpc.ExplorationCostParams(output_scale=model_state.normaliser.target_std ** 2)
-  args = (model_state, states, obs, force, target, cost_params, jax.random.PRNGKey(6))
+  args = jax.device_put((model_state, states, obs, force, target, cost_params,
+                         jax.random.PRNGKey(6)))  # the cost's Python floats too: no per-call copies
   compiled, compile_s = compile_timed(planner.plan_batch, *args)
   timing = time_calls(compiled, args, repeats)
   flops = n * planner.flops_per_plan(ensemble.config.forward_flops())
