@@ -85,15 +85,15 @@ def rollout_rows(state, args, repeats):
     force, target = jnp.zeros((HORIZON, b, n, 3)), jnp.zeros((HORIZON, b, n, 3))
     noise = jax.random.normal(keys[2], (HORIZON, b, n, 6))
     inputs = (state, obs, stiffness, force, target, noise)
-    stats = (state.normaliser.input_mean, state.normaliser.input_std,
-             state.normaliser.target_mean, state.normaliser.target_std)
     settings = [("XLA bf16 (step by step)", xla.rollout_ts_inf),
-                ("fused rollout (defaults)", lambda st, *a: fused_mlp.rollout(st.params, stats, *a))]
+                ("fused rollout (defaults)",
+                 lambda st, *a: fused_mlp.rollout(st.params, st.normaliser, *a))]
     if args.sweep:
       for r, warps, stages in itertools.product((16, 32, 64, 128), (4, 8), (2, 3)):
         settings.append((f"rows {r} warps {warps} stages {stages}",
                          lambda st, *a, r=r, w=warps, s=stages: fused_mlp.rollout(
-                             st.params, stats, *a, block_rows=r, num_warps=w, num_stages=s)))
+                             st.params, st.normaliser, *a, block_rows=r, num_warps=w,
+                             num_stages=s)))
     reference = xla.rollout_ts_inf(*inputs)
     motion = jnp.max(jnp.abs(reference - obs))
     for name, rollout in settings:

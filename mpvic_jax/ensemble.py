@@ -306,9 +306,8 @@ class ProbabilisticEnsemble:
   def fused_rollout(self, state: EnsembleState, obs, stiffness, force, target, noise):
     """Trajectory sampling through the kernel (``fused`` only): ``fused_mlp.rollout`` with this
     state's parameters and normaliser; shapes as there ((H, B, n, 6) states after each step)."""
-    nz = state.normaliser
-    return fused_mlp.rollout(state.params, (nz.input_mean, nz.input_std, nz.target_mean,
-                                            nz.target_std), obs, stiffness, force, target, noise)
+    return fused_mlp.rollout(state.params, state.normaliser, obs, stiffness, force, target,
+                             noise)
 
   def predict(self, state: EnsembleState, x: jax.Array,
               per_member: bool = False) -> tuple[jax.Array, jax.Array]:

@@ -45,9 +45,13 @@ from jax.experimental.pallas import triton as pl_triton
 MIN_WIDTH, MAX_WIDTH = 16, 256  # Triton's dot: every block dimension a power of two >= 16
 
 
+def _next_power_of_two(n: int) -> int:
+  return 1 << (n - 1).bit_length()
+
+
 def padded_width(width: int) -> int:
   """The kernel's width for a layer of ``width`` features: the next power of two >= 16."""
-  return max(MIN_WIDTH, 1 << (width - 1).bit_length())
+  return max(MIN_WIDTH, _next_power_of_two(width))
 
 
 def check_hidden_sizes(hidden_sizes: tuple[int, ...], input_dim: int = 15,
@@ -139,7 +143,30 @@ def _member_weights(layers):
 # 64-row blocks from LARGE_ROWS rows (204 800 shared rows: 1.21 ms, XLA's 1.85 ms).
 SMALL_BLOCK_ROWS, LARGE_BLOCK_ROWS, LARGE_ROWS = 32, 64, 16384
 CHUNK, NUM_WARPS, NUM_STAGES = 64, 4, 3
-ROLLOUT_BLOCK_ROWS = 32
+
+
+def default_block_rows(rows: int) -> int:
+  """Rows per kernel instance for a call of ``rows`` rows a member (both kernels)."""
+  return LARGE_BLOCK_ROWS if rows >= LARGE_ROWS else SMALL_BLOCK_ROWS
+
+
+def _check_params_unmapped(params_batched, name: str) -> None:
+  if any(jax.tree.leaves(params_batched)):
+    raise NotImplementedError(f"fused_mlp.{name} maps over its row inputs only: vmap it with the "
+                              "parameters (and normaliser) unmapped (in_axes=None)")
+
+
+def _fold_rows(a: jax.Array, row_axis: int) -> jax.Array:
+  """A mapped (N, ...) array whose rows sit at ``row_axis`` of the unmapped shape -> that shape
+  with the N axis merged into the rows (robot-major: robot i's rows stay together)."""
+  a = jnp.moveaxis(a, 0, row_axis)
+  return a.reshape(*a.shape[:row_axis], -1, *a.shape[row_axis + 2:])
+
+
+def _unfold_rows(a: jax.Array, axis_size: int, row_axis: int) -> jax.Array:
+  """The inverse of ``_fold_rows``: the N axis split off the rows at ``row_axis``, back in front."""
+  a = a.reshape(*a.shape[:row_axis], axis_size, -1, *a.shape[row_axis + 1:])
+  return jnp.moveaxis(a, row_axis, 0)
 
 
 def available() -> bool:
@@ -160,23 +187,17 @@ def forward(params, x: jax.Array) -> jax.Array:
   Returns:
     (B, n, out) float32.
   """
-  rows = x.shape[1]
-  return apply(params, x, block_rows=LARGE_BLOCK_ROWS if rows >= LARGE_ROWS else SMALL_BLOCK_ROWS,
-               chunk=CHUNK, num_warps=NUM_WARPS, num_stages=NUM_STAGES,
+  return apply(params, x, block_rows=default_block_rows(x.shape[1]), chunk=CHUNK, num_warps=NUM_WARPS, num_stages=NUM_STAGES,
                interpret=jax.default_backend() != "gpu")  # not available(): tests patch that
 
 
 @forward.def_vmap
 def _forward_vmap(axis_size, in_batched, params, x):
   params_batched, x_batched = in_batched
-  if any(jax.tree.leaves(params_batched)):
-    raise NotImplementedError("fused_mlp.forward maps over inputs only: vmap it with the "
-                              "parameters unmapped (in_axes=None)")
+  _check_params_unmapped(params_batched, "forward")
   if not x_batched:
     x = jnp.broadcast_to(x, (axis_size, *x.shape))
-  _, groups, rows, width = x.shape
-  out = forward(params, jnp.swapaxes(x, 0, 1).reshape(groups, axis_size * rows, width))
-  return jnp.swapaxes(out.reshape(out.shape[0], axis_size, rows, out.shape[-1]), 0, 1), True
+  return _unfold_rows(forward(params, _fold_rows(x, 1)), axis_size, 1), True
 
 
 @functools.partial(jax.jit, static_argnames=("block_rows", "chunk", "num_warps", "num_stages",
@@ -264,60 +285,54 @@ def _rollout_rows(horizon: int, settings: tuple):
   rule that folds a mapped axis into the rows (as ``forward``'s)."""
 
   @jax.custom_batching.custom_vmap
-  def rollout_rows(params, stats, obs, inputs, noise):
+  def rollout_rows(params, normaliser, obs, inputs, noise):
     block_rows, num_warps, num_stages = settings
     if block_rows is None:
-      block_rows = LARGE_BLOCK_ROWS if obs.shape[1] >= LARGE_ROWS else ROLLOUT_BLOCK_ROWS
-    return _rollout_call(params, stats, obs, inputs, noise, horizon=horizon,
+      block_rows = default_block_rows(obs.shape[1])
+    return _rollout_call(params, normaliser, obs, inputs, noise, horizon=horizon,
                          block_rows=block_rows, num_warps=num_warps, num_stages=num_stages,
                          interpret=jax.default_backend() != "gpu")
 
   @rollout_rows.def_vmap
-  def _vmap(axis_size, in_batched, params, stats, obs, inputs, noise):
-    if any(jax.tree.leaves(in_batched[:2])):
-      raise NotImplementedError("fused_mlp.rollout maps over states and inputs only: vmap it "
-                                "with the parameters and normaliser unmapped (in_axes=None)")
+  def _vmap(axis_size, in_batched, params, normaliser, obs, inputs, noise):
+    _check_params_unmapped(in_batched[:2], "rollout")
     obs, inputs, noise = (a if batched else jnp.broadcast_to(a, (axis_size, *a.shape))
                           for a, batched in zip((obs, inputs, noise), in_batched[2:]))
-    _, b, rows, width = obs.shape
-    steps = inputs.shape[2]
-    fold = lambda a: jnp.transpose(a, (1, 2, 0, 3, 4)).reshape(b, steps, axis_size * rows, width)
-    out = rollout_rows(params, stats, jnp.swapaxes(obs, 0, 1).reshape(b, axis_size * rows, width),
-                       fold(inputs), fold(noise))
-    return jnp.transpose(out.reshape(b, steps, axis_size, rows, width), (2, 0, 1, 3, 4)), True
+    out = rollout_rows(params, normaliser, _fold_rows(obs, 1), _fold_rows(inputs, 2),
+                       _fold_rows(noise, 2))
+    return _unfold_rows(out, axis_size, 2), True
 
   return rollout_rows
 
 
-def _rollout_operands(params, stats):
+def _rollout_operands(params, normaliser):
   """Kernel operands: the hidden layers as ``prepare``'s; the last layer split into a mean head
   and a log-variance head of W columns; normaliser statistics (1, W) and the members' logvar
   bounds (B, 1, W), zero-padded (std padded with ones)."""
   layers = prepare(params)[:-1]
   kernel, bias = layers_of(params)[-1]
   p = params["params"]
-  d_in = layers_of(params)[0][0].shape[1]
-  width = padded_width(d_in)
+  width = layers[0][0].shape[1]  # the padded input width
   out_dim = kernel.shape[-1] // 2
   pad = lambda a, value=0.0: jnp.pad(a.astype(jnp.float32), [(0, 0)] * (a.ndim - 1) +
                                      [(0, width - a.shape[-1])], constant_values=value)
   for head in (slice(0, out_dim), slice(out_dim, 2 * out_dim)):
     layers.append((pad(kernel[..., head]).astype(jnp.bfloat16), pad(bias[..., head])[:, None, :]))
-  in_mean, in_std, out_mean, out_std = stats
-  vectors = [pad(in_mean[None]), pad(in_std[None], 1.0), pad(out_mean[None]),
-             pad(out_std[None], 1.0)]
+  nz = normaliser
+  vectors = [pad(nz.input_mean[None]), pad(nz.input_std[None], 1.0), pad(nz.target_mean[None]),
+             pad(nz.target_std[None], 1.0)]
   bounds = [pad(p["max_logvar"])[:, None, :], pad(p["min_logvar"])[:, None, :]]
   return layers, vectors, bounds
 
 
 @functools.partial(jax.jit, static_argnames=("horizon", "block_rows", "chunk", "num_warps",
                                              "num_stages", "interpret"))
-def _rollout_call(params, stats, obs, inputs, noise, horizon: int,
+def _rollout_call(params, normaliser, obs, inputs, noise, horizon: int,
                   block_rows: int = SMALL_BLOCK_ROWS, chunk: int = CHUNK,
                   num_warps: int = NUM_WARPS, num_stages: int = NUM_STAGES,
                   interpret: bool = False) -> jax.Array:
   """obs (B, n, W), inputs / noise (B, H_p, n, W) in the kernel's layout -> (B, H_p, n, W)."""
-  layers, vectors, bounds = _rollout_operands(params, stats)
+  layers, vectors, bounds = _rollout_operands(params, normaliser)
   b, n, width = obs.shape
   steps = inputs.shape[1]
   n_p = pl.cdiv(n, block_rows) * block_rows
@@ -343,7 +358,7 @@ def _rollout_call(params, stats, obs, inputs, noise, horizon: int,
   return out[:, :, :n]
 
 
-def rollout(params, stats, obs: jax.Array, stiffness: jax.Array, force: jax.Array,
+def rollout(params, normaliser, obs: jax.Array, stiffness: jax.Array, force: jax.Array,
             target: jax.Array, noise: jax.Array, block_rows: int | None = None,
             num_warps: int = NUM_WARPS, num_stages: int = NUM_STAGES) -> jax.Array:
   """Trajectory sampling (TS-inf) through the ensemble as one kernel: member b carries its own
@@ -352,30 +367,32 @@ def rollout(params, stats, obs: jax.Array, stiffness: jax.Array, force: jax.Arra
 
   Args:
     params: ``EnsembleMLP`` parameters (widths as ``check_hidden_sizes`` allows).
-    stats: normaliser (input_mean (15,), input_std (15,), target_mean (6,), target_std (6,)).
+    normaliser: ``ensemble.Normaliser`` (input_mean, input_std (15,); target_mean, target_std
+      (6,)).
     obs: (B, n, 6) starting state of member b's n particles (m, m/s).
     stiffness, force, target: (H, B, n, 3) per step (N/m, N, m; broadcastable to that shape).
     noise: (H, B, n, 6) standard normal draws ε.
-    block_rows, num_warps, num_stages: kernel settings (static; block_rows None: by row count,
-      ``ROLLOUT_BLOCK_ROWS``, or ``LARGE_BLOCK_ROWS`` from ``LARGE_ROWS`` rows a member).
+    block_rows, num_warps, num_stages: kernel settings (static; block_rows None:
+      ``default_block_rows`` of the rows a member).
   Returns:
     (H, B, n, 6) the state after each step; vmap folds mapped axes into the rows.
   """
   steps, b, n, _ = noise.shape
-  width = padded_width(STATE_DIM + 9)
-  if layers_of(params)[0][0].shape[1] != STATE_DIM + 9:
+  d_in = layers_of(params)[0][0].shape[1]
+  if d_in != STATE_DIM + 9:
     raise ValueError(f"fused_mlp.rollout needs the model input [s (6), K, f, s_r (3 each)]; the "
-                     f"model takes {layers_of(params)[0][0].shape[1]} features")
+                     f"model takes {d_in} features")
+  width = padded_width(d_in)
   shape = (steps, b, n, 3)
   inputs = jnp.concatenate([jnp.zeros((steps, b, n, STATE_DIM), jnp.float32)] + [
       jnp.broadcast_to(jnp.asarray(a, jnp.float32), shape) for a in (stiffness, force, target)],
       axis=-1)
-  steps_p = 1 << (steps - 1).bit_length()
+  steps_p = _next_power_of_two(steps)
   to_kernel = lambda a: jnp.pad(jnp.transpose(a, (1, 0, 2, 3)),
                                 ((0, 0), (0, steps_p - steps), (0, 0),
                                  (0, width - a.shape[-1])))
   obs = jnp.pad(jnp.asarray(obs, jnp.float32), ((0, 0), (0, 0), (0, width - STATE_DIM)))
   settings = (block_rows, num_warps, num_stages)
-  out = _rollout_rows(steps, settings)(params, tuple(stats), obs, to_kernel(inputs),
+  out = _rollout_rows(steps, settings)(params, normaliser, obs, to_kernel(inputs),
                                        to_kernel(jnp.asarray(noise, jnp.float32)))
   return jnp.transpose(out[:, :steps, :, :STATE_DIM], (1, 0, 2, 3))
