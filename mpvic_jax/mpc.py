@@ -309,6 +309,8 @@ class MPVICPlanner:
     these JAX devices, each planning its own share (``sharding.map_batch``; N divisible by their
     count; the arrays best already split so, ``sharding.split_batch``): the numbers of one
     device, and a 'bf16-fused' model's kernels run per device (XLA cannot partition them)."""
+    if devices is not None:  # before tracing the plan
+      sharding.check_divisible(obs.shape[0], len(devices), "robots (obs.shape[0])")
     keys = jax.random.split(key, obs.shape[0])
     plan_all = jax.vmap(self.plan, in_axes=(None, 0, 0, 0, 0, None, 0))
     if devices is not None:

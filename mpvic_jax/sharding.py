@@ -47,10 +47,15 @@ def resolve_devices(devices: int, batch: int, batch_name: str) -> list:
   if count > len(available):
     raise ValueError(f"devices={devices} but only {len(available)} "
                      f"{available[0].platform} device(s) are visible")
+  check_divisible(batch, count, batch_name)
+  return available[:count]
+
+
+def check_divisible(batch: int, count: int, batch_name: str) -> None:
+  """Raises ``ValueError`` unless ``batch`` (named ``batch_name``) splits over ``count`` devices."""
   if batch % count:
     raise ValueError(f"{batch_name}={batch} must be divisible by the {count} devices it is "
                      f"sharded over")
-  return available[:count]
 
 
 def _mesh(devices: list) -> jax.sharding.Mesh:

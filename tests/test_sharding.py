@@ -17,19 +17,21 @@ from mpvic_jax import evaluate, explore, sharding
 from conftest import TINY_EXPLORE
 
 
+def forced_devices_env(device_count):
+  return {**os.environ, "XLA_FLAGS": f"--xla_force_host_platform_device_count={device_count}"}
+
+
 def with_devices(module, args, device_count=4):
-  env = {**os.environ, "XLA_FLAGS": f"--xla_force_host_platform_device_count={device_count}"}
-  return subprocess.run([sys.executable, "-m", module, *args], env=env, capture_output=True,
-                        text=True, timeout=600)
+  return subprocess.run([sys.executable, "-m", module, *args], env=forced_devices_env(device_count),
+                        capture_output=True, text=True, timeout=600)
 
 
 def script_on_devices(path, text, device_count=4):
   """Runs the Python script ``text`` (written to ``path``) on ``device_count`` forced CPU devices;
   returns the JSON of its last output line."""
   path.write_text(text)
-  env = {**os.environ, "XLA_FLAGS": f"--xla_force_host_platform_device_count={device_count}"}
-  result = subprocess.run([sys.executable, str(path)], env=env, capture_output=True, text=True,
-                          timeout=600)
+  result = subprocess.run([sys.executable, str(path)], env=forced_devices_env(device_count),
+                          capture_output=True, text=True, timeout=600)
   assert result.returncode == 0, result.stderr[-2000:]
   return json.loads(result.stdout.strip().splitlines()[-1])
 
@@ -47,9 +49,8 @@ def on_two_hosts(module, args, log_dir):
     port = probe.getsockname()[1]
   procs = []
   for index in range(2):
-    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2",
-           "JAX_COORDINATOR_ADDRESS": f"localhost:{port}", "JAX_NUM_PROCESSES": "2",
-           "JAX_PROCESS_ID": str(index)}
+    env = {**forced_devices_env(2), "JAX_COORDINATOR_ADDRESS": f"localhost:{port}",
+           "JAX_NUM_PROCESSES": "2", "JAX_PROCESS_ID": str(index)}
     log = open(log_dir / f"process{index}.log", "w")  # files, not pipes: no blocked writer
     procs.append((subprocess.Popen([sys.executable, "-m", module, *args, "--distributed"],
                                    env=env, stdout=log, stderr=subprocess.STDOUT), log))
@@ -150,6 +151,11 @@ for propagation, cost, cost_params in (("ts_inf", mpc.tracking_cost, mpc.Trackin
     plans[name] = {"k": np.asarray(k).tolist(), "cost": np.asarray(info.best_cost).tolist(),
                    "spread": len(k.sharding.device_set)}
   out[propagation] = plans
+try:  # 6 robots do not split over 4 devices
+  planner.plan_batch(model, jax.tree.map(lambda a: a[:6], states), obs[:6], force[:6], target[:6],
+                     cost_params, jax.random.PRNGKey(2), devices=devices)
+except ValueError as err:
+  out["uneven"] = str(err)
 print(json.dumps(out))
 """
 
@@ -157,8 +163,11 @@ print(json.dumps(out))
 def test_planner_mapped_over_devices_equals_one_device(tmp_path):
   """plan_batch(devices=4 CPU devices) with 'bf16-fused' (the kernels interpreted): each device
   plans its 2 of 8 robots (shard_map), the result stays split over the 4, and the stiffness and
-  costs are one device's (the keys are split per robot first), for TS-inf and 'mean'."""
+  costs are one device's (the keys are split per robot first), for TS-inf and 'mean'; 6 robots
+  over the 4 devices are refused with a clear error."""
   out = script_on_devices(tmp_path / "plan.py", PLAN_ON_DEVICES)
+  assert out.pop("uneven") == "robots (obs.shape[0])=6 must be divisible by the 4 devices it is " \
+      "sharded over"
   for propagation, plans in out.items():
     assert plans["one"]["spread"] == 1 and plans["four"]["spread"] == 4, propagation
     np.testing.assert_allclose(plans["four"]["k"], plans["one"]["k"], rtol=1e-4, atol=1e-2)
