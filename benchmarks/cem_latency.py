@@ -13,7 +13,9 @@ chosen stiffness moves from full precision's (same states and keys) next to how 
 between two keys at full precision (sampling noise), and the relative change of sequence costs,
 for the simulation P = 20 planner and the exploration planner. ``--profile DIR`` traces the
 calls and prints the GPU's kernels and busy time per call, and the host's own activities (where a
-call's time goes while the GPU idles).
+call's time goes while the GPU idles). Each latency row also gives the host's share of a call
+(``dispatch ms``: until the call returns) and ``pipelined ms``, a call's time when plans are
+dispatched back to back (the device-bound rate; far below the median means the host limits).
 
 Prints a table, then one JSON line.
   python benchmarks/cem_latency.py                                   # CPU: N in {1, 64}
@@ -36,7 +38,7 @@ import numpy as np
 from mpvic_jax import analytic, cem, mpc
 from mpvic_jax._checks import require_writable_dir
 from mpvic_jax.benchmarking import (compile_timed, device_info, device_profile, matmul_rate,
-                                    print_table, time_calls)
+                                    print_table, time_calls, time_pipelined)
 from mpvic_jax.ensemble import (PRECISIONS, EnsembleConfig, ProbabilisticEnsemble,
                                 dataset_from_transitions)
 
@@ -77,6 +79,8 @@ def latency_row(name, config, precision, model_state, repeats, rate, profile_dir
   floor_s = flops / rate
   row = {"what": name, "precision": precision, "n": 1, "compile_s": compile_s,
          "median_ms": 1e3 * timing["median_s"], "p90_ms": 1e3 * timing["p90_s"],
+         "dispatch_ms": 1e3 * timing["dispatch_median_s"],
+         "pipelined_ms": 1e3 * time_pipelined(compiled, args, max(2, repeats // 2)),
          "plans_per_s": 1.0 / timing["median_s"], "gflop_per_plan": flops / 1e9,
          "floor_ms": 1e3 * floor_s, "x_floor": timing["median_s"] / floor_s}
   if profile_dir is not None:
@@ -193,7 +197,8 @@ def main():
   print(f"\nDevice: {info['device']} ({info['platform']}), jax {info['jax']}; model 5 x 3 x 256")
   print_table(rows, [("what", "what", "s"), ("precision", "precision", "s"), ("n", "N", "d"),
                      ("compile_s", "compile s", ".1f"), ("median_ms", "median ms", ".3f"),
-                     ("p90_ms", "p90 ms", ".3f"), ("plans_per_s", "plans/s", ",.0f"),
+                     ("p90_ms", "p90 ms", ".3f"), ("dispatch_ms", "dispatch ms", ".3f"),
+                     ("pipelined_ms", "pipelined ms", ".3f"), ("plans_per_s", "plans/s", ",.0f"),
                      ("gflop_per_plan", "GFLOP/plan", ".2f"), ("floor_ms", "floor ms", ".3f"),
                      ("x_floor", "x floor", ".2f")])
   for row in rows:

@@ -24,19 +24,39 @@ def compile_timed(fn: Callable, *args) -> tuple[Callable, float]:
 
 
 def time_calls(fn: Callable, args: Sequence, repeats: int, warmup: int = 1) -> dict:
-  """Calls ``fn(*args)`` ``warmup`` times untimed, then ``repeats`` times timed.
+  """Calls ``fn(*args)`` ``warmup`` times untimed, then ``repeats`` times timed, each call
+  waited for (``block_until_ready``) before the next.
 
-  Returns median, p90, min (s) and the list of times.
+  Returns median, p90, min (s), the list of times, and ``dispatch_median_s``: the median time
+  until ``fn`` returned (JAX dispatches asynchronously: the host's share of a call, argument
+  handling and kernel or graph launch, the rest waits on the device).
   """
   for _ in range(warmup):
     jax.block_until_ready(fn(*args))
-  times = []
+  times, dispatch = [], []
   for _ in range(repeats):
     start = time.perf_counter()
-    jax.block_until_ready(fn(*args))
+    out = fn(*args)
+    dispatch.append(time.perf_counter() - start)
+    jax.block_until_ready(out)
     times.append(time.perf_counter() - start)
+    del out
   return {"median_s": statistics.median(times), "p90_s": float(np.percentile(times, 90)),
-          "min_s": min(times), "times_s": times}
+          "min_s": min(times), "times_s": times, "dispatch_median_s": statistics.median(dispatch)}
+
+
+def time_pipelined(fn: Callable, args: Sequence, calls: int, repeats: int = 5) -> float:
+  """Seconds a call when ``calls`` independent calls of ``fn(*args)`` are dispatched back to
+  back and waited for once (median over ``repeats`` such batches, after one untimed): the
+  device-bound rate, as the host launches a call while the device runs the one before. Far
+  below ``time_calls``' median means a single call waits on its host."""
+  jax.block_until_ready(fn(*args))
+  per_call = []
+  for _ in range(repeats):
+    start = time.perf_counter()
+    jax.block_until_ready([fn(*args) for _ in range(calls)])
+    per_call.append((time.perf_counter() - start) / calls)
+  return statistics.median(per_call)
 
 
 def matmul_rate(precision: str = "highest", repeats: int = 10) -> dict:
