@@ -42,6 +42,9 @@ def check_bound_handling(bound_handling: str) -> None:
     raise ValueError(f"bound_handling={bound_handling!r} must be one of {BOUND_HANDLING}")
 
 
+_SQRT2 = math.sqrt(2.0)
+
+
 @dataclasses.dataclass(frozen=True)
 class CEMConfig:
   """Static CEM settings (validated on construction).
@@ -159,18 +162,27 @@ def shift(config: CEMConfig, state: CEMState) -> CEMState:
 
 def sample(config: CEMConfig, state: CEMState, key: jax.Array) -> jax.Array:
   """(population, H, A) sequences within the bounds."""
+  uniform = jax.random.uniform(key, (config.population, config.horizon, config.action_dim))
+  return sample_from_uniform(config, state, uniform)
+
+
+def sample_from_uniform(config: CEMConfig, state: CEMState, uniform: jax.Array) -> jax.Array:
+  """``sample`` given its random numbers: ``uniform`` (population, H, A) in [0, 1), mapped to
+  standard normals truncated to the sampling window by the inverse CDF (the same transform as
+  ``jax.random.truncated_normal``), so ``optimise`` draws every iteration's numbers at once."""
   lower, upper = _bounds(config)
   mean = jnp.clip(state.mean, lower, upper)
-  shape = (config.population, *mean.shape)
   if config.bound_handling == "cap":
     std = jnp.minimum(state.std, jnp.minimum(mean - lower, upper - mean) / 2.0)
-    unit = jax.random.truncated_normal(key, -2.0, 2.0, shape)
+    lo, hi = jnp.full_like(std, -2.0), jnp.full_like(std, 2.0)
   else:
     std = state.std
     safe = jnp.where(std > 0, std, 1.0)
     lo = jnp.where(std > 0, jnp.maximum(-2.0, (lower - mean) / safe), 0.0)
     hi = jnp.where(std > 0, jnp.minimum(2.0, (upper - mean) / safe), 0.0)
-    unit = jnp.where(std > 0, jax.random.truncated_normal(key, lo, hi, shape), 0.0)
+  cdf_lo, cdf_hi = jax.scipy.special.erf(lo / _SQRT2), jax.scipy.special.erf(hi / _SQRT2)
+  unit = _SQRT2 * jax.scipy.special.erfinv(cdf_lo + (cdf_hi - cdf_lo) * uniform)
+  unit = jnp.where(std > 0, jnp.clip(unit, lo, hi), 0.0)
   mask, values = _fixed_mask(config)
   return jnp.where(mask, values, jnp.clip(mean + std * unit, lower, upper))
 
@@ -199,11 +211,17 @@ def optimise(config: CEMConfig, state: CEMState, cost_fn: Callable[[jax.Array, j
   mask, values = _fixed_mask(config)
   lower, upper = _bounds(config)
   state = CEMState(jnp.where(mask, values, jnp.clip(state.mean, lower, upper)), state.std)
+  # Every iteration's random numbers in two draws, not two per iteration: on a GPU a draw can be
+  # a kernel of its own, and a single plan's launch time grows with its kernels (README, "Where
+  # the host time of a single plan goes").
+  key_sample, key_cost = jax.random.split(key)
+  uniforms = jax.random.uniform(
+      key_sample, (config.iterations, config.population, config.horizon, config.action_dim))
 
-  def iteration(carry, key):
+  def iteration(carry, inputs):
     state, best_cost, best_actions, nonfinite = carry
-    key_sample, key_cost = jax.random.split(key)
-    actions = sample(config, state, key_sample)
+    uniform, key_cost = inputs
+    actions = sample_from_uniform(config, state, uniform)
     costs = cost_fn(actions, key_cost)
     finite = jnp.isfinite(costs)
     costs = jnp.where(finite, costs, jnp.inf)
@@ -221,5 +239,6 @@ def optimise(config: CEMConfig, state: CEMState, cost_fn: Callable[[jax.Array, j
 
   carry = (state, jnp.asarray(jnp.inf, jnp.float32), state.mean, jnp.zeros((), jnp.int32))
   (state, best_cost, best_actions, nonfinite), elite_costs = jax.lax.scan(
-      iteration, carry, jax.random.split(key, config.iterations), unroll=config.unroll_loops)
+      iteration, carry, (uniforms, jax.random.split(key_cost, config.iterations)),
+      unroll=config.unroll_loops)
   return state, CEMInfo(nonfinite, best_cost, best_actions, elite_costs[-1], state.std)

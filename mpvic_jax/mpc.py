@@ -231,13 +231,13 @@ class MPVICPlanner:
   def _costs_ts_inf(self, model_params, obs, force, target, cost_params, actions, key):
     pop, p, b = actions.shape[0], self.config.particles, self.model.num_members
     h, n = self.config.cem.horizon, pop * p // b
-    key_assign, key_noise = jax.random.split(key)
     balanced = p % b == 0  # P/B particles of every member per sequence
     if balanced:  # particle j of every member follows sequence j // (P/B): no gather/scatter
-      candidate = None
+      candidate, key_noise = None, key  # no split: fewer random draws (kernels on a GPU)
       k = jnp.broadcast_to(jnp.swapaxes(jnp.repeat(actions, p // b, axis=0), 0, 1)[:, None],
                            (h, b, n, 3))
     else:
+      key_assign, key_noise = jax.random.split(key)
       candidate = jax.random.permutation(key_assign, pop * p).reshape(b, n) // p
       k = jnp.moveaxis(actions[candidate], 2, 0)  # (H, B, n, 3)
     noise = jax.random.normal(key_noise, (h, b, n, 6))

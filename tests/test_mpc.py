@@ -243,15 +243,21 @@ def test_planner_through_the_fused_kernel_matches_the_xla_path(propagation, monk
   obs, _, force, target = analytic.random_inputs(jax.random.PRNGKey(2), n)
   actions = cem.sample(plan_config.cem, cem.init(plan_config.cem), jax.random.PRNGKey(3))
   costs, plans = [], []
+  keys = [jax.random.PRNGKey(seed) for seed in (5, 6, 7, 8, 105)]
   for planner in planners:
     costs.append(np.asarray(jax.jit(planner.sequence_costs)(
         state, obs[0], force[0], target[0], cost_params, actions, jax.random.PRNGKey(4))))
     states = jax.tree.map(lambda a: jnp.stack([a] * n), planner.init())
-    plans.append(np.asarray(jax.jit(planner.plan_batch)(
-        state, states, obs, force, target, cost_params, jax.random.PRNGKey(5))[0]))
+    plan_batch = jax.jit(planner.plan_batch)
+    plans.append(np.stack([plan_batch(state, states, obs, force, target, cost_params, key)[0]
+                           for key in keys]))
   scale = np.max(np.abs(costs[0]))
   assert 0 < np.max(np.abs(costs[1] - costs[0])) < 0.02 * scale
-  assert np.all(np.isfinite(plans[1])) and np.mean(np.abs(plans[1] - plans[0])) < 0.02 * K_MAX
+  # Same keys: the plans differ only where bf16 rounding flips an elite of this small population;
+  # two keys differ by the sampling noise. The first well below the second.
+  same_keys = np.mean(np.abs(plans[1][:4] - plans[0][:4]))
+  other_keys = np.mean(np.abs(plans[0][1:] - plans[0][:4]))
+  assert np.all(np.isfinite(plans[1])) and same_keys < 0.25 * other_keys
 
 
 @pytest.mark.parametrize("make, match", [
