@@ -1,5 +1,7 @@
 """CEM optimiser: known minimisers of quadratics, bounds, non-finite costs, determinism, configs."""
 
+import math
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -98,6 +100,31 @@ def test_same_key_same_result_and_fixed_axes_held():
   np.testing.assert_array_equal(a[0].mean[:, 2], 1000.0)
   samples = cem.sample(config, cem.init(config), jax.random.PRNGKey(0))
   np.testing.assert_array_equal(samples[..., 2], 1000.0)
+
+
+def test_truncate_sampler_matches_the_truncated_normal_closed_form():
+  """The inverse-CDF sampler (``sample_from_uniform``) against the moments of a standard normal
+  truncated to [a, b]: mean (phi(a) - phi(b)) / Z, variance 1 + (a phi(a) - b phi(b)) / Z -
+  mean^2, Z = Phi(b) - Phi(a); windows [-2, 2] (mean inside the bounds), [0, 2] and [-2, 0]
+  (mean on the lower / upper bound)."""
+  phi = lambda x: math.exp(-x * x / 2) / math.sqrt(2 * math.pi)
+  cdf = lambda x: 0.5 * (1 + math.erf(x / math.sqrt(2)))
+
+  def moments(a, b):
+    z = cdf(b) - cdf(a)
+    mean = (phi(a) - phi(b)) / z
+    return mean, math.sqrt(1 + (a * phi(a) - b * phi(b)) / z - mean ** 2)
+
+  config = cem.CEMConfig(population=40_000, elites=8, horizon=1, lower=(0.0,) * 3,
+                         upper=(3000.0,) * 3)
+  mean, std = np.array([1500.0, 0.0, 3000.0]), 300.0
+  state = cem.CEMState(jnp.asarray(mean[None], jnp.float32), jnp.full((1, 3), std))
+  units = (np.asarray(cem.sample(config, state, jax.random.PRNGKey(0)))[:, 0] - mean) / std
+  for axis, (a, b) in enumerate([(-2.0, 2.0), (0.0, 2.0), (-2.0, 0.0)]):
+    expected_mean, expected_std = moments(a, b)
+    assert abs(np.mean(units[:, axis]) - expected_mean) < 0.015
+    assert abs(np.std(units[:, axis]) - expected_std) < 0.015
+    assert a <= units[:, axis].min() and units[:, axis].max() <= b
 
 
 def test_cap_sampler_collapses_at_a_bound_truncate_does_not():
