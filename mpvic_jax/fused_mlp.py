@@ -187,7 +187,8 @@ def forward(params, x: jax.Array) -> jax.Array:
   Returns:
     (B, n, out) float32.
   """
-  return apply(params, x, block_rows=default_block_rows(x.shape[1]), chunk=CHUNK, num_warps=NUM_WARPS, num_stages=NUM_STAGES,
+  return apply(params, x, block_rows=default_block_rows(x.shape[1]), chunk=CHUNK,
+               num_warps=NUM_WARPS, num_stages=NUM_STAGES,
                interpret=jax.default_backend() != "gpu")  # not available(): tests patch that
 
 
