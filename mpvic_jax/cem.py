@@ -187,6 +187,29 @@ def sample_from_uniform(config: CEMConfig, state: CEMState, uniform: jax.Array) 
   return jnp.where(mask, values, jnp.clip(mean + std * unit, lower, upper))
 
 
+# Up to this population the elites are found by ranks, above it by a sort (``elite_mask``).
+RANK_SELECTION_MAX_POPULATION = 1024
+
+
+def elite_mask(costs: jax.Array, elites: int) -> jax.Array:
+  """(population,) bool: which of ``costs`` (population,) are the ``elites`` lowest, ties going
+  to the lower index as ``jax.lax.top_k`` breaks them (so exactly ``elites`` are True).
+
+  Up to ``RANK_SELECTION_MAX_POPULATION`` by each cost's rank (how many costs sort before it: a
+  population² comparison that XLA fuses with its sum), above it by ``top_k``. On a GPU ``top_k``
+  of a few hundred costs is a sort kernel (~5 µs) and a copy of its own in every iteration, and
+  a single plan's launch time grows with its kernels (README, "Where the host time of a single
+  plan goes")."""
+  population = costs.shape[-1]
+  if population > RANK_SELECTION_MAX_POPULATION:
+    _, index = jax.lax.top_k(-costs, elites)
+    return jnp.zeros(population, bool).at[index].set(True)
+  index = jnp.arange(population)
+  before = (costs[None, :] < costs[:, None]) | (
+      (costs[None, :] == costs[:, None]) & (index[None, :] < index[:, None]))
+  return jnp.sum(before, axis=1) < elites
+
+
 class CEMInfo(NamedTuple):
   """Per-plan diagnostics (scalars unless stated)."""
   nonfinite_costs: jax.Array  # samples whose cost was not finite, summed over iterations
@@ -225,17 +248,23 @@ def optimise(config: CEMConfig, state: CEMState, cost_fn: Callable[[jax.Array, j
     costs = cost_fn(actions, key_cost)
     finite = jnp.isfinite(costs)
     costs = jnp.where(finite, costs, jnp.inf)
-    neg_elite_costs, elite_idx = jax.lax.top_k(-costs, config.elites)
-    elites = actions[elite_idx]
-    new_mean = config.alpha * state.mean + (1 - config.alpha) * jnp.mean(elites, axis=0)
+    is_elite = elite_mask(costs, config.elites)[:, None, None]
+    # One pass over the elites (one reduction on a GPU, not two), about the sampling mean so that
+    # E[d²] - E[d]² does not cancel: the samples lie within a few std of it.
+    offset = jnp.where(is_elite, actions - state.mean, 0.0)
+    shift = jnp.sum(offset, axis=0) / config.elites
+    elite_mean = state.mean + shift
+    elite_var = jnp.maximum(jnp.sum(offset ** 2, axis=0) / config.elites - shift ** 2, 0.0)
+    new_mean = config.alpha * state.mean + (1 - config.alpha) * elite_mean
     new_mean = jnp.where(mask, values, jnp.clip(new_mean, lower, upper))  # exact under rounding
-    new_var = config.alpha * state.std ** 2 + (1 - config.alpha) * jnp.var(elites, axis=0)
+    new_var = config.alpha * state.std ** 2 + (1 - config.alpha) * elite_var
     new_std = jnp.where(mask, 0.0, jnp.sqrt(new_var))
-    better = -neg_elite_costs[0] < best_cost
-    carry = (CEMState(new_mean, new_std), jnp.where(better, -neg_elite_costs[0], best_cost),
-             jnp.where(better, elites[0], best_actions),
+    cheapest = jnp.argmin(costs)
+    better = costs[cheapest] < best_cost
+    carry = (CEMState(new_mean, new_std), jnp.where(better, costs[cheapest], best_cost),
+             jnp.where(better, actions[cheapest], best_actions),
              nonfinite + jnp.sum(~finite).astype(jnp.int32))
-    return carry, -jnp.mean(neg_elite_costs)
+    return carry, jnp.sum(jnp.where(is_elite[:, 0, 0], costs, 0.0)) / config.elites
 
   carry = (state, jnp.asarray(jnp.inf, jnp.float32), state.mean, jnp.zeros((), jnp.int32))
   (state, best_cost, best_actions, nonfinite), elite_costs = jax.lax.scan(
