@@ -187,10 +187,13 @@ def dot_settings(precision: str):
 class EnsembleDense(nn.Module):
   """B independent dense layers: (B, n, in) -> (B, n, features) in one batched matmul.
 
-  ``hidden`` layers at 'bf16' return bfloat16 (accumulated in float32, rounded once): their
-  output only feeds the next bf16 matmul, and at exploration batch sizes the float32 round trip
-  of these activations through GPU memory costs more than the matmuls. Every other layer and
-  precision returns float32."""
+  ``hidden`` layers at 'bf16' return bfloat16 on accelerators (accumulated in float32, rounded
+  once): their output only feeds the next bf16 matmul, and at exploration batch sizes the
+  float32 round trip of these activations through GPU memory costs more than the matmuls. On
+  the CPU they return float32 (bias and SiLU in float32, rounded to bf16 by the next layer, as
+  ``fused_mlp``'s kernel does): XLA's CPU code for bf16 elementwise work is slow, and with it
+  a bf16 plan ran slower than float32 (README, "bf16 planning on the CPU"). Every other layer
+  and precision returns float32."""
   num_members: int
   features: int
   precision: str = "highest"
@@ -206,7 +209,7 @@ class EnsembleDense(nn.Module):
     out_dtype = jnp.float32
     if operand_dtype is not None:
       x, kernel = x.astype(operand_dtype), kernel.astype(operand_dtype)
-      if self.hidden:
+      if self.hidden and jax.default_backend() != "cpu":
         out_dtype, bias = operand_dtype, bias.astype(operand_dtype)
     y = jnp.einsum("bni,bio->bno", x, kernel, precision=precision,
                    preferred_element_type=out_dtype)

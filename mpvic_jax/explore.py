@@ -119,8 +119,8 @@ class ExploreConfig:
       model's forward pass as one Pallas kernel, ``fused_mlp``) 1.9x faster again (8 946 ->
       16 979 plans/s, H100) with the GPU main job's collection 9.8 -> 5.5 s at the same
       held-out errors, so 'bf16-fused' is the accelerator default (it needs hidden widths that
-      are powers of two in [16, 256]); the CPU default stays 'highest' (bf16 matmuls are slower
-      on the dev CPU, and the kernel is GPU-only).
+      are powers of two in [16, 256]); the CPU default stays 'highest' (the CPU main job collected
+      no faster planning in 'bf16', README "bf16 planning on the CPU"; the kernel is GPU-only).
     heldout_envs, heldout_steps: size of each held-out set (robots x steps).
     chunk_steps: env steps per jitted exploration call (progress granularity).
     seed: the one seed every random choice flows from.
