@@ -198,9 +198,16 @@ class EnsembleDense(nn.Module):
   features: int
   precision: str = "highest"
   hidden: bool = False
+  heads: int = 1
 
   @nn.compact
   def __call__(self, x):
+    """(B, n, in) -> (B, n, features); with ``heads`` > 1 a tuple of ``heads`` equal column
+    blocks (B, n, features / heads) of that output (one weight matrix all the same). On the
+    CPU each head is its own matmul: elementwise code on a column slice of a narrow output
+    (the log-variance half of [5, n, 12]) is not vectorised by XLA's CPU backend and took ~1 ms
+    a pass at planning size, against ~0.2 ms on a matmul's own output (README, "bf16 planning
+    on the CPU")."""
     init = nn.initializers.variance_scaling(1.0, "fan_in", "truncated_normal", in_axis=-2,
                                             out_axis=-1, batch_axis=(0,))
     kernel = self.param("kernel", init, (self.num_members, x.shape[-1], self.features))
@@ -211,9 +218,14 @@ class EnsembleDense(nn.Module):
       x, kernel = x.astype(operand_dtype), kernel.astype(operand_dtype)
       if self.hidden and jax.default_backend() != "cpu":
         out_dtype, bias = operand_dtype, bias.astype(operand_dtype)
-    y = jnp.einsum("bni,bio->bno", x, kernel, precision=precision,
-                   preferred_element_type=out_dtype)
-    return y + bias[:, None, :]
+    dense = lambda w, b: jnp.einsum("bni,bio->bno", x, w, precision=precision,
+                                    preferred_element_type=out_dtype) + b[:, None, :]
+    if self.heads == 1:
+      return dense(kernel, bias)
+    if jax.default_backend() != "cpu":
+      return tuple(jnp.split(dense(kernel, bias), self.heads, axis=-1))
+    return tuple(dense(w, b) for w, b in zip(jnp.split(kernel, self.heads, axis=-1),
+                                             jnp.split(bias, self.heads, axis=-1)))
 
 
 class EnsembleMLP(nn.Module):
@@ -227,20 +239,30 @@ class EnsembleMLP(nn.Module):
   def __call__(self, x):
     for width in self.hidden_sizes:
       x = nn.silu(EnsembleDense(self.num_members, width, self.precision, hidden=True)(x))
-    out = EnsembleDense(self.num_members, 2 * self.output_dim, self.precision)(x)
+    mean, raw_logvar = EnsembleDense(self.num_members, 2 * self.output_dim, self.precision,
+                                     heads=2)(x)
     shape = (self.num_members, self.output_dim)
-    return bounded_output(out, self.param("max_logvar", nn.initializers.constant(0.5), shape),
+    return bounded_output(mean, raw_logvar,
+                          self.param("max_logvar", nn.initializers.constant(0.5), shape),
                           self.param("min_logvar", nn.initializers.constant(-10.0), shape))
 
 
-def bounded_output(out: jax.Array, max_logvar: jax.Array,
+def softplus(x: jax.Array) -> jax.Array:
+  """log(1 + e^x) as max(x, 0) + log(1 + e^-|x|). Not log1p: XLA's CPU code for log1p (inside
+  flax's softplus) is scalar at the optimisation level ``mpvic_jax`` sets (``_xla_flags``), 5x
+  slower in the planner's log-variance bound. The two differ by under 6e-8 absolute (where
+  e^-|x| < 6e-8, 1 + e^-|x| rounds to 1); the gradient is the same sigmoid."""
+  return jnp.maximum(x, 0.0) + jnp.log(1.0 + jnp.exp(-jnp.abs(x)))
+
+
+def bounded_output(mean: jax.Array, raw_logvar: jax.Array, max_logvar: jax.Array,
                    min_logvar: jax.Array) -> tuple[jax.Array, jax.Array]:
-  """The last layer's output (B, n, 2 out) -> mean and log-variance (B, n, out), the
-  log-variance soft-bounded between the members' learnt limits (B, out) (PETS)."""
-  mean, raw_logvar = jnp.split(out, 2, axis=-1)
+  """The last layer's two halves, mean and raw log-variance (B, n, out) -> mean and
+  log-variance (B, n, out), the log-variance soft-bounded between the members' learnt limits
+  (B, out) (PETS)."""
   max_logvar, min_logvar = max_logvar[:, None, :], min_logvar[:, None, :]
-  logvar = max_logvar - nn.softplus(max_logvar - raw_logvar)
-  logvar = min_logvar + nn.softplus(logvar - min_logvar)
+  logvar = max_logvar - softplus(max_logvar - raw_logvar)
+  logvar = min_logvar + softplus(logvar - min_logvar)
   return mean, logvar
 
 
@@ -303,7 +325,8 @@ class ProbabilisticEnsemble:
     xn = (x - normaliser.input_mean) / normaliser.input_std
     if self.fused and not differentiable:
       p = params["params"]
-      return bounded_output(fused_mlp.forward(params, xn), p["max_logvar"], p["min_logvar"])
+      return bounded_output(*jnp.split(fused_mlp.forward(params, xn), 2, axis=-1),
+                            p["max_logvar"], p["min_logvar"])
     return self.network.apply(params, xn)
 
   def fused_rollout(self, state: EnsembleState, obs, stiffness, force, target, noise):

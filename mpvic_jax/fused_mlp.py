@@ -247,10 +247,6 @@ def apply(params, x: jax.Array, block_rows: int = SMALL_BLOCK_ROWS, chunk: int =
 STATE_DIM = 6  # model inputs are [s (6), K (3), f (3), s_r (3)]; outputs Δs (6) and its logvar
 
 
-def _softplus(x):
-  return jnp.maximum(x, 0.0) + jnp.log1p(jnp.exp(-jnp.abs(x)))
-
-
 def _rollout_kernel(num_hidden, chunk, horizon, obs_ref, inputs_ref, noise_ref, in_mean_ref,
                     in_std_ref, out_mean_ref, out_std_ref, max_logvar_ref, min_logvar_ref, *refs):
   """One block of rows (particles) of one member through ``horizon`` model steps.
@@ -259,6 +255,7 @@ def _rollout_kernel(num_hidden, chunk, horizon, obs_ref, inputs_ref, noise_ref, 
   stiffness, force and target in 6-14 (``inputs_ref``; 0-5 there are zero). obs (rows, W),
   inputs / noise / out (H_p, rows, W) float32; the last layer comes as two heads (mean and raw
   log-variance of Δs, each in columns 0-5 of W)."""
+  from mpvic_jax.ensemble import softplus  # pylint: disable=import-outside-toplevel (a cycle)
   out_ref = refs[-1]
   pairs = [(refs[2 * i], refs[2 * i + 1]) for i in range(num_hidden + 2)]
   layers = [[pair] for pair in pairs[:num_hidden]] + [pairs[num_hidden:]]
@@ -270,8 +267,8 @@ def _rollout_kernel(num_hidden, chunk, horizon, obs_ref, inputs_ref, noise_ref, 
   def step(t, state):
     x = jnp.where(is_state, state, inputs_ref[t])
     mean, raw_logvar = _mlp(((x - in_mean) / in_std).astype(jnp.bfloat16), layers, chunk)
-    logvar = max_logvar - _softplus(max_logvar - raw_logvar)  # ensemble.bounded_output
-    logvar = min_logvar + _softplus(logvar - min_logvar)
+    logvar = max_logvar - softplus(max_logvar - raw_logvar)  # ensemble.bounded_output
+    logvar = min_logvar + softplus(logvar - min_logvar)
     delta = mean * out_std + out_mean + jnp.exp(0.5 * logvar) * out_std * noise_ref[t]
     state = jnp.where(is_state, state + delta, 0.0)
     out_ref[t] = state

@@ -224,8 +224,14 @@ def test_exploration_planner_with_a_real_ensemble_runs_batched():
 def test_planner_through_the_fused_kernel_matches_the_xla_path(propagation, monkeypatch):
   """'bf16-fused' inside the batched planner (the kernel interpreted here, as compiled on a GPU:
   its batching rule under plan_batch's vmap, the CEM loops around it): sequence costs within
-  bf16 rounding of the XLA bf16 planner's, and the same plans to within a few N/m."""
+  bf16 rounding of the XLA bf16 planner's (on the CPU that path rounds as the kernel does, so
+  they may agree exactly), and the same plans to within a few N/m."""
   monkeypatch.setattr(fused_mlp, "available", lambda: True)
+  kernels = []  # names of the Pallas kernels traced: proof that the fused planner used them
+  pallas_call = fused_mlp.pl.pallas_call
+  monkeypatch.setattr(fused_mlp.pl, "pallas_call",
+                      lambda *a, **kw: kernels.append(kw["name"]) or pallas_call(*a, **kw))
+  jax.clear_caches()  # so that the kernels are traced here, not found in an earlier test's cache
   config = EnsembleConfig(num_members=3, hidden_sizes=(32, 32), matmul_precision="bf16")
   data = dataset_from_transitions(*analytic.noisy_transitions(jax.random.PRNGKey(1), 2000,
                                                                [1e-3] * 3 + [1e-2] * 3))
@@ -252,7 +258,9 @@ def test_planner_through_the_fused_kernel_matches_the_xla_path(propagation, monk
     plans.append(np.stack([plan_batch(state, states, obs, force, target, cost_params, key)[0]
                            for key in keys]))
   scale = np.max(np.abs(costs[0]))
-  assert 0 < np.max(np.abs(costs[1] - costs[0])) < 0.02 * scale
+  assert kernels and set(kernels) == {"ensemble_mlp_fused" if propagation == "mean"
+                                      else "ensemble_rollout_fused"}
+  assert np.max(np.abs(costs[1] - costs[0])) < 0.02 * scale
   # Same keys: the plans differ only where bf16 rounding flips an elite of this small population;
   # two keys differ by the sampling noise. The first well below the second.
   same_keys = np.mean(np.abs(plans[1][:4] - plans[0][:4]))
