@@ -238,13 +238,19 @@ class EnsembleMLP(nn.Module):
   @nn.compact
   def __call__(self, x):
     for width in self.hidden_sizes:
-      x = nn.silu(EnsembleDense(self.num_members, width, self.precision, hidden=True)(x))
+      x = silu(EnsembleDense(self.num_members, width, self.precision, hidden=True)(x))
     mean, raw_logvar = EnsembleDense(self.num_members, 2 * self.output_dim, self.precision,
                                      heads=2)(x)
     shape = (self.num_members, self.output_dim)
     return bounded_output(mean, raw_logvar,
                           self.param("max_logvar", nn.initializers.constant(0.5), shape),
                           self.param("min_logvar", nn.initializers.constant(-10.0), shape))
+
+
+def silu(x: jax.Array) -> jax.Array:
+  """x · sigmoid(x), written 0.5 x (1 + tanh(x / 2)) (the same function): XLA's CPU code for it
+  made float32 plans 8-11% faster than flax's ``nn.silu`` (README, "bf16 planning on the CPU")."""
+  return 0.5 * x * (1.0 + jnp.tanh(0.5 * x))
 
 
 def softplus(x: jax.Array) -> jax.Array:
