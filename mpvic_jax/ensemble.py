@@ -257,8 +257,9 @@ def softplus(x: jax.Array) -> jax.Array:
   """log(1 + e^x) as max(x, 0) + log(1 + e^-|x|). Not log1p: XLA's CPU code for log1p (inside
   flax's softplus) is scalar at the optimisation level ``mpvic_jax`` sets (``_xla_flags``), 5x
   slower in the planner's log-variance bound. The two differ by under 6e-8 absolute (where
-  e^-|x| < 6e-8, 1 + e^-|x| rounds to 1); the gradient is the same sigmoid."""
-  return jnp.maximum(x, 0.0) + jnp.log(1.0 + jnp.exp(-jnp.abs(x)))
+  e^-|x| < 6e-8, 1 + e^-|x| rounds to 1). max(x, 0) is written (x + |x|) / 2 (the same
+  numbers) so that autodiff's gradient is sigmoid(x) at x = 0 too (0.5, not max's 0)."""
+  return 0.5 * (x + jnp.abs(x)) + jnp.log(1.0 + jnp.exp(-jnp.abs(x)))
 
 
 def bounded_output(mean: jax.Array, raw_logvar: jax.Array, max_logvar: jax.Array,

@@ -12,7 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mpvic_jax import analytic, fused_mlp, mpc
+from mpvic_jax import analytic, ensemble, fused_mlp, mpc
 from mpvic_jax.analytic import ideal_impedance_step
 from mpvic_jax.ensemble import (Dataset, EnsembleConfig, ProbabilisticEnsemble,
                                 dataset_from_transitions, epistemic_variance, model_inputs,
@@ -374,3 +374,22 @@ def test_bad_data_rejected_before_compile():
       ensemble.fit(state, data, key)
   for program in ("_jit_prepare_fit", "_jit_fit_epoch"):  # nothing compiled
     assert getattr(ensemble, program)._cache_size() == 0
+
+
+def test_silu_and_softplus_match_their_closed_forms():
+  """``ensemble.silu`` (tanh form) and ``ensemble.softplus`` (log form, for XLA's CPU code)
+  against float64 x·sigmoid(x) and log(1 + e^x), values and gradients (sigmoid(x) for
+  softplus), from -100 to 100: within float32 rounding; absolutely, silu within 2e-6 (the tanh
+  form's tail near x = -16, where 1 + tanh(x/2) is below float32's spacing at 1: the spacing of
+  float32 at |x| = 16) and softplus within 6e-8 where it is tiny."""
+  x = np.concatenate([np.linspace(-100.0, 100.0, 4001), [-17.0, -1e-3, 0.0, 1e-3, 17.0]])
+  sigmoid = 1.0 / (1.0 + np.exp(-x))
+  silu, softplus = x * sigmoid, np.logaddexp(x, 0.0)
+  xs = jnp.asarray(x, jnp.float32)
+  np.testing.assert_allclose(np.asarray(ensemble.silu(xs)), silu, rtol=2e-6, atol=2e-6)
+  np.testing.assert_allclose(np.asarray(ensemble.softplus(xs)), softplus, rtol=2e-6, atol=6e-8)
+  grad = jax.vmap(jax.grad(ensemble.softplus))(xs)
+  np.testing.assert_allclose(np.asarray(grad), sigmoid, rtol=1e-5, atol=1e-7)
+  d_silu = jax.vmap(jax.grad(ensemble.silu))(xs)
+  np.testing.assert_allclose(np.asarray(d_silu), sigmoid * (1 + x * (1 - sigmoid)), rtol=1e-5,
+                             atol=2e-6)
