@@ -213,16 +213,17 @@ class EnsembleDense(nn.Module):
     kernel = self.param("kernel", init, (self.num_members, x.shape[-1], self.features))
     bias = self.param("bias", nn.initializers.zeros, (self.num_members, self.features))
     precision, operand_dtype = dot_settings(self.precision)
+    on_cpu = jax.default_backend() == "cpu"  # XLA's CPU code wants the two choices below
     out_dtype = jnp.float32
     if operand_dtype is not None:
       x, kernel = x.astype(operand_dtype), kernel.astype(operand_dtype)
-      if self.hidden and jax.default_backend() != "cpu":
+      if self.hidden and not on_cpu:
         out_dtype, bias = operand_dtype, bias.astype(operand_dtype)
     dense = lambda w, b: jnp.einsum("bni,bio->bno", x, w, precision=precision,
                                     preferred_element_type=out_dtype) + b[:, None, :]
     if self.heads == 1:
       return dense(kernel, bias)
-    if jax.default_backend() != "cpu":
+    if not on_cpu:
       return tuple(jnp.split(dense(kernel, bias), self.heads, axis=-1))
     return tuple(dense(w, b) for w, b in zip(jnp.split(kernel, self.heads, axis=-1),
                                              jnp.split(bias, self.heads, axis=-1)))
