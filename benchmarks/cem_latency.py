@@ -16,6 +16,8 @@ calls and prints the GPU's kernels and busy time per call, and the host's own ac
 call's time goes while the GPU idles). Each latency row also gives the host's share of a call
 (``dispatch ms``: until the call returns) and ``pipelined ms``, a call's time when plans are
 dispatched back to back (the device-bound rate; far below the median means the host limits).
+On a CPU each plan's particles are split over one JAX device per core (``--plan-devices auto``,
+``MPVICPlanner(particle_devices=...)``; ``--plan-devices 1``: one device and XLA's threads).
 
 Prints a table, then one JSON line.
   python benchmarks/cem_latency.py                                   # CPU: N in {1, 64}
@@ -28,6 +30,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import os
 
 import mpvic_jax  # noqa: F401  (XLA flags first)
 
@@ -35,7 +38,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mpvic_jax import analytic, cem, mpc
+from mpvic_jax import analytic, cem, mpc, sharding
 from mpvic_jax._checks import require_writable_dir
 from mpvic_jax.benchmarking import (compile_timed, device_info, device_profile, matmul_rate,
                                     print_table, time_calls, time_pipelined)
@@ -67,17 +70,20 @@ def random_situations(n, key):
   return obs, force, target
 
 
-def latency_row(name, config, precision, model_state, repeats, rate, profile_dir=None):
+def latency_row(name, config, precision, model_state, repeats, rate, devices,
+                profile_dir=None):
   ensemble = ProbabilisticEnsemble(EnsembleConfig(matmul_precision=precision))
-  planner = mpc.MPVICPlanner(ensemble, mpc.tracking_cost, config)
+  devices = devices if len(devices) > 1 and precision != "bf16-fused" else devices[:1]
+  planner = mpc.MPVICPlanner(ensemble, mpc.tracking_cost, config, particle_devices=devices)
   obs, force, target = random_situations(1, jax.random.PRNGKey(3))
-  args = jax.device_put((model_state, planner.init(), obs[0], force[0], target[0],
-                         mpc.TrackingCostParams(), jax.random.PRNGKey(4)))  # no per-call copies
+  args = sharding.replicate((model_state, planner.init(), obs[0], force[0], target[0],
+                             mpc.TrackingCostParams(), jax.random.PRNGKey(4)), devices)
   compiled, compile_s = compile_timed(planner.plan, *args)
   timing = time_calls(compiled, args, repeats)
   flops = planner.flops_per_plan(ensemble.config.forward_flops())
   floor_s = flops / rate
-  row = {"what": name, "precision": precision, "n": 1, "compile_s": compile_s,
+  row = {"what": name, "precision": precision, "n": 1, "devices": len(devices),
+         "compile_s": compile_s,
          "median_ms": 1e3 * timing["median_s"], "p90_ms": 1e3 * timing["p90_s"],
          "dispatch_ms": 1e3 * timing["dispatch_median_s"],
          "pipelined_ms": 1e3 * time_pipelined(compiled, args, max(2, repeats // 2)),
@@ -88,19 +94,22 @@ def latency_row(name, config, precision, model_state, repeats, rate, profile_dir
   return row
 
 
-def exploration_row(n, precision, model_state, repeats, rate, profile_dir=None):
+def exploration_row(n, precision, model_state, repeats, rate, devices, profile_dir=None):
   ensemble = ProbabilisticEnsemble(EnsembleConfig(matmul_precision=precision))
-  planner = mpc.MPVICPlanner(ensemble, mpc.exploration_cost, EXPLORATION)
+  devices = devices if len(devices) > 1 and precision != "bf16-fused" else devices[:1]
+  planner = mpc.MPVICPlanner(ensemble, mpc.exploration_cost, EXPLORATION,
+                             particle_devices=devices)
   obs, force, target = random_situations(n, jax.random.PRNGKey(5))
   states = jax.tree.map(lambda a: jnp.broadcast_to(a, (n, *a.shape)), planner.init())
   cost_params = mpc.ExplorationCostParams(output_scale=model_state.normaliser.target_std ** 2)
-  args = jax.device_put((model_state, states, obs, force, target, cost_params,
-                         jax.random.PRNGKey(6)))  # the cost's Python floats too: no per-call copies
+  args = sharding.replicate((model_state, states, obs, force, target, cost_params,
+                             jax.random.PRNGKey(6)), devices)  # the cost's floats too: no copies
   compiled, compile_s = compile_timed(planner.plan_batch, *args)
   timing = time_calls(compiled, args, repeats)
   flops = n * planner.flops_per_plan(ensemble.config.forward_flops())
   floor_s = flops / rate
   row = {"what": "exploration (mean, all members)", "precision": precision, "n": n,
+         "devices": len(devices),
          "compile_s": compile_s, "median_ms": 1e3 * timing["median_s"],
          "p90_ms": 1e3 * timing["p90_s"], "plans_per_s": n / timing["median_s"],
          "gflop_per_plan": flops / n / 1e9, "floor_ms": 1e3 * floor_s,
@@ -137,18 +146,41 @@ def precision_agreement(what, config, cost, cost_params, precision, model_state,
                                               np.maximum(np.abs(cost_full), 1e-12)))}
 
 
+def plan_devices(text):
+  """--plan-devices: 'auto', or a count as ``sharding.parse_devices`` reads it (0 = all)."""
+  try:
+    return text if text == "auto" else sharding.parse_devices(text, "--plan-devices")
+  except ValueError as err:
+    raise argparse.ArgumentTypeError(str(err)) from err
+
+
+def start_cpu_devices(plan_devices) -> None:
+  """Before JAX starts: one CPU device per core ('auto', 'all') or ``plan_devices`` of them,
+  unless the user forced a host device count in XLA_FLAGS."""
+  if plan_devices == 1 or "xla_force_host_platform_device_count" in os.environ.get(
+      "XLA_FLAGS", ""):
+    return
+  cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+  jax.config.update("jax_num_cpu_devices", plan_devices if plan_devices not in ("auto", 0)
+                    else cores)
+
+
 def main():
   parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-  on_cpu = jax.default_backend() == "cpu"
   parser.add_argument("--precision", nargs="+", default=["highest"],
                       choices=list(PRECISIONS),
                       help="matmul precisions ('bf16-fused': bf16 with the model's forward pass "
                            "as one Pallas kernel on GPUs, mpvic_jax.fused_mlp)")
   parser.add_argument("--batch-sizes", nargs="+", type=int,
-                      default=[1, 64] if on_cpu else [1, 64, 1024, 4096])
+                      help="robots of the exploration rows (default: CPU 1 64, else 1 64 1024 "
+                           "4096)")
   parser.add_argument("--presets", nargs="+", default=list(PRESET_FLAGS), choices=list(PRESET_FLAGS),
                       help="single-plan latency rows to time (default: all)")
-  parser.add_argument("--repeats", type=int, default=10 if on_cpu else 50)
+  parser.add_argument("--plan-devices", type=plan_devices, default="auto",
+                      help="devices each plan's particles are split over "
+                           "(MPVICPlanner(particle_devices=...)): a count or 'all'; 'auto': on "
+                           "a CPU one JAX device per core (all of them), elsewhere 1")
+  parser.add_argument("--repeats", type=int, help="timed calls a row (default: CPU 10, else 50)")
   parser.add_argument("--fit-epochs", type=int, default=3,
                       help="epochs of the model fit before timing (0: random model)")
   parser.add_argument("--profile", metavar="DIR",
@@ -158,6 +190,23 @@ def main():
   parser.add_argument("--no-agreement", action="store_true",
                       help="skip the reduced-vs-full precision stiffness comparison")
   args = parser.parse_args()
+  start_cpu_devices(args.plan_devices)
+  on_cpu = jax.default_backend() == "cpu"
+  args.batch_sizes = args.batch_sizes or ([1, 64] if on_cpu else [1, 64, 1024, 4096])
+  args.repeats = args.repeats or (10 if on_cpu else 50)
+  if args.plan_devices == "auto":
+    devices = jax.devices() if on_cpu else jax.devices()[:1]
+  else:
+    try:
+      devices = sharding.resolve_devices(args.plan_devices, 0, "")  # the planner checks its rows
+    except ValueError as err:
+      parser.error(str(err))
+  try:  # rows that do not split over the devices: refused before any fit or compile
+    for config in [PRESETS[PRESET_FLAGS[flag]] for flag in args.presets] + [EXPLORATION]:
+      mpc.MPVICPlanner(analytic.IdealImpedanceModel(num_members=5), mpc.tracking_cost, config,
+                       particle_devices=devices)
+  except ValueError as err:
+    parser.error(f"--plan-devices: {err}")
   if args.repeats < 1 or min(args.batch_sizes) < 1 or args.fit_epochs < 0:
     parser.error("--repeats and --batch-sizes must be >= 1, --fit-epochs >= 0")
   if args.profile:  # before any fit or compile: a bad path must not cost the whole run
@@ -177,11 +226,11 @@ def main():
     for flag in args.presets:
       name = PRESET_FLAGS[flag]
       rows.append(latency_row(name, PRESETS[name], precision, model_state, args.repeats, rate,
-                              args.profile))
+                              devices, args.profile))
       print(rows[-1], flush=True)
     for n in args.batch_sizes:
       rows.append(exploration_row(n, precision, model_state, max(3, args.repeats // 5), rate,
-                                  args.profile))
+                                  devices, args.profile))
       print(rows[-1], flush=True)
     if precision != "highest" and not args.no_agreement:
       exploration_params = mpc.ExplorationCostParams(
@@ -196,6 +245,7 @@ def main():
   info = device_info()
   print(f"\nDevice: {info['device']} ({info['platform']}), jax {info['jax']}; model 5 x 3 x 256")
   print_table(rows, [("what", "what", "s"), ("precision", "precision", "s"), ("n", "N", "d"),
+                     ("devices", "devices", "d"),
                      ("compile_s", "compile s", ".1f"), ("median_ms", "median ms", ".3f"),
                      ("p90_ms", "p90 ms", ".3f"), ("dispatch_ms", "dispatch ms", ".3f"),
                      ("pipelined_ms", "pipelined ms", ".3f"), ("plans_per_s", "plans/s", ",.0f"),

@@ -170,19 +170,49 @@ class PlanInfo(NamedTuple):
 
 
 class MPVICPlanner:
-  """Deep MPVIC: ``init() -> PlanState`` and ``plan(...) -> (K_t, PlanState, PlanInfo)``."""
+  """Deep MPVIC: ``init() -> PlanState`` and ``plan(...) -> (K_t, PlanState, PlanInfo)``.
+
+  ``particle_devices`` (optional): split every plan's rollouts over these JAX devices, the
+  TS-inf particles of each member ('ts_inf') or the sequences ('mean'), XLA partitioning the
+  rollout (GSPMD); the plan's numbers are one device's up to float rounding. Meant for one plan
+  on a multi-core CPU started with one JAX device per core (``jax.config.update(
+  "jax_num_cpu_devices", cores)`` before JAX starts): each core then rolls out its share on its
+  own, which beat XLA's threads of one device on the 2-core machine (README, CPU speed). The
+  rows split (population x particles / members, or the population) must divide evenly; not with
+  a 'bf16-fused' model (XLA cannot partition its kernel) nor with ``plan_batch(devices=...)``.
+  """
 
   def __init__(self, model, cost_fn: Callable[[Any, StepInfo], jax.Array],
-               config: PlannerConfig = PlannerConfig()):
+               config: PlannerConfig = PlannerConfig(), particle_devices: list | None = None):
     self.model, self.cost_fn, self.config = model, cost_fn, config
     b = model.num_members
+    total = config.cem.population * config.particles
     if config.propagation == "ts_inf" and config.particles % b:
-      total = config.cem.population * config.particles
       if total % b:
         raise ValueError(f"population x particles = {config.cem.population} x {config.particles}"
                          f" = {total} must be divisible by the model's {b} members for 'ts_inf'")
     if cost_fn is exploration_cost and config.propagation != "mean":
       raise ValueError("exploration_cost needs propagation='mean'")
+    self.particle_devices = list(particle_devices) if particle_devices else None
+    if self.particle_devices is not None and len(self.particle_devices) > 1:
+      if getattr(model, "fused", False):
+        raise ValueError("particle_devices: a 'bf16-fused' model's rollout kernel cannot be "
+                         "partitioned; use another precision or plan_batch(devices=...)")
+      if config.propagation == "ts_inf":
+        sharding.check_divisible(total // b, len(self.particle_devices),
+                                 "particles per member (population x particles / members)")
+      else:
+        sharding.check_divisible(config.cem.population, len(self.particle_devices),
+                                 "population")
+    else:
+      self.particle_devices = None
+
+  def _split(self, array: jax.Array, axis: int) -> jax.Array:
+    """``array`` split along ``axis`` over ``particle_devices`` (unchanged without them)."""
+    if self.particle_devices is None:
+      return array
+    return jax.lax.with_sharding_constraint(
+        array, sharding.axis_sharding(self.particle_devices, axis, array.ndim))
 
   def init(self) -> PlanState:
     return PlanState(cem.init(self.config.cem).mean)
@@ -223,7 +253,8 @@ class MPVICPlanner:
       info = StepInfo(state, next_state, k, force[h], target[h], epistemic, h)
       return (next_state, total + self.cost_fn(cost_params, info)), None
 
-    start = (jnp.broadcast_to(obs, (pop, 6)), jnp.zeros(pop))
+    actions = self._split(actions, 0)
+    start = (self._split(jnp.broadcast_to(obs, (pop, 6)), 0), jnp.zeros(pop))
     (_, total), _ = jax.lax.scan(step, start, jnp.arange(self.config.cem.horizon),
                                  unroll=self.config.cem.unroll_loops)
     return total
@@ -240,8 +271,8 @@ class MPVICPlanner:
       key_assign, key_noise = jax.random.split(key)
       candidate = jax.random.permutation(key_assign, pop * p).reshape(b, n) // p
       k = jnp.moveaxis(actions[candidate], 2, 0)  # (H, B, n, 3)
-    noise = jax.random.normal(key_noise, (h, b, n, 6))
-    start = jnp.broadcast_to(obs, (b, n, 6))
+    noise = self._split(jax.random.normal(key_noise, (h, b, n, 6)), 2)
+    start, k = self._split(jnp.broadcast_to(obs, (b, n, 6)), 1), self._split(k, 2)
     states = self.rollout_ts_inf(model_params, start, k, force[:, None, None],
                                  target[:, None, None], noise)
     before = jnp.concatenate([start[None], states[:-1]], axis=0)
@@ -310,6 +341,9 @@ class MPVICPlanner:
     count; the arrays best already split so, ``sharding.split_batch``): the numbers of one
     device, and a 'bf16-fused' model's kernels run per device (XLA cannot partition them)."""
     if devices is not None:  # before tracing the plan
+      if self.particle_devices is not None:
+        raise ValueError("plan_batch(devices=...) maps whole plans over devices; this planner "
+                         "already splits each plan over its particle_devices")
       sharding.check_divisible(obs.shape[0], len(devices), "robots (obs.shape[0])")
     keys = jax.random.split(key, obs.shape[0])
     plan_all = jax.vmap(self.plan, in_axes=(None, 0, 0, 0, 0, None, 0))

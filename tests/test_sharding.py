@@ -175,6 +175,76 @@ def test_planner_mapped_over_devices_equals_one_device(tmp_path):
     assert len({tuple(k) for k in plans["one"]["k"]}) == 8  # robots planned apart
 
 
+PLAN_SPLIT_OVER_DEVICES = """
+import json, jax, jax.numpy as jnp, numpy as np
+from mpvic_jax import analytic, cem, fused_mlp, mpc
+from mpvic_jax.ensemble import EnsembleConfig, ProbabilisticEnsemble
+devices = jax.devices()
+ensemble = ProbabilisticEnsemble(EnsembleConfig(num_members=3, hidden_sizes=(32, 32)))
+model = ensemble.init(jax.random.PRNGKey(0))
+obs, _, force, target = analytic.random_inputs(jax.random.PRNGKey(1), 2)
+out = {}
+for name, population, particles, propagation, cost, cost_params in (
+    ("ts_inf", 12, 3, "ts_inf", mpc.tracking_cost, mpc.TrackingCostParams()),
+    ("ts_inf_dealt", 12, 1, "ts_inf", mpc.tracking_cost, mpc.TrackingCostParams()),
+    ("mean", 12, 1, "mean", mpc.exploration_cost, mpc.ExplorationCostParams())):
+  config = mpc.PlannerConfig(cem=cem.CEMConfig(population=population, elites=4, iterations=2,
+                                               horizon=3), particles=particles,
+                             propagation=propagation)
+  out[name] = {}
+  for label, on in (("one", None), ("split", devices)):
+    planner = mpc.MPVICPlanner(ensemble, cost, config, particle_devices=on)
+    args = (model, planner.init(), obs[0], force[0], target[0], cost_params, jax.random.PRNGKey(2))
+    plan = jax.jit(planner.plan)
+    k, _, info = plan(*args)
+    text = plan.lower(*args).compile().as_text()
+    states = jax.tree.map(lambda a: jnp.stack([a] * 2), planner.init())
+    k_batch, _, _ = jax.jit(planner.plan_batch)(model, states, obs, force, target, cost_params,
+                                                jax.random.PRNGKey(3))
+    out[name][label] = {"k": np.asarray(k).tolist(), "cost": float(info.best_cost),
+                        "k_batch": np.asarray(k_batch).tolist(),
+                        "collectives": sum(text.count(c) for c in ("all-gather", "all-reduce"))}
+errors = []
+small = mpc.PlannerConfig(cem=cem.CEMConfig(population=15, elites=4, iterations=2, horizon=3),
+                          particles=1)  # 15 x 1 / 3 = 5 particles a member: not over 4 devices
+fused_mlp.available = lambda: True
+fused = ProbabilisticEnsemble(EnsembleConfig(num_members=3, hidden_sizes=(32, 32),
+                                             matmul_precision="bf16-fused"))
+for make in (lambda: mpc.MPVICPlanner(ensemble, mpc.tracking_cost, small, particle_devices=devices),
+             lambda: mpc.MPVICPlanner(fused, mpc.tracking_cost, config, particle_devices=devices),
+             lambda: mpc.MPVICPlanner(ensemble, mpc.tracking_cost, config, particle_devices=devices)
+             .plan_batch(model, None, obs, force, target, None, None, devices=devices)):
+  try:
+    make()
+  except ValueError as err:
+    errors.append(str(err))
+out["errors"] = errors
+print(json.dumps(out))
+"""
+
+
+def test_plan_split_over_devices_equals_one_device(tmp_path):
+  """MPVICPlanner(particle_devices=4 CPU devices): XLA partitions each plan's rollouts (the
+  compiled plan gathers across devices; one device's has no collective), and the stiffness and
+  best cost are one device's, for TS-inf with P/B particles of every member, with dealt
+  particles (P = 1) and for 'mean', alone and under plan_batch's vmap; rows that do not split
+  evenly, a 'bf16-fused' model and plan_batch(devices=...) are refused before any trace."""
+  out = script_on_devices(tmp_path / "split.py", PLAN_SPLIT_OVER_DEVICES)
+  assert out.pop("errors") == [
+      "particles per member (population x particles / members)=5 must be divisible by the 4 "
+      "devices it is sharded over",
+      "particle_devices: a 'bf16-fused' model's rollout kernel cannot be partitioned; use "
+      "another precision or plan_batch(devices=...)",
+      "plan_batch(devices=...) maps whole plans over devices; this planner already splits each "
+      "plan over its particle_devices"]
+  for name, plans in out.items():
+    assert plans["one"]["collectives"] == 0 and plans["split"]["collectives"] > 0, name
+    np.testing.assert_allclose(plans["split"]["k"], plans["one"]["k"], rtol=1e-4, atol=1e-2)
+    np.testing.assert_allclose(plans["split"]["cost"], plans["one"]["cost"], rtol=1e-4)
+    np.testing.assert_allclose(plans["split"]["k_batch"], plans["one"]["k_batch"], rtol=1e-4,
+                               atol=1e-2)
+
+
 def test_device_counts_that_do_not_fit_are_rejected(tmp_path, capsys):
   result = explore_with_devices(tmp_path / "three", "3")  # 4 robots over 3 devices
   assert result.returncode == 2 and "divisible" in result.stderr
