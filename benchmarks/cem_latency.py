@@ -30,7 +30,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import os
 
 import mpvic_jax  # noqa: F401  (XLA flags first)
 
@@ -154,17 +153,6 @@ def plan_devices(text):
     raise argparse.ArgumentTypeError(str(err)) from err
 
 
-def start_cpu_devices(plan_devices) -> None:
-  """Before JAX starts: one CPU device per core ('auto', 'all') or ``plan_devices`` of them,
-  unless the user forced a host device count in XLA_FLAGS."""
-  if plan_devices == 1 or "xla_force_host_platform_device_count" in os.environ.get(
-      "XLA_FLAGS", ""):
-    return
-  cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
-  jax.config.update("jax_num_cpu_devices", plan_devices if plan_devices not in ("auto", 0)
-                    else cores)
-
-
 def main():
   parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
   parser.add_argument("--precision", nargs="+", default=["highest"],
@@ -190,7 +178,8 @@ def main():
   parser.add_argument("--no-agreement", action="store_true",
                       help="skip the reduced-vs-full precision stiffness comparison")
   args = parser.parse_args()
-  start_cpu_devices(args.plan_devices)
+  if args.plan_devices != 1:  # before JAX starts: 'auto' and 0 ('all') one per core
+    sharding.start_cpu_devices(0 if args.plan_devices == "auto" else args.plan_devices)
   on_cpu = jax.default_backend() == "cpu"
   args.batch_sizes = args.batch_sizes or ([1, 64] if on_cpu else [1, 64, 1024, 4096])
   args.repeats = args.repeats or (10 if on_cpu else 50)

@@ -175,9 +175,8 @@ class MPVICPlanner:
   ``particle_devices`` (optional): split every plan's rollouts over these JAX devices, the
   TS-inf particles of each member ('ts_inf') or the sequences ('mean'), XLA partitioning the
   rollout (GSPMD); the plan's numbers are one device's up to float rounding. Meant for one plan
-  on a multi-core CPU started with one JAX device per core (``jax.config.update(
-  "jax_num_cpu_devices", cores)`` before JAX starts): each core then rolls out its share on its
-  own, which beat XLA's threads of one device on the 2-core machine (README, CPU speed). The
+  on a multi-core CPU started with one JAX device per core (``sharding.start_cpu_devices()``
+  before JAX starts): each core then rolls out its share on its own, which beat XLA's threads of one device on the 2-core machine (README, CPU speed). The
   rows split (population x particles / members, or the population) must divide evenly; not with
   a 'bf16-fused' model (XLA cannot partition its kernel) nor with ``plan_batch(devices=...)``.
   """

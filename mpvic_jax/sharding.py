@@ -58,6 +58,16 @@ def check_divisible(batch: int, count: int, batch_name: str) -> None:
                      f"sharded over")
 
 
+def start_cpu_devices(count: int = 0) -> None:
+  """Before JAX starts its backends: ``count`` JAX CPU devices (0: one per core this process may
+  run on), for ``MPVICPlanner(particle_devices=jax.devices())`` on a CPU. A no-op where XLA_FLAGS
+  already forces a host device count; JAX raises if its backends have started."""
+  if "xla_force_host_platform_device_count" in os.environ.get("XLA_FLAGS", ""):
+    return
+  cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+  jax.config.update("jax_num_cpu_devices", count or cores)
+
+
 def _mesh(devices: list) -> jax.sharding.Mesh:
   return jax.sharding.Mesh(np.asarray(devices), (AXIS,))
 

@@ -223,6 +223,25 @@ print(json.dumps(out))
 """
 
 
+def test_start_cpu_devices_sets_the_count_unless_xla_flags_force_one(tmp_path):
+  """start_cpu_devices(3) before JAX starts gives 3 CPU devices; 0 gives one per core this
+  process may use; a device count forced in XLA_FLAGS (here 4) wins."""
+  script = ("import json, os, sys, jax\nfrom mpvic_jax import sharding\n"
+            "sharding.start_cpu_devices(int(sys.argv[1]))\n"
+            "print(json.dumps([len(jax.devices()), len(os.sched_getaffinity(0))]))\n")
+  (tmp_path / "count.py").write_text(script)
+  plain = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+  counts = {}
+  for name, count, env in (("three", 3, plain), ("cores", 0, plain),
+                           ("forced", 3, forced_devices_env(4))):
+    result = subprocess.run([sys.executable, str(tmp_path / "count.py"), str(count)], env=env,
+                            capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stderr[-2000:]
+    counts[name] = json.loads(result.stdout.strip().splitlines()[-1])
+  assert counts["three"][0] == 3 and counts["forced"][0] == 4
+  assert counts["cores"][0] == counts["cores"][1]
+
+
 def test_plan_split_over_devices_equals_one_device(tmp_path):
   """MPVICPlanner(particle_devices=4 CPU devices): XLA partitions each plan's rollouts (the
   compiled plan gathers across devices; one device's has no collective), and the stiffness and
