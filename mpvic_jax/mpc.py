@@ -176,9 +176,10 @@ class MPVICPlanner:
   TS-inf particles of each member ('ts_inf') or the sequences ('mean'), XLA partitioning the
   rollout (GSPMD); the plan's numbers are one device's up to float rounding. Meant for one plan
   on a multi-core CPU started with one JAX device per core (``sharding.start_cpu_devices()``
-  before JAX starts): each core then rolls out its share on its own, which beat XLA's threads of one device on the 2-core machine (README, CPU speed). The
-  rows split (population x particles / members, or the population) must divide evenly; not with
-  a 'bf16-fused' model (XLA cannot partition its kernel) nor with ``plan_batch(devices=...)``.
+  before JAX starts): each core then rolls out its share on its own, which beat XLA's threads
+  of one device on the 2-core machine (README, CPU speed). The rows split (population x
+  particles / members, or the population) must divide evenly; not with a 'bf16-fused' model
+  (XLA cannot partition its kernel) nor with ``plan_batch(devices=...)``.
   """
 
   def __init__(self, model, cost_fn: Callable[[Any, StepInfo], jax.Array],
@@ -192,8 +193,9 @@ class MPVICPlanner:
                          f" = {total} must be divisible by the model's {b} members for 'ts_inf'")
     if cost_fn is exploration_cost and config.propagation != "mean":
       raise ValueError("exploration_cost needs propagation='mean'")
-    self.particle_devices = list(particle_devices) if particle_devices else None
-    if self.particle_devices is not None and len(self.particle_devices) > 1:
+    devices = list(particle_devices or [])
+    self.particle_devices = devices if len(devices) > 1 else None  # one device: nothing to split
+    if self.particle_devices is not None:
       if getattr(model, "fused", False):
         raise ValueError("particle_devices: a 'bf16-fused' model's rollout kernel cannot be "
                          "partitioned; use another precision or plan_batch(devices=...)")
@@ -203,8 +205,6 @@ class MPVICPlanner:
       else:
         sharding.check_divisible(config.cem.population, len(self.particle_devices),
                                  "population")
-    else:
-      self.particle_devices = None
 
   def _split(self, array: jax.Array, axis: int) -> jax.Array:
     """``array`` split along ``axis`` over ``particle_devices`` (unchanged without them)."""
