@@ -69,10 +69,16 @@ def random_situations(n, key):
   return obs, force, target
 
 
+def split_devices(devices, precision):
+  """The devices a plan at ``precision`` is split over: all of ``devices``, or the first alone
+  for 'bf16-fused' (XLA cannot partition its kernel)."""
+  return devices[:1] if precision == "bf16-fused" else devices
+
+
 def latency_row(name, config, precision, model_state, repeats, rate, devices,
                 profile_dir=None):
   ensemble = ProbabilisticEnsemble(EnsembleConfig(matmul_precision=precision))
-  devices = devices if len(devices) > 1 and precision != "bf16-fused" else devices[:1]
+  devices = split_devices(devices, precision)
   planner = mpc.MPVICPlanner(ensemble, mpc.tracking_cost, config, particle_devices=devices)
   obs, force, target = random_situations(1, jax.random.PRNGKey(3))
   args = sharding.replicate((model_state, planner.init(), obs[0], force[0], target[0],
@@ -95,7 +101,7 @@ def latency_row(name, config, precision, model_state, repeats, rate, devices,
 
 def exploration_row(n, precision, model_state, repeats, rate, devices, profile_dir=None):
   ensemble = ProbabilisticEnsemble(EnsembleConfig(matmul_precision=precision))
-  devices = devices if len(devices) > 1 and precision != "bf16-fused" else devices[:1]
+  devices = split_devices(devices, precision)
   planner = mpc.MPVICPlanner(ensemble, mpc.exploration_cost, EXPLORATION,
                              particle_devices=devices)
   obs, force, target = random_situations(n, jax.random.PRNGKey(5))
