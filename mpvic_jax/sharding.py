@@ -27,6 +27,8 @@ import os
 import jax
 import numpy as np
 
+from mpvic_jax._checks import require_nonnegative_int
+
 AXIS = "batch"
 
 
@@ -62,6 +64,7 @@ def start_cpu_devices(count: int = 0) -> None:
   """Before JAX starts its backends: ``count`` JAX CPU devices (0: one per core this process may
   run on), for ``MPVICPlanner(particle_devices=jax.devices())`` on a CPU. A no-op where XLA_FLAGS
   already forces a host device count; JAX raises if its backends have started."""
+  require_nonnegative_int("count", count)
   if "xla_force_host_platform_device_count" in os.environ.get("XLA_FLAGS", ""):
     return
   cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()

@@ -240,6 +240,8 @@ def test_start_cpu_devices_sets_the_count_unless_xla_flags_force_one(tmp_path):
     counts[name] = json.loads(result.stdout.strip().splitlines()[-1])
   assert counts["three"][0] == 3 and counts["forced"][0] == 4
   assert counts["cores"][0] == counts["cores"][1]
+  with pytest.raises(ValueError, match=r"count=-1 must be an integer >= 0"):
+    sharding.start_cpu_devices(-1)  # refused before JAX is touched (it has started here)
 
 
 def test_plan_split_over_devices_equals_one_device(tmp_path):
