@@ -206,8 +206,9 @@ class MPVICPlanner:
         sharding.check_divisible(config.cem.population, len(self.particle_devices),
                                  "population")
 
-  def _split(self, array: jax.Array, axis: int) -> jax.Array:
-    """``array`` split along ``axis`` over ``particle_devices`` (unchanged without them)."""
+  def _split(self, array: jax.Array, axis: int | None) -> jax.Array:
+    """``array`` split along ``axis`` over ``particle_devices``, or whole on each of them if
+    ``axis`` is None (unchanged without them)."""
     if self.particle_devices is None:
       return array
     return jax.lax.with_sharding_constraint(
@@ -234,16 +235,21 @@ class MPVICPlanner:
     """Costs (population,) of ``actions`` (population, H, 3) from state ``obs`` (6,);
     force / target (3,) held or (H, 3) per step."""
     force, target = self._horizon_inputs(force, target)
+    # Split rollouts: the sequences and their costs whole on every device, so that the CEM's
+    # sampling and refit run whole on each (left to itself XLA partitions the elite ranking too:
+    # ~7 small collectives an iteration, not one gather of the costs).
+    actions = self._split(actions, None)
     if self.config.propagation == "mean":
-      return self._costs_mean(model_params, obs, force, target, cost_params, actions)
-    return self._costs_ts_inf(model_params, obs, force, target, cost_params, actions, key)
+      costs = self._costs_mean(model_params, obs, force, target, cost_params, actions)
+    else:
+      costs = self._costs_ts_inf(model_params, obs, force, target, cost_params, actions, key)
+    return self._split(costs, None)
 
   def _costs_mean(self, model_params, obs, force, target, cost_params, actions):
     pop = actions.shape[0]
 
-    def step(carry, h):
-      state, total = carry
-      k = actions[:, h]
+    def step(carry, inputs):
+      (state, total), (k, h) = carry, inputs
       x = model_inputs(state, k, jnp.broadcast_to(force[h], (pop, 3)),
                        jnp.broadcast_to(target[h], (pop, 3)))
       means, _ = self.model.predict(model_params, x)  # (B, pop, 6)
@@ -252,10 +258,11 @@ class MPVICPlanner:
       info = StepInfo(state, next_state, k, force[h], target[h], epistemic, h)
       return (next_state, total + self.cost_fn(cost_params, info)), None
 
-    actions = self._split(actions, 0)
     start = (self._split(jnp.broadcast_to(obs, (pop, 6)), 0), jnp.zeros(pop))
-    (_, total), _ = jax.lax.scan(step, start, jnp.arange(self.config.cem.horizon),
-                                 unroll=self.config.cem.unroll_loops)
+    # the sequences split as the scan's per-step inputs: a split of the closed-over actions
+    # inside the step reached back into the CEM's refit (its ranking partitioned)
+    per_step = (self._split(jnp.swapaxes(actions, 0, 1), 1), jnp.arange(self.config.cem.horizon))
+    (_, total), _ = jax.lax.scan(step, start, per_step, unroll=self.config.cem.unroll_loops)
     return total
 
   def _costs_ts_inf(self, model_params, obs, force, target, cost_params, actions, key):
@@ -268,7 +275,8 @@ class MPVICPlanner:
                            (h, b, n, 3))
     else:
       key_assign, key_noise = jax.random.split(key)
-      candidate = jax.random.permutation(key_assign, pop * p).reshape(b, n) // p
+      candidate = self._split(  # whole: the costs' scatter below needs all of it
+          jax.random.permutation(key_assign, pop * p).reshape(b, n) // p, None)
       k = jnp.moveaxis(actions[candidate], 2, 0)  # (H, B, n, 3)
     noise = self._split(jax.random.normal(key_noise, (h, b, n, 6)), 2)
     start, k = self._split(jnp.broadcast_to(obs, (b, n, 6)), 1), self._split(k, 2)
@@ -282,6 +290,7 @@ class MPVICPlanner:
     total = jnp.sum(jax.vmap(step_cost)(before, states, k, force, target, jnp.arange(h)), axis=0)
     if balanced:
       return jnp.sum(total.reshape(b, pop, p // b), axis=(0, 2)) / p
+    total = self._split(total, None)  # one gather of the particles' costs, then a local scatter
     return jnp.zeros(pop).at[candidate.reshape(-1)].add(total.reshape(-1)) / p
 
   def rollout_ts_inf(self, model_params, obs, stiffness, force, target, noise):

@@ -87,11 +87,13 @@ def split_batch(tree, devices: list):
   return _place(tree, devices, jax.sharding.PartitionSpec(AXIS))
 
 
-def axis_sharding(devices: list, axis: int, ndim: int) -> jax.sharding.NamedSharding:
+def axis_sharding(devices: list, axis: int | None, ndim: int) -> jax.sharding.NamedSharding:
   """The sharding that splits ``axis`` of an ``ndim``-d array over ``devices`` (e.g. a
-  minibatch's rows, for ``jax.lax.with_sharding_constraint`` inside a jitted function)."""
+  minibatch's rows, for ``jax.lax.with_sharding_constraint`` inside a jitted function); ``axis``
+  None: the whole array on every device."""
   spec = [None] * ndim
-  spec[axis] = AXIS
+  if axis is not None:
+    spec[axis] = AXIS
   return jax.sharding.NamedSharding(_mesh(devices), jax.sharding.PartitionSpec(*spec))
 
 

@@ -176,10 +176,16 @@ def test_planner_mapped_over_devices_equals_one_device(tmp_path):
 
 
 PLAN_SPLIT_OVER_DEVICES = """
-import json, jax, jax.numpy as jnp, numpy as np
+import collections, json, re, jax, jax.numpy as jnp, numpy as np
 from mpvic_jax import analytic, cem, fused_mlp, mpc
 from mpvic_jax.ensemble import EnsembleConfig, ProbabilisticEnsemble
 devices = jax.devices()
+
+def collectives(lowered):  # {kind: count} of the compiled program's cross-device instructions
+  kinds = re.findall(r"= \\S+ (all-gather|all-reduce|all-to-all|collective-permute|reduce-scatter)"
+                     r"(?:-start)?\\(", lowered.compile().as_text())
+  return dict(collections.Counter(kinds))
+
 ensemble = ProbabilisticEnsemble(EnsembleConfig(num_members=3, hidden_sizes=(32, 32)))
 model = ensemble.init(jax.random.PRNGKey(0))
 obs, _, force, target = analytic.random_inputs(jax.random.PRNGKey(1), 2)
@@ -197,13 +203,13 @@ for name, population, particles, propagation, cost, cost_params in (
     args = (model, planner.init(), obs[0], force[0], target[0], cost_params, jax.random.PRNGKey(2))
     plan = jax.jit(planner.plan)
     k, _, info = plan(*args)
-    text = plan.lower(*args).compile().as_text()
     states = jax.tree.map(lambda a: jnp.stack([a] * 2), planner.init())
-    k_batch, _, _ = jax.jit(planner.plan_batch)(model, states, obs, force, target, cost_params,
-                                                jax.random.PRNGKey(3))
+    batch_args = (model, states, obs, force, target, cost_params, jax.random.PRNGKey(3))
+    k_batch, _, _ = jax.jit(planner.plan_batch)(*batch_args)
     out[name][label] = {"k": np.asarray(k).tolist(), "cost": float(info.best_cost),
                         "k_batch": np.asarray(k_batch).tolist(),
-                        "collectives": sum(text.count(c) for c in ("all-gather", "all-reduce"))}
+                        "collectives": [collectives(plan.lower(*args)),
+                                        collectives(jax.jit(planner.plan_batch).lower(*batch_args))]}
 errors = []
 small = mpc.PlannerConfig(cem=cem.CEMConfig(population=15, elites=4, iterations=2, horizon=3),
                           particles=1)  # 15 x 1 / 3 = 5 particles a member: not over 4 devices
@@ -259,7 +265,10 @@ def test_plan_split_over_devices_equals_one_device(tmp_path):
       "plan_batch(devices=...) maps whole plans over devices; this planner already splits each "
       "plan over its particle_devices"]
   for name, plans in out.items():
-    assert plans["one"]["collectives"] == 0 and plans["split"]["collectives"] > 0, name
+    # split: in each CEM iteration (a while loop's body) one gather, of the costs; no more (XLA
+    # left to itself also partitions the elite ranking: ~7 collectives an iteration)
+    assert plans["one"]["collectives"] == [{}, {}], name
+    assert plans["split"]["collectives"] == [{"all-gather": 1}] * 2, name
     np.testing.assert_allclose(plans["split"]["k"], plans["one"]["k"], rtol=1e-4, atol=1e-2)
     np.testing.assert_allclose(plans["split"]["cost"], plans["one"]["cost"], rtol=1e-4)
     np.testing.assert_allclose(plans["split"]["k_batch"], plans["one"]["k_batch"], rtol=1e-4,
