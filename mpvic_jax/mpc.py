@@ -8,8 +8,9 @@ Propagation (``PlannerConfig.propagation``):
   * ``'ts_inf'`` (PETS TS-inf): ``particles`` P rollouts per sequence, each bound to one ensemble
     member for the whole horizon, the next state sampled from that member's Gaussian; a sequence
     costs the mean over its particles. If B divides P each sequence gets P/B particles of every
-    member; otherwise (e.g. P = 1) particles are dealt to members by a random permutation, which
-    needs B to divide population x P. Each member evaluates only its own particles. The whole
+    member; otherwise (e.g. P = 1) the population x P particles are dealt to members in turn
+    (particle q of the B x n follows sequence q mod population), which needs B to divide
+    population x P. Each member evaluates only its own particles. The whole
     horizon is rolled out first (``rollout_ts_inf``: one kernel with a 'bf16-fused' ensemble on
     a GPU), then every step is costed.
   * ``'mean'``: one rollout per sequence on the mean of the members' predictions; every member
@@ -269,16 +270,14 @@ class MPVICPlanner:
     pop, p, b = actions.shape[0], self.config.particles, self.model.num_members
     h, n = self.config.cem.horizon, pop * p // b
     balanced = p % b == 0  # P/B particles of every member per sequence
-    if balanced:  # particle j of every member follows sequence j // (P/B): no gather/scatter
-      candidate, key_noise = None, key  # no split: fewer random draws (kernels on a GPU)
+    if balanced:  # particle j of every member follows sequence j // (P/B)
       k = jnp.broadcast_to(jnp.swapaxes(jnp.repeat(actions, p // b, axis=0), 0, 1)[:, None],
                            (h, b, n, 3))
-    else:
-      key_assign, key_noise = jax.random.split(key)
-      candidate = self._split(  # whole: the costs' scatter below needs all of it
-          jax.random.permutation(key_assign, pop * p).reshape(b, n) // p, None)
-      k = jnp.moveaxis(actions[candidate], 2, 0)  # (H, B, n, 3)
-    noise = self._split(jax.random.normal(key_noise, (h, b, n, 6)), 2)
+    else:  # particle q = b n + j (member b's j-th) follows sequence q mod pop. The sequences are
+      # iid samples, so dealing them in turn binds them to members as a random deal (PETS)
+      # would, without its sort, gather and scatter (a tenth of a P = 1 plan on the CPU).
+      k = jnp.moveaxis(jnp.tile(actions, (p, 1, 1)).reshape(b, n, h, 3), 2, 0)  # (H, B, n, 3)
+    noise = self._split(jax.random.normal(key, (h, b, n, 6)), 2)
     start, k = self._split(jnp.broadcast_to(obs, (b, n, 6)), 1), self._split(k, 2)
     states = self.rollout_ts_inf(model_params, start, k, force[:, None, None],
                                  target[:, None, None], noise)
@@ -290,8 +289,7 @@ class MPVICPlanner:
     total = jnp.sum(jax.vmap(step_cost)(before, states, k, force, target, jnp.arange(h)), axis=0)
     if balanced:
       return jnp.sum(total.reshape(b, pop, p // b), axis=(0, 2)) / p
-    total = self._split(total, None)  # one gather of the particles' costs, then a local scatter
-    return jnp.zeros(pop).at[candidate.reshape(-1)].add(total.reshape(-1)) / p
+    return jnp.sum(total.reshape(p, pop), axis=0) / p
 
   def rollout_ts_inf(self, model_params, obs, stiffness, force, target, noise):
     """TS-inf propagation: member b carries its particles obs[b] (B, n, 6) for H steps, the next

@@ -101,19 +101,20 @@ def test_deviation_from_target_raises_stiffness(closed_loops):
 
 def test_ts_inf_particles_and_mean_propagation_agree_on_a_deterministic_model():
   """Particle bookkeeping vs a second implementation: with zero model noise and identical
-  members, every particle of a sequence follows the same path, so TS-inf (balanced P = 10,
-  randomly dealt P = 1) and mean propagation give identical sequence costs."""
+  members, every particle of a sequence follows the same path, so TS-inf (balanced P = 10, dealt
+  in turn P = 1 and P = 3) and mean propagation give identical sequence costs."""
   model = analytic.IdealImpedanceModel(num_members=5)
   actions = cem.sample(cem.CEMConfig(), cem.init(cem.CEMConfig()), jax.random.PRNGKey(0))
   args = (None, jnp.array([0.02, -0.01, 0.0, 0.1, 0.0, -0.1]), jnp.array([5.0, -3.0, 1.0]),
           jnp.array([0.0, 0.05, 0.0]), mpc.TrackingCostParams(), actions, jax.random.PRNGKey(1))
   costs = {}
-  for propagation, particles in (("mean", 1), ("ts_inf", 10), ("ts_inf", 1)):
+  for propagation, particles in (("mean", 1), ("ts_inf", 10), ("ts_inf", 1), ("ts_inf", 3)):
     planner = mpc.MPVICPlanner(model, mpc.tracking_cost,
                                mpc.PlannerConfig(particles=particles, propagation=propagation))
     costs[(propagation, particles)] = np.asarray(jax.jit(planner.sequence_costs)(*args))
   np.testing.assert_allclose(costs[("ts_inf", 10)], costs[("mean", 1)], rtol=1e-5)
   np.testing.assert_allclose(costs[("ts_inf", 1)], costs[("mean", 1)], rtol=1e-5)
+  np.testing.assert_allclose(costs[("ts_inf", 3)], costs[("mean", 1)], rtol=1e-5)
 
 
 class NaNAboveModel(analytic.IdealImpedanceModel):
