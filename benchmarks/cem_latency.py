@@ -8,7 +8,7 @@ landscape is a real one. For each matmul precision (``--precision``):
   * throughput (plans/s) of ``plan_batch`` for the exploration planner (simulation preset, mean
     propagation over all members, epistemic cost) for N robots (``--batch-sizes``).
 The floor of each row is its model FLOPs divided by the fastest matmul rate measured on the same
-device in the same run at that precision. For reduced precisions it also reports how far the
+device in the same run at that precision (measured before and after the rows; the faster counts). For reduced precisions it also reports how far the
 chosen stiffness moves from full precision's (same states and keys) next to how far it moves
 between two keys at full precision (sampling noise), and the relative change of sequence costs,
 for the simulation P = 20 planner and the exploration planner. ``--profile DIR`` traces the
@@ -40,7 +40,7 @@ import numpy as np
 from mpvic_jax import analytic, cem, mpc, sharding
 from mpvic_jax._checks import require_writable_dir
 from mpvic_jax.benchmarking import (compile_timed, device_info, device_profile, matmul_rate,
-                                    print_table, time_calls, time_pipelined)
+                                    print_table, remeasure_floor, time_calls, time_pipelined)
 from mpvic_jax.ensemble import (PRECISIONS, EnsembleConfig, ProbabilisticEnsemble,
                                 dataset_from_transitions)
 
@@ -237,6 +237,7 @@ def main():
         agreement.append(precision_agreement(what, config, cost, params, precision, model_state))
         print(agreement[-1], flush=True)
 
+  remeasure_floor(rows, rates, "floor_ms")
   info = device_info()
   print(f"\nDevice: {info['device']} ({info['platform']}), jax {info['jax']}; model 5 x 3 x 256")
   print_table(rows, [("what", "what", "s"), ("precision", "precision", "s"), ("n", "N", "d"),

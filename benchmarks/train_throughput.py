@@ -5,8 +5,8 @@ For each data size n (transitions; 10% held out as ``fit`` does) it compiles one
 times ``--repeats`` epochs (median, ``block_until_ready`` inside). One epoch = every member takes
 floor(0.9 n / batch) minibatches of ``batch`` rows from its bootstrap resample. Its FLOPs are
 3x the forward pass (forward + backward) of every member's rows; the floor is those FLOPs divided
-by the fastest matmul rate measured on the same device in the same run
-(``mpvic_jax.benchmarking.matmul_rate``). ``--fit`` also times a full ``fit`` to early stop on
+by the fastest matmul rate measured on the same device in the same run, before and after the
+rows (``mpvic_jax.benchmarking.matmul_rate``, ``remeasure_floor``). ``--fit`` also times a full ``fit`` to early stop on
 100 000 transitions of the ideal-impedance system with noise. ``--devices 1 2 4 8`` also times the
 epoch data-parallel over that many devices (each minibatch's rows split over them, gradients
 summed by XLA; ``ProbabilisticEnsemble(batch_devices=...)``) against one device's, which is
@@ -31,7 +31,7 @@ import jax
 from mpvic_jax import analytic, sharding
 from mpvic_jax._checks import require_writable_dir
 from mpvic_jax.benchmarking import (compile_timed, device_info, device_profile, matmul_rate,
-                                    print_table, time_calls)
+                                    print_table, remeasure_floor, time_calls)
 from mpvic_jax.ensemble import (EnsembleConfig, Normaliser, ProbabilisticEnsemble,
                                 dataset_from_transitions)
 
@@ -139,6 +139,7 @@ def main():
       fits.append({"precision": precision, **bench_fit(config, 100_000)})
       print(fits[-1], flush=True)
 
+  remeasure_floor(rows, rates, "floor_s")
   info = device_info()
   print(f"\nDevice: {info['device']} ({info['platform']}), jax {info['jax']}; model "
         f"{EnsembleConfig.num_members} x {EnsembleConfig.hidden_sizes}, batch {args.batch_size}")

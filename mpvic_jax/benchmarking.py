@@ -91,6 +91,27 @@ def matmul_rate(precision: str = "highest", repeats: int = 10) -> dict:
   return best
 
 
+def remeasure_floor(rows: list[dict], rates: dict, floor_key: str) -> None:
+  """Measures each precision's matmul rate (``rates``: precision -> ``matmul_rate`` result) again
+  after the ``rows`` and keeps the faster of the two measurements for the floor, rescaling
+  ``floor_key`` and ``x_floor`` of the rows of that precision in place: the floor is the fastest
+  matmul measured in the run, so a first measurement disturbed by other work on the machine
+  cannot make the rows look closer to it than they are. Each rate gets ``measured_flops_per_s``
+  (both measurements)."""
+  for precision, first in rates.items():
+    again = matmul_rate(precision)
+    best = max(first, again, key=lambda rate: rate["flops_per_s"])
+    rates[precision] = {**best, "measured_flops_per_s": [first["flops_per_s"],
+                                                         again["flops_per_s"]]}
+    scale = first["flops_per_s"] / best["flops_per_s"]
+    for row in rows:
+      if row["precision"] == precision:
+        row[floor_key] *= scale
+        row["x_floor"] /= scale
+    print(f"matmul floor rate [{precision}] measured again: {again['flops_per_s'] / 1e12:.3f} "
+          f"TFLOP/s; the floor uses {best['flops_per_s'] / 1e12:.3f}", flush=True)
+
+
 def device_info() -> dict:
   device = jax.devices()[0]
   return {"device": device.device_kind, "platform": jax.default_backend(),
