@@ -8,8 +8,9 @@ landscape is a real one. For each matmul precision (``--precision``):
   * throughput (plans/s) of ``plan_batch`` for the exploration planner (simulation preset, mean
     propagation over all members, epistemic cost) for N robots (``--batch-sizes``).
 The floor of each row is its model FLOPs divided by the fastest matmul rate measured on the same
-device in the same run at that precision (measured before and after the rows; the faster counts). For reduced precisions it also reports how far the
-chosen stiffness moves from full precision's (same states and keys) next to how far it moves
+device in the same run at that precision (measured before and after the rows; the faster
+counts). For reduced precisions it also reports how far the chosen stiffness moves from full
+precision's (same states and keys) next to how far it moves
 between two keys at full precision (sampling noise), and the relative change of sequence costs,
 for the simulation P = 20 planner and the exploration planner. ``--profile DIR`` traces the
 calls and prints the GPU's kernels and busy time per call, and the host's own activities (where a

@@ -6,11 +6,12 @@ times ``--repeats`` epochs (median, ``block_until_ready`` inside). One epoch = e
 floor(0.9 n / batch) minibatches of ``batch`` rows from its bootstrap resample. Its FLOPs are
 3x the forward pass (forward + backward) of every member's rows; the floor is those FLOPs divided
 by the fastest matmul rate measured on the same device in the same run, before and after the
-rows (``mpvic_jax.benchmarking.matmul_rate``, ``remeasure_floor``). ``--fit`` also times a full ``fit`` to early stop on
-100 000 transitions of the ideal-impedance system with noise. ``--devices 1 2 4 8`` also times the
-epoch data-parallel over that many devices (each minibatch's rows split over them, gradients
-summed by XLA; ``ProbabilisticEnsemble(batch_devices=...)``) against one device's, which is
-what every device runs when the model is fitted replicated (the main job's default).
+rows (``mpvic_jax.benchmarking.matmul_rate``, ``remeasure_floor``). ``--fit`` also times a full
+``fit`` to early stop on 100 000 transitions of the ideal-impedance system with noise.
+``--devices 1 2 4 8`` also times the epoch data-parallel over that many devices (each
+minibatch's rows split over them, gradients summed by XLA;
+``ProbabilisticEnsemble(batch_devices=...)``) against one device's, which is what every device
+runs when the model is fitted replicated (the main job's default).
 
 Prints a table, then one JSON line.
   python benchmarks/train_throughput.py                      # 10k, 100k, 1M; default model

@@ -8,11 +8,11 @@ Propagation (``PlannerConfig.propagation``):
   * ``'ts_inf'`` (PETS TS-inf): ``particles`` P rollouts per sequence, each bound to one ensemble
     member for the whole horizon, the next state sampled from that member's Gaussian; a sequence
     costs the mean over its particles. If B divides P each sequence gets P/B particles of every
-    member; otherwise (e.g. P = 1) the population x P particles are dealt to members in turn
-    (particle q of the B x n follows sequence q mod population), which needs B to divide
-    population x P. Each member evaluates only its own particles. The whole
-    horizon is rolled out first (``rollout_ts_inf``: one kernel with a 'bf16-fused' ensemble on
-    a GPU), then every step is costed.
+    member; otherwise (e.g. P = 1) the population x P particles are dealt to the members in
+    turn (member q // n holds particle q, which follows sequence q mod population; n =
+    population x P / B, so B must divide population x P). Each member evaluates only its own
+    particles. The whole horizon is rolled out first (``rollout_ts_inf``: one kernel with a
+    'bf16-fused' ensemble on a GPU), then every step is costed.
   * ``'mean'``: one rollout per sequence on the mean of the members' predictions; every member
     evaluates every sequence, so the step also yields the ensemble's epistemic variance (eq. (6)),
     which the exploration cost maximises (Algorithm 1).
@@ -275,7 +275,8 @@ class MPVICPlanner:
                            (h, b, n, 3))
     else:  # particle q = b n + j (member b's j-th) follows sequence q mod pop. The sequences are
       # iid samples, so dealing them in turn binds them to members as a random deal (PETS)
-      # would, without its sort, gather and scatter (a tenth of a P = 1 plan on the CPU).
+      # would, without its sort, gather and scatter (138 of the 400 XLA thunks of a P = 1 plan
+      # split over two CPU devices).
       k = jnp.moveaxis(jnp.tile(actions, (p, 1, 1)).reshape(b, n, h, 3), 2, 0)  # (H, B, n, 3)
     noise = self._split(jax.random.normal(key, (h, b, n, 6)), 2)
     start, k = self._split(jnp.broadcast_to(obs, (b, n, 6)), 1), self._split(k, 2)

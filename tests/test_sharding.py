@@ -205,11 +205,12 @@ for name, population, particles, propagation, cost, cost_params in (
     k, _, info = plan(*args)
     states = jax.tree.map(lambda a: jnp.stack([a] * 2), planner.init())
     batch_args = (model, states, obs, force, target, cost_params, jax.random.PRNGKey(3))
-    k_batch, _, _ = jax.jit(planner.plan_batch)(*batch_args)
+    batch_plan = jax.jit(planner.plan_batch)
+    k_batch, _, _ = batch_plan(*batch_args)
     out[name][label] = {"k": np.asarray(k).tolist(), "cost": float(info.best_cost),
                         "k_batch": np.asarray(k_batch).tolist(),
                         "collectives": [collectives(plan.lower(*args)),
-                                        collectives(jax.jit(planner.plan_batch).lower(*batch_args))]}
+                                        collectives(batch_plan.lower(*batch_args))]}
 errors = []
 small = mpc.PlannerConfig(cem=cem.CEMConfig(population=15, elites=4, iterations=2, horizon=3),
                           particles=1)  # 15 x 1 / 3 = 5 particles a member: not over 4 devices
