@@ -8,17 +8,17 @@ landscape is a real one. For each matmul precision (``--precision``):
   * throughput (plans/s) of ``plan_batch`` for the exploration planner (simulation preset, mean
     propagation over all members, epistemic cost) for N robots (``--batch-sizes``).
 The floor of each row is its model FLOPs divided by the fastest matmul rate measured on the same
-device in the same run at that precision (measured before and after the rows; the faster
-counts). For reduced precisions it also reports how far the chosen stiffness moves from full
-precision's (same states and keys) next to how far it moves
-between two keys at full precision (sampling noise), and the relative change of sequence costs,
-for the simulation P = 20 planner and the exploration planner. ``--profile DIR`` traces the
-calls and prints the GPU's kernels and busy time per call, and the host's own activities (where a
-call's time goes while the GPU idles). Each latency row also gives the host's share of a call
-(``dispatch ms``: until the call returns) and ``pipelined ms``, a call's time when plans are
-dispatched back to back (the device-bound rate; far below the median means the host limits).
-On a CPU each plan's particles are split over one JAX device per core (``--plan-devices auto``,
-``MPVICPlanner(particle_devices=...)``; ``--plan-devices 1``: one device and XLA's threads).
+device in the same run at that precision (measured before and after the rows; the faster counts).
+For reduced precisions it also reports how far the chosen stiffness moves from full precision's
+(same states and keys) next to how far it moves between two keys at full precision (sampling noise),
+and the relative change of sequence costs, for the simulation P = 20 planner and the exploration
+planner. ``--profile DIR`` traces the calls and prints the GPU's kernels and busy time per call, and
+the host's own activities (where a call's time goes while the GPU idles). Each latency row also
+gives the host's share of a call (``dispatch ms``: until the call returns) and ``pipelined ms``, a
+call's time when plans are dispatched back to back (the device-bound rate; far below the median
+means the host limits). On a CPU each plan's particles are split over one JAX device per core
+(``--plan-devices auto``, ``MPVICPlanner(particle_devices=...)``; ``--plan-devices 1``: one device
+and XLA's threads).
 
 Prints a table, then one JSON line.
   python benchmarks/cem_latency.py                                   # CPU: N in {1, 64}
