@@ -278,7 +278,7 @@ class MPVICPlanner:
       # would, without its sort, gather and scatter (138 of the 400 XLA thunks of a P = 1 plan
       # split over two CPU devices).
       k = jnp.moveaxis(jnp.tile(actions, (p, 1, 1)).reshape(b, n, h, 3), 2, 0)  # (H, B, n, 3)
-    noise = self._split(jax.random.normal(key, (h, b, n, 6)), 2)
+    noise = self._split(cem.standard_normal(key, (h, b, n, 6)), 2)
     start, k = self._split(jnp.broadcast_to(obs, (b, n, 6)), 1), self._split(k, 2)
     states = self.rollout_ts_inf(model_params, start, k, force[:, None, None],
                                  target[:, None, None], noise)

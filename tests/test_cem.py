@@ -171,6 +171,35 @@ def test_truncate_sampler_matches_the_truncated_normal_closed_form():
     assert a <= units[:, axis].min() and units[:, axis].max() <= b
 
 
+def test_erfinv_against_a_float64_reference():
+  """``cem.erfinv`` on a grid of float32 x in (-1, 1) (dense up to 1 - 6e-8, where the tail
+  polynomial holds) against erf's float64 inverse by Newton's method on ``math.erf``: relative
+  error below 1e-6 everywhere (XLA's own ``jax.scipy.special.erfinv`` reaches 5.8e-6 there)."""
+  x = np.concatenate([np.linspace(-0.99999994, 0.99999994, 200_001, dtype=np.float32),
+                      np.float32(1) - np.logspace(-7.2, -1, 2_000).astype(np.float32)])
+  x = x[np.abs(x) < 1]
+  got = np.asarray(jax.jit(cem.erfinv)(x), np.float64)
+  erf = np.vectorize(math.erf)
+  z = got.copy()
+  for _ in range(3):  # Newton on erf(z) = x in float64 from the float32 answer
+    z -= (erf(z) - x.astype(np.float64)) / (2 / math.sqrt(math.pi) * np.exp(-z * z))
+  assert np.all(np.isfinite(got))
+  assert np.max(np.abs(got - z) / np.maximum(np.abs(z), 1e-30)) < 1e-6
+
+
+def test_standard_normal_moments_quantiles_and_jax_agreement():
+  """200 000 draws: mean 0, variance 1, the 1%/50%/99% quantiles of N(0, 1) (-2.3263, 0, 2.3263),
+  the same draws for the same key, and within float rounding of ``jax.random.normal`` (same
+  uniforms, same transform)."""
+  key = jax.random.PRNGKey(7)
+  draws = np.asarray(cem.standard_normal(key, (200_000,)))
+  assert abs(draws.mean()) < 0.01 and abs(draws.std() - 1) < 0.01
+  np.testing.assert_allclose(np.quantile(draws, [0.01, 0.5, 0.99]), [-2.3263, 0.0, 2.3263],
+                             atol=0.03)
+  np.testing.assert_array_equal(draws, np.asarray(cem.standard_normal(key, (200_000,))))
+  np.testing.assert_allclose(draws, np.asarray(jax.random.normal(key, (200_000,))), atol=1e-4)
+
+
 def test_cap_sampler_collapses_at_a_bound_truncate_does_not():
   """Why 'truncate' is CEMConfig's default: PETS's cap leaves no spread once the mean sits on K_min."""
   at_bound = lambda config: cem.CEMState(jnp.zeros((2, 3)), cem.init(config).std)
