@@ -65,8 +65,9 @@ def erfinv(x: jax.Array) -> jax.Array:
 
   XLA's polynomials, but with w = -log((1 - x)(1 + x)) where XLA takes -log1p(-x²): both
   factors are exact near |x| = 1, so the tails are more accurate (largest relative error 2.6e-7
-  against a float64 reference, XLA's 5.8e-6), and inside a fused loop at XLA's CPU optimisation
-  level 2 (what ``mpvic_jax`` sets) it ran ~6x faster (42 against 267 us for 19 200 values).
+  against a float64 reference, XLA's 5.8e-6), and it avoids log1p, whose XLA CPU code is scalar
+  at the optimisation level ``mpvic_jax`` sets (as for ``ensemble.softplus``): ~6x faster in a
+  fused loop (42 against 267 us for 19 200 values on one core).
   """
   w = -jnp.log((1.0 - x) * (1.0 + x))
   central = _horner(_ERFINV_CENTRAL, w - 2.5)
