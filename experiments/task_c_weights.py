@@ -4,7 +4,7 @@ For one model directory, runs task c (10 trials, the evaluation defaults: simula
 the CPU's or GPU's particles, the 'cap' sampler) for each setting ALPHA_R,Q_LINEAR,RAMP_S
 (compliance weight α_R, the Q growth q_linear in 1/m, and the target path's duration in s); the
 cost weights are traced, so settings with the same path share one compiled program. Prints one
-JSON line per setting (the README's table under task c).
+JSON line per setting (the table under task c in docs/tasks.md).
 
   python experiments/task_c_weights.py runs/sample_efficiency_100k/seed0/curiosity \\
       0.1,0,1 0.01,0,1 0.01,100,1 0.001,0,1 0.01,0,0.5 0.001,0,0.5

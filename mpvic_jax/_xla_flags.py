@@ -1,8 +1,9 @@
 """XLA flags that mpvic_jax sets before JAX starts its backends.
 
 Batched MJX on XLA's CPU backend is pathologically slow at the default LLVM optimisation level
-(O3): a vmapped Panda step ran ~25x faster at level 2 (see README, "CPU speed"). We therefore add
-``--xla_backend_optimization_level=2`` to ``XLA_FLAGS`` unless the user already chose a level.
+(O3): a vmapped Panda step ran ~25x faster at level 2 (see docs/speed.md, "CPU speed"). We
+therefore add ``--xla_backend_optimization_level=2`` to ``XLA_FLAGS`` unless the user already
+chose a level.
 Set ``MPVIC_KEEP_XLA_FLAGS=1`` to leave ``XLA_FLAGS`` untouched.
 """
 

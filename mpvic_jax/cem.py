@@ -16,7 +16,7 @@ distribution stays one-sided but alive at a bound. Both keep every sample within
 The task planner (``evaluate.TASK_BOUND_HANDLING``) uses 'cap' all the same: its warm start
 (``shift``) enters every new horizon step at the middle of the bounds, so a step collapsed on
 K_min is gone from the plan after H plans, and measured on tasks a-e 'cap' lets K settle lower at
-rest while it still rises with force (README, "Why K stays up at rest").
+rest while it still rises with force (docs/tasks.md, "Why K stays up at rest").
 
 Warm start (``shift``): the next plan starts from the previous mean shifted by one step, the last
 step filled with the middle of the bounds, and the initial variance (PETS).
@@ -235,8 +235,8 @@ def elite_mask(costs: jax.Array, elites: int) -> jax.Array:
   Up to ``RANK_SELECTION_MAX_POPULATION`` by each cost's rank (how many costs sort before it: a
   population² comparison that XLA fuses with its sum), above it by ``top_k``. On a GPU ``top_k``
   of a few hundred costs is a sort kernel (~5 µs) and a copy of its own in every iteration, and
-  a single plan's launch time grows with its kernels (README, "Where the host time of a single
-  plan goes")."""
+  a single plan's launch time grows with its kernels (docs/speed.md, "Where the host time of
+  a single plan goes")."""
   population = costs.shape[-1]
   if population > RANK_SELECTION_MAX_POPULATION:
     _, index = jax.lax.top_k(-costs, elites)
@@ -272,8 +272,8 @@ def optimise(config: CEMConfig, state: CEMState, cost_fn: Callable[[jax.Array, j
   lower, upper = _bounds(config)
   state = CEMState(jnp.where(mask, values, jnp.clip(state.mean, lower, upper)), state.std)
   # Every iteration's random numbers in two draws, not two per iteration: on a GPU a draw can be
-  # a kernel of its own, and a single plan's launch time grows with its kernels (README, "Where
-  # the host time of a single plan goes").
+  # a kernel of its own, and a single plan's launch time grows with its kernels (docs/speed.md,
+  # "Where the host time of a single plan goes").
   key_sample, key_cost = jax.random.split(key)
   uniforms = jax.random.uniform(
       key_sample, (config.iterations, config.population, config.horizon, config.action_dim))

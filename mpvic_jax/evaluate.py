@@ -64,7 +64,7 @@ class EvaluateConfig:
     duration: episode length, s (``tasks.TaskConfig.duration``).
     bound_handling: the CEM sampler at the stiffness bounds, PETS's 'cap' (default for the
       tasks, ``TASK_BOUND_HANDLING``) or 'truncate' (``cem.CEMConfig``'s default); 'cap' lets K
-      settle lower at rest with no task worse by more than its trial spread (README, "Why K
+      settle lower at rest with no task worse by more than its trial spread (docs/tasks.md, "Why K
       stays up at rest").
   """
   trials: int = 20

@@ -115,12 +115,12 @@ class ExploreConfig:
     planning_precision: matmul precision of the curiosity planner's model evaluations
       (``ensemble.PRECISIONS``); fitting and held-out scoring stay at full precision. 'bf16'
       planned 4x faster than 'highest' on an H100 at 4 096 robots with the chosen K within
-      sampling noise of float32's (README, "bf16 hidden activations"), and 'bf16-fused' (the
+      sampling noise of float32's (docs/speed.md, "bf16 hidden activations"), and 'bf16-fused' (the
       model's forward pass as one Pallas kernel, ``fused_mlp``) 1.9x faster again (8 946 ->
       16 979 plans/s, H100) with the GPU main job's collection 9.8 -> 5.5 s at the same
       held-out errors, so 'bf16-fused' is the accelerator default (it needs hidden widths that
       are powers of two in [16, 256]); the CPU default stays 'highest' (the CPU main job collected
-      no faster planning in 'bf16', README "bf16 planning on the CPU"; the kernel is GPU-only).
+      no faster planning in 'bf16', docs/speed.md "bf16 planning on the CPU"; the kernel is GPU-only).
     heldout_envs, heldout_steps: size of each held-out set (robots x steps).
     chunk_steps: env steps per jitted exploration call (progress granularity).
     seed: the one seed every random choice flows from.

@@ -7,7 +7,7 @@ iterations x 5 horizon steps of 800 rows per member), so a plan is ~560 kernels 
 (``benchmarks/cem_latency.py --profile``), and at exploration batch sizes those bias + SiLU
 kernels' round trips through GPU memory cost as much as the matmuls. Here one kernel takes a
 block of ``block_rows`` rows of one member through every layer with the activations kept in
-registers. Measured on one H100 (README, "The fused forward kernel"): batched exploration
+registers. Measured on one H100 (docs/speed.md, "The fused forward kernel"): batched exploration
 planning 1.9x faster (16 979 vs 8 946 plans/s at 4 096 robots); a single plan no faster (a pass
 at planning size is ~23 µs either way: one block's stream of its member's weights).
 
@@ -30,7 +30,7 @@ block of one member's particles keeps its states in registers and loops over the
 normalise [s, K, f, s_r], the MLP as above (the last layer as a mean head and a log-variance
 head), the log-variance bounds, s' = s + μ + σ ε with ε drawn beforehand. A simulation-preset
 plan is then 10 kernel launches for the model instead of 50 passes and the small kernels between
-them (README, "The fused rollout kernel").
+them (docs/speed.md, "The fused rollout kernel").
 """
 
 from __future__ import annotations
