@@ -59,7 +59,10 @@ def bench_epoch(config, n, repeats, rate, devices, profile_dir=None):
   steps = len(train.inputs) // config.batch_size
   rows_per_epoch = steps * config.batch_size  # per member
   flops = 3 * config.forward_flops() * rows_per_epoch
-  floor_s = flops / (rate * len(devices))  # every device at the measured matmul rate
+  # Every accelerator at the measured matmul rate; a host's CPU devices share its cores, whose
+  # rate the one-device matmul already measures (with every thread).
+  parallel = 1 if devices[0].platform == "cpu" else len(devices)
+  floor_s = flops / (rate * parallel)
   row = {"n": n, "devices": len(devices), "train_rows": len(train.inputs), "steps": steps, "compile_s": compile_s,
          "epoch_s": timing["median_s"], "epoch_p90_s": timing["p90_s"],
          "samples_per_s": rows_per_epoch / timing["median_s"],
