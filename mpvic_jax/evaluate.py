@@ -376,10 +376,7 @@ def parse_args(argv):
 
 
 def main(argv=None) -> int:
-  argv = sys.argv[1:] if argv is None else argv
-  if "--distributed" in argv:  # before parse_args: its defaults start JAX's backends
-    sharding.initialize_distributed()
-  args = parse_args(argv)
+  args = sharding.parse_cli_args(parse_args, argv)
   enable_compilation_cache()
   try:
     config = EvaluateConfig(trials=args.trials, cem_preset=args.cem_preset,

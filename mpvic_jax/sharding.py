@@ -23,6 +23,7 @@ collective: every process calls it), and only the primary process writes files.
 from __future__ import annotations
 
 import os
+import sys
 
 import jax
 import numpy as np
@@ -125,6 +126,16 @@ def initialize_distributed() -> None:
   count, index = os.environ.get("JAX_NUM_PROCESSES"), os.environ.get("JAX_PROCESS_ID")
   jax.distributed.initialize(num_processes=None if count is None else int(count),
                              process_id=None if index is None else int(index))
+
+
+def parse_cli_args(parse_args, argv: list[str] | None = None):
+  """``parse_args(argv)`` for a CLI's ``main`` (argv None: the process's arguments), with
+  ``initialize_distributed`` first when ``--distributed`` is among them: the parser's defaults
+  start JAX's backends, after which a process can no longer join a multi-host run."""
+  argv = sys.argv[1:] if argv is None else argv
+  if "--distributed" in argv:
+    initialize_distributed()
+  return parse_args(argv)
 
 
 def is_primary() -> bool:
