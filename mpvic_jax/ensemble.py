@@ -250,7 +250,8 @@ class EnsembleMLP(nn.Module):
 
 def silu(x: jax.Array) -> jax.Array:
   """x · sigmoid(x), written 0.5 x (1 + tanh(x / 2)) (the same function): XLA's CPU code for it
-  made float32 plans 8-11% faster than flax's ``nn.silu`` (docs/speed.md, "bf16 planning on the CPU")."""
+  made float32 plans 8-11% faster than flax's ``nn.silu`` (docs/speed.md, "bf16 planning on the
+  CPU")."""
   return 0.5 * x * (1.0 + jnp.tanh(0.5 * x))
 
 

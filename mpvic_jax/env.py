@@ -191,8 +191,9 @@ class ImpedanceEnv:
                                             mass_bodies=tuple(mass_bodies))
     self.default_body_mass = jnp.asarray(self.mj_model.body_mass[mass_bodies], jnp.float32)
     # XLA's CPU code for a vmapped MJX step is several times slower per robot than its code for
-    # one robot (measured: 8 robots 7.2 s per env step vmapped, 0.94 s one after another; docs/speed.md,
-    # "CPU speed"), so on the CPU ``step_batch`` runs MJX robots one after another (lax.map).
+    # one robot (measured: 8 robots 7.2 s per env step vmapped, 0.94 s one after another;
+    # docs/speed.md, "CPU speed"), so on the CPU ``step_batch`` runs MJX robots one after another
+    # (lax.map).
     self.batch_by_map = self.backend == "mjx" and jax.default_backend() == "cpu"
     qpos0 = robot.home_qpos(self.mj_model)
     # The posture the null space holds is the scene's home (flange up for the cup and tray).

@@ -120,7 +120,8 @@ class ExploreConfig:
       16 979 plans/s, H100) with the GPU main job's collection 9.8 -> 5.5 s at the same
       held-out errors, so 'bf16-fused' is the accelerator default (it needs hidden widths that
       are powers of two in [16, 256]); the CPU default stays 'highest' (the CPU main job collected
-      no faster planning in 'bf16', docs/speed.md "bf16 planning on the CPU"; the kernel is GPU-only).
+      no faster planning in 'bf16', docs/speed.md "bf16 planning on the CPU"; the kernel is
+      GPU-only).
     heldout_envs, heldout_steps: size of each held-out set (robots x steps).
     chunk_steps: env steps per jitted exploration call (progress granularity).
     seed: the one seed every random choice flows from.

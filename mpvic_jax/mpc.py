@@ -178,9 +178,9 @@ class MPVICPlanner:
   rollout (GSPMD); the plan's numbers are one device's up to float rounding. Meant for one plan
   on a multi-core CPU started with one JAX device per core (``sharding.start_cpu_devices()``
   before JAX starts): each core then rolls out its share on its own, which beat XLA's threads
-  of one device on the 2-core machine (docs/speed.md, "One JAX device per CPU core"). The rows split (population x
-  particles / members, or the population) must divide evenly; not with a 'bf16-fused' model
-  (XLA cannot partition its kernel) nor with ``plan_batch(devices=...)``.
+  of one device on the 2-core machine (docs/speed.md, "One JAX device per CPU core"). The rows
+  split (population x particles / members, or the population) must divide evenly; not with a
+  'bf16-fused' model (XLA cannot partition its kernel) nor with ``plan_batch(devices=...)``.
   """
 
   def __init__(self, model, cost_fn: Callable[[Any, StepInfo], jax.Array],
