@@ -37,30 +37,43 @@ def script_on_devices(path, text, device_count=4):
 
 
 def explore_with_devices(out, devices, *flags):
-  return with_devices("mpvic_jax.explore", [*TINY_EXPLORE, "--devices", devices, *flags,
-                                            "--out", str(out)])
+  return with_devices("mpvic_jax.explore", explore_args(out, devices, *flags))
+
+
+def explore_args(out, devices, *flags):
+  return [*TINY_EXPLORE, "--devices", devices, *flags, "--out", str(out)]
+
+
+def run_side_by_side(module, runs, log_dir):
+  """``python -m module args`` with environment ``env`` for every ``name: (args, env)`` of
+  ``runs``, all at once (as hosts of one job, or as independent runs: much of a tiny run is
+  single-threaded start-up and compilation, so two cores finish them sooner side by side);
+  returns {name: exit code}, each process's output in ``log_dir / f"{name}.log"``."""
+  procs = {}
+  for name, (args, env) in runs.items():
+    log = open(log_dir / f"{name}.log", "w")  # files, not pipes: no blocked writer
+    procs[name] = (subprocess.Popen([sys.executable, "-m", module, *args], env=env, stdout=log,
+                                    stderr=subprocess.STDOUT), log)
+  codes = {}
+  for name, (proc, log) in procs.items():
+    try:
+      codes[name] = proc.wait(timeout=600)
+    finally:
+      log.close()
+  return codes
 
 
 def on_two_hosts(module, args, log_dir):
   """``python -m module args --distributed`` as 2 processes of 2 CPU devices each, joined
-  through a coordinator on localhost; returns their exit codes (logs in ``log_dir``)."""
+  through a coordinator on localhost; returns their exit codes (logs ``process{0,1}.log`` in
+  ``log_dir``)."""
   with socket.socket() as probe:
     probe.bind(("localhost", 0))
     port = probe.getsockname()[1]
-  procs = []
-  for index in range(2):
-    env = {**forced_devices_env(2), "JAX_COORDINATOR_ADDRESS": f"localhost:{port}",
-           "JAX_NUM_PROCESSES": "2", "JAX_PROCESS_ID": str(index)}
-    log = open(log_dir / f"process{index}.log", "w")  # files, not pipes: no blocked writer
-    procs.append((subprocess.Popen([sys.executable, "-m", module, *args, "--distributed"],
-                                   env=env, stdout=log, stderr=subprocess.STDOUT), log))
-  codes = []
-  for proc, log in procs:
-    try:
-      codes.append(proc.wait(timeout=600))
-    finally:
-      log.close()
-  return codes
+  runs = {f"process{index}": ([*args, "--distributed"], {
+      **forced_devices_env(2), "JAX_COORDINATOR_ADDRESS": f"localhost:{port}",
+      "JAX_NUM_PROCESSES": "2", "JAX_PROCESS_ID": str(index)}) for index in range(2)}
+  return list(run_side_by_side(module, runs, log_dir).values())
 
 
 EVAL_FAST = ["--task", "a", "--trials", "4", "--duration", "1", "--cem-preset", "real_robot"]
@@ -69,10 +82,12 @@ EVAL_FAST = ["--task", "a", "--trials", "4", "--duration", "1", "--cem-preset", 
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory):
   root = tmp_path_factory.mktemp("sharded")
-  results = {d: explore_with_devices(root / d, d) for d in ("1", "4")}
-  results["4dp"] = explore_with_devices(root / "4dp", "4", "--data-parallel-fit")
-  for d, result in results.items():
-    assert result.returncode == 0, result.stderr[-2000:]
+  env = forced_devices_env(4)
+  codes = run_side_by_side("mpvic_jax.explore", {
+      "1": (explore_args(root / "1", "1"), env), "4": (explore_args(root / "4", "4"), env),
+      "4dp": (explore_args(root / "4dp", "4", "--data-parallel-fit"), env)}, root)
+  for name, code in codes.items():
+    assert code == 0, (root / f"{name}.log").read_text()[-2000:]
   return root
 
 
