@@ -7,8 +7,9 @@ floor(0.9 n / batch) minibatches of ``batch`` rows from its bootstrap resample. 
 3x the forward pass (forward + backward) of every member's rows; the floor is those FLOPs divided
 by the fastest matmul rate measured on the same device in the same run, before and after the
 rows (``mpvic_jax.benchmarking.matmul_rate``, ``remeasure_floor``), times the device count for
-accelerators (a host's CPU devices share the cores that one rate already measures). ``--fit`` also times a full
-``fit`` to early stop on 100 000 transitions of the ideal-impedance system with noise.
+accelerators (a host's CPU devices share the cores that one rate already measures). ``--fit``
+also times a full ``fit`` to early stop on 100 000 transitions of the ideal-impedance system
+with noise.
 ``--devices 1 2 4 8`` also times the epoch data-parallel over that many devices (each
 minibatch's rows split over them, gradients summed by XLA;
 ``ProbabilisticEnsemble(batch_devices=...)``) against one device's, which is what every device

@@ -55,10 +55,14 @@ def run_side_by_side(module, runs, log_dir):
     procs[name] = (subprocess.Popen([sys.executable, "-m", module, *args], env=env, stdout=log,
                                     stderr=subprocess.STDOUT), log)
   codes = {}
-  for name, (proc, log) in procs.items():
-    try:
+  try:
+    for name, (proc, _) in procs.items():
       codes[name] = proc.wait(timeout=600)
-    finally:
+  finally:  # on a timeout, no run is left behind to hold the cores through later tests
+    for proc, log in procs.values():
+      if proc.poll() is None:
+        proc.kill()
+        proc.wait()
       log.close()
   return codes
 
