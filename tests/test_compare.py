@@ -1,4 +1,7 @@
-"""``python -m mpvic_jax.compare`` end to end on the tiny exploration run (tiny SAC and PETS)."""
+"""``python -m mpvic_jax.compare`` end to end on the tiny exploration run (tiny SAC and PETS).
+
+Two tasks, a (which the baselines train on) and c (a transfer task), not the default three:
+each task costs a SAC compile (~40 s on a 2-core CPU) and a PETS fit."""
 
 import json
 import shutil
@@ -9,7 +12,9 @@ import pytest
 from mpvic_jax import compare
 
 TINY = ["--trials", "2", "--duration", "2.0", "--sac-steps", "400", "--sac-envs", "4",
-        "--pets-iterations", "2", "--pets-trials", "4", "--cem-preset", "real_robot"]
+        "--pets-iterations", "2", "--pets-trials", "4", "--cem-preset", "real_robot",
+        "--tasks", "a", "c"]
+TASKS = ("a", "c")
 
 
 @pytest.fixture(scope="module")
@@ -22,8 +27,9 @@ def compared(tiny_run, tmp_path_factory):
 def test_compare_writes_every_method_on_every_task(compared):
   out = compared
   result = json.loads((out / "compare.json").read_text())
+  assert tuple(result["config"]["tasks"]) == TASKS
   for method in compare.METHODS:
-    for task in compare.TASK_NAMES:
+    for task in TASKS:
       returns = np.asarray(result["returns"][f"{method}/{task}"])
       assert returns.shape == (2,) and np.isfinite(returns).all()
       rel = result["relative_to_mpvic"][f"{method}/{task}"]
@@ -32,17 +38,17 @@ def test_compare_writes_every_method_on_every_task(compared):
   assert [r["iteration"] for r in result["pets_history"]] == [0, 1]
   assert (out / "compare.png").stat().st_size > 0
   table = (out / "compare.md").read_text()
-  tasks_run = len(compare.TASK_NAMES)
+  tasks_run = len(TASKS)
   # 2 + 3 methods; blank; Table 2: 2 + tasks; blank; SAC throughput
   assert table.count("\n") == 5 + 1 + 2 + tasks_run + 2
-  for task in compare.TASK_NAMES:  # Table 2: SAC and PETS also trained on b and c
+  for task in TASKS:  # Table 2: SAC and PETS also trained on c
     row = result["table2"][task]
     assert row["MPVIC"] == 4 * (4 + 1 * 2)  # the tiny run's exploration transitions
     for method in ("SAC", "PETS"):
       curve = row[f"{method.lower()}_curve"]
       assert curve and row[method] == compare.samples_to_match(curve, row["mpvic_return"])
   assert {"sac_train_a_s", "sac_train_c_s", "pets_train_c_s"} <= set(result["timings_s"])
-  for task in compare.TASK_NAMES:  # brax's rate leaves compile and evaluations out
+  for task in TASKS:  # brax's rate leaves compile and evaluations out
     rate = result["timings_s"][f"sac_steps_per_s_{task}"]
     steps = result["config"]["sac_steps"]
     assert rate >= steps / result["timings_s"][f"sac_train_{task}_s"]
@@ -57,20 +63,20 @@ def test_compare_resumes_a_cut_short_run_to_the_same_numbers(compared, tiny_run,
   assert compare.main(args) == 2  # a finished comparison is not overwritten without --resume
   assert "--resume" in capsys.readouterr().err
   before = json.loads((out / "compare.json").read_text())
-  # as if killed during SAC's training on b, before SAC and PETS were evaluated on c
+  # as if killed during SAC's training on c, with SAC and PETS not yet evaluated on c
   progress = json.loads((out / "progress.json").read_text())
   for name in ("SAC/c", "PETS/c"):
     del progress["returns"][name]
   (out / "progress.json").write_text(json.dumps(progress))
-  (out / "training" / "b" / "sac_done.json").unlink()
+  (out / "training" / "c" / "sac_done.json").unlink()
   (out / "compare.json").unlink()
   assert compare.main(args + ["--resume"]) == 0
   log = capsys.readouterr().out
   assert "MPVIC on task c: evaluated before" in log and "SAC on a: trained before" in log
-  assert "SAC on b, step 0" in log  # trained again from the start
+  assert "SAC on c, step 0" in log  # trained again from the start
   after = json.loads((out / "compare.json").read_text())
   assert after["returns"] == before["returns"]
-  assert after["table2"]["b"]["sac_curve"] == before["table2"]["b"]["sac_curve"]
+  assert after["table2"]["c"]["sac_curve"] == before["table2"]["c"]["sac_curve"]
   assert compare.main(args + ["--trials", "3", "--resume"]) == 2
   assert "config.evaluate" in capsys.readouterr().err
   settings = json.loads((out / "settings.json").read_text())
