@@ -11,10 +11,10 @@ import pytest
 
 from mpvic_jax import compare
 
+TASKS = ("a", "c")
 TINY = ["--trials", "2", "--duration", "2.0", "--sac-steps", "400", "--sac-envs", "4",
         "--pets-iterations", "2", "--pets-trials", "4", "--cem-preset", "real_robot",
-        "--tasks", "a", "c"]
-TASKS = ("a", "c")
+        "--tasks", *TASKS]
 
 
 @pytest.fixture(scope="module")
@@ -63,7 +63,8 @@ def test_compare_resumes_a_cut_short_run_to_the_same_numbers(compared, tiny_run,
   assert compare.main(args) == 2  # a finished comparison is not overwritten without --resume
   assert "--resume" in capsys.readouterr().err
   before = json.loads((out / "compare.json").read_text())
-  # as if killed during SAC's training on c, with SAC and PETS not yet evaluated on c
+  # as if cut short with SAC and PETS not yet evaluated on c and SAC's Table-2 training on c
+  # unfinished (its done-marker missing)
   progress = json.loads((out / "progress.json").read_text())
   for name in ("SAC/c", "PETS/c"):
     del progress["returns"][name]
