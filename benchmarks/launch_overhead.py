@@ -11,6 +11,7 @@ kernels cannot beat on this machine is the ``median ms`` of the same K here. Run
 
 Prints a table, then one JSON line.
   python benchmarks/launch_overhead.py                        # K in {1, 10, 75, 135}
+  python benchmarks/launch_overhead.py --loop                 # the same as a while loop
   XLA_FLAGS=--xla_gpu_enable_command_buffer= python benchmarks/launch_overhead.py   # no CUDA graphs
 """
 
@@ -28,10 +29,17 @@ from mpvic_jax.benchmarking import (compile_timed, device_info, print_table, tim
                                     time_pipelined)
 
 
-def chain(k):
+def chain(k, loop=False):
+  """K dependent kernels: straight-line code, or (``loop``) a ``lax.fori_loop`` of K iterations
+  of one kernel (an XLA while loop: on the host each iteration, or a CUDA-graph conditional
+  node with ``XLA_FLAGS=--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL``)."""
+  step = lambda x, w: jax.lax.optimization_barrier(jnp.tanh(x @ w))
+
   def run(x, w):
+    if loop:
+      return jax.lax.fori_loop(0, k, lambda _, x: step(x, w), x)
     for _ in range(k):
-      x = jax.lax.optimization_barrier(jnp.tanh(x @ w))
+      x = step(x, w)
     return x
   return run
 
@@ -40,6 +48,8 @@ def main():
   parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
   parser.add_argument("--kernels", nargs="+", type=int, default=[1, 10, 75, 135])
   parser.add_argument("--repeats", type=int, default=100)
+  parser.add_argument("--loop", action="store_true",
+                      help="the K kernels as a while loop of one (lax.fori_loop), not unrolled")
   args = parser.parse_args()
   if args.repeats < 1 or min(args.kernels) < 1:
     parser.error("--repeats and --kernels must be >= 1")
@@ -47,10 +57,10 @@ def main():
   w = jax.device_put(jax.random.normal(jax.random.PRNGKey(0), (16, 16)) * 0.1)
   rows = []
   for k in args.kernels:
-    compiled, compile_s = compile_timed(chain(k), x, w)
+    compiled, compile_s = compile_timed(chain(k, args.loop), x, w)
     timing = time_calls(compiled, (x, w), args.repeats)
     pipelined = time_pipelined(compiled, (x, w), max(2, args.repeats // 2))
-    rows.append({"kernels": k, "compile_s": compile_s, "median_ms": 1e3 * timing["median_s"],
+    rows.append({"kernels": k, "loop": args.loop, "compile_s": compile_s, "median_ms": 1e3 * timing["median_s"],
                  "p90_ms": 1e3 * timing["p90_s"], "dispatch_ms": 1e3 * timing["dispatch_median_s"],
                  "pipelined_ms": 1e3 * pipelined,
                  "median_us_per_kernel": 1e6 * timing["median_s"] / k})

@@ -26,7 +26,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import Callable, NamedTuple
+from typing import Any, Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -256,15 +256,19 @@ class CEMInfo(NamedTuple):
   final_std: jax.Array  # (H, A) std after the last iteration
 
 
-def optimise(config: CEMConfig, state: CEMState, cost_fn: Callable[[jax.Array, jax.Array], jax.Array],
-             key: jax.Array) -> tuple[CEMState, CEMInfo]:
+def optimise(config: CEMConfig, state: CEMState, cost_fn: Callable[[jax.Array, Any], jax.Array],
+             key: jax.Array, cost_inputs: Any = None) -> tuple[CEMState, CEMInfo]:
   """Runs the CEM iterations.
 
   Args:
     config: static settings.
     state: starting distribution (``init`` or ``shift`` of the previous plan's).
-    cost_fn: ``cost_fn(actions (population, H, A), key) -> (population,)`` costs (lower is better).
-    key: PRNG key.
+    cost_fn: ``cost_fn(actions (population, H, A), inputs) -> (population,)`` costs (lower is
+      better); ``inputs`` is this iteration's slice of ``cost_inputs``, or a PRNG key.
+    key: PRNG key (the sampling's random numbers, and the cost's keys without ``cost_inputs``).
+    cost_inputs: optional pytree with a leading ``iterations`` axis, one slice per iteration for
+      ``cost_fn`` (e.g. the random numbers of every iteration drawn at once, as
+      ``mpc.MPVICPlanner.plan`` does); None: a PRNG key per iteration.
   Returns:
     (refined distribution, ``CEMInfo``).
   """
@@ -280,9 +284,9 @@ def optimise(config: CEMConfig, state: CEMState, cost_fn: Callable[[jax.Array, j
 
   def iteration(carry, inputs):
     state, best_cost, best_actions, nonfinite = carry
-    uniform, key_cost = inputs
+    uniform, cost_input = inputs
     actions = sample_from_uniform(config, state, uniform)
-    costs = cost_fn(actions, key_cost)
+    costs = cost_fn(actions, cost_input)
     finite = jnp.isfinite(costs)
     costs = jnp.where(finite, costs, jnp.inf)
     is_elite = elite_mask(costs, config.elites)[:, None, None]
@@ -305,6 +309,7 @@ def optimise(config: CEMConfig, state: CEMState, cost_fn: Callable[[jax.Array, j
 
   carry = (state, jnp.asarray(jnp.inf, jnp.float32), state.mean, jnp.zeros((), jnp.int32))
   (state, best_cost, best_actions, nonfinite), elite_costs = jax.lax.scan(
-      iteration, carry, (uniforms, jax.random.split(key_cost, config.iterations)),
+      iteration, carry, (uniforms, jax.random.split(key_cost, config.iterations)
+                         if cost_inputs is None else cost_inputs),
       unroll=config.unroll_loops)
   return state, CEMInfo(nonfinite, best_cost, best_actions, elite_costs[-1], state.std)

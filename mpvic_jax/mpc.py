@@ -127,6 +127,9 @@ def exploration_cost(params: ExplorationCostParams, step: StepInfo) -> jax.Array
           + params.bound_weight * jnp.sum(excess ** 2, axis=-1))
 
 
+_PREDRAW_NOISE = True  # TEMPORARY A/B switch
+
+
 @dataclasses.dataclass(frozen=True)
 class PlannerConfig:
   """Static planner settings.
@@ -232,9 +235,18 @@ class MPVICPlanner:
     target = jnp.broadcast_to(jnp.asarray(target, jnp.float32), (h, 3))
     return force, target
 
-  def sequence_costs(self, model_params, obs, force, target, cost_params, actions, key):
+  def noise_shape(self) -> tuple[int, int, int, int]:
+    """(H, B, n, 6): the TS-inf particles' standard normals of one cost evaluation (n =
+    population x particles / B, each member's particles)."""
+    c = self.config
+    b = self.model.num_members
+    return (c.cem.horizon, b, c.cem.population * c.particles // b, 6)
+
+  def sequence_costs(self, model_params, obs, force, target, cost_params, actions, key=None,
+                     noise=None):
     """Costs (population,) of ``actions`` (population, H, 3) from state ``obs`` (6,);
-    force / target (3,) held or (H, 3) per step."""
+    force / target (3,) held or (H, 3) per step. TS-inf draws its particles' noise from ``key``
+    unless given it as ``noise`` (``noise_shape()`` standard normals); 'mean' needs neither."""
     force, target = self._horizon_inputs(force, target)
     # Split rollouts: the sequences and their costs whole on every device, so that the CEM's
     # sampling and refit run whole on each (left to itself XLA partitions the elite ranking too:
@@ -243,7 +255,11 @@ class MPVICPlanner:
     if self.config.propagation == "mean":
       costs = self._costs_mean(model_params, obs, force, target, cost_params, actions)
     else:
-      costs = self._costs_ts_inf(model_params, obs, force, target, cost_params, actions, key)
+      if noise is None:
+        if key is None:
+          raise ValueError("sequence_costs with propagation='ts_inf' needs a key or the noise")
+        noise = cem.standard_normal(key, self.noise_shape())
+      costs = self._costs_ts_inf(model_params, obs, force, target, cost_params, actions, noise)
     return self._split(costs, None)
 
   def _costs_mean(self, model_params, obs, force, target, cost_params, actions):
@@ -266,7 +282,7 @@ class MPVICPlanner:
     (_, total), _ = jax.lax.scan(step, start, per_step, unroll=self.config.cem.unroll_loops)
     return total
 
-  def _costs_ts_inf(self, model_params, obs, force, target, cost_params, actions, key):
+  def _costs_ts_inf(self, model_params, obs, force, target, cost_params, actions, noise):
     pop, p, b = actions.shape[0], self.config.particles, self.model.num_members
     h, n = self.config.cem.horizon, pop * p // b
     balanced = p % b == 0  # P/B particles of every member per sequence
@@ -278,7 +294,7 @@ class MPVICPlanner:
       # would, without its sort, gather and scatter (138 of the 400 XLA thunks of a P = 1 plan
       # split over two CPU devices).
       k = jnp.moveaxis(jnp.tile(actions, (p, 1, 1)).reshape(b, n, h, 3), 2, 0)  # (H, B, n, 3)
-    noise = self._split(cem.standard_normal(key, (h, b, n, 6)), 2)
+    noise = self._split(noise, 2)
     start, k = self._split(jnp.broadcast_to(obs, (b, n, 6)), 1), self._split(k, 2)
     states = self.rollout_ts_inf(model_params, start, k, force[:, None, None],
                                  target[:, None, None], noise)
@@ -332,9 +348,19 @@ class MPVICPlanner:
     """
     c = self.config.cem
     start = cem.CEMState(plan_state.mean, cem.init(c).std)
-    cost = lambda actions, k: self.sequence_costs(model_params, obs, force, target, cost_params,
-                                                  actions, k)
-    refined, info = cem.optimise(c, start, cost, key)
+    if self.config.propagation == "ts_inf" and _PREDRAW_NOISE:
+      # every iteration's particle noise in one draw, not one per iteration: on a GPU a draw is
+      # a kernel of its own, and a single plan's launch time grows with its kernels
+      # (docs/speed.md, "Where the host time of a single plan goes")
+      key, key_noise = jax.random.split(key)
+      noise = cem.standard_normal(key_noise, (c.iterations,) + self.noise_shape())
+      cost = lambda actions, noise: self.sequence_costs(model_params, obs, force, target,
+                                                        cost_params, actions, noise=noise)
+    else:
+      noise = None
+      cost = lambda actions, k: self.sequence_costs(model_params, obs, force, target, cost_params,
+                                                    actions, k)
+    refined, info = cem.optimise(c, start, cost, key, noise)
     next_state = PlanState(cem.shift(c, refined).mean)
     chosen = refined.mean[0] if self.config.apply == "mean" else info.best_actions[0]
     return chosen, next_state, PlanInfo(info.nonfinite_costs, info.best_cost,
