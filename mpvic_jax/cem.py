@@ -224,13 +224,15 @@ def sample_from_uniform(config: CEMConfig, state: CEMState, uniform: jax.Array) 
   return jnp.where(mask, values, jnp.clip(mean + std * unit, lower, upper))
 
 
-# Up to this population the elites are found by ranks, above it by a sort (``elite_mask``).
+# Up to this population the elites are found by ranks, above it by a sort (``select``).
 RANK_SELECTION_MAX_POPULATION = 1024
 
 
-def elite_mask(costs: jax.Array, elites: int) -> jax.Array:
-  """(population,) bool: which of ``costs`` (population,) are the ``elites`` lowest, ties going
-  to the lower index as ``jax.lax.top_k`` breaks them (so exactly ``elites`` are True).
+def select(costs: jax.Array, elites: int) -> tuple[jax.Array, jax.Array]:
+  """(is_elite, is_best), each (population,) bool: which of ``costs`` (population,) are the
+  ``elites`` lowest, and which one is the lowest, ties going to the lower index as
+  ``jax.lax.top_k`` and ``jnp.argmin`` break them (so exactly ``elites`` and one are True; the
+  best is an elite).
 
   Up to ``RANK_SELECTION_MAX_POPULATION`` by each cost's rank (how many costs sort before it: a
   population² comparison that XLA fuses with its sum), above it by ``top_k``. On a GPU ``top_k``
@@ -238,13 +240,14 @@ def elite_mask(costs: jax.Array, elites: int) -> jax.Array:
   a single plan's launch time grows with its kernels (docs/speed.md, "Where the host time of
   a single plan goes")."""
   population = costs.shape[-1]
-  if population > RANK_SELECTION_MAX_POPULATION:
-    _, index = jax.lax.top_k(-costs, elites)
-    return jnp.zeros(population, bool).at[index].set(True)
   index = jnp.arange(population)
+  if population > RANK_SELECTION_MAX_POPULATION:
+    _, chosen = jax.lax.top_k(-costs, elites)
+    return jnp.zeros(population, bool).at[chosen].set(True), index == chosen[0]
   before = (costs[None, :] < costs[:, None]) | (
       (costs[None, :] == costs[:, None]) & (index[None, :] < index[:, None]))
-  return jnp.sum(before, axis=1) < elites
+  rank = jnp.sum(before, axis=1)
+  return rank < elites, rank == 0
 
 
 class CEMInfo(NamedTuple):
@@ -289,23 +292,33 @@ def optimise(config: CEMConfig, state: CEMState, cost_fn: Callable[[jax.Array, A
     costs = cost_fn(actions, cost_input)
     finite = jnp.isfinite(costs)
     costs = jnp.where(finite, costs, jnp.inf)
-    is_elite = elite_mask(costs, config.elites)[:, None, None]
-    # One pass over the elites (one reduction on a GPU, not two), about the sampling mean so that
-    # E[d²] - E[d]² does not cancel: the samples lie within a few std of it.
-    offset = jnp.where(is_elite, actions - state.mean, 0.0)
-    shift = jnp.sum(offset, axis=0) / config.elites
+    is_elite, is_best = select(costs, config.elites)
+    # Everything the refit and the record need in one reduction over the population (one kernel
+    # on a GPU, not one for each sum, the argmin and the best sequence's gather): the elites'
+    # sums of d and d² about the sampling mean (so E[d²] - E[d]² does not cancel: the samples lie
+    # within a few std of it) and of their costs, and the best sequence and its cost (a sum
+    # with one weight 1). Non-elite costs are zeroed first: 0 x inf would be NaN.
+    pop, cells = config.population, config.horizon * config.action_dim
+    offset = (actions - state.mean).reshape(pop, cells)
+    columns = jnp.concatenate([offset, offset ** 2, actions.reshape(pop, cells),
+                               jnp.where(is_elite, costs, 0.0)[:, None]], axis=1)
+    weights = jnp.stack([is_elite, is_best]).astype(columns.dtype)  # (2, population)
+    sums = jnp.sum(weights[:, :, None] * columns[None], axis=1)  # (2, 3 cells + 1)
+    shift = sums[0, :cells].reshape(state.mean.shape) / config.elites
     elite_mean = state.mean + shift
-    elite_var = jnp.maximum(jnp.sum(offset ** 2, axis=0) / config.elites - shift ** 2, 0.0)
+    elite_var = jnp.maximum(sums[0, cells:2 * cells].reshape(state.mean.shape) / config.elites
+                            - shift ** 2, 0.0)
     new_mean = config.alpha * state.mean + (1 - config.alpha) * elite_mean
     new_mean = jnp.where(mask, values, jnp.clip(new_mean, lower, upper))  # exact under rounding
     new_var = config.alpha * state.std ** 2 + (1 - config.alpha) * elite_var
     new_std = jnp.where(mask, 0.0, jnp.sqrt(new_var))
-    cheapest = jnp.argmin(costs)
-    better = costs[cheapest] < best_cost
-    carry = (CEMState(new_mean, new_std), jnp.where(better, costs[cheapest], best_cost),
-             jnp.where(better, actions[cheapest], best_actions),
+    cheapest_cost = sums[1, -1]
+    better = cheapest_cost < best_cost
+    carry = (CEMState(new_mean, new_std), jnp.where(better, cheapest_cost, best_cost),
+             jnp.where(better, sums[1, 2 * cells:3 * cells].reshape(state.mean.shape),
+                       best_actions),
              nonfinite + jnp.sum(~finite).astype(jnp.int32))
-    return carry, jnp.sum(jnp.where(is_elite[:, 0, 0], costs, 0.0)) / config.elites
+    return carry, sums[0, -1] / config.elites
 
   carry = (state, jnp.asarray(jnp.inf, jnp.float32), state.mean, jnp.zeros((), jnp.int32))
   (state, best_cost, best_actions, nonfinite), elite_costs = jax.lax.scan(

@@ -93,22 +93,28 @@ def test_nonfinite_costs_rank_last_and_are_counted():
 
 @given(values=st.lists(st.sampled_from([0.0, 1.0, 2.5, -3.0, math.inf]) | f32(-10.0, 10.0),
                        min_size=1, max_size=40), data=st.data())
-def test_elite_mask_picks_the_cheapest_ties_to_the_lower_index(values, data):
+def test_select_picks_the_cheapest_ties_to_the_lower_index(values, data):
   """Both selections (ranks up to RANK_SELECTION_MAX_POPULATION, lax.top_k above) against
-  numpy's stable argsort: exactly ``elites`` chosen, the cheapest, equal costs by index."""
+  numpy's stable argsort: exactly ``elites`` chosen, the cheapest, equal costs by index; the best
+  is numpy's argmin (the first of equal lowest costs)."""
   costs = np.asarray(values, np.float32)
   elites = data.draw(st.integers(1, len(costs)))
   expected = np.zeros(len(costs), bool)
   expected[np.argsort(costs, kind="stable")[:elites]] = True
-  np.testing.assert_array_equal(np.asarray(cem.elite_mask(jnp.asarray(costs), elites)), expected)
+  best = np.arange(len(costs)) == np.argmin(costs)
+  is_elite, is_best = cem.select(jnp.asarray(costs), elites)
+  np.testing.assert_array_equal(np.asarray(is_elite), expected)
+  np.testing.assert_array_equal(np.asarray(is_best), best)
   padded = np.concatenate([costs, np.full(cem.RANK_SELECTION_MAX_POPULATION, np.inf, np.float32)])
-  np.testing.assert_array_equal(  # above the threshold: top_k (the padding ranks after all)
-      np.asarray(cem.elite_mask(jnp.asarray(padded), elites))[:len(costs)], expected)
+  is_elite, is_best = cem.select(jnp.asarray(padded), elites)  # above the threshold: top_k
+  np.testing.assert_array_equal(np.asarray(is_elite)[:len(costs)], expected)  # padding after all
+  np.testing.assert_array_equal(np.asarray(is_best)[:len(costs)], best)
 
 
 def test_update_matches_numpy_on_the_sampled_sequences():
-  """Each iteration's refit (elites, smoothed mean and variance, best and elite costs) against
-  float64 numpy on the very sequences the optimiser sampled (recorded, not jitted)."""
+  """Each iteration's refit (elites, smoothed mean and variance, best sequence, best and elite
+  costs) against float64 numpy on the very sequences the optimiser sampled (recorded, not
+  jitted)."""
   config = cem.CEMConfig(population=50, elites=7, alpha=0.3, iterations=3, horizon=2,
                          lower=(0.0, -1.0, 5.0), upper=(100.0, 1.0, 6.0), fixed=(None, None, 5.5))
   cost = lambda a: np.sum(np.sin(np.asarray(a, np.float64) / 7.0), axis=(1, 2))
@@ -119,9 +125,11 @@ def test_update_matches_numpy_on_the_sampled_sequences():
                                jax.random.PRNGKey(0))
   start = cem.init(config)
   mean, var = np.asarray(start.mean, np.float64), np.asarray(start.std, np.float64) ** 2
-  best = np.inf
+  best, best_actions = np.inf, None
   for actions in seen:
     costs = cost(actions)
+    if costs.min() < best:
+      best_actions = actions[np.argmin(costs)]
     elites = actions[np.argsort(costs, kind="stable")[:config.elites]].astype(np.float64)
     mean = np.clip(config.alpha * mean + (1 - config.alpha) * elites.mean(0), config.lower,
                    config.upper)
@@ -131,6 +139,7 @@ def test_update_matches_numpy_on_the_sampled_sequences():
   np.testing.assert_allclose(np.asarray(state.mean), mean, rtol=1e-5, atol=1e-4)
   np.testing.assert_allclose(np.asarray(state.std), np.sqrt(var), rtol=1e-4, atol=1e-4)
   np.testing.assert_allclose(float(info.best_cost), best, rtol=1e-5)
+  np.testing.assert_array_equal(np.asarray(info.best_actions), best_actions)  # the very sequence
   np.testing.assert_allclose(float(info.elite_cost), np.sort(cost(seen[-1]))[:config.elites].mean(),
                              rtol=1e-5)
 
