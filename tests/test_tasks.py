@@ -199,9 +199,11 @@ def test_objects_arrive_on_schedule_and_their_weight_is_sensed(drop_runs):
   assert np.all(out["qpos"][18, :, adr] > 1.0)  # parked far away before
   fz = _stack(out, "force")[..., 2]  # (steps, trials): env on robot, +z up
   np.testing.assert_array_equal(fz[:19], 0.0)  # nothing carried before the first object
-  g, (m0, m1) = 9.81, FIRST_MASSES[config.task]  # settled: the weight carried (the masses)
-  np.testing.assert_allclose(fz[34:38].mean(axis=0), -m0 * g, atol=0.1)
-  np.testing.assert_allclose(fz[54:58].mean(axis=0), -(m0 + m1) * g, atol=0.15)
+  g, (m0, m1) = 9.81, FIRST_MASSES[config.task]  # settled: the weight carried (the masses);
+  # medians, as an object resting in the cup can lose contact for a step (seen: one step of
+  # -2.54 N among -3.43 N ones)
+  np.testing.assert_allclose(np.median(fz[34:38], axis=0), -m0 * g, atol=0.1)
+  np.testing.assert_allclose(np.median(fz[54:58], axis=0), -(m0 + m1) * g, atol=0.15)
   assert np.all(out["diverged"] == 0)
 
 
