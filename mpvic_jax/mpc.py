@@ -127,9 +127,6 @@ def exploration_cost(params: ExplorationCostParams, step: StepInfo) -> jax.Array
           + params.bound_weight * jnp.sum(excess ** 2, axis=-1))
 
 
-_PREDRAW_NOISE = True  # TEMPORARY A/B switch
-
-
 @dataclasses.dataclass(frozen=True)
 class PlannerConfig:
   """Static planner settings.
@@ -348,7 +345,7 @@ class MPVICPlanner:
     """
     c = self.config.cem
     start = cem.CEMState(plan_state.mean, cem.init(c).std)
-    if self.config.propagation == "ts_inf" and _PREDRAW_NOISE:
+    if self.config.propagation == "ts_inf":
       # every iteration's particle noise in one draw, not one per iteration: on a GPU a draw is
       # a kernel of its own, and a single plan's launch time grows with its kernels
       # (docs/speed.md, "Where the host time of a single plan goes")
