@@ -1,6 +1,6 @@
 """Cross-entropy method (CEM) over bounded action sequences, as pure functions.
 
-``optimise(config, state, cost_fn, key)`` refines a sampling distribution over action sequences
+``optimise(config, state, cost_fn, key, cost_inputs=None)`` refines a sampling distribution over action sequences
 (H, A) in ``config.iterations`` CEM iterations (one ``lax.scan``): sample ``population`` sequences
 from a truncated normal within the per-axis bounds, score them with ``cost_fn`` in one batched
 call, keep the ``elites`` cheapest, and move the mean and variance toward the elites' with
