@@ -117,6 +117,24 @@ def test_ts_inf_particles_and_mean_propagation_agree_on_a_deterministic_model():
   np.testing.assert_allclose(costs[("ts_inf", 3)], costs[("mean", 1)], rtol=1e-5)
 
 
+def test_ts_inf_noise_given_or_drawn_from_the_key_agree():
+  """``sequence_costs`` with ``noise`` (what ``plan`` passes, drawn for all iterations at once)
+  against the same draw made from ``key`` inside; neither is an error before tracing."""
+  model = analytic.IdealImpedanceModel(num_members=5, noise_std=0.01)
+  planner = mpc.MPVICPlanner(model, mpc.tracking_cost, mpc.PlannerConfig(particles=10))
+  actions = cem.sample(cem.CEMConfig(), cem.init(cem.CEMConfig()), jax.random.PRNGKey(0))
+  args = (None, jnp.zeros(6), jnp.array([5.0, -3.0, 1.0]), jnp.zeros(3),
+          mpc.TrackingCostParams(), actions)
+  key = jax.random.PRNGKey(1)
+  drawn = planner.sequence_costs(*args, key)
+  given = planner.sequence_costs(*args, noise=cem.standard_normal(key, planner.noise_shape()))
+  np.testing.assert_array_equal(np.asarray(given), np.asarray(drawn))
+  other = planner.sequence_costs(*args, jax.random.PRNGKey(2))
+  assert not np.allclose(np.asarray(other), np.asarray(drawn))  # the noise matters here
+  with pytest.raises(ValueError, match="needs a key or the noise"):
+    planner.sequence_costs(*args)
+
+
 class NaNAboveModel(analytic.IdealImpedanceModel):
   """The ideal model, but its prediction is NaN whenever K_x > 1500 N/m (a 'diverged' model)."""
 
