@@ -60,7 +60,8 @@ def main():
     compiled, compile_s = compile_timed(chain(k, args.loop), x, w)
     timing = time_calls(compiled, (x, w), args.repeats)
     pipelined = time_pipelined(compiled, (x, w), max(2, args.repeats // 2))
-    rows.append({"kernels": k, "loop": args.loop, "compile_s": compile_s, "median_ms": 1e3 * timing["median_s"],
+    rows.append({"kernels": k, "loop": args.loop, "compile_s": compile_s,
+                 "median_ms": 1e3 * timing["median_s"],
                  "p90_ms": 1e3 * timing["p90_s"], "dispatch_ms": 1e3 * timing["dispatch_median_s"],
                  "pipelined_ms": 1e3 * pipelined,
                  "median_us_per_kernel": 1e6 * timing["median_s"] / k})

@@ -1,12 +1,12 @@
 """Cross-entropy method (CEM) over bounded action sequences, as pure functions.
 
-``optimise(config, state, cost_fn, key, cost_inputs=None)`` refines a sampling distribution over action sequences
-(H, A) in ``config.iterations`` CEM iterations (one ``lax.scan``): sample ``population`` sequences
-from a truncated normal within the per-axis bounds, score them with ``cost_fn`` in one batched
-call, keep the ``elites`` cheapest, and move the mean and variance toward the elites' with
-smoothing ``alpha``: ``mean <- alpha mean + (1 - alpha) elite_mean`` (same for the variance; the
-PETS convention, so the paper's "learning rate 0.1" is alpha = 0.1). Non-finite costs rank last
-(+inf, never elite) and are counted.
+``optimise(config, state, cost_fn, key, cost_inputs=None)`` refines a sampling distribution over
+action sequences (H, A) in ``config.iterations`` CEM iterations (one ``lax.scan``): sample
+``population`` sequences from a truncated normal within the per-axis bounds, score them with
+``cost_fn`` in one batched call, keep the ``elites`` cheapest, and move the mean and variance
+toward the elites' with smoothing ``alpha``: ``mean <- alpha mean + (1 - alpha) elite_mean``
+(same for the variance; the PETS convention, so the paper's "learning rate 0.1" is alpha = 0.1).
+Non-finite costs rank last (+inf, never elite) and are counted.
 
 Bounds. ``bound_handling='cap'`` is PETS's sampler: a normal truncated at ±2σ with σ capped by half
 the distance from the mean to the nearer bound. Its σ collapses to 0 when the mean reaches a
@@ -275,6 +275,12 @@ def optimise(config: CEMConfig, state: CEMState, cost_fn: Callable[[jax.Array, A
   Returns:
     (refined distribution, ``CEMInfo``).
   """
+  if cost_inputs is not None:
+    leading = {np.shape(leaf)[0] if np.ndim(leaf) else None
+               for leaf in jax.tree.leaves(cost_inputs)}
+    if leading != {config.iterations}:
+      raise ValueError(f"cost_inputs: every leaf needs a leading axis of iterations="
+                       f"{config.iterations}, got leading sizes {sorted(leading, key=str)}")
   mask, values = _fixed_mask(config)
   lower, upper = _bounds(config)
   state = CEMState(jnp.where(mask, values, jnp.clip(state.mean, lower, upper)), state.std)

@@ -232,12 +232,13 @@ class MPVICPlanner:
     target = jnp.broadcast_to(jnp.asarray(target, jnp.float32), (h, 3))
     return force, target
 
-  def noise_shape(self) -> tuple[int, int, int, int]:
-    """(H, B, n, 6): the TS-inf particles' standard normals of one cost evaluation (n =
-    population x particles / B, each member's particles)."""
-    c = self.config
-    b = self.model.num_members
-    return (c.cem.horizon, b, c.cem.population * c.particles // b, 6)
+  def noise_shape(self, population: int | None = None) -> tuple[int, int, int, int]:
+    """(H, B, n, 6): the TS-inf particles' standard normals of one cost evaluation of
+    ``population`` sequences (default: the CEM's population); n = population x particles / B,
+    each member's particles."""
+    c, b = self.config, self.model.num_members
+    population = c.cem.population if population is None else population
+    return (c.cem.horizon, b, population * c.particles // b, 6)
 
   def sequence_costs(self, model_params, obs, force, target, cost_params, actions, key=None,
                      noise=None):
@@ -255,7 +256,7 @@ class MPVICPlanner:
       if noise is None:
         if key is None:
           raise ValueError("sequence_costs with propagation='ts_inf' needs a key or the noise")
-        noise = cem.standard_normal(key, self.noise_shape())
+        noise = cem.standard_normal(key, self.noise_shape(actions.shape[0]))
       costs = self._costs_ts_inf(model_params, obs, force, target, cost_params, actions, noise)
     return self._split(costs, None)
 
@@ -281,7 +282,7 @@ class MPVICPlanner:
 
   def _costs_ts_inf(self, model_params, obs, force, target, cost_params, actions, noise):
     pop, p, b = actions.shape[0], self.config.particles, self.model.num_members
-    h, n = self.config.cem.horizon, pop * p // b
+    h, _, n, _ = self.noise_shape(pop)
     balanced = p % b == 0  # P/B particles of every member per sequence
     if balanced:  # particle j of every member follows sequence j // (P/B)
       k = jnp.broadcast_to(jnp.swapaxes(jnp.repeat(actions, p // b, axis=0), 0, 1)[:, None],

@@ -144,6 +144,22 @@ def test_update_matches_numpy_on_the_sampled_sequences():
                              rtol=1e-5)
 
 
+def test_cost_inputs_reach_the_cost_one_slice_per_iteration_and_are_checked():
+  """``cost_inputs`` (leading axis = iterations) hands iteration i its slice i, in order; a
+  wrong leading size is a clear error before tracing."""
+  config = cem.CEMConfig(population=8, elites=2, iterations=3, horizon=1)
+  seen = []
+  cost = lambda a, inputs: seen.append(jax.tree.map(np.asarray, inputs)) or jnp.sum(a, axis=(1, 2))
+  with jax.disable_jit():
+    cem.optimise(config, cem.init(config), cost, jax.random.PRNGKey(0),
+                 {"step": jnp.arange(3.0), "pair": jnp.ones((3, 2))})
+  assert [float(x["step"]) for x in seen] == [0.0, 1.0, 2.0]
+  assert all(x["pair"].shape == (2,) for x in seen)
+  for bad in (jnp.arange(4.0), {"ok": jnp.arange(3.0), "short": jnp.arange(2.0)}, jnp.float32(1)):
+    with pytest.raises(ValueError, match="cost_inputs.*iterations=3"):
+      cem.optimise(config, cem.init(config), cost, jax.random.PRNGKey(0), bad)
+
+
 def test_same_key_same_result_and_fixed_axes_held():
   config = small_config((0.0,) * 3, (3000.0,) * 3, fixed=(None, None, 1000.0))
   run = jax.jit(lambda k: cem.optimise(config, cem.init(config), quadratic(jnp.full((2, 3), 400.0)), k))

@@ -133,6 +133,8 @@ def test_ts_inf_noise_given_or_drawn_from_the_key_agree():
   assert not np.allclose(np.asarray(other), np.asarray(drawn))  # the noise matters here
   with pytest.raises(ValueError, match="needs a key or the noise"):
     planner.sequence_costs(*args)
+  fewer = planner.sequence_costs(*args[:-1], actions[:50], key)  # not the CEM's population
+  assert fewer.shape == (50,) and np.all(np.isfinite(np.asarray(fewer)))
 
 
 class NaNAboveModel(analytic.IdealImpedanceModel):
