@@ -7,11 +7,15 @@ not always at hand to count kernels (``cem_latency.py --profile``). This compile
 (``CEMConfig(unroll=True)``, as on a GPU) and counts the ops of the compiled entry computation
 by kind (on a CPU: fusions, copies, ...). ``--opaque-rollout`` replaces the TS-inf rollout by one
 ``jax.pure_callback`` (what the fused rollout kernel is on a GPU: one op), so that only the
-CEM's and the cost's own ops remain. Counts of one backend compare only with the same backend.
+CEM's and the cost's own ops remain; ``--fused`` plans as a 'bf16-fused' model does on a GPU
+(``fused_mlp.rollout``: the kernel's padded layout, its input and output reshaping) with only the
+Pallas call itself replaced by one such op. Counts of one backend compare only with the same
+backend.
 
 Prints a table, then one JSON line.
   python benchmarks/plan_ops.py                      # simulation and real-robot presets, P = 20
   python benchmarks/plan_ops.py --opaque-rollout
+  python benchmarks/plan_ops.py --fused
 """
 
 from __future__ import annotations
@@ -28,7 +32,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mpvic_jax import cem, mpc
+from mpvic_jax import cem, fused_mlp, mpc
 from mpvic_jax.benchmarking import device_info, print_table
 from mpvic_jax.ensemble import EnsembleConfig, ProbabilisticEnsemble
 
@@ -54,12 +58,28 @@ def opaque_rollout(model_params, obs, stiffness, force, target, noise):
                            jax.ShapeDtypeStruct(noise.shape, jnp.float32), obs, stiffness, noise)
 
 
+def opaque_kernel(params, normaliser, obs, inputs, noise, **settings):
+  """A stand-in for ``fused_mlp._rollout_call`` (the Pallas call) as one op: zeros of its output
+  shape, (B, H_p, n, W)."""
+  del params, normaliser, settings
+  return jax.pure_callback(lambda *_: np.zeros(inputs.shape, np.float32),
+                           jax.ShapeDtypeStruct(inputs.shape, jnp.float32), obs, inputs, noise)
+
+
 def main():
   parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
   parser.add_argument("--opaque-rollout", action="store_true",
                       help="the rollout as one opaque op: count the CEM's and the cost's ops")
+  parser.add_argument("--fused", action="store_true",
+                      help="plan through fused_mlp.rollout as on a GPU, its Pallas call one op")
   args = parser.parse_args()
-  ensemble = ProbabilisticEnsemble(EnsembleConfig())
+  if args.opaque_rollout and args.fused:
+    parser.error("--opaque-rollout and --fused are two different stand-ins: choose one")
+  if args.fused:
+    fused_mlp.available = lambda: True
+    fused_mlp._rollout_call = opaque_kernel
+  ensemble = ProbabilisticEnsemble(EnsembleConfig(
+      matmul_precision="bf16-fused" if args.fused else EnsembleConfig.matmul_precision))
   model_state = ensemble.init(jax.random.PRNGKey(1))
   rows = []
   for name, preset in PRESETS.items():
@@ -72,7 +92,7 @@ def main():
                                            mpc.TrackingCostParams(),
                                            jax.random.PRNGKey(0)).compile()
     counts = entry_op_counts(compiled.as_text())
-    rows.append({"what": name, "opaque_rollout": args.opaque_rollout,
+    rows.append({"what": name, "opaque_rollout": args.opaque_rollout, "fused": args.fused,
                  "ops": sum(counts.values()), "fusions": counts["fusion"],
                  "copies": counts["copy"], "by_kind": dict(counts.most_common())})
     print(rows[-1], flush=True)
