@@ -242,7 +242,8 @@ def select(costs: jax.Array, elites: int) -> tuple[jax.Array, jax.Array]:
   population = costs.shape[-1]
   index = jnp.arange(population)
   if population > RANK_SELECTION_MAX_POPULATION:
-    _, chosen = jax.lax.top_k(-costs, elites)
+    # top_k orders -0.0 below +0.0 (a total order); the ranks, as numpy, count them equal
+    _, chosen = jax.lax.top_k(-jnp.where(costs == 0, 0.0, costs), elites)
     return jnp.zeros(population, bool).at[chosen].set(True), index == chosen[0]
   before = (costs[None, :] < costs[:, None]) | (
       (costs[None, :] == costs[:, None]) & (index[None, :] < index[:, None]))

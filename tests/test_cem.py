@@ -111,6 +111,17 @@ def test_select_picks_the_cheapest_ties_to_the_lower_index(values, data):
   np.testing.assert_array_equal(np.asarray(is_best)[:len(costs)], best)
 
 
+def test_select_counts_signed_zeros_equal_on_both_paths():
+  """-0.0 and +0.0 tie (numpy's order, the ranks'), so the lower index wins on the top_k path
+  too, whose sort alone puts -0.0 first (hypothesis found [0.0, -0.0])."""
+  costs = np.asarray([0.0, -0.0, 1.0], np.float32)
+  padded = np.concatenate([costs, np.full(cem.RANK_SELECTION_MAX_POPULATION, np.inf, np.float32)])
+  for values in (costs, padded):
+    is_elite, is_best = cem.select(jnp.asarray(values), 1)
+    np.testing.assert_array_equal(np.asarray(is_elite)[:3], [True, False, False])
+    np.testing.assert_array_equal(np.asarray(is_best)[:3], [True, False, False])
+
+
 def test_update_matches_numpy_on_the_sampled_sequences():
   """Each iteration's refit (elites, smoothed mean and variance, best sequence, best and elite
   costs) against float64 numpy on the very sequences the optimiser sampled (recorded, not
