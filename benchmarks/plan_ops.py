@@ -51,19 +51,24 @@ def entry_op_counts(hlo_text: str) -> collections.Counter:
   return counts
 
 
+def opaque_op(shape: tuple[int, ...], *operands) -> jax.Array:
+  """One op XLA cannot look into (a ``jax.pure_callback``) that reads ``operands`` and returns
+  float32 zeros of ``shape``: the stand-in for a kernel."""
+  return jax.pure_callback(lambda *_: np.zeros(shape, np.float32),
+                           jax.ShapeDtypeStruct(shape, jnp.float32), *operands)
+
+
 def opaque_rollout(model_params, obs, stiffness, force, target, noise):
   """A stand-in for the TS-inf rollout as one op (zeros of the states' shape, (H, B, n, 6))."""
   del model_params, force, target
-  return jax.pure_callback(lambda *_: np.zeros(noise.shape, np.float32),
-                           jax.ShapeDtypeStruct(noise.shape, jnp.float32), obs, stiffness, noise)
+  return opaque_op(noise.shape, obs, stiffness, noise)
 
 
 def opaque_kernel(params, normaliser, obs, inputs, noise, **settings):
   """A stand-in for ``fused_mlp._rollout_call`` (the Pallas call) as one op: zeros of its output
   shape, (B, H_p, n, W)."""
   del params, normaliser, settings
-  return jax.pure_callback(lambda *_: np.zeros(inputs.shape, np.float32),
-                           jax.ShapeDtypeStruct(inputs.shape, jnp.float32), obs, inputs, noise)
+  return opaque_op(inputs.shape, obs, inputs, noise)
 
 
 def main():
