@@ -10,9 +10,14 @@ import pytest
 # Tests stay hermetic: the CLIs' persistent compilation cache (mpvic_jax.compilation_cache) off.
 os.environ["MPVIC_JAX_COMPILATION_CACHE"] = "0"
 
+# Property tests draw the same examples on every run (derandomize), so a run's result depends only
+# on the code: a CI run does not go red on a newly drawn example. To search for new failures,
+# MPVIC_HYPOTHESIS_PROFILE=explore draws fresh random examples (and more of them).
 hypothesis.settings.register_profile("ci", max_examples=30, deadline=None, derandomize=True)
-hypothesis.settings.register_profile("dev", max_examples=15, deadline=None)
-hypothesis.settings.load_profile("ci" if os.environ.get("CI") else "dev")
+hypothesis.settings.register_profile("dev", max_examples=15, deadline=None, derandomize=True)
+hypothesis.settings.register_profile("explore", max_examples=200, deadline=None)
+hypothesis.settings.load_profile(os.environ.get("MPVIC_HYPOTHESIS_PROFILE")
+                                 or ("ci" if os.environ.get("CI") else "dev"))
 
 # A tiny exploration run (CPU, C engine): 4 robots x (4 + 2) steps, a 16-wide model.
 TINY_EXPLORE = ["--num-envs", "4", "--initial-steps", "4", "--round-steps", "2", "--rounds", "1",
