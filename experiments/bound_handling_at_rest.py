@@ -1,6 +1,7 @@
 """K at rest under the CEM's two samplers (``CEMConfig.bound_handling``): 'truncate' (``CEMConfig``'s
-default) vs 'cap' (PETS's; the task planner's default), on task a with 3 s of rest before the
-force, for the models given.
+and, since 2026-12-18, the task planner's default) vs 'cap' (PETS's), on task a with 3 s of rest
+before the force, for the models given, with TS-inf rollouts (the task planner's until 2026-12-18;
+the table in docs/tasks.md, "Why K stays up at rest").
 
 For each model directory: K over the last second of rest (t in [2, 3) s), K under force, corr(K,
 |f|), mean deviation and return (4 trials x 6 s, simulation preset, CPU-default particles), and
@@ -41,7 +42,8 @@ def task_a_at_rest(model_dir: str, handling: str) -> dict:
   ensemble, model_state, meta = explore.load_model(model_dir)
   env_config = dataclasses.replace(meta["env_config"], num_envs=1, backend="auto")
   task_config = tasks.TaskConfig(task="a", duration=6.0, rest_s=3.0, env=env_config)
-  config = evaluate.EvaluateConfig(trials=4, duration=6.0, bound_handling=handling)
+  config = evaluate.EvaluateConfig(trials=4, duration=6.0, bound_handling=handling,
+                                   propagation="ts_inf")
   task_env = tasks.TaskEnv(task_config)
   planner = evaluate.make_planner(ensemble, task_env, config)
   out = jax.device_get(jax.jit(lambda m, k: tasks.run_mpvic(

@@ -1,13 +1,15 @@
 """Task c (pushing) under other cost weights: K at rest, K along the push, the cube's error.
 
 For one model directory, runs task c (10 trials, the evaluation defaults: simulation CEM preset,
-the CPU's or GPU's particles, the 'cap' sampler) for each setting ALPHA_R,Q_LINEAR,RAMP_S
-(compliance weight α_R, the Q growth q_linear in 1/m, and the target path's duration in s); the
-cost weights are traced, so settings with the same path share one compiled program. Prints one
-JSON line per setting (the table under task c in docs/tasks.md).
+the task planner's propagation and sampler, or those of ``--propagation`` / ``--bound-handling``)
+for each setting ALPHA_R,Q_LINEAR,RAMP_S[,WORK_SCALE] (compliance weight α_R, the Q growth
+q_linear in 1/m, the target path's duration in s, and the compliance weight's fade with the work
+against the contact in N m, inf: none; default the task's); the cost weights are traced, so
+settings with the same path share one compiled program. Prints one JSON line per setting (the
+tables under task c in docs/tasks.md; those before 2026-12-18 ran ``--propagation ts_inf
+--bound-handling cap`` without a fade, the task planner's then).
 
-  python experiments/task_c_weights.py runs/sample_efficiency_100k/seed0/curiosity \\
-      0.1,0,1 0.01,0,1 0.01,100,1 0.001,0,1 0.01,0,0.5 0.001,0,0.5
+  python experiments/task_c_weights.py runs/explore 0.1,0,1,inf 0.1,0,1,1e-4 0.1,0,1,3e-5
 """
 
 from __future__ import annotations
@@ -20,42 +22,62 @@ import pathlib
 import mpvic_jax  # noqa: F401  (XLA flags first)
 
 import jax
+import numpy as np
 
 from mpvic_jax import evaluate, explore, tasks
 
 KEYS = ("return_mean", "stiffness_at_rest_mean", "stiffness_push_peak_mean",
-        "stiffness_push_final_mean", "object_error_mean_m", "object_error_max_m", "diverged")
+        "stiffness_path_peak_mean", "stiffness_push_final_mean", "object_error_mean_m", "object_error_max_m", "diverged")
 
 
-def setting(text: str) -> tuple[float, float, float]:
+def setting(text: str) -> tuple[float, float, float, float | None]:
+  values = text.split(",")
   try:
-    alpha_r, q_linear, ramp = (float(v) for v in text.split(","))
+    if len(values) not in (3, 4):
+      raise ValueError
+    alpha_r, q_linear, ramp = (float(v) for v in values[:3])
+    work_scale = float(values[3]) if len(values) == 4 else None
   except ValueError as err:
-    raise argparse.ArgumentTypeError(f"{text!r} is not ALPHA_R,Q_LINEAR,RAMP_S") from err
-  tasks.TaskConfig(task="c", alpha_r=alpha_r, q_linear=q_linear, target_ramp_s=ramp)  # validates
-  return alpha_r, q_linear, ramp
+    raise argparse.ArgumentTypeError(f"{text!r} is not ALPHA_R,Q_LINEAR,RAMP_S[,WORK_SCALE]") from err
+  try:  # validates
+    tasks.TaskConfig(task="c", alpha_r=alpha_r, q_linear=q_linear, target_ramp_s=ramp,
+                     work_scale=work_scale)
+  except ValueError as err:
+    raise argparse.ArgumentTypeError(str(err)) from err
+  return alpha_r, q_linear, ramp, work_scale
 
 
 def main():
   parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
   parser.add_argument("model", type=pathlib.Path, help="run directory of mpvic_jax.explore")
-  parser.add_argument("settings", nargs="+", type=setting, help="ALPHA_R,Q_LINEAR,RAMP_S")
+  parser.add_argument("settings", nargs="+", type=setting,
+                      help="ALPHA_R,Q_LINEAR,RAMP_S[,WORK_SCALE]")
   parser.add_argument("--trials", type=int, default=10)
+  parser.add_argument("--propagation", default=evaluate.TASK_PROPAGATION)
+  parser.add_argument("--bound-handling", default=evaluate.TASK_BOUND_HANDLING)
   args = parser.parse_args()
   ensemble, model_state, meta = explore.load_model(args.model)
   env_config = dataclasses.replace(meta["env_config"], num_envs=1, backend="auto")
   config = dataclasses.replace(evaluate.EvaluateConfig.default_for(jax.default_backend()),
-                               trials=args.trials)
+                               trials=args.trials, propagation=args.propagation,
+                               bound_handling=args.bound_handling)
   envs, programs = {}, {}
-  for alpha_r, q_linear, ramp in args.settings:
+  for alpha_r, q_linear, ramp, work_scale in args.settings:
     if ramp not in envs:
       envs[ramp] = tasks.TaskEnv(tasks.TaskConfig(task="c", env=env_config, target_ramp_s=ramp))
-    task_config = dataclasses.replace(envs[ramp].config, alpha_r=alpha_r, q_linear=q_linear)
+    task_config = dataclasses.replace(envs[ramp].config, alpha_r=alpha_r, q_linear=q_linear,
+                                      work_scale=work_scale)
     out, timing = evaluate.run_variant(ensemble, model_state, envs[ramp], config,
                                        jax.random.PRNGKey(config.seed), "c", progress=False,
                                        cost_params=task_config.cost_params(), programs=programs)
     summary = evaluate.summarise(out, task_config)
+    # the summary's peak is over the path's first half; this one over the whole path
+    k_xy = evaluate.series(out, "stiffness")[..., :2]  # (steps, trials, 2)
+    t = np.arange(len(k_xy)) * task_config.env.env_dt
+    on_path = (t >= task_config.rest_s - 1e-6) & (t < task_config.rest_s + max(ramp, 0.1))
+    summary["stiffness_path_peak_mean"] = float(k_xy[on_path].max(axis=(0, 2)).mean())
     print(json.dumps({"alpha_r": alpha_r, "q_linear": q_linear, "ramp_s": ramp,
+                      "work_scale": task_config.cost_work_scale,
                       **{k: summary[k] for k in KEYS}, "run_s": timing["run_s"]}), flush=True)
 
 

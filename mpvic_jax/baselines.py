@@ -171,7 +171,7 @@ class PETSConfig:
     cem_preset: 'simulation' or 'real_robot'.
     particles: TS-inf particles.
     bound_handling: the CEM sampler at the stiffness bounds (``cem.BOUND_HANDLING``; default the
-      task planner's, ``evaluate.TASK_BOUND_HANDLING``: PETS's own 'cap').
+      task planner's, ``evaluate.TASK_BOUND_HANDLING``). PETS always plans with TS-inf.
     seed: the one seed.
   """
   iterations: int = 10
@@ -223,7 +223,7 @@ def train_pets(task_config: tasks.TaskConfig, config: PETSConfig = PETSConfig(),
   ensemble = ProbabilisticEnsemble(config.ensemble)
   planner = evaluate.tracking_planner(ensemble, task_env.robot.config, config.cem_preset,
                                       config.particles, task_config.fixed_stiffness,
-                                      config.bound_handling)
+                                      config.bound_handling, propagation="ts_inf")
   cost_params = task_config.cost_params()
   trials = config.trials
   random_policy = lambda obs, key: jax.random.uniform(key, (3,), minval=-1.0, maxval=1.0)

@@ -13,10 +13,9 @@ the distance from the mean to the nearer bound. Its σ collapses to 0 when the m
 bound, so a plan whose optimum is K_min (an arm at rest) can never leave it again once warm started
 there. The default ``'truncate'`` instead truncates the normal at ±2σ *and* at the bounds, so the
 distribution stays one-sided but alive at a bound. Both keep every sample within the bounds.
-The task planner (``evaluate.TASK_BOUND_HANDLING``) uses 'cap' all the same: its warm start
-(``shift``) enters every new horizon step at the middle of the bounds, so a step collapsed on
-K_min is gone from the plan after H plans, and measured on tasks a-e 'cap' lets K settle lower at
-rest while it still rises with force (docs/tasks.md, "Why K stays up at rest").
+The task planner (``evaluate.TASK_BOUND_HANDLING``) uses 'truncate' too: with TS-inf 'cap' let K
+settle lower at rest, but with the ensemble-mean propagation the tasks now use it slows K's rise
+from near K_min when a push begins (docs/tasks.md, "The ensemble mean for the tasks").
 
 Warm start (``shift``): the next plan starts from the previous mean shifted by one step, the last
 step filled with the middle of the bounds, and the initial variance (PETS).

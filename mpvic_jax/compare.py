@@ -37,7 +37,7 @@ import mpvic_jax  # noqa: F401  (XLA flags before JAX starts)
 import jax
 import numpy as np
 
-from mpvic_jax import baselines, cem, evaluate, explore, tasks
+from mpvic_jax import baselines, cem, evaluate, explore, mpc, tasks
 from mpvic_jax._checks import changed_saved_settings, require_positive_int
 from mpvic_jax.checkpoint import CheckpointError
 from mpvic_jax.compilation_cache import enable_compilation_cache
@@ -175,8 +175,10 @@ def _prepare_out(out_dir: pathlib.Path, settings: dict, resume: bool) -> dict:
     if not resume:
       raise ValueError(f"--out {out_dir} already holds a comparison; pass --resume to continue "
                        f"it or choose another directory")
-    # Comparisons saved before the task planner's sampler was a setting ran with 'truncate'.
-    diff = changed_saved_settings(path, settings, {"config.evaluate.bound_handling": "truncate"})
+    # Comparisons saved before the task planner's sampler and propagation were settings ran
+    # with 'truncate' and TS-inf.
+    diff = changed_saved_settings(path, settings, {"config.evaluate.bound_handling": "truncate",
+                                                   "config.evaluate.propagation": "ts_inf"})
     if diff:
       raise ValueError(f"--resume with settings that differ from {path}: {diff}")
     progress = out_dir / "progress.json"
@@ -331,7 +333,9 @@ def main(argv=None) -> int:
   p.add_argument("--cem-preset", default=defaults.evaluate.cem_preset,
                  choices=list(explore.CEM_PRESETS), help="MPVIC's and PETS's CEM settings")
   p.add_argument("--particles", type=int, default=defaults.evaluate.particles,
-                 help="TS-inf particles")
+                 help="TS-inf particles (PETS's, and MPVIC's with --propagation ts_inf)")
+  p.add_argument("--propagation", default=defaults.evaluate.propagation,
+                 choices=list(mpc.PROPAGATIONS), help="MPVIC's model rollouts (PETS: TS-inf)")
   p.add_argument("--seed", type=int, default=defaults.evaluate.seed, help="the one seed")
   p.add_argument("--bound-handling", default=defaults.evaluate.bound_handling,
                  help=f"MPVIC's and PETS's CEM sampler at the stiffness bounds, one of "
@@ -351,7 +355,8 @@ def main(argv=None) -> int:
         pets_iterations=args.pets_iterations, pets_trials=args.pets_trials,
         table2=args.table2, evaluate=evaluate.EvaluateConfig(trials=args.trials, cem_preset=args.cem_preset,
                                          particles=args.particles, duration=args.duration,
-                                         seed=args.seed, bound_handling=args.bound_handling))
+                                         seed=args.seed, bound_handling=args.bound_handling,
+                                         propagation=args.propagation))
     result = compare(pathlib.Path(args.model), config, pathlib.Path(args.out),
                      resume=args.resume)
   except (FileNotFoundError, ValueError, CheckpointError) as err:

@@ -48,8 +48,11 @@ VARIANTS = {"a": (("a_high", {"alpha_r": 0.1}), ("a_low", {"alpha_r": 0.01})),
             "d": (("d", {"alpha_r": 0.1}),), "e": (("e", {"alpha_r": 0.1}),)}
 PUSH_AXES = {"c": (0, 1), "e": (0,)}  # the axes along which tasks c and e move their object
 AXES = "xyz"
-# The task planner's CEM sampler at the stiffness bounds (deep MPVIC's and PETS's): PETS's 'cap'.
-TASK_BOUND_HANDLING = "cap"
+# The task planner's propagation and CEM sampler at the stiffness bounds (docs/tasks.md, "The
+# ensemble mean for the tasks"): TS-inf's sampled aleatoric noise holds K up at rest and flattens
+# the cost over high K; PETS's 'cap' slows K's rise from near K_min.
+TASK_PROPAGATION = "mean"
+TASK_BOUND_HANDLING = "truncate"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -59,13 +62,16 @@ class EvaluateConfig:
   Attributes:
     trials: episodes per variant (the paper: 20 for task a).
     cem_preset: 'simulation' (the paper's, 200/40/0.1/10/5) or 'real_robot'.
-    particles: TS-inf particles per sequence (the paper's PETS setting is 20).
+    particles: TS-inf particles per sequence (the paper's PETS setting is 20); used with
+      ``propagation='ts_inf'`` only.
     seed: the one seed of the evaluation.
     duration: episode length, s (``tasks.TaskConfig.duration``).
-    bound_handling: the CEM sampler at the stiffness bounds, PETS's 'cap' (default for the
-      tasks, ``TASK_BOUND_HANDLING``) or 'truncate' (``cem.CEMConfig``'s default); 'cap' lets K
-      settle lower at rest with no task worse by more than its trial spread (docs/tasks.md, "Why K
-      stays up at rest").
+    bound_handling: the CEM sampler at the stiffness bounds (``cem.BOUND_HANDLING``): 'truncate'
+      (the tasks' default, ``TASK_BOUND_HANDLING``) or PETS's 'cap'.
+    propagation: ``mpc.PROPAGATIONS``: 'mean' (the tasks' default, ``TASK_PROPAGATION``: the
+      ensemble's mean prediction, every member on every sequence) or 'ts_inf' (the paper's
+      trajectory sampling with ``particles``). On the main job's model 'mean' with 'truncate'
+      beat TS-inf with 'cap' on every task's return, with K at rest about half (docs/tasks.md).
   """
   trials: int = 20
   cem_preset: str = "simulation"
@@ -73,6 +79,7 @@ class EvaluateConfig:
   seed: int = 0
   duration: float = tasks.TaskConfig.duration
   bound_handling: str = TASK_BOUND_HANDLING
+  propagation: str = TASK_PROPAGATION
 
   def __post_init__(self):
     require_positive_int("trials", self.trials)
@@ -81,28 +88,40 @@ class EvaluateConfig:
     explore.check_cem_preset(self.cem_preset)
     require_nonnegative_int("seed", self.seed)
     cem.check_bound_handling(self.bound_handling)
+    if self.propagation not in mpc.PROPAGATIONS:
+      raise ValueError(f"propagation={self.propagation!r} must be one of {mpc.PROPAGATIONS}")
 
   @classmethod
   def default_for(cls, platform: str) -> "EvaluateConfig":
-    """CPU: 5 particles (one per member), a few minutes on 2 cores; accelerators: P = 20."""
+    """TS-inf's particles by platform (with ``propagation='ts_inf'``): CPU 5 (one per member),
+    a few minutes on 2 cores; accelerators P = 20."""
     return cls() if platform == "cpu" else cls(particles=20)
+
+
+def propagation_label(config: EvaluateConfig) -> str:
+  """How the planner rolls out its model, for logs: 'ensemble mean' or 'TS-inf, P = 5'."""
+  if config.propagation == "mean":
+    return "ensemble mean"
+  return f"TS-inf, P = {config.particles}"
 
 
 def tracking_planner(ensemble, env_config, cem_preset: str, particles: int,
                      fixed: tuple[float | None, ...] | None = None,
-                     bound_handling: str = TASK_BOUND_HANDLING) -> mpc.MPVICPlanner:
-  """The task planner: eq. (7) cost, TS-inf with ``particles``, the CEM preset over the env's
-  stiffness bounds with the task's ``fixed`` axes and the sampler ``bound_handling`` (deep
-  MPVIC's and PETS's)."""
+                     bound_handling: str = TASK_BOUND_HANDLING,
+                     propagation: str = TASK_PROPAGATION) -> mpc.MPVICPlanner:
+  """The task planner: eq. (7) cost, ``propagation`` ('ts_inf' with ``particles``), the CEM
+  preset over the env's stiffness bounds with the task's ``fixed`` axes and the sampler
+  ``bound_handling`` (deep MPVIC's and PETS's)."""
   return mpc.MPVICPlanner(ensemble, mpc.tracking_cost, mpc.PlannerConfig(
       cem=explore.cem_config_for(cem_preset, env_config, fixed, bound_handling),
-      particles=particles))
+      particles=particles, propagation=propagation))
 
 
 def make_planner(ensemble, task_env: tasks.TaskEnv, config: EvaluateConfig) -> mpc.MPVICPlanner:
   """The planner of ``config`` for one task (its robot's bounds and fixed axes)."""
   return tracking_planner(ensemble, task_env.robot.config, config.cem_preset, config.particles,
-                          task_env.config.fixed_stiffness, config.bound_handling)
+                          task_env.config.fixed_stiffness, config.bound_handling,
+                          config.propagation)
 
 
 def run_variant(ensemble, model_state, task_env: tasks.TaskEnv, config: EvaluateConfig,
@@ -297,7 +316,8 @@ def evaluate(model_dir: pathlib.Path, task_names: list[str], config: EvaluateCon
   model_state = sharding.replicate(model_state, device_list)
   env_config = dataclasses.replace(meta["env_config"], num_envs=1, backend="auto")
   # A bad particle count fails here, before compiling.
-  tracking_planner(ensemble, env_config, config.cem_preset, config.particles)
+  tracking_planner(ensemble, env_config, config.cem_preset, config.particles,
+                   propagation=config.propagation)
   out_dir.mkdir(parents=True, exist_ok=True)
   summary = {"model": str(model_dir), "config": dataclasses.asdict(config),
              "jax_backend": jax.default_backend(), "devices": len(device_list), "variants": {}}
@@ -310,7 +330,7 @@ def evaluate(model_dir: pathlib.Path, task_names: list[str], config: EvaluateCon
     for name, overrides in VARIANTS[task]:
       task_config = dataclasses.replace(task_env.config, **overrides)
       print(f"{name}: {config.trials} trials x {task_config.steps} steps "
-            f"({config.cem_preset} CEM, P = {config.particles}) ...", flush=True)
+            f"({config.cem_preset} CEM, {propagation_label(config)}) ...", flush=True)
       out, timing = run_variant(ensemble, model_state, task_env, config,
                                 jax.random.fold_in(key, len(summary["variants"])), name,
                                 cost_params=sharding.replicate(task_config.cost_params(),
@@ -360,7 +380,10 @@ def parse_args(argv):
   p.add_argument("--cem-preset", default=defaults.cem_preset, choices=list(explore.CEM_PRESETS),
                  help="planner's CEM settings")
   p.add_argument("--particles", type=int, default=defaults.particles,
-                 help="TS-inf particles per sequence (default by backend: CPU 5, else 20)")
+                 help="TS-inf particles per sequence, with --propagation ts_inf (default by "
+                      "backend: CPU 5, else 20)")
+  p.add_argument("--propagation", default=defaults.propagation, choices=list(mpc.PROPAGATIONS),
+                 help="the planner's model rollouts: the ensemble's mean, or TS-inf (the paper's)")
   p.add_argument("--seed", type=int, default=defaults.seed, help="the one seed of the evaluation")
   p.add_argument("--duration", type=float, default=defaults.duration, help="episode length, s")
   p.add_argument("--bound-handling", default=defaults.bound_handling,
@@ -381,7 +404,8 @@ def main(argv=None) -> int:
   try:
     config = EvaluateConfig(trials=args.trials, cem_preset=args.cem_preset,
                             particles=args.particles, seed=args.seed, duration=args.duration,
-                            bound_handling=args.bound_handling)
+                            bound_handling=args.bound_handling,
+                            propagation=args.propagation)
     devices = sharding.parse_devices(args.devices)
     sharding.resolve_devices(devices, config.trials, "trials")
   except ValueError as err:

@@ -77,6 +77,12 @@ class TrackingCostParams:
   normalised) and g = 1 + q_linear ‖δp‖ (q_linear = 0: constant Q; > 0: Q grows linearly with the
   deviation, for tracking).
 
+  ``work_scale`` (N m) makes R a function of the state, as eq. (7) allows: on each axis R_i is
+  divided by 1 + (|f_i δp_i| / work_scale)², f the force assumed during the step and δp = s_r - x
+  before it, so compliance is given up on an axis only while the arm holds its target against a
+  resisting force far from it (a push), and comes back at rest (f = 0) and at the target
+  (δp → 0). inf (the default): constant R, the paper's cost.
+
   With the defaults a constant force F held against stiffness K costs about
   100 (F/K)² + α_R (K / 3000)², minimised at K ≈ (9e8 F² / α_R)^¼: 970 N/m for F = 10 N and
   α_R = 0.1, 1730 N/m for α_R = 0.01, K_min without force.
@@ -88,6 +94,7 @@ class TrackingCostParams:
   alpha_r: jax.Array = 0.1
   q_linear: jax.Array = 0.0
   stiffness_scale: jax.Array = 3000.0
+  work_scale: jax.Array = float("inf")
 
 
 def tracking_cost(params: TrackingCostParams, step: StepInfo) -> jax.Array:
@@ -97,7 +104,9 @@ def tracking_cost(params: TrackingCostParams, step: StepInfo) -> jax.Array:
   gain = params.alpha_q * (1.0 + params.q_linear * jnp.linalg.norm(dpos, axis=-1))
   state_cost = jnp.sum(params.q_position * dpos ** 2 + params.q_velocity * dvel ** 2, axis=-1)
   lam = step.stiffness / params.stiffness_scale
-  return gain * state_cost + params.alpha_r * jnp.sum(params.r * lam ** 2, axis=-1)
+  work = jnp.abs(step.force * (step.target - step.obs[..., :3]))  # N m per axis
+  r = params.r / (1.0 + (work / params.work_scale) ** 2)  # exactly params.r at work_scale inf
+  return gain * state_cost + params.alpha_r * jnp.sum(r * lam ** 2, axis=-1)
 
 
 @flax.struct.dataclass

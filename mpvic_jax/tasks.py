@@ -7,7 +7,10 @@ unchanged, and deep MPVIC runs on it through ``step_stiffness`` (the same step, 
 * ``pipeline_state``: the ``env.EnvState`` of the VIC-controlled Panda (one robot; vmap for more).
 * ``obs`` (12,): ``[s (6), f (3), s_r (3)]``, the learned model's inputs without K: TCP position
   (m) and velocity (m/s) relative to home, the external force acting during the next step (N) and
-  the target (m, relative to home).
+  the target (m, relative to home). Where the task senses contacts (b-e), f adds the wrist force
+  estimated over the last step (its mean over the step's VIC updates, the force the step's
+  transition records; at reset the estimate then): a contact that chatters within a step (the
+  pusher on the cube) reads as its mean, not as whatever one instant caught.
 * action (3,) in [-1, 1]: the stiffness, affinely mapped onto [K_min, K_max] per axis
   (``action_to_stiffness``), brax's convention for bounded actions.
 * ``reward``: minus the task's eq. (7) cost (``mpc.tracking_cost`` with the task's weights) of the
@@ -33,6 +36,9 @@ Tasks (``TASKS``):
      per trial, friction 0.4 on the table) with K → 0 at rest; from ``rest_s`` (1 s) the target
      moves 10 cm in x and y along a minimum-jerk path of ``target_ramp_s`` (1 s); K_z is held at
      1000 N/m. Success: the cube's final distance to its own target (its start + 10 cm in x, y).
+     The cost's compliance weight fades with the work held against the sensed force
+     (``WORK_SCALES``, ``mpc.TrackingCostParams.work_scale``): stiff while pushing, compliant at
+     rest and at the target.
      A step target (``target_ramp_s = 0``) is possible, but the M = 1 kg impedance then flings
      the cube 0.3–4 m (measured at K = 500–3000 N/m): no stiffness both overcomes a 3 kg cube's
      friction and stops a 0.5 kg one within 1 cm.
@@ -42,6 +48,7 @@ Tasks (``TASKS``):
      sit 0.5 mm behind the drawer's handle; from ``rest_s`` the target moves 15 cm in -x (toward
      the robot) along the same minimum-jerk path, the fingers pull the handle, the slide resists
      with 5 N dry friction and 20 N s/m damping. Success: the drawer's final opening (15 cm).
+     The compliance weight fades with the work against the handle, as in c.
 In c, d and e the observed force is the wrist force estimated from the arm's constraint torques.
 """
 
@@ -64,6 +71,10 @@ SCENES = {"a": "free_space", "b": "cup_drop", "c": "push", "d": "tray", "e": "dr
 # Tasks c and e move the target from home to GOALS (m, relative to home) from rest_s on.
 GOALS = {"c": (0.1, 0.1, 0.0), "e": (-0.15, 0.0, 0.0)}
 FIXED_STIFFNESS = {"c": (None, None, 1000.0)}  # N/m per axis, None = chosen by the controller
+# N m: the tasks whose cost relaxes R while the arm works against a contact, the push and the pull
+# (TaskConfig.work_scale); inf elsewhere (the paper's constant R). docs/tasks.md, "Compliance that
+# fades with the work against the contact".
+WORK_SCALES = {"c": 3e-5, "e": 3e-5}
 PUSHED_BODY, DRAWER_JOINT = "scene/cube", "scene/drawer_slide"
 # The objects tasks b and d add, in order (b: balls of 0.1, 0.25, 0.5, 1.0 kg into the cup; d:
 # boxes of 0.2, 0.4, 0.6, 0.8 kg onto the tray, one per quadrant).
@@ -85,6 +96,9 @@ class TaskConfig:
     alpha_r: compliance weight α_R of the cost (eq. (7)).
     q_linear: 1/m; the state weight grows as 1 + q_linear ‖δp‖ (the paper's Q "linear in ‖δs‖"
       for reference-tracking tasks; ``mpc.TrackingCostParams``); 0: constant Q.
+    work_scale: N m, > 0; R_i fades as 1 / (1 + (|f_i δp_i| / work_scale)²)
+      (``mpc.TrackingCostParams.work_scale``); inf: constant R; None: the task's
+      (``WORK_SCALES``: c and e 3e-5, else inf).
     force_amplitude: A, N.
     force_noise: n, N (uniform noise in [-n, n] per step and axis).
     force_frequency: ν, Hz.
@@ -103,6 +117,7 @@ class TaskConfig:
   duration: float = 10.0
   alpha_r: float = 0.1
   q_linear: float = 0.0
+  work_scale: float | None = None
   force_amplitude: float = 10.0
   force_noise: float = 5.0
   force_frequency: float = 0.2
@@ -120,6 +135,9 @@ class TaskConfig:
     require_float("duration", self.duration, 0.0, low_open=True, unit=" (seconds)")
     require_float("alpha_r", self.alpha_r, 0.0)
     require_float("q_linear", self.q_linear, 0.0, unit=" (1/m)")
+    if self.work_scale is not None and self.work_scale != math.inf:
+      require_float("work_scale", self.work_scale, 0.0, low_open=True,
+                    unit=" (N m), inf (constant R) or None (the task's)")
     require_float("force_amplitude", self.force_amplitude, 0.0, unit=" (N)")
     require_float("force_noise", self.force_noise, 0.0, unit=" (N)")
     require_float("force_frequency", self.force_frequency, 0.0, unit=" (Hz)")
@@ -174,9 +192,17 @@ class TaskConfig:
       env = dataclasses.replace(env, mass_bodies=(PUSHED_BODY,))
     return env
 
+  @property
+  def cost_work_scale(self) -> float:
+    """The cost's ``work_scale``, N m: the config's, else the task's (``WORK_SCALES``)."""
+    if self.work_scale is not None:
+      return self.work_scale
+    return WORK_SCALES.get(self.task, math.inf)
+
   def cost_params(self) -> mpc.TrackingCostParams:
     return mpc.TrackingCostParams(alpha_r=jnp.float32(self.alpha_r),
-                                  q_linear=jnp.float32(self.q_linear))
+                                  q_linear=jnp.float32(self.q_linear),
+                                  work_scale=jnp.float32(self.cost_work_scale))
 
 
 class TaskEnv(Env):
@@ -264,7 +290,7 @@ class TaskEnv(Env):
                         transition.force, transition.target, None, jnp.zeros((), jnp.int32))
     reward = -mpc.tracking_cost(state.info["cost_params"], step)
     done = (info["t"] >= self.config.steps).astype(jnp.float32)
-    obs = self._obs(after)
+    obs = self._obs(after, contact=transition.force - before.force)
     # Keep every metric already there (brax's wrappers add their own to the reset state).
     metrics = {**state.metrics, **self._metrics(obs, transition.stiffness, after),
                "diverged": (~transition.valid).astype(jnp.float32)}
@@ -330,10 +356,14 @@ class TaskEnv(Env):
     return 2.0 * (stiffness - self._k_lo) / (self._k_hi - self._k_lo) - 1.0
 
   # --- helpers --------------------------------------------------------------------------------------
-  def _obs(self, robot_state: EnvState) -> jax.Array:
+  def _obs(self, robot_state: EnvState, contact: jax.Array | None = None) -> jax.Array:
     """[s, f, s_r]: f is the applied force of the next step plus, where the task senses
-    contacts, the wrist force estimated now."""
-    sensed = self.robot.sensed_force(robot_state.arm, robot_state.force)
+    contacts, ``contact`` (3,) N (the last step's mean estimate; zero without sensing) or, if
+    None, the wrist force estimated now."""
+    if contact is None:
+      sensed = self.robot.sensed_force(robot_state.arm, robot_state.force)
+    else:
+      sensed = robot_state.force + contact
     return jnp.concatenate([robot_state.obs, sensed, robot_state.target])
 
   def _metrics(self, obs: jax.Array, stiffness: jax.Array,

@@ -81,11 +81,13 @@ def test_compare_resumes_a_cut_short_run_to_the_same_numbers(compared, tiny_run,
   assert compare.main(args + ["--trials", "3", "--resume"]) == 2
   assert "config.evaluate" in capsys.readouterr().err
   settings = json.loads((out / "settings.json").read_text())
-  del settings["config"]["evaluate"]["bound_handling"]  # as saved before it was a setting
+  for name in ("bound_handling", "propagation"):  # as saved before they were settings
+    del settings["config"]["evaluate"][name]
   (out / "settings.json").write_text(json.dumps(settings))
-  assert compare.main(args + ["--resume"]) == 2  # such runs sampled with 'truncate', not 'cap'
-  assert "config.evaluate.bound_handling" in capsys.readouterr().err
-  settings["config"]["evaluate"]["bound_handling"] = "truncate"
+  assert compare.main(args + ["--resume"]) == 2  # such runs planned with TS-inf, not the mean
+  err = capsys.readouterr().err  # and sampled with 'truncate', today's default
+  assert "config.evaluate.propagation" in err and "bound_handling" not in err
+  settings["config"]["evaluate"].update(bound_handling="truncate", propagation="ts_inf")
   assert compare._prepare_out(out, settings, resume=True)["returns"] == after["returns"]
 
 

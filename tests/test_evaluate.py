@@ -84,3 +84,10 @@ def test_bad_model_directory_is_a_clear_error(tiny_run, tmp_path, capsys, damage
 def test_bad_flags_rejected(tiny_run, tmp_path, capsys, flags, field):
   assert evaluate.main(["--model", str(tiny_run), "--out", str(tmp_path / "e")] + flags) == 2
   assert field in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("field, value", [("propagation", "sampled"), ("bound_handling", "clip"),
+                                          ("particles", 0)])
+def test_bad_evaluate_config_rejected(field, value):
+  with pytest.raises(ValueError, match=field):
+    evaluate.EvaluateConfig(**{field: value})

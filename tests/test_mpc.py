@@ -315,3 +315,20 @@ def test_linear_state_weight_scales_the_state_cost_by_one_plus_q_times_deviation
   for q in (0.0, 50.0):
     cost = float(mpc.tracking_cost(mpc.TrackingCostParams(q_linear=q), step))
     np.testing.assert_allclose(cost, (1 + q * 0.03) * 0.09 + compliance, rtol=1e-6)
+
+
+def test_compliance_weight_fades_with_the_work_held_against_the_force():
+  """Eq. (7) with R a function of the state, by hand: 2 cm behind the target on x against a
+  -4 N force, 1 cm on y with none; work_scale w: R_x / (1 + (0.08 / w)²), R_y and R_z whole.
+  work_scale inf is the constant-R cost exactly."""
+  step = mpc.StepInfo(obs=jnp.array([-0.02, -0.01, 0, 0, 0, 0.0]), next_obs=jnp.zeros(6),
+                      stiffness=jnp.array([3000.0, 1500.0, 600.0]),
+                      force=jnp.array([-4.0, 0.0, 0.0]), target=jnp.zeros(3), epistemic=None,
+                      step=jnp.int32(0))
+  lam2 = np.array([1.0, 0.25, 0.04])
+  assert float(mpc.tracking_cost(mpc.TrackingCostParams(work_scale=jnp.inf), step)) == float(
+      mpc.tracking_cost(mpc.TrackingCostParams(), step))
+  for w in (0.08, 0.01):
+    cost = float(mpc.tracking_cost(mpc.TrackingCostParams(work_scale=w), step))
+    np.testing.assert_allclose(cost, 0.1 * (lam2[0] / (1 + (0.08 / w) ** 2) + lam2[1] + lam2[2]),
+                               rtol=1e-6)

@@ -125,6 +125,20 @@ def test_push_schedule_masses_and_fixed_z_stiffness(push_episodes):
   assert np.all(states.metrics["diverged"] == 0)
 
 
+def test_observed_contact_force_is_the_steps_mean_estimate(push_episodes):
+  """The pusher's force in the observation is the wrist-force estimate averaged over the step
+  that led to it (the force the step's transition records; task c applies none), and while the
+  paddle drives the cube it never reads ~0: the cube's sliding friction, at least μ m g / √2 =
+  1.4 N per axis for the lightest cube, pushes back on x and y."""
+  env, _, states = push_episodes
+  step = jax.jit(env.robot.step)
+  for i in (12, 15):  # after the steps ending at t = 1.3 s and 1.6 s
+    before = jax.tree.map(lambda a: a[0, i - 1], states.pipeline_state)
+    _, transition = step(before, jnp.array([K_CONST, K_CONST, 1000.0]))
+    np.testing.assert_allclose(states.obs[0, i, 6:9], transition.force, atol=1e-3)
+  assert np.all(states.obs[:, 12:19, 6:8] < -0.5)  # t = 1.3-1.9 s, every trial
+
+
 def test_push_at_constant_stiffness_delivers_the_cube_and_friction_scales_with_mass():
   env = tasks.TaskEnv(tasks.TaskConfig(task="c", duration=3.5, env=EnvConfig(backend="c")))
   light_heavy = jnp.array([[0.5], [3.0]])  # two trials: the lightest and the heaviest cube
@@ -196,7 +210,8 @@ def test_planner_holds_the_tasks_fixed_axis():
 
 @pytest.mark.parametrize("field, value, match", [
     ("target_ramp_s", -1.0, "target_ramp_s"), ("target_ramp_s", 9.5, "target_ramp_s"),
-    ("object_mass", (3.0, 0.5), "object_mass"), ("object_mass", (0.0, 1.0), "object_mass")])
+    ("object_mass", (3.0, 0.5), "object_mass"), ("object_mass", (0.0, 1.0), "object_mass"),
+    ("work_scale", 0.0, "work_scale"), ("work_scale", float("nan"), "work_scale")])
 def test_bad_push_config_rejected(field, value, match):
   with pytest.raises(ValueError, match=match):
     tasks.TaskConfig(task="c", **{field: value})
