@@ -24,10 +24,11 @@ import mpvic_jax  # noqa: F401  (XLA flags first)
 import jax
 import numpy as np
 
-from mpvic_jax import evaluate, explore, tasks
+from mpvic_jax import cem, evaluate, explore, mpc, tasks
 
 KEYS = ("return_mean", "stiffness_at_rest_mean", "stiffness_push_peak_mean",
-        "stiffness_path_peak_mean", "stiffness_push_final_mean", "object_error_mean_m", "object_error_max_m", "diverged")
+        "stiffness_path_peak_mean", "stiffness_push_final_mean", "object_error_mean_m",
+        "object_error_max_m", "diverged")
 
 
 def setting(text: str) -> tuple[float, float, float, float | None]:
@@ -38,7 +39,8 @@ def setting(text: str) -> tuple[float, float, float, float | None]:
     alpha_r, q_linear, ramp = (float(v) for v in values[:3])
     work_scale = float(values[3]) if len(values) == 4 else None
   except ValueError as err:
-    raise argparse.ArgumentTypeError(f"{text!r} is not ALPHA_R,Q_LINEAR,RAMP_S[,WORK_SCALE]") from err
+    raise argparse.ArgumentTypeError(
+        f"{text!r} is not ALPHA_R,Q_LINEAR,RAMP_S[,WORK_SCALE]") from err
   try:  # validates
     tasks.TaskConfig(task="c", alpha_r=alpha_r, q_linear=q_linear, target_ramp_s=ramp,
                      work_scale=work_scale)
@@ -53,8 +55,10 @@ def main():
   parser.add_argument("settings", nargs="+", type=setting,
                       help="ALPHA_R,Q_LINEAR,RAMP_S[,WORK_SCALE]")
   parser.add_argument("--trials", type=int, default=10)
-  parser.add_argument("--propagation", default=evaluate.TASK_PROPAGATION)
-  parser.add_argument("--bound-handling", default=evaluate.TASK_BOUND_HANDLING)
+  parser.add_argument("--propagation", default=evaluate.TASK_PROPAGATION,
+                      choices=list(mpc.PROPAGATIONS))
+  parser.add_argument("--bound-handling", default=evaluate.TASK_BOUND_HANDLING,
+                      choices=list(cem.BOUND_HANDLING))
   args = parser.parse_args()
   ensemble, model_state, meta = explore.load_model(args.model)
   env_config = dataclasses.replace(meta["env_config"], num_envs=1, backend="auto")
@@ -71,11 +75,12 @@ def main():
                                        jax.random.PRNGKey(config.seed), "c", progress=False,
                                        cost_params=task_config.cost_params(), programs=programs)
     summary = evaluate.summarise(out, task_config)
-    # the summary's peak is over the path's first half; this one over the whole path
-    k_xy = evaluate.series(out, "stiffness")[..., :2]  # (steps, trials, 2)
-    t = np.arange(len(k_xy)) * task_config.env.env_dt
-    on_path = (t >= task_config.rest_s - 1e-6) & (t < task_config.rest_s + max(ramp, 0.1))
-    summary["stiffness_path_peak_mean"] = float(k_xy[on_path].max(axis=(0, 2)).mean())
+    # the summary's peak is over the path's first half (its window, doubled): the whole path
+    dt = task_config.env.env_dt
+    k_push = evaluate.series(out, "stiffness")[..., list(evaluate.PUSH_AXES["c"])]
+    t = np.arange(len(k_push)) * dt  # row i applies its K from t = i dt
+    on_path = (t >= task_config.rest_s - 1e-6) & (t < task_config.rest_s + max(ramp, dt))
+    summary["stiffness_path_peak_mean"] = float(k_push[on_path].max(axis=(0, 2)).mean())
     print(json.dumps({"alpha_r": alpha_r, "q_linear": q_linear, "ramp_s": ramp,
                       "work_scale": task_config.cost_work_scale,
                       **{k: summary[k] for k in KEYS}, "run_s": timing["run_s"]}), flush=True)

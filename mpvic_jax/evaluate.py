@@ -88,8 +88,7 @@ class EvaluateConfig:
     explore.check_cem_preset(self.cem_preset)
     require_nonnegative_int("seed", self.seed)
     cem.check_bound_handling(self.bound_handling)
-    if self.propagation not in mpc.PROPAGATIONS:
-      raise ValueError(f"propagation={self.propagation!r} must be one of {mpc.PROPAGATIONS}")
+    mpc.check_propagation(self.propagation)
 
   @classmethod
   def default_for(cls, platform: str) -> "EvaluateConfig":

@@ -48,6 +48,12 @@ PROPAGATIONS = ("ts_inf", "mean")
 APPLY_MODES = ("mean", "best")
 
 
+def check_propagation(propagation: str) -> None:
+  """Raises ``ValueError`` unless ``propagation`` is one of ``PROPAGATIONS``."""
+  if propagation not in PROPAGATIONS:
+    raise ValueError(f"propagation={propagation!r} must be one of {PROPAGATIONS}")
+
+
 class StepInfo(NamedTuple):
   """One predicted step of a batch of rollouts (leading shape ``...``), the argument of a cost.
 
@@ -158,8 +164,7 @@ class PlannerConfig:
     if not isinstance(self.cem, cem.CEMConfig):
       raise ValueError(f"cem={self.cem!r} must be a cem.CEMConfig")
     require_positive_int("particles", self.particles)
-    if self.propagation not in PROPAGATIONS:
-      raise ValueError(f"propagation={self.propagation!r} must be one of {PROPAGATIONS}")
+    check_propagation(self.propagation)
     if self.apply not in APPLY_MODES:
       raise ValueError(f"apply={self.apply!r} must be one of {APPLY_MODES}")
     if self.cem.action_dim != 3:
