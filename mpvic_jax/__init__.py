@@ -1,8 +1,8 @@
 """mpvic_jax: deep model predictive variable impedance control in JAX, MuJoCo and MJX.
 
-Importing the package sets XLA's CPU optimisation level to 2 (see ``mpvic_jax._xla_flags``) and
-``MUJOCO_GL=egl`` (unless set, and only where libEGL exists), so import ``mpvic_jax`` before JAX
-computes or MuJoCo is imported.
+Importing the package sets two XLA CPU flags (optimisation level 2, no YNNPACK fusions; see
+``mpvic_jax._xla_flags``) and ``MUJOCO_GL=egl`` (unless set, and only where libEGL exists), so
+import ``mpvic_jax`` before JAX computes or MuJoCo is imported.
 """
 
 import ctypes.util as _ctypes_util

@@ -1,10 +1,18 @@
 """XLA flags that mpvic_jax sets before JAX starts its backends.
 
-Batched MJX on XLA's CPU backend is pathologically slow at the default LLVM optimisation level
-(O3): a vmapped Panda step ran ~25x faster at level 2 (see docs/speed.md, "CPU speed"). We
-therefore add ``--xla_backend_optimization_level=2`` to ``XLA_FLAGS`` unless the user already
-chose a level.
-Set ``MPVIC_KEEP_XLA_FLAGS=1`` to leave ``XLA_FLAGS`` untouched.
+Two CPU-backend defaults, each added to ``XLA_FLAGS`` unless the user already set that flag:
+
+* ``--xla_backend_optimization_level=2``: batched MJX on XLA's CPU backend is pathologically slow
+  at the default LLVM optimisation level (O3); a vmapped Panda step ran ~25x faster at level 2
+  (docs/speed.md, "CPU speed").
+* ``--xla_cpu_experimental_ynn_fusion_type=`` (empty: no YNNPACK fusions): with them, XLA fused
+  the ensemble's whole forward pass and the mean over its members into one YNNPACK subgraph,
+  which ran a vmapped ensemble-mean plan (the task planner over 20 trials) ~2x slower; without
+  them every planning preset, the batched exploration plans and a training epoch were as fast or
+  faster, 7-20% (docs/speed.md, "YNNPACK fusions off").
+
+Both only change how the CPU backend compiles; a GPU's programs are untouched. Set
+``MPVIC_KEEP_XLA_FLAGS=1`` to leave ``XLA_FLAGS`` untouched.
 """
 
 from __future__ import annotations
@@ -15,21 +23,33 @@ import warnings
 
 OPT_LEVEL_FLAG = "--xla_backend_optimization_level"
 DEFAULT_OPT_LEVEL = 2
+YNN_FUSION_FLAG = "--xla_cpu_experimental_ynn_fusion_type"
+# (flag, value) in the order they are appended
+DEFAULT_FLAGS = ((OPT_LEVEL_FLAG, str(DEFAULT_OPT_LEVEL)), (YNN_FUSION_FLAG, ""))
+
+
+def with_default_flags(flags: str) -> str:
+  """``flags`` (an ``XLA_FLAGS`` value) with each of ``DEFAULT_FLAGS`` appended that it does not
+  already set (any value the user chose wins)."""
+  chosen = {word.split("=", 1)[0] for word in flags.split()}
+  added = [f"{flag}={value}" for flag, value in DEFAULT_FLAGS if flag not in chosen]
+  return " ".join([flags.strip(), *added]).strip()
 
 
 def apply_default_xla_flags() -> None:
-  """Adds the CPU optimisation-level fix to XLA_FLAGS (idempotent, respects user choices)."""
+  """Adds ``DEFAULT_FLAGS`` to XLA_FLAGS (idempotent, respects user choices)."""
   if os.environ.get("MPVIC_KEEP_XLA_FLAGS", "0") == "1":
     return
   flags = os.environ.get("XLA_FLAGS", "")
-  if OPT_LEVEL_FLAG in flags:
+  new_flags = with_default_flags(flags)
+  if new_flags == flags:
     return
-  os.environ["XLA_FLAGS"] = f"{flags} {OPT_LEVEL_FLAG}={DEFAULT_OPT_LEVEL}".strip()
+  os.environ["XLA_FLAGS"] = new_flags
   jax_mod = sys.modules.get("jax")
   if jax_mod is not None and _backends_initialised(jax_mod):
     warnings.warn(
-        "mpvic_jax was imported after JAX initialised its backends, so the CPU fix "
-        f"{OPT_LEVEL_FLAG}={DEFAULT_OPT_LEVEL} cannot take effect; import mpvic_jax first or "
+        "mpvic_jax was imported after JAX initialised its backends, so its CPU flags "
+        f"({new_flags[len(flags):].strip()}) cannot take effect; import mpvic_jax first or "
         "set XLA_FLAGS yourself.", RuntimeWarning, stacklevel=3)
 
 

@@ -246,6 +246,24 @@ def test_cap_sampler_collapses_at_a_bound_truncate_does_not():
   assert float(jnp.min(spread)) >= 0.0 and float(jnp.mean(spread)) > 100.0
 
 
+def test_warm_started_plans_settle_near_a_bound_the_cost_always_prefers():
+  """The ceiling task c's stiffness is judged against (docs/tasks.md): with a cost that always
+  prefers more K on x and y, warm-started simulation-preset plans (shift between plans, PETS's
+  initial std) put the first step's K within a few percent of the upper bound, never above it
+  ('truncate' keeps its window inside the bounds, so its mean settles ~3% short; 'cap' closer)."""
+  for handling, floor in (("truncate", 0.95), ("cap", 0.99)):
+    config = cem.CEMConfig(bound_handling=handling)
+    cost = lambda actions, key: -jnp.sum(actions[..., :2], axis=(1, 2))
+    plan = jax.jit(lambda state, key: cem.optimise(config, state, cost, key)[0])
+    state, firsts = cem.init(config), []
+    for key in jax.random.split(jax.random.PRNGKey(0), 30):
+      state = plan(state, key)
+      firsts.append(np.asarray(state.mean[0, :2]))
+      state = cem.shift(config, state)
+    settled = np.asarray(firsts[10:]) / config.upper[0]
+    assert np.all(settled <= 1.0) and settled.mean() > floor, (handling, settled.mean())
+
+
 def test_shift_warm_start():
   config = small_config((0.0,) * 3, (3000.0,) * 3, horizon=3)
   state = cem.CEMState(jnp.arange(9.0).reshape(3, 3), jnp.ones((3, 3)))
