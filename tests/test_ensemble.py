@@ -219,9 +219,12 @@ def test_fused_rollout_matches_a_float64_rollout(fitted, monkeypatch):
   batched = tuple(np.stack(a) for a in zip(*robots))
   rollout = planners["bf16-fused"].rollout_ts_inf
   mapped = np.asarray(jax.jit(jax.vmap(rollout, in_axes=(None, 0, 0, 0, 0, 0)))(state, *batched))
+  # Up to rounding: XLA's CPU dots may sum a batched matmul in another order than a single one,
+  # and a float32 difference that flips one bf16 rounding moves a value by ~1e-5 of itself; a
+  # robot mixed up with another would be off by the motion itself (scale).
   for i, robot in enumerate(robots):
     np.testing.assert_allclose(mapped[i], np.asarray(jax.jit(rollout)(state, *robot)),
-                               rtol=1e-6, atol=1e-7)
+                               rtol=1e-4, atol=1e-4 * scale)
 
 
 def test_fused_precision_trains_through_the_xla_path(monkeypatch):
