@@ -42,15 +42,16 @@ def apply_default_xla_flags() -> None:
     return
   flags = os.environ.get("XLA_FLAGS", "")
   new_flags = with_default_flags(flags)
-  if new_flags == flags:
+  added = new_flags.split()[len(flags.split()):]
+  if not added:
     return
   os.environ["XLA_FLAGS"] = new_flags
   jax_mod = sys.modules.get("jax")
   if jax_mod is not None and _backends_initialised(jax_mod):
     warnings.warn(
         "mpvic_jax was imported after JAX initialised its backends, so its CPU flags "
-        f"({new_flags[len(flags):].strip()}) cannot take effect; import mpvic_jax first or "
-        "set XLA_FLAGS yourself.", RuntimeWarning, stacklevel=3)
+        f"({' '.join(added)}) cannot take effect; import mpvic_jax first or set XLA_FLAGS "
+        "yourself.", RuntimeWarning, stacklevel=3)
 
 
 def _backends_initialised(jax_mod) -> bool:

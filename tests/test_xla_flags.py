@@ -49,3 +49,15 @@ def test_no_ynnpack_fusion_here_but_one_without_the_defaults():
   plain = subprocess.run([sys.executable, "-c", MEMBER_MEAN + "print('__ynn_fusion' in hlo)"],
                          env=env, capture_output=True, text=True, timeout=300, check=True)
   assert plain.stdout.strip().splitlines()[-1] == "True", plain.stdout + plain.stderr
+
+
+def test_importing_after_jax_started_warns_with_the_flags_that_missed():
+  code = ("import warnings, jax; jax.numpy.ones(1)\n"
+          "with warnings.catch_warnings(record=True) as caught:\n"
+          "  warnings.simplefilter('always'); import mpvic_jax\n"
+          "print([str(w.message) for w in caught if w.category is RuntimeWarning])")
+  env = {**{k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "MPVIC_KEEP_XLA_FLAGS")},
+         "XLA_FLAGS": "--xla_backend_optimization_level=1", "JAX_PLATFORMS": "cpu"}
+  out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
+                       timeout=300, check=True).stdout.strip().splitlines()[-1]
+  assert "after JAX initialised" in out and "(--xla_cpu_experimental_ynn_fusion_type=)" in out, out
