@@ -28,12 +28,16 @@ YNN_FUSION_FLAG = "--xla_cpu_experimental_ynn_fusion_type"
 DEFAULT_FLAGS = ((OPT_LEVEL_FLAG, str(DEFAULT_OPT_LEVEL)), (YNN_FUSION_FLAG, ""))
 
 
-def with_default_flags(flags: str) -> str:
-  """``flags`` (an ``XLA_FLAGS`` value) with each of ``DEFAULT_FLAGS`` appended that it does not
-  already set (any value the user chose wins)."""
+def missing_default_flags(flags: str) -> list[str]:
+  """The ``flag=value`` words of ``DEFAULT_FLAGS`` that ``flags`` (an ``XLA_FLAGS`` value) does
+  not set (any value the user chose wins)."""
   chosen = {word.split("=", 1)[0] for word in flags.split()}
-  added = [f"{flag}={value}" for flag, value in DEFAULT_FLAGS if flag not in chosen]
-  return " ".join([flags.strip(), *added]).strip()
+  return [f"{flag}={value}" for flag, value in DEFAULT_FLAGS if flag not in chosen]
+
+
+def with_default_flags(flags: str) -> str:
+  """``flags`` with ``missing_default_flags(flags)`` appended."""
+  return " ".join([flags.strip(), *missing_default_flags(flags)]).strip()
 
 
 def apply_default_xla_flags() -> None:
@@ -41,11 +45,10 @@ def apply_default_xla_flags() -> None:
   if os.environ.get("MPVIC_KEEP_XLA_FLAGS", "0") == "1":
     return
   flags = os.environ.get("XLA_FLAGS", "")
-  new_flags = with_default_flags(flags)
-  added = new_flags.split()[len(flags.split()):]
+  added = missing_default_flags(flags)
   if not added:
     return
-  os.environ["XLA_FLAGS"] = new_flags
+  os.environ["XLA_FLAGS"] = with_default_flags(flags)
   jax_mod = sys.modules.get("jax")
   if jax_mod is not None and _backends_initialised(jax_mod):
     warnings.warn(

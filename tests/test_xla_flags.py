@@ -6,7 +6,6 @@ import sys
 import textwrap
 
 import jax
-import jax.numpy as jnp
 import pytest
 
 from mpvic_jax import _xla_flags
@@ -22,6 +21,13 @@ MEMBER_MEAN = textwrap.dedent("""
     args = (jnp.ones((5, 200, 15)), jnp.ones((5, 15, 128)), jnp.ones((5, 128, 6)))
     hlo = jax.jit(member_mean).lower(*args).compile().as_text()
 """)
+
+
+def _env_without_xla_flags(**extra):
+  """This process's environment without XLA_FLAGS or MPVIC_KEEP_XLA_FLAGS, CPU only, plus
+  ``extra``."""
+  return {**{k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "MPVIC_KEEP_XLA_FLAGS")},
+          "JAX_PLATFORMS": "cpu", **extra}
 
 
 @pytest.mark.parametrize("flags, expected", [
@@ -44,8 +50,7 @@ def test_no_ynnpack_fusion_here_but_one_without_the_defaults():
   scope = {}
   exec(MEMBER_MEAN, scope)  # pylint: disable=exec-used
   assert "__ynn_fusion" not in scope["hlo"]
-  env = {**{k: v for k, v in os.environ.items() if k != "XLA_FLAGS"},
-         "MPVIC_KEEP_XLA_FLAGS": "1", "JAX_PLATFORMS": "cpu"}
+  env = _env_without_xla_flags(MPVIC_KEEP_XLA_FLAGS="1")
   plain = subprocess.run([sys.executable, "-c", MEMBER_MEAN + "print('__ynn_fusion' in hlo)"],
                          env=env, capture_output=True, text=True, timeout=300, check=True)
   assert plain.stdout.strip().splitlines()[-1] == "True", plain.stdout + plain.stderr
@@ -56,8 +61,7 @@ def test_importing_after_jax_started_warns_with_the_flags_that_missed():
           "with warnings.catch_warnings(record=True) as caught:\n"
           "  warnings.simplefilter('always'); import mpvic_jax\n"
           "print([str(w.message) for w in caught if w.category is RuntimeWarning])")
-  env = {**{k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "MPVIC_KEEP_XLA_FLAGS")},
-         "XLA_FLAGS": "--xla_backend_optimization_level=1", "JAX_PLATFORMS": "cpu"}
+  env = _env_without_xla_flags(XLA_FLAGS="--xla_backend_optimization_level=1")
   out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
                        timeout=300, check=True).stdout.strip().splitlines()[-1]
   assert "after JAX initialised" in out and "(--xla_cpu_experimental_ynn_fusion_type=)" in out, out
