@@ -41,7 +41,7 @@ import jax
 import jax.numpy as jnp
 
 from mpvic_jax import cem, sharding
-from mpvic_jax._checks import require_positive_int
+from mpvic_jax._checks import require_float, require_positive_int
 from mpvic_jax.ensemble import epistemic_variance, model_inputs
 
 PROPAGATIONS = ("ts_inf", "mean")
@@ -76,6 +76,19 @@ class StepInfo(NamedTuple):
   step: jax.Array
 
 
+def _check_python_numbers(params, ranges: dict[str, tuple[float, bool, bool, str]]) -> None:
+  """Range checks of a cost-parameter dataclass's fields that hold Python numbers (what a user
+  types). Arrays pass unchecked: JAX rebuilds these pytrees with tracers, gradients and other
+  leaves (``jax.tree.map``, ``jax.grad``) that are not cost weights. ``ranges``: field ->
+  (low, low_open, inf allowed, unit)."""
+  for name, (low, low_open, inf_ok, unit) in ranges.items():
+    value = getattr(params, name)
+    if isinstance(value, (int, float)) and not isinstance(value, bool):
+      if not (inf_ok and value == float("inf")):
+        require_float(name, value, low, low_open=low_open,
+                      unit=unit + (" or inf" if inf_ok else ""))
+
+
 @flax.struct.dataclass
 class TrackingCostParams:
   """Weights of eq. (7), all traced. C = α_Q g(δp) (δpᵀQ_p δp + δvᵀQ_v δv) + α_R λ̃ᵀ R λ̃ with
@@ -92,6 +105,9 @@ class TrackingCostParams:
   With the defaults a constant force F held against stiffness K costs about
   100 (F/K)² + α_R (K / 3000)², minimised at K ≈ (9e8 F² / α_R)^¼: 970 N/m for F = 10 N and
   α_R = 0.1, 1730 N/m for α_R = 0.01, K_min without force.
+
+  Fields given as Python numbers are range-checked on construction (ValueError naming the
+  field: weights >= 0, stiffness_scale > 0, work_scale > 0 or inf); arrays are not checked.
   """
   q_position: jax.Array = dataclasses.field(default_factory=lambda: jnp.full(3, 100.0))
   q_velocity: jax.Array = dataclasses.field(default_factory=lambda: jnp.full(3, 1.0))
@@ -101,6 +117,13 @@ class TrackingCostParams:
   q_linear: jax.Array = 0.0
   stiffness_scale: jax.Array = 3000.0
   work_scale: jax.Array = float("inf")
+
+  def __post_init__(self):
+    _check_python_numbers(self, {
+        "alpha_q": (0.0, False, False, ""), "alpha_r": (0.0, False, False, ""),
+        "q_linear": (0.0, False, False, " (1/m)"),
+        "stiffness_scale": (0.0, True, False, " (N/m)"),
+        "work_scale": (0.0, True, True, " (N m)")})
 
 
 def tracking_cost(params: TrackingCostParams, step: StepInfo) -> jax.Array:
@@ -125,10 +148,16 @@ class ExplorationCostParams:
     position_bound: m; a predicted TCP position beyond it on an axis (|x_i| from home) costs
       ``bound_weight`` x (excess, m)² per axis. inf (the default, the paper's cost): no bound.
     bound_weight: 1/m²; 1e6 makes 1 cm of excess outweigh any variance the cost sees.
+  Python numbers are range-checked on construction (position_bound >= 0 or inf,
+  bound_weight >= 0), as in ``TrackingCostParams``.
   """
   output_scale: jax.Array = dataclasses.field(default_factory=lambda: jnp.ones(6))
   position_bound: jax.Array = float("inf")
   bound_weight: jax.Array = 1e6
+
+  def __post_init__(self):
+    _check_python_numbers(self, {"position_bound": (0.0, False, True, " (m)"),
+                                 "bound_weight": (0.0, False, False, " (1/m²)")})
 
 
 def exploration_cost(params: ExplorationCostParams, step: StepInfo) -> jax.Array:

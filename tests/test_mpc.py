@@ -299,10 +299,32 @@ def test_planner_through_the_fused_kernel_matches_the_xla_path(propagation, monk
      "603 must be divisible by the model's 5 members"),
     (lambda: mpc.MPVICPlanner(analytic.IdealImpedanceModel(num_members=5), mpc.exploration_cost,
                               mpc.PlannerConfig()), "propagation='mean'"),
+    (lambda: mpc.TrackingCostParams(work_scale=0.0), r"work_scale=0.0 must be .* > 0.0 \(N m\) or inf"),
+    (lambda: mpc.TrackingCostParams(alpha_r=-0.1), "alpha_r=-0.1 must be .* >= 0.0"),
+    (lambda: mpc.TrackingCostParams(stiffness_scale=0), "stiffness_scale=0 must be .* > 0.0"),
+    (lambda: mpc.TrackingCostParams(q_linear=float("nan")), "q_linear=nan"),
+    (lambda: mpc.ExplorationCostParams(position_bound=-0.1), "position_bound=-0.1 must be"),
 ])
 def test_bad_config_rejected(make, match):
   with pytest.raises(ValueError, match=match):
     make()
+
+
+def test_cost_params_still_map_grad_and_vmap_as_pytrees():
+  """The cost weights' checks look only at Python numbers: JAX's own rebuilds of the pytree
+  (zeros from ``tree.map``, a gradient, a vmapped batch) are not weights and pass, and the
+  gradient is the closed form: d/dα_R of α_R Σ R λ̃² = 3 (1500 / 3000)² at rest."""
+  params = mpc.TrackingCostParams(work_scale=0.05)
+  step = mpc.StepInfo(obs=jnp.zeros(6), next_obs=jnp.zeros(6), stiffness=jnp.full(3, 1500.0),
+                      force=jnp.zeros(3), target=jnp.zeros(3), epistemic=None, step=jnp.int32(0))
+  zeros = jax.tree.map(lambda a: a * 0, jax.device_put(params))
+  assert float(zeros.work_scale) == 0.0
+  grad = jax.grad(mpc.tracking_cost)(jax.device_put(params), step)
+  np.testing.assert_allclose(float(grad.alpha_r), 3 * 0.25, rtol=1e-6)
+  batch = jax.tree.map(lambda a: jnp.stack([a, a]), jax.device_put(params))
+  batch = batch.replace(alpha_r=jnp.array([0.1, 0.2]))
+  costs = jax.vmap(mpc.tracking_cost, in_axes=(0, None))(batch, step)
+  np.testing.assert_allclose(np.asarray(costs), [0.075, 0.15], rtol=1e-6)
 
 
 def test_linear_state_weight_scales_the_state_cost_by_one_plus_q_times_deviation():
