@@ -25,10 +25,12 @@ def require_nonnegative_int(name: str, value: Any) -> None:
 
 
 def require_float(name: str, value: Any, low: float = -math.inf, high: float = math.inf,
-                  low_open: bool = False, unit: str = "") -> None:
+                  low_open: bool = False, unit: str = "", allow_inf: bool = False) -> None:
   """``value`` must be a finite real number (not a bool) with low <= value <= high (low < value
-  with ``low_open``)."""
+  with ``low_open``); with ``allow_inf`` +inf passes too (``unit`` then says what it means)."""
   ok = isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, bool)
+  if ok and allow_inf and value == math.inf:
+    return
   ok = ok and math.isfinite(value) and (value > low if low_open else value >= low) and value <= high
   if ok:
     return

@@ -84,9 +84,8 @@ def _check_python_numbers(params, ranges: dict[str, tuple[float, bool, bool, str
   for name, (low, low_open, inf_ok, unit) in ranges.items():
     value = getattr(params, name)
     if isinstance(value, (int, float)) and not isinstance(value, bool):
-      if not (inf_ok and value == float("inf")):
-        require_float(name, value, low, low_open=low_open,
-                      unit=unit + (" or inf" if inf_ok else ""))
+      require_float(name, value, low, low_open=low_open, allow_inf=inf_ok,
+                    unit=unit + (" or inf" if inf_ok else ""))
 
 
 @flax.struct.dataclass

@@ -135,8 +135,8 @@ class TaskConfig:
     require_float("duration", self.duration, 0.0, low_open=True, unit=" (seconds)")
     require_float("alpha_r", self.alpha_r, 0.0)
     require_float("q_linear", self.q_linear, 0.0, unit=" (1/m)")
-    if self.work_scale is not None and self.work_scale != math.inf:
-      require_float("work_scale", self.work_scale, 0.0, low_open=True,
+    if self.work_scale is not None:
+      require_float("work_scale", self.work_scale, 0.0, low_open=True, allow_inf=True,
                     unit=" (N m), inf (constant R) or None (the task's)")
     require_float("force_amplitude", self.force_amplitude, 0.0, unit=" (N)")
     require_float("force_noise", self.force_noise, 0.0, unit=" (N)")

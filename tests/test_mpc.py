@@ -300,6 +300,7 @@ def test_planner_through_the_fused_kernel_matches_the_xla_path(propagation, monk
     (lambda: mpc.MPVICPlanner(analytic.IdealImpedanceModel(num_members=5), mpc.exploration_cost,
                               mpc.PlannerConfig()), "propagation='mean'"),
     (lambda: mpc.TrackingCostParams(work_scale=0.0), r"work_scale=0.0 must be .* > 0.0 \(N m\) or inf"),
+    (lambda: mpc.TrackingCostParams(work_scale=float("-inf")), "work_scale=-inf must be"),
     (lambda: mpc.TrackingCostParams(alpha_r=-0.1), "alpha_r=-0.1 must be .* >= 0.0"),
     (lambda: mpc.TrackingCostParams(stiffness_scale=0), "stiffness_scale=0 must be .* > 0.0"),
     (lambda: mpc.TrackingCostParams(q_linear=float("nan")), "q_linear=nan"),

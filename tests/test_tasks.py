@@ -217,10 +217,14 @@ def test_stiffens_at_each_object_and_returns_to_rest(drop_runs):
 @pytest.mark.parametrize("field, value, match", [
     ("task", "z", "task"), ("duration", 0.0, "duration"), ("duration", 1.05, "duration"),
     ("alpha_r", -1.0, "alpha_r"), ("q_linear", -5.0, "q_linear"),
-    ("work_scale", -1.0, "work_scale"),
+    ("work_scale", -1.0, "work_scale"), ("work_scale", float("-inf"), "work_scale"),
     ("force_amplitude", float("nan"), "force_amplitude"),
     ("rest_s", 20.0, "rest_s"), ("drop_interval", 0.0, "drop_interval"),
     ("drop_height", (1.0, 0.5), "drop_height"), ("drop_height", (0.01, 0.1), "drop_height")])
 def test_bad_task_config_rejected(field, value, match):
   with pytest.raises(ValueError, match=match):
     tasks.TaskConfig(**{field: value})
+
+
+def test_work_scale_inf_is_the_constant_r_cost():
+  assert tasks.TaskConfig(task="c", work_scale=float("inf")).cost_work_scale == float("inf")
