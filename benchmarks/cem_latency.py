@@ -53,6 +53,12 @@ PRESETS = {
 PRESET_FLAGS = {"sim-p20": "simulation P=20", "sim-p1": "simulation P=1",
                 "real-p20": "real-robot P=20"}
 EXPLORATION = mpc.PlannerConfig(cem=cem.CEMConfig.simulation(), propagation="mean")
+UNROLL = {"auto": None, "on": True, "off": False}  # --unroll: CEMConfig.unroll
+
+
+def with_unroll(config, unroll):
+  """``config`` (a ``mpc.PlannerConfig``) with ``CEMConfig.unroll = unroll``."""
+  return dataclasses.replace(config, cem=dataclasses.replace(config.cem, unroll=unroll))
 
 
 def fitted_model(epochs):
@@ -89,7 +95,7 @@ def latency_row(name, config, precision, model_state, repeats, rate, devices,
   flops = planner.flops_per_plan(ensemble.config.forward_flops())
   floor_s = flops / rate
   row = {"what": name, "precision": precision, "n": 1, "devices": len(devices),
-         "compile_s": compile_s,
+         "unrolled": config.cem.unroll_loops, "compile_s": compile_s,
          "median_ms": 1e3 * timing["median_s"], "p90_ms": 1e3 * timing["p90_s"],
          "dispatch_ms": 1e3 * timing["dispatch_median_s"],
          "pipelined_ms": 1e3 * time_pipelined(compiled, args, max(2, repeats // 2)),
@@ -175,6 +181,10 @@ def main():
                       help="devices each plan's particles are split over "
                            "(MPVICPlanner(particle_devices=...)): a count or 'all'; 'auto': on "
                            "a CPU one JAX device per core (all of them), elsewhere 1")
+  parser.add_argument("--unroll", choices=list(UNROLL), default="auto",
+                      help="the latency rows' CEM and horizon loops: 'on' unrolled into "
+                           "straight-line code, 'off' rolled (XLA while loops), 'auto' "
+                           "CEMConfig's choice (unrolled on accelerators, rolled on CPUs)")
   parser.add_argument("--repeats", type=int, help="timed calls a row (default: CPU 10, else 50)")
   parser.add_argument("--fit-epochs", type=int, default=3,
                       help="epochs of the model fit before timing (0: random model)")
@@ -221,8 +231,8 @@ def main():
           f"{rates[precision]['shape']}", flush=True)
     for flag in args.presets:
       name = PRESET_FLAGS[flag]
-      rows.append(latency_row(name, PRESETS[name], precision, model_state, args.repeats, rate,
-                              devices, args.profile))
+      rows.append(latency_row(name, with_unroll(PRESETS[name], UNROLL[args.unroll]), precision,
+                              model_state, args.repeats, rate, devices, args.profile))
       print(rows[-1], flush=True)
     for n in args.batch_sizes:
       rows.append(exploration_row(n, precision, model_state, max(3, args.repeats // 5), rate,
@@ -242,7 +252,7 @@ def main():
   info = device_info()
   print(f"\nDevice: {info['device']} ({info['platform']}), jax {info['jax']}; model 5 x 3 x 256")
   print_table(rows, [("what", "what", "s"), ("precision", "precision", "s"), ("n", "N", "d"),
-                     ("devices", "devices", "d"),
+                     ("devices", "devices", "d"), ("unrolled", "unrolled", ""),
                      ("compile_s", "compile s", ".1f"), ("median_ms", "median ms", ".3f"),
                      ("p90_ms", "p90 ms", ".3f"), ("dispatch_ms", "dispatch ms", ".3f"),
                      ("pipelined_ms", "pipelined ms", ".3f"), ("plans_per_s", "plans/s", ",.0f"),
