@@ -88,8 +88,8 @@ def latency_row(name, config, precision, model_state, repeats, rate, devices,
   devices = split_devices(devices, precision)
   planner = mpc.MPVICPlanner(ensemble, mpc.tracking_cost, config, particle_devices=devices)
   obs, force, target = random_situations(1, jax.random.PRNGKey(3))
-  args = sharding.replicate((model_state, planner.init(), obs[0], force[0], target[0],
-                             mpc.TrackingCostParams(), jax.random.PRNGKey(4)), devices)
+  args = sharding.replicate((model_state.for_inference(), planner.init(), obs[0], force[0],
+                             target[0], mpc.TrackingCostParams(), jax.random.PRNGKey(4)), devices)
   compiled, compile_s = compile_timed(planner.plan, *args)
   timing = time_calls(compiled, args, repeats)
   flops = planner.flops_per_plan(ensemble.config.forward_flops())
@@ -114,7 +114,7 @@ def exploration_row(n, precision, model_state, repeats, rate, devices, profile_d
   obs, force, target = random_situations(n, jax.random.PRNGKey(5))
   states = jax.tree.map(lambda a: jnp.broadcast_to(a, (n, *a.shape)), planner.init())
   cost_params = mpc.ExplorationCostParams(output_scale=model_state.normaliser.target_std ** 2)
-  args = sharding.replicate((model_state, states, obs, force, target, cost_params,
+  args = sharding.replicate((model_state.for_inference(), states, obs, force, target, cost_params,
                              jax.random.PRNGKey(6)), devices)  # the cost's floats too: no copies
   compiled, compile_s = compile_timed(planner.plan_batch, *args)
   timing = time_calls(compiled, args, repeats)

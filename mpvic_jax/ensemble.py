@@ -174,6 +174,14 @@ class EnsembleState:
   skipped_steps: jax.Array
   epochs: jax.Array
 
+  def for_inference(self) -> "EnsembleState":
+    """This state without the optimiser's (``opt_state=None``): all that ``predict`` and the
+    planners read, in fewer device buffers (5 x 3 x 256 with Adam: 17 instead of 38). Pass it to a
+    planner called once per control step: a single plan on a GPU pays host time for every
+    argument buffer (docs/speed.md, "Where the host time of a single plan goes"). Training
+    (``fit``, ``train_epoch``, ``train_steps``) refuses it."""
+    return self.replace(opt_state=None)
+
 
 def dot_settings(precision: str):
   """(lax precision, operand dtype or None) of a float32 matmul at ``precision`` (PRECISIONS)."""
@@ -411,6 +419,9 @@ class ProbabilisticEnsemble:
     (any rows past those indexed are ignored). ``steps`` may be traced, so one compile serves
     every data size up to ``data``'s: ``fit`` pads to a capacity. Returns (new state, metrics as
     ``train_epoch``)."""
+    if state.opt_state is None:
+      raise ValueError("state.opt_state is None (EnsembleState.for_inference()): training needs "
+                       "the optimiser state of init, fit or a checkpoint")
     grad_fn = jax.value_and_grad(self._loss, has_aux=True)
     b = self.config.num_members
 
@@ -569,6 +580,9 @@ class ProbabilisticEnsemble:
     c = self.config
     max_epochs = c.max_epochs if max_epochs is None else max_epochs
     require_positive_int("max_epochs", max_epochs)
+    if state.opt_state is None:  # before any compile (train_steps checks it too, at trace time)
+      raise ValueError("state.opt_state is None (EnsembleState.for_inference()): fit needs the "
+                       "optimiser state of init, fit or a checkpoint")
     self.check_data(data)
     n = len(data.inputs)
     n_hold = self.holdout_size(n)

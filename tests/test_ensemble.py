@@ -97,6 +97,17 @@ def test_predict_per_member_matches_shared_input(fitted):
     ensemble.predict(state, jnp.zeros((2, 4, 15)), per_member=True)
 
 
+def test_for_inference_predicts_the_same_from_fewer_buffers(fitted):
+  ensemble, state, _ = fitted
+  light = state.for_inference()
+  x = model_inputs(*sample_inputs(8, 50))
+  for a, b in zip(ensemble.predict(state, x), ensemble.predict(light, x)):
+    np.testing.assert_array_equal(a, b)
+  # what goes: exactly the optimiser's leaves (Adam: a count and two moments per parameter)
+  dropped = len(jax.tree.leaves(state)) - len(jax.tree.leaves(light))
+  assert dropped == len(jax.tree.leaves(state.opt_state)) == 1 + 2 * len(jax.tree.leaves(state.params))
+
+
 def test_bf16_prediction_matches_float32_within_bfloat16_rounding(fitted):
   """'bf16' keeps hidden activations in bfloat16 (8-bit mantissa): its predictions must stay
   within a few bf16 roundings of full precision's, far inside the data's noise."""
@@ -375,6 +386,8 @@ def test_bad_data_rejected_before_compile():
   for data, match in cases:
     with pytest.raises(ValueError, match=match):
       ensemble.fit(state, data, key)
+  with pytest.raises(ValueError, match="opt_state is None"):
+    ensemble.fit(state.for_inference(), good, key)
   for program in ("_jit_prepare_fit", "_jit_fit_epoch"):  # nothing compiled
     assert getattr(ensemble, program)._cache_size() == 0
 
