@@ -419,9 +419,7 @@ class ProbabilisticEnsemble:
     (any rows past those indexed are ignored). ``steps`` may be traced, so one compile serves
     every data size up to ``data``'s: ``fit`` pads to a capacity. Returns (new state, metrics as
     ``train_epoch``)."""
-    if state.opt_state is None:
-      raise ValueError("state.opt_state is None (EnsembleState.for_inference()): training needs "
-                       "the optimiser state of init, fit or a checkpoint")
+    _require_optimiser_state(state)
     grad_fn = jax.value_and_grad(self._loss, has_aux=True)
     b = self.config.num_members
 
@@ -580,9 +578,7 @@ class ProbabilisticEnsemble:
     c = self.config
     max_epochs = c.max_epochs if max_epochs is None else max_epochs
     require_positive_int("max_epochs", max_epochs)
-    if state.opt_state is None:  # before any compile (train_steps checks it too, at trace time)
-      raise ValueError("state.opt_state is None (EnsembleState.for_inference()): fit needs the "
-                       "optimiser state of init, fit or a checkpoint")
+    _require_optimiser_state(state)  # before any compile (train_steps again, at trace time)
     self.check_data(data)
     n = len(data.inputs)
     n_hold = self.holdout_size(n)
@@ -655,6 +651,13 @@ def _keep_best(params, best_params, mse, best_mse, threshold):
     return jnp.where(improved.reshape((-1,) + (1,) * (new.ndim - 1)), new, old)
 
   return jax.tree.map(select, params, best_params), jnp.where(improved, mse, best_mse), improved
+
+
+def _require_optimiser_state(state: EnsembleState) -> None:
+  """Training needs ``state.opt_state``; a ``for_inference()`` state has none."""
+  if state.opt_state is None:
+    raise ValueError("state.opt_state is None (EnsembleState.for_inference()): training needs "
+                     "the optimiser state of init, fit or a checkpoint")
 
 
 def _all_finite(tree) -> jax.Array:
