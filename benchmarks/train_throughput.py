@@ -46,16 +46,22 @@ def make_data(n, seed):
   return dataset_from_transitions(*transitions)
 
 
-def bench_epoch(config, n, repeats, rate, devices, profile_dir=None):
-  """One row: the epoch on ``n`` transitions, data-parallel over ``devices`` (a list)."""
-  ensemble = ProbabilisticEnsemble(config, batch_devices=devices)
+def epoch_inputs(ensemble, n):
+  """(state, train, bootstrap, key): ``ensemble.train_epoch``'s arguments for ``n`` transitions
+  (10% held out), a fresh init normalised on the training rows; the same for any ``n`` and seed
+  (also ``experiments/flat_adam.py``'s)."""
   data = make_data(n, seed=n)
   train, _ = ensemble.split_holdout(data, jax.random.PRNGKey(0))
   state = ensemble.init(jax.random.PRNGKey(1))
   state = state.replace(normaliser=Normaliser.from_data(train))
   bootstrap = ensemble.bootstrap_indices(jax.random.PRNGKey(2), len(train.inputs))
-  key = jax.random.PRNGKey(3)
-  state, train, bootstrap, key = sharding.replicate((state, train, bootstrap, key), devices)
+  return state, train, bootstrap, jax.random.PRNGKey(3)
+
+
+def bench_epoch(config, n, repeats, rate, devices, profile_dir=None):
+  """One row: the epoch on ``n`` transitions, data-parallel over ``devices`` (a list)."""
+  ensemble = ProbabilisticEnsemble(config, batch_devices=devices)
+  state, train, bootstrap, key = sharding.replicate(epoch_inputs(ensemble, n), devices)
   compiled, compile_s = compile_timed(ensemble.train_epoch, state, train, bootstrap, key)
   timing = time_calls(compiled, (state, train, bootstrap, key), repeats)
   steps = len(train.inputs) // config.batch_size

@@ -7,7 +7,10 @@ the roll-back ``where`` once per leaf. ``FlatAdamEnsemble`` below is the same st
 sum of squares. Same loss, same minibatches, same Adam; only float rounding differs. The GPU step
 is kernel-bound (docs/speed.md, "GPUs: training": ~60 kernels, 146 us an Adam step on one H100,
 ~60 us of it in six 256 x 256 matmuls), so this can only trim the other ~86 us, and it is only
-worth moving into the package if it wins there.
+worth moving into the package if it wins there. Its ``train_steps`` and loss are copies of the
+package's with those changes (the only way to A/B them on one commit); if it wins, it replaces
+``ProbabilisticEnsemble.train_steps``' body (keeping its ``batch_devices`` constraint) and this
+file goes.
 
 Times ``--pairs`` alternating (tree, flat) medians of ``--repeats`` epochs on ``--n``
 ideal-impedance transitions (as ``benchmarks/train_throughput.py``, 10% held out), after a
@@ -22,20 +25,20 @@ from __future__ import annotations
 
 import argparse
 import json
+import pathlib
+import sys
 
 import mpvic_jax  # noqa: F401  (XLA flags first)
 
 import jax
 import jax.numpy as jnp
-import optax
 from jax.flatten_util import ravel_pytree
 
-from mpvic_jax import analytic
 from mpvic_jax.benchmarking import compile_timed, device_info, time_calls
-from mpvic_jax.ensemble import (EnsembleConfig, Normaliser, ProbabilisticEnsemble,
-                                dataset_from_transitions)
+from mpvic_jax.ensemble import EnsembleConfig, ProbabilisticEnsemble
 
-NOISE_STD = [1e-3] * 3 + [1e-2] * 3  # m, m/s, as benchmarks/train_throughput.py
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / "benchmarks"))
+from train_throughput import epoch_inputs  # noqa: E402  (the benchmark's data and init)
 
 
 class FlatAdamEnsemble(ProbabilisticEnsemble):
@@ -92,17 +95,6 @@ class FlatAdamEnsemble(ProbabilisticEnsemble):
                          epochs=state.epochs + 1), metrics
 
 
-def prepared(ensemble_cls, n):
-  """(ensemble, state, train data, bootstrap) as ``benchmarks/train_throughput.py`` sets up."""
-  ensemble = ensemble_cls(EnsembleConfig())
-  data = dataset_from_transitions(*analytic.noisy_transitions(jax.random.PRNGKey(n), n,
-                                                              NOISE_STD))
-  train, _ = ensemble.split_holdout(data, jax.random.PRNGKey(0))
-  state = ensemble.init(jax.random.PRNGKey(1)).replace(normaliser=Normaliser.from_data(train))
-  bootstrap = ensemble.bootstrap_indices(jax.random.PRNGKey(2), len(train.inputs))
-  return ensemble, state, train, bootstrap
-
-
 def main():
   parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
   parser.add_argument("--n", type=int, default=100_000, help="transitions (10%% held out)")
@@ -111,11 +103,15 @@ def main():
   args = parser.parse_args()
   if min(args.n, args.repeats, args.pairs) < 1:
     parser.error("--n, --repeats and --pairs must be >= 1")
+  batch = EnsembleConfig().batch_size
+  if args.n * 0.9 < batch:  # as train_throughput.py: one minibatch at least
+    parser.error(f"--n {args.n} must leave >= batch_size={batch} training rows (--n >= "
+                 f"{-(-batch * 10 // 9)})")
   print(device_info(), flush=True)
   variants = {}
   for name, cls in (("tree", ProbabilisticEnsemble), ("flat", FlatAdamEnsemble)):
-    ensemble, state, train, bootstrap = prepared(cls, args.n)
-    key = jax.random.PRNGKey(3)
+    ensemble = cls(EnsembleConfig())
+    state, train, bootstrap, key = epoch_inputs(ensemble, args.n)
     compiled, compile_s = compile_timed(ensemble.train_epoch, state, train, bootstrap, key)
     trained = state
     for epoch in range(3):

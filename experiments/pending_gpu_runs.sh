@@ -22,7 +22,7 @@ log="$out/all.log"
 quiet() { grep -v "^Failed to import"; }  # brax's optional warp backend
 latency() {
   python benchmarks/cem_latency.py --precision bf16-fused --presets sim-p20 real-p20 \
-    --batch-sizes 1 --no-agreement --repeats 100 "$@" 2>&1 | quiet | tail -8 | tee -a "$log"
+    --batch-sizes 1 --no-agreement --repeats 100 "$@" 2>&1 | quiet | tee -a "$log"
 }
 nvidia-smi --query-gpu=name,memory.total --format=csv 2>&1 | tee -a "$log"
 echo "=== 1 task a, 20 trials (issue 6)" | tee -a "$log"
