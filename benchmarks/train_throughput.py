@@ -58,6 +58,15 @@ def epoch_inputs(ensemble, n):
   return state, train, bootstrap, jax.random.PRNGKey(3)
 
 
+def too_few_rows(n, batch_size):
+  """None, or why ``n`` transitions are too few for one minibatch of ``batch_size``:
+  ``epoch_inputs`` trains on what ``split_holdout`` leaves, n less ``holdout_size(n)``."""
+  rows = n - ProbabilisticEnsemble(EnsembleConfig(batch_size=batch_size)).holdout_size(n)
+  if rows < batch_size:
+    return f"{n} transitions leave {rows} training rows, fewer than batch_size={batch_size}"
+  return None
+
+
 def bench_epoch(config, n, repeats, rate, devices, profile_dir=None):
   """One row: the epoch on ``n`` transitions, data-parallel over ``devices`` (a list)."""
   ensemble = ProbabilisticEnsemble(config, batch_devices=devices)
@@ -132,8 +141,9 @@ def main():
       require_writable_dir(args.profile, "--profile")
     except ValueError as error:
       parser.error(str(error))
-  if min(args.sizes) * 0.9 < args.batch_size:
-    parser.error(f"every size must leave >= --batch-size={args.batch_size} training rows")
+  reason = too_few_rows(min(args.sizes), args.batch_size)
+  if reason:
+    parser.error(f"--sizes: {reason} (--batch-size)")
 
   rows, fits, rates = [], [], {}
   for precision in args.precision:

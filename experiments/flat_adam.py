@@ -38,7 +38,7 @@ from mpvic_jax.benchmarking import compile_timed, device_info, time_calls
 from mpvic_jax.ensemble import EnsembleConfig, ProbabilisticEnsemble
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / "benchmarks"))
-from train_throughput import epoch_inputs  # noqa: E402  (the benchmark's data and init)
+from train_throughput import epoch_inputs, too_few_rows  # noqa: E402  (the benchmark's setup)
 
 
 class FlatAdamEnsemble(ProbabilisticEnsemble):
@@ -103,10 +103,9 @@ def main():
   args = parser.parse_args()
   if min(args.n, args.repeats, args.pairs) < 1:
     parser.error("--n, --repeats and --pairs must be >= 1")
-  batch = EnsembleConfig().batch_size
-  if args.n * 0.9 < batch:  # as train_throughput.py: one minibatch at least
-    parser.error(f"--n {args.n} must leave >= batch_size={batch} training rows (--n >= "
-                 f"{-(-batch * 10 // 9)})")
+  reason = too_few_rows(args.n, EnsembleConfig().batch_size)
+  if reason:
+    parser.error(f"--n: {reason}")
   print(device_info(), flush=True)
   variants = {}
   for name, cls in (("tree", ProbabilisticEnsemble), ("flat", FlatAdamEnsemble)):
