@@ -24,28 +24,28 @@ out=${2:-runs/pending_gpu}
 mkdir -p "$out"
 log="$out/all.log"
 quiet() { grep -v "^Failed to import"; }  # brax's optional warp backend
+step() { echo "=== $*" | tee -a "$log"; }  # a step's heading, in the log too
 latency() {
   python benchmarks/cem_latency.py --precision bf16-fused --presets sim-p20 real-p20 \
     --batch-sizes 1 --no-agreement --repeats 100 "$@" 2>&1 | quiet | tee -a "$log"
 }
 nvidia-smi --query-gpu=name,memory.total --format=csv 2>&1 | tee -a "$log"
-echo "=== 1 task a, 20 trials (issue 6)" | tee -a "$log"
+step "1 task a, 20 trials (issue 6)"
 ( time python -m mpvic_jax.evaluate --model "$model" --task a --out "$out/eval_a" ) 2>&1 | quiet \
   | tee -a "$log"
-echo "=== 2 one plan, default (issue 4)" | tee -a "$log"
+step "2 one plan, default (issue 4)"
 latency
-echo "=== 3 one plan, rolled loops + WHILE/CONDITIONAL command buffers" | tee -a "$log"
+step "3 one plan, rolled loops + WHILE/CONDITIONAL command buffers"
 XLA_FLAGS=--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL latency --unroll off
-echo "=== 4 one plan, rolled loops, default flags" | tee -a "$log"
+step "4 one plan, rolled loops, default flags"
 latency --unroll off
-echo "=== 5 one plan, rolled loops + WHILE/CONDITIONAL command buffers, graphs of any size" \
-  | tee -a "$log"
+step "5 one plan, rolled loops + WHILE/CONDITIONAL command buffers, graphs of any size"
 XLA_FLAGS="--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL --xla_gpu_graph_min_graph_size=1" \
   latency --unroll off
-echo "=== 6 one plan, command buffers off" | tee -a "$log"
+step "6 one plan, command buffers off"
 XLA_FLAGS=--xla_gpu_enable_command_buffer= latency
-echo "=== 7 epoch, tree vs flat Adam (issue 3)" | tee -a "$log"
+step "7 epoch, tree vs flat Adam (issue 3)"
 python experiments/flat_adam.py --n 100000 --repeats 10 --pairs 2 2>&1 | quiet | tee -a "$log"
-echo "=== 8 one plan, default again" | tee -a "$log"
+step "8 one plan, default again"
 latency
-echo "=== done" | tee -a "$log"
+step "done"
