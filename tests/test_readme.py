@@ -44,41 +44,42 @@ def test_readme_api_examples_run_with_the_shapes_they_state():
       block.startswith(first) for block, (first, _) in zip(blocks, SHRINK)), (
       "README's API blocks changed: update SHRINK")
   ns: dict = {}
-  for block, (_, shrinks) in zip(blocks, SHRINK):
+  for block, (first, shrinks) in zip(blocks, SHRINK):
     if shrinks is None:
       continue
     for readme_text, small in shrinks:
       assert readme_text in block, f"README block no longer has {readme_text!r}"
       block = block.replace(readme_text, small)
-    if block.startswith("from mpvic_jax import buffer"):  # what the README leaves to the reader
+    if first == "from mpvic_jax import buffer":  # what the README leaves to the reader
       tr = ns["tr"]
       ns.update(x=jnp.zeros((7, 15)), obs=tr.obs[0, 0], force=tr.force[0, 0],
                 target=tr.target[0, 0], key=jax.random.PRNGKey(3))
-    if block.startswith("from mpvic_jax import tasks"):
+    elif first == "from mpvic_jax import tasks":
       ns["env_state"] = ns["state"]
       ns["cost_params"] = jax.device_put(ns["mpc"].TrackingCostParams(alpha_r=0.1))
-    if block.startswith("import functools"):
-      tr, planner = ns["tr"], ns["planner"]
+    elif first == "import functools":
+      tr = ns["tr"]
       ns.update(state=ns["env_state"], obs=tr.obs[0], force=tr.force[0], target=tr.target[0],
-                plan_states=jax.vmap(lambda _: planner.init())(jnp.arange(N)))
+                plan_states=jax.tree.map(lambda a: jnp.broadcast_to(a, (N, *a.shape)),
+                                         ns["planner"].init()))
     exec(compile(block, str(README), "exec"), ns)  # pylint: disable=exec-used
 
-    if block.startswith("import mpvic_jax"):  # the shapes the README's comments state
+    if first == "import mpvic_jax":  # the shapes the README's comments state
       tr = ns["tr"]
       assert tr.obs.shape == (20, N, 6) and tr.next_obs.shape == (20, N, 6)
       assert tr.stiffness.shape == (20, N, 3) and tr.valid.shape == (20, N)
       np.testing.assert_allclose(tr.stiffness, 800.0)
-    elif block.startswith("from mpvic_jax import buffer"):
+    elif first == "from mpvic_jax import buffer":
       assert ns["mean"].shape == ns["var"].shape == (5, 7, 6)
       assert (ns["var"] > 0).all()
       k = ns["k"]
       assert k.shape == (3,) and np.isfinite(k).all()
       bounds = ns["planner"].config.cem
       assert ((k >= np.asarray(bounds.lower)) & (k <= np.asarray(bounds.upper))).all()
-    elif block.startswith("from mpvic_jax import tasks"):
+    elif first == "from mpvic_jax import tasks":
       assert ns["state"].obs.shape == (12,)
       assert ns["out"]["stiffness_x"].shape == (10, 2)  # 1 s of 10 Hz steps, 2 trials
-    elif block.startswith("import functools"):
+    elif first == "import functools":
       k = ns["k"]
       assert k.shape == (N, 3) and np.isfinite(k).all()
       assert ns["tr"].obs.shape == (20, N, 6)
