@@ -38,12 +38,16 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mpvic_jax import analytic, cem, mpc, sharding
+from mpvic_jax import sharding
+from mpvic_jax.model import analytic
+from mpvic_jax.planning import cem, mpc
 from mpvic_jax._checks import require_writable_dir
-from mpvic_jax.benchmarking import (compile_timed, device_info, device_profile, matmul_rate,
+from mpvic_jax.jobs.benchmarking import (compile_timed, device_info, device_profile, matmul_rate,
                                     print_table, remeasure_floor, time_calls, time_pipelined)
-from mpvic_jax.ensemble import (PRECISIONS, EnsembleConfig, ProbabilisticEnsemble,
-                                dataset_from_transitions)
+from mpvic_jax.model.dataset import dataset_from_transitions
+from mpvic_jax.model.ensemble import EnsembleConfig, ProbabilisticEnsemble
+from mpvic_jax.model.layers import PRECISIONS
+from mpvic_jax import platform
 
 PRESETS = {
     "simulation P=20": mpc.PlannerConfig(cem=cem.CEMConfig.simulation(), particles=20),
@@ -171,7 +175,7 @@ def main():
   parser.add_argument("--precision", nargs="+", default=["highest"],
                       choices=list(PRECISIONS),
                       help="matmul precisions ('bf16-fused': bf16 with the model's forward pass "
-                           "as one Pallas kernel on GPUs, mpvic_jax.fused_mlp)")
+                           "as one Pallas kernel on GPUs, mpvic_jax.model.fused_mlp)")
   parser.add_argument("--batch-sizes", nargs="+", type=int,
                       help="robots of the exploration rows (default: CPU 1 64, else 1 64 1024 "
                            "4096)")
@@ -197,7 +201,7 @@ def main():
   args = parser.parse_args()
   if args.plan_devices != 1:  # before JAX starts: 'auto' and 0 ('all') one per core
     sharding.start_cpu_devices(0 if args.plan_devices == "auto" else args.plan_devices)
-  on_cpu = jax.default_backend() == "cpu"
+  on_cpu = platform.is_cpu()
   args.batch_sizes = args.batch_sizes or ([1, 64] if on_cpu else [1, 64, 1024, 4096])
   args.repeats = args.repeats or (10 if on_cpu else 50)
   if args.plan_devices == "auto":

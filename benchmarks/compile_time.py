@@ -28,16 +28,20 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mpvic_jax import buffer as buffer_lib
-from mpvic_jax import cem, explore, mpc
-from mpvic_jax.benchmarking import compile_timed, device_info, print_table, time_calls
-from mpvic_jax.env import EnvConfig
+from mpvic_jax.data import buffer as buffer_lib
+from mpvic_jax.jobs import explore
+from mpvic_jax.planning import cem, mpc
+from mpvic_jax.jobs.benchmarking import compile_timed, device_info, print_table, time_calls
+from mpvic_jax.sim.env import EnvConfig
+from mpvic_jax.jobs import heldout
+from mpvic_jax.planning import presets
+from mpvic_jax import platform
 
 UNROLL = {"auto": None, "true": True, "false": False}
 
 
 def main():
-  defaults = explore.ExploreConfig.default_for(jax.default_backend())
+  defaults = explore.ExploreConfig.default_for(platform.backend())
   parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
   parser.add_argument("--num-envs", type=int, default=defaults.num_envs)
   parser.add_argument("--chunk-steps", type=int, default=defaults.chunk_steps)
@@ -76,7 +80,7 @@ def main():
     return compiled(*fargs)
 
   start = time.perf_counter()
-  explore.heldout_sets(env_config, config)
+  heldout.heldout_sets(env_config, config)
   rows.append({"what": "held-out sets (compile + run, all)", "compile_s": None,
                "run_ms": 1e3 * (time.perf_counter() - start)})
   print(rows[-1], flush=True)
@@ -106,7 +110,7 @@ def main():
           jnp.int32(n) - n_hold, hold, n_hold, keys[7])
 
   tracking = mpc.MPVICPlanner(ensemble, mpc.tracking_cost, mpc.PlannerConfig(
-      cem=dataclasses.replace(explore.cem_config_for("simulation", env_config), unroll=unroll),
+      cem=dataclasses.replace(presets.cem_config_for("simulation", env_config), unroll=unroll),
       particles=5))
   measure("single tracking plan (simulation preset, P = 5)", tracking.plan, model,
           tracking.init(), env_state.obs[0], env_state.force[0], env_state.target[0],

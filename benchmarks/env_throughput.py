@@ -30,9 +30,10 @@ import mujoco.rollout
 import numpy as np
 from mujoco import mjx
 
-from mpvic_jax import robot
-from mpvic_jax.benchmarking import time_calls
-from mpvic_jax.env import EnvConfig, ImpedanceEnv
+from mpvic_jax.sim import robot
+from mpvic_jax.jobs.benchmarking import time_calls
+from mpvic_jax.sim.env import EnvConfig, ImpedanceEnv
+from mpvic_jax import platform as platform_lib
 
 
 def bench_env(backend, num_envs, steps, repeats, solver, seed=0):
@@ -118,7 +119,7 @@ def main():
   if min(args.sizes) < 1:
     parser.error("--sizes must all be >= 1")
 
-  on_cpu = jax.default_backend() == "cpu"
+  on_cpu = platform_lib.is_cpu()
   threads = os.cpu_count() or 1
   solver = (args.solver_iterations, args.ls_iterations)
   rows = []
@@ -138,7 +139,7 @@ def main():
       print(rows[-1], flush=True)
 
   device = jax.devices()[0]
-  print(f"\nDevice: {device.device_kind} ({jax.default_backend()}), {threads} CPU threads, "
+  print(f"\nDevice: {device.device_kind} ({platform_lib.backend()}), {threads} CPU threads, "
         f"jax {jax.__version__}, mujoco {mujoco.__version__}, XLA_FLAGS={os.environ.get('XLA_FLAGS')}")
   header = f"{'what':52s} {'N':>6s} {'compile s':>10s} {'physics steps/s':>16s} {'env steps/s':>12s}"
   print(header)
@@ -147,7 +148,7 @@ def main():
     print(f"{r['kind']:52s} {r['num_envs']:6d} {r['compile_s']:10.1f} "
           f"{r['physics_steps_per_s']:16,.0f} {r['env_steps_per_s']:12,.0f}")
   print(json.dumps({"benchmark": "env_throughput", "device": device.device_kind,
-                    "platform": jax.default_backend(), "cpu_threads": threads,
+                    "platform": platform_lib.backend(), "cpu_threads": threads,
                     "host": platform.node(), "rows": rows}))
 
 

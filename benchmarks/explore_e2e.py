@@ -22,15 +22,16 @@ import pathlib
 
 import mpvic_jax  # noqa: F401  (XLA flags first)
 
-import jax
 
-from mpvic_jax import explore, sharding
-from mpvic_jax.benchmarking import device_info, print_table
-from mpvic_jax.env import EnvConfig
+from mpvic_jax import sharding
+from mpvic_jax.jobs import explore
+from mpvic_jax.jobs.benchmarking import device_info, print_table
+from mpvic_jax.sim.env import EnvConfig
+from mpvic_jax import platform
 
 
 def main():
-  defaults = explore.ExploreConfig.default_for(jax.default_backend())
+  defaults = explore.ExploreConfig.default_for(platform.backend())
   parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
   for name in ("num_envs", "initial_steps", "round_steps", "rounds", "chunk_steps"):
     parser.add_argument("--" + name.replace("_", "-"), type=int, default=getattr(defaults, name))

@@ -25,7 +25,7 @@ import mpvic_jax  # noqa: F401  (XLA flags first)
 import jax
 import jax.numpy as jnp
 
-from mpvic_jax.benchmarking import (compile_timed, device_info, print_table, time_calls,
+from mpvic_jax.jobs.benchmarking import (compile_timed, device_info, print_table, time_calls,
                                     time_pipelined)
 
 

@@ -32,9 +32,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mpvic_jax import cem, fused_mlp, mpc
-from mpvic_jax.benchmarking import device_info, print_table
-from mpvic_jax.ensemble import EnsembleConfig, ProbabilisticEnsemble
+from mpvic_jax.model import fused_mlp
+from mpvic_jax.planning import cem, mpc
+from mpvic_jax.jobs.benchmarking import device_info, print_table
+from mpvic_jax.model.ensemble import EnsembleConfig, ProbabilisticEnsemble
 
 PRESETS = {"simulation P=20": cem.CEMConfig.simulation, "real-robot P=20": cem.CEMConfig.real_robot}
 

@@ -25,14 +25,17 @@ import mpvic_jax  # noqa: F401  (XLA flags first)
 import jax
 import jax.numpy as jnp
 
-from mpvic_jax import buffer as buffer_lib
-from mpvic_jax import explore, mpc, sharding
-from mpvic_jax.benchmarking import compile_timed, device_info, print_table, time_calls
-from mpvic_jax.env import EnvConfig
+from mpvic_jax.data import buffer as buffer_lib
+from mpvic_jax import sharding
+from mpvic_jax.jobs import explore
+from mpvic_jax.planning import mpc
+from mpvic_jax.jobs.benchmarking import compile_timed, device_info, print_table, time_calls
+from mpvic_jax.sim.env import EnvConfig
+from mpvic_jax import platform
 
 
 def main():
-  defaults = explore.ExploreConfig.default_for(jax.default_backend())
+  defaults = explore.ExploreConfig.default_for(platform.backend())
   parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
   parser.add_argument("--num-envs", type=int, default=defaults.num_envs)
   parser.add_argument("--devices", type=int, nargs="+", default=[1, 2, 4, 8])

@@ -6,7 +6,7 @@ times ``--repeats`` epochs (median, ``block_until_ready`` inside). One epoch = e
 floor(0.9 n / batch) minibatches of ``batch`` rows from its bootstrap resample. Its FLOPs are
 3x the forward pass (forward + backward) of every member's rows; the floor is those FLOPs divided
 by the fastest matmul rate measured on the same device in the same run, before and after the
-rows (``mpvic_jax.benchmarking.matmul_rate``, ``remeasure_floor``), times the device count for
+rows (``mpvic_jax.jobs.benchmarking.matmul_rate``, ``remeasure_floor``), times the device count for
 accelerators (a host's CPU devices share the cores that one rate already measures). ``--fit``
 also times a full ``fit`` to early stop on 100 000 transitions of the ideal-impedance system
 with noise.
@@ -31,12 +31,13 @@ import mpvic_jax  # noqa: F401  (XLA flags first)
 
 import jax
 
-from mpvic_jax import analytic, sharding
+from mpvic_jax import sharding
+from mpvic_jax.model import analytic
 from mpvic_jax._checks import require_writable_dir
-from mpvic_jax.benchmarking import (compile_timed, device_info, device_profile, matmul_rate,
+from mpvic_jax.jobs.benchmarking import (compile_timed, device_info, device_profile, matmul_rate,
                                     print_table, remeasure_floor, time_calls)
-from mpvic_jax.ensemble import (EnsembleConfig, Normaliser, ProbabilisticEnsemble,
-                                dataset_from_transitions)
+from mpvic_jax.model.dataset import Normaliser, dataset_from_transitions
+from mpvic_jax.model.ensemble import EnsembleConfig, ProbabilisticEnsemble
 
 NOISE_STD = [1e-3] * 3 + [1e-2] * 3  # m, m/s
 

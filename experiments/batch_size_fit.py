@@ -3,7 +3,7 @@ epochs on a GPU) fit the PE model as well as the default 256?
 
 Fits one ensemble per (batch size, learning rate) to early stop on the same transitions (a run's
 ``transitions.npz``), same seed, and scores every fit on held-out sets simulated apart (the main
-job's ``explore.heldout_sets``: free space, task a, task c; MuJoCo's C engine). Prints a table
+job's ``heldout.heldout_sets``: free space, task a, task c; MuJoCo's C engine). Prints a table
 (epochs, Adam steps, fit wall time, held-out position MSE and NLL per set), then one JSON line.
 
   python experiments/batch_size_fit.py --data runs/X/random/transitions.npz
@@ -22,11 +22,13 @@ import mpvic_jax  # noqa: F401  (XLA flags first)
 import jax
 import numpy as np
 
-from mpvic_jax import buffer as buffer_lib
-from mpvic_jax import explore
-from mpvic_jax.benchmarking import device_info, print_table
-from mpvic_jax.ensemble import EnsembleConfig, ProbabilisticEnsemble, dataset_from_transitions
-from mpvic_jax.env import EnvConfig
+from mpvic_jax.data import buffer as buffer_lib
+from mpvic_jax.jobs import explore
+from mpvic_jax.jobs.benchmarking import device_info, print_table
+from mpvic_jax.model.dataset import dataset_from_transitions
+from mpvic_jax.model.ensemble import EnsembleConfig, ProbabilisticEnsemble
+from mpvic_jax.sim.env import EnvConfig
+from mpvic_jax.jobs import heldout
 
 
 def parse_run(text: str) -> tuple[int, float]:
@@ -63,7 +65,7 @@ def main():
                                            heldout_steps=args.heldout_steps, seed=args.seed + 1)
   except ValueError as err:
     parser.error(str(err))
-  heldout = explore.heldout_sets(EnvConfig(), heldout_config)
+  heldout_data = heldout.heldout_sets(EnvConfig(), heldout_config)
 
   rows = []
   for config in configs:
@@ -75,7 +77,7 @@ def main():
     row = {"batch_size": config.batch_size, "learning_rate": config.learning_rate,
            "epochs": fit["epochs"], "adam_steps": int(state.steps),
            "fit_s": time.perf_counter() - start}
-    row.update(explore.score_sets(predict, state, heldout))
+    row.update(heldout.score_sets(predict, state, heldout_data))
     rows.append(row)
     print(f"batch {config.batch_size}, lr {config.learning_rate:g}: {row['epochs']} epochs, "
           f"{row['fit_s']:.0f} s, free-space pos MSE {row['free_space_mse_pos']:.3e}", flush=True)
@@ -85,7 +87,7 @@ def main():
         f"device {info['device']}")
   columns = [("batch_size", "batch", "d"), ("learning_rate", "lr", "g"), ("epochs", "epochs", "d"),
              ("adam_steps", "Adam steps", ",d"), ("fit_s", "fit s (compile incl.)", ".0f")]
-  for name in explore.HELDOUT_SETS:
+  for name in heldout.HELDOUT_SETS:
     columns += [(f"{name}_mse_pos", f"{name} pos MSE", ".3e"), (f"{name}_nll", f"{name} NLL", ".2f")]
   print_table(rows, columns)
   print(json.dumps({"experiment": "batch_size_fit", **info, "data": args.data,

@@ -22,7 +22,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mpvic_jax import analytic, cem, evaluate, explore, mpc, tasks
+from mpvic_jax import tasks
+from mpvic_jax.jobs import evaluate
+from mpvic_jax.model import analytic
+from mpvic_jax.planning import cem, mpc
+from mpvic_jax.data import rundir
+from mpvic_jax.jobs import report
 
 HANDLINGS = ("truncate", "cap")
 
@@ -39,7 +44,7 @@ def ideal_model_floor(handling: str, steps: int = 30) -> float:
 
 
 def task_a_at_rest(model_dir: str, handling: str) -> dict:
-  ensemble, model_state, meta = explore.load_model(model_dir)
+  ensemble, model_state, meta = rundir.load_model(model_dir)
   env_config = dataclasses.replace(meta["env_config"], num_envs=1, backend="auto")
   task_config = tasks.TaskConfig(task="a", duration=6.0, rest_s=3.0, env=env_config)
   config = evaluate.EvaluateConfig(trials=4, duration=6.0, bound_handling=handling,
@@ -49,8 +54,8 @@ def task_a_at_rest(model_dir: str, handling: str) -> dict:
   out = jax.device_get(jax.jit(lambda m, k: tasks.run_mpvic(
       task_env, planner, m, task_config.cost_params(), config.trials, k))(
           model_state, jax.random.PRNGKey(0)))
-  summary = evaluate.summarise(out, task_config)
-  stiffness = evaluate.series(out, "stiffness")
+  summary = report.summarise(out, task_config)
+  stiffness = report.series(out, "stiffness")
   t = np.arange(len(stiffness)) * task_config.env.env_dt
   return {"k_last_rest_second": float(stiffness[(t >= 2.0) & (t < 3.0)].mean()),
           "k_under_force": summary["stiffness_under_force_mean"],

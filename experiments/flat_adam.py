@@ -34,8 +34,8 @@ import jax
 import jax.numpy as jnp
 from jax.flatten_util import ravel_pytree
 
-from mpvic_jax.benchmarking import compile_timed, device_info, time_calls
-from mpvic_jax.ensemble import EnsembleConfig, ProbabilisticEnsemble
+from mpvic_jax.jobs.benchmarking import compile_timed, device_info, time_calls
+from mpvic_jax.model.ensemble import EnsembleConfig, ProbabilisticEnsemble
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / "benchmarks"))
 from train_throughput import epoch_inputs, too_few_rows  # noqa: E402  (the benchmark's setup)

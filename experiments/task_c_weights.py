@@ -24,7 +24,13 @@ import mpvic_jax  # noqa: F401  (XLA flags first)
 import jax
 import numpy as np
 
-from mpvic_jax import cem, evaluate, explore, mpc, tasks
+from mpvic_jax import tasks
+from mpvic_jax.jobs import evaluate
+from mpvic_jax.planning import cem, mpc
+from mpvic_jax.data import rundir
+from mpvic_jax.planning import presets
+from mpvic_jax.jobs import report
+from mpvic_jax import platform
 
 KEYS = ("return_mean", "stiffness_at_rest_mean", "stiffness_push_peak_mean",
         "stiffness_path_peak_mean", "stiffness_push_final_mean", "object_error_mean_m",
@@ -55,14 +61,14 @@ def main():
   parser.add_argument("settings", nargs="+", type=setting,
                       help="ALPHA_R,Q_LINEAR,RAMP_S[,WORK_SCALE]")
   parser.add_argument("--trials", type=int, default=10)
-  parser.add_argument("--propagation", default=evaluate.TASK_PROPAGATION,
+  parser.add_argument("--propagation", default=presets.TASK_PROPAGATION,
                       choices=list(mpc.PROPAGATIONS))
-  parser.add_argument("--bound-handling", default=evaluate.TASK_BOUND_HANDLING,
+  parser.add_argument("--bound-handling", default=presets.TASK_BOUND_HANDLING,
                       choices=list(cem.BOUND_HANDLING))
   args = parser.parse_args()
-  ensemble, model_state, meta = explore.load_model(args.model)
+  ensemble, model_state, meta = rundir.load_model(args.model)
   env_config = dataclasses.replace(meta["env_config"], num_envs=1, backend="auto")
-  config = dataclasses.replace(evaluate.EvaluateConfig.default_for(jax.default_backend()),
+  config = dataclasses.replace(evaluate.EvaluateConfig.default_for(platform.backend()),
                                trials=args.trials, propagation=args.propagation,
                                bound_handling=args.bound_handling)
   envs, programs = {}, {}
@@ -74,10 +80,10 @@ def main():
     out, timing = evaluate.run_variant(ensemble, model_state, envs[ramp], config,
                                        jax.random.PRNGKey(config.seed), "c", progress=False,
                                        cost_params=task_config.cost_params(), programs=programs)
-    summary = evaluate.summarise(out, task_config)
+    summary = report.summarise(out, task_config)
     # the summary's peak is over the path's first half (its window, doubled): the whole path
     dt = task_config.env.env_dt
-    k_push = evaluate.series(out, "stiffness")[..., list(evaluate.PUSH_AXES["c"])]
+    k_push = report.series(out, "stiffness")[..., list(report.PUSH_AXES["c"])]
     t = np.arange(len(k_push)) * dt  # row i applies its K from t = i dt
     on_path = (t >= task_config.rest_s - 1e-6) & (t < task_config.rest_s + max(ramp, dt))
     summary["stiffness_path_peak_mean"] = float(k_push[on_path].max(axis=(0, 2)).mean())

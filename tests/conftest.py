@@ -28,7 +28,7 @@ TINY_EXPLORE = ["--num-envs", "4", "--initial-steps", "4", "--round-steps", "2",
 @pytest.fixture(scope="session")
 def tiny_run(tmp_path_factory):
   """The run directory of one tiny ``python -m mpvic_jax.explore`` (shared; treat as read-only)."""
-  from mpvic_jax import explore  # pylint: disable=import-outside-toplevel
+  from mpvic_jax import explore as explore_cli  # pylint: disable=import-outside-toplevel
   out = tmp_path_factory.mktemp("tiny") / "run"
-  assert explore.main(TINY_EXPLORE + ["--out", str(out)]) == 0
+  assert explore_cli.main(TINY_EXPLORE + ["--out", str(out)]) == 0
   return out

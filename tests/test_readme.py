@@ -21,7 +21,7 @@ N = 8  # robots instead of the README's 1024
 SHRINK = [
     ("import mpvic_jax", [("num_envs=1024", f"num_envs={N}"),
                           ("(20, 1024, 3)", f"(20, {N}, 3)")]),
-    ("from mpvic_jax import buffer", [("EnsembleConfig())",
+    ("from mpvic_jax.data import buffer", [("EnsembleConfig())",
                                        "EnsembleConfig(hidden_sizes=(32, 32), batch_size=32, "
                                        "max_epochs=3))")]),
     ("sharding.start_cpu_devices()", None),  # None: skipped (must run before JAX starts)
@@ -29,6 +29,7 @@ SHRINK = [
                                       'task="a", alpha_r=0.1, duration=1.0)'),
                                      ("20, k))(key)", "2, k))(key)")]),
     ("import functools", [("resolve_devices(0, 1024,", f"resolve_devices(0, {N},")]),
+    ("def hold_z", []),
 ]
 
 
@@ -50,7 +51,7 @@ def test_readme_api_examples_run_with_the_shapes_they_state():
     for readme_text, small in shrinks:
       assert readme_text in block, f"README block no longer has {readme_text!r}"
       block = block.replace(readme_text, small)
-    if first == "from mpvic_jax import buffer":  # what the README leaves to the reader
+    if first == "from mpvic_jax.data import buffer":  # what the README leaves to the reader
       tr = ns["tr"]
       ns.update(x=jnp.zeros((7, 15)), obs=tr.obs[0, 0], force=tr.force[0, 0],
                 target=tr.target[0, 0], key=jax.random.PRNGKey(3))
@@ -62,6 +63,9 @@ def test_readme_api_examples_run_with_the_shapes_they_state():
       ns.update(state=ns["env_state"], obs=tr.obs[0], force=tr.force[0], target=tr.target[0],
                 plan_states=jax.tree.map(lambda a: jnp.broadcast_to(a, (N, *a.shape)),
                                          ns["planner"].init()))
+    elif first == "def hold_z":  # one robot again
+      tr = ns["tr"]
+      ns.update(obs=tr.obs[0, 0], force=tr.force[0, 0], target=tr.target[0, 0])
     exec(compile(block, str(README), "exec"), ns)  # pylint: disable=exec-used
 
     if first == "import mpvic_jax":  # the shapes the README's comments state
@@ -69,7 +73,7 @@ def test_readme_api_examples_run_with_the_shapes_they_state():
       assert tr.obs.shape == (20, N, 6) and tr.next_obs.shape == (20, N, 6)
       assert tr.stiffness.shape == (20, N, 3) and tr.valid.shape == (20, N)
       np.testing.assert_allclose(tr.stiffness, 800.0)
-    elif first == "from mpvic_jax import buffer":
+    elif first == "from mpvic_jax.data import buffer":
       assert ns["mean"].shape == ns["var"].shape == (5, 7, 6)
       assert (ns["var"] > 0).all()
       k = ns["k"]
@@ -83,3 +87,6 @@ def test_readme_api_examples_run_with_the_shapes_they_state():
       k = ns["k"]
       assert k.shape == (N, 3) and np.isfinite(k).all()
       assert ns["tr"].obs.shape == (20, N, 6)
+    elif first == "def hold_z":  # a cost of the reader's own plans within the planner's bounds
+      k = ns["k"]
+      assert k.shape == (3,) and np.isfinite(k).all() and (k >= 0).all() and (k <= 3000).all()

@@ -1,0 +1,136 @@
+"""PETS (Chua et al. 2018) as the paper compares it: the same PE model and CEM planner as deep
+MPVIC, but the model learns from episodes of the task itself with the task's cost: a first round
+under uniformly random stiffness, then rounds of (fit -> deep-MPVIC episodes with the current
+model), every transition kept.
+
+``train_pets(..., checkpoint_dir=D)`` saves the model, its optimiser state and every transition
+after each round (``data.checkpoint.Checkpointer``) and, called again with the same ``D`` and
+settings, continues after the last complete round: the result equals an uninterrupted run's.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import pathlib
+import time
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+
+from mpvic_jax import tasks
+from mpvic_jax._checks import changed_saved_settings, require_nonnegative_int, require_positive_int
+from mpvic_jax.data import buffer as buffer_lib
+from mpvic_jax.data.checkpoint import Checkpointer
+from mpvic_jax.model.ensemble import EnsembleConfig, ProbabilisticEnsemble
+from mpvic_jax.planning import cem
+from mpvic_jax.planning.presets import TASK_BOUND_HANDLING, check_cem_preset, tracking_planner
+from mpvic_jax.sim.env import Transition
+
+@dataclasses.dataclass(frozen=True)
+class PETSConfig:
+  """PETS settings (validated on construction).
+
+  Attributes:
+    iterations: rounds; round 0 runs uniformly random stiffness, each later one deep MPVIC with
+      the model fitted on everything so far.
+    trials: episodes per round (run at once, vmapped).
+    ensemble: the PE model (the paper: the same as deep MPVIC's).
+    cem_preset: 'simulation' or 'real_robot'.
+    particles: TS-inf particles.
+    bound_handling: the CEM sampler at the stiffness bounds (``cem.BOUND_HANDLING``; default the
+      task planner's, ``TASK_BOUND_HANDLING``). PETS always plans with TS-inf.
+    seed: the one seed.
+  """
+  iterations: int = 10
+  trials: int = 10
+  ensemble: EnsembleConfig = EnsembleConfig()
+  cem_preset: str = "simulation"
+  particles: int = 20
+  bound_handling: str = TASK_BOUND_HANDLING
+  seed: int = 0
+
+  def __post_init__(self):
+    for name in ("iterations", "trials", "particles"):
+      require_positive_int(name, getattr(self, name))
+    check_cem_preset(self.cem_preset)
+    cem.check_bound_handling(self.bound_handling)
+    if not isinstance(self.ensemble, EnsembleConfig):
+      raise ValueError(f"ensemble={self.ensemble!r} must be an EnsembleConfig")
+    require_nonnegative_int("seed", self.seed)
+
+
+def episode_transitions(task_env: tasks.TaskEnv, out: dict, key: jax.Array,
+                        trials: int) -> Transition:
+  """The model transitions (steps, trials) of episodes run by ``tasks.run_policy`` /
+  ``tasks.run_mpvic`` with ``key`` (``tasks.transitions`` from the same trials' resets)."""
+  starts = jax.vmap(task_env.reset)(jax.random.split(jax.random.split(key)[0], trials)).obs
+  return tasks.transitions(starts, out)
+
+
+def train_pets(task_config: tasks.TaskConfig, config: PETSConfig = PETSConfig(),
+               progress_fn: Callable[[dict], None] = lambda row: None,
+               checkpoint_dir: str | os.PathLike | None = None):
+  """PETS on one task. Returns (ensemble, model state, planner, history rows): each row holds the
+  round, its mean episode return, the transitions kept so far, the fit's epochs and the round's
+  wall time (s). With ``checkpoint_dir`` every round is checkpointed and a later call with the
+  same directory and settings continues after the last complete one (``progress_fn`` is called
+  only for the rounds it runs); other settings raise ``ValueError``."""
+  first = config.trials * task_config.steps
+  training = first - math.ceil(config.ensemble.holdout_fraction * first)
+  if training < config.ensemble.batch_size:
+    raise ValueError(f"trials={config.trials} x {task_config.steps} steps give the first fit "
+                     f"{training} training transitions, fewer than the ensemble's batch_size="
+                     f"{config.ensemble.batch_size}: raise trials")
+  task_env = tasks.TaskEnv(task_config)
+  ensemble = ProbabilisticEnsemble(config.ensemble)
+  planner = tracking_planner(ensemble, task_env.robot.config, config.cem_preset,
+                                      config.particles, task_config.fixed_stiffness,
+                                      config.bound_handling, propagation="ts_inf")
+  cost_params = task_config.cost_params()
+  trials = config.trials
+  random_policy = lambda obs, key: jax.random.uniform(key, (3,), minval=-1.0, maxval=1.0)
+  run_random = jax.jit(lambda k: tasks.run_policy(task_env, random_policy, trials, k))
+  run_planned = jax.jit(lambda m, k: tasks.run_mpvic(task_env, planner, m, cost_params, trials, k))
+  buf = buffer_lib.create(config.iterations * trials * task_config.steps)
+  append = jax.jit(lambda b, out, k: buffer_lib.append(
+      b, episode_transitions(task_env, out, k, trials)))
+  root = jax.random.PRNGKey(config.seed)
+  model_state = ensemble.init(jax.random.fold_in(root, 0))
+  history, ckpt = [], None
+  settings = {"pets": dataclasses.asdict(config), "task": dataclasses.asdict(task_config)}
+  if checkpoint_dir is not None:
+    settings_path = pathlib.Path(checkpoint_dir) / "settings.json"
+    if settings_path.exists():  # checked before any array is read: shapes may differ
+      # PETS runs saved before the sampler was a setting ran with 'truncate'.
+      diff = changed_saved_settings(settings_path, settings, {"pets.bound_handling": "truncate",
+                                                             "pets.ensemble.platform": None,
+                                                             "task.env.platform": None})
+      if diff:
+        raise ValueError(f"{checkpoint_dir} holds a PETS run with other settings {diff}; "
+                         f"use another directory")
+    ckpt = Checkpointer(checkpoint_dir, max_to_keep=2)
+    settings_path.write_text(json.dumps(settings, indent=2, default=str))
+    if ckpt.latest_step() is not None:
+      (model_state, buf), saved = ckpt.restore((model_state, buf))
+      history = saved["history"]
+  for it in range(len(history), config.iterations):
+    start = time.perf_counter()
+    key = jax.random.fold_in(root, it + 1)
+    out = run_random(key) if it == 0 else run_planned(model_state, key)
+    buf = append(buf, out, key)
+    model_state, fit = ensemble.fit(model_state, buffer_lib.to_dataset(buf),
+                                    jax.random.fold_in(key, 7), capacity=buf.obs.shape[0])
+    row = {"iteration": it, "return_mean": float(jnp.mean(jnp.sum(out["reward"], axis=0))),
+           "transitions": int(buf.size), "rejected": int(buf.rejected), "epochs": fit["epochs"],
+           "wall_s": time.perf_counter() - start}
+    history.append(row)
+    if ckpt is not None:
+      ckpt.save(it, (model_state, buf), {"history": history})
+    progress_fn(row)
+  if ckpt is not None:
+    ckpt.close()
+  return ensemble, model_state, planner, history

@@ -1,0 +1,401 @@
+"""The main job: learn the generalised impedance model (the paper's Algorithm 1).
+
+Stages, all on N parallel robots in the free-space excitation (random force in [-20, 20] N and
+target within ±10 cm, new every step):
+  0. random trials: ``initial_steps`` env steps with uniformly random stiffness fill the buffer;
+  1. ``rounds`` times: fit the PE model on the buffer (warm start, holdout early stop), score it on
+     the held-out sets, then explore ``round_steps`` env steps, every step a batched CEM plan per
+     robot that maximises the ensemble's disagreement (eq. (6); ``--exploration random``: uniform K
+     instead), appending the transitions;
+  2. a last fit and score on everything.
+Exploration runs as one jitted ``lax.scan`` per ``chunk_steps`` steps (plan_batch -> step_batch ->
+buffer append); training is the ensemble's jitted epoch; Python only loops over rounds, logs and
+checkpoints.
+
+Held-out sets (never trained on, seeds apart from exploration; ``HELDOUT_SETS``): ``free_space``
+(the excitation under random K), ``task_a`` (home target, sinusoidal force of amplitude 10 N plus
+U[-5, 5] N noise, random K) and ``task_c`` (task c's push of a cube of random mass, random K_x,
+K_y, K_z held at 1000; the force is the wrist estimate the planner sees there).
+
+Run directory: ``config.json``, ``metrics.csv`` (one row per fit: transitions, held-out MSE and
+NLL per set, epochs, skipped steps, diverged envs, non-finite costs, wall time per phase),
+``tensorboard/`` (the same numbers as TensorBoard scalars ``explore/<column>`` per stage),
+``checkpoints/`` (orbax, after every round: model, buffer, env and planner state, keys, metrics),
+``model/`` (orbax, the final ``EnsembleState`` alone: ``load_model(run_dir)`` reads it back, as
+``python -m mpvic_jax.evaluate --model RUN_DIR`` does), ``heldout.npz``, ``transitions.npz``,
+``learning_curve.png``, ``visited.png``, ``summary.json`` and ``robot0.mp4``. ``--exploration both`` runs curiosity and random on the same budget and seed
+into ``OUT/curiosity`` and ``OUT/random`` and plots both curves in ``OUT/comparison.png``.
+``--resume`` continues a killed run from its last complete round. ``--devices N|all`` shards the
+robots over JAX devices (``sharding``), ``--data-parallel-fit`` splits each training minibatch
+over them too, and ``--distributed`` makes this one process of a multi-host run.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import pathlib
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from tqdm import tqdm
+
+from mpvic_jax import platform, sharding
+from mpvic_jax._checks import (changed_saved_settings, require_float, require_nonnegative_int,
+                               require_positive_int, require_writable_dir)
+from mpvic_jax.data import buffer as buffer_lib
+from mpvic_jax.data import rundir
+from mpvic_jax.data.checkpoint import Checkpointer
+from mpvic_jax.jobs import plots
+from mpvic_jax.jobs.heldout import HELDOUT_SETS, heldout_sets, score_sets
+from mpvic_jax.model import fused_mlp
+from mpvic_jax.model.ensemble import EnsembleConfig, ProbabilisticEnsemble
+from mpvic_jax.model.layers import check_precision
+from mpvic_jax.planning import mpc
+from mpvic_jax.planning.presets import cem_config_for, check_cem_preset
+from mpvic_jax.sim.env import EnvConfig, ImpedanceEnv
+
+EXPLORATIONS = ("curiosity", "random")
+
+
+@dataclasses.dataclass(frozen=True)
+class ExploreConfig:
+  """What the job runs (validated on construction). Budget: num_envs x (initial_steps + rounds x
+  round_steps) transitions (10 Hz steps of all robots).
+
+  Attributes:
+    num_envs: parallel robots.
+    initial_steps: env steps of random trials before the first fit.
+    round_steps: env steps per exploration round.
+    rounds: exploration rounds.
+    exploration: 'curiosity' (CEM on the epistemic cost) or 'random' (uniform K).
+    num_members, hidden_sizes: the PE model.
+    max_epochs: most epochs per fit (early stopping usually ends sooner).
+    batch_size: training minibatch per member.
+    cem_preset: 'simulation' (200/40/0.1/10/5) or 'real_robot' (64/32/0.5/5/5).
+    apply: which stiffness the exploration planner applies: 'mean' (refined CEM mean) or 'best'
+      (cheapest sampled sequence, the default: it learns faster on the CPU default run,
+      docs/exploration.md); see ``mpc.PlannerConfig``.
+    position_bound: m, or None (the paper's cost): curiosity plans pay for predicted TCP
+      positions more than this from home on any axis (``mpc.ExplorationCostParams``), which
+      keeps robots out of the far, fast states where they leave their joint limits and their
+      transitions are lost.
+    planning_precision: matmul precision of the curiosity planner's model evaluations
+      (``layers.PRECISIONS``); fitting and held-out scoring stay at full precision. On GPUs
+      'bf16' and 'bf16-fused' (the model's forward pass as one Pallas kernel, ``fused_mlp``;
+      hidden widths powers of two in [16, 256]) plan faster at the same held-out errors, so
+      'bf16-fused' is the accelerator default; the CPU default stays 'highest' (docs/speed.md,
+      "bf16 hidden activations", "bf16 planning on the CPU").
+    heldout_envs, heldout_steps: size of each held-out set (robots x steps).
+    chunk_steps: env steps per jitted exploration call (progress granularity).
+    seed: the one seed every random choice flows from.
+    keep_checkpoints: checkpoints kept.
+  """
+  num_envs: int = 32
+  initial_steps: int = 50
+  round_steps: int = 50
+  rounds: int = 3
+  exploration: str = "curiosity"
+  num_members: int = 5
+  hidden_sizes: tuple[int, ...] = (128, 128, 128)
+  max_epochs: int = 40
+  batch_size: int = 256
+  cem_preset: str = "real_robot"
+  apply: str = "best"
+  position_bound: float | None = None
+  planning_precision: str = "highest"
+  heldout_envs: int = 16
+  heldout_steps: int = 50
+  chunk_steps: int = 10
+  seed: int = 0
+  keep_checkpoints: int = 3
+
+  def __post_init__(self):
+    for name in ("num_envs", "initial_steps", "round_steps", "max_epochs", "heldout_envs",
+                 "heldout_steps", "chunk_steps", "keep_checkpoints", "num_members", "batch_size"):
+      require_positive_int(name, getattr(self, name))
+    require_nonnegative_int("rounds", self.rounds)
+    require_nonnegative_int("seed", self.seed)
+    if self.exploration not in EXPLORATIONS:
+      raise ValueError(f"exploration={self.exploration!r} must be one of {EXPLORATIONS}")
+    if self.apply not in mpc.APPLY_MODES:
+      raise ValueError(f"apply={self.apply!r} must be one of {mpc.APPLY_MODES}")
+    check_cem_preset(self.cem_preset)
+    check_precision(self.planning_precision, "planning_precision")
+    if self.planning_precision == "bf16-fused":
+      try:
+        fused_mlp.check_hidden_sizes(tuple(self.hidden_sizes))
+      except ValueError as err:
+        raise ValueError(f"{err} (planning_precision='bf16-fused'; 'bf16' plans any width)") from None
+    if self.position_bound is not None:
+      require_float("position_bound", self.position_bound, 0.0, low_open=True)
+    for name in ("initial_steps", "round_steps"):
+      if getattr(self, name) % self.chunk_steps:
+        raise ValueError(f"{name}={getattr(self, name)} must be a multiple of chunk_steps="
+                         f"{self.chunk_steps}")
+    ensemble = self.ensemble_config()  # validates members / widths
+    first = self.num_envs * self.initial_steps
+    if first - math.ceil(ensemble.holdout_fraction * first) < self.batch_size:
+      raise ValueError(f"batch_size={self.batch_size} must be <= the training part of the first "
+                       f"fit's num_envs x initial_steps = {first} transitions (90%)")
+
+  @classmethod
+  def default_for(cls, platform: str) -> "ExploreConfig":
+    """CPU: a run of a few minutes on 2 cores. Accelerators: the paper's scale (100 000
+    transitions, 5 x 3 x 256 model, simulation CEM preset) spread over 4 096 robots, planned
+    in bf16 with the fused forward kernel."""
+    if platform == "cpu":
+      return cls()
+    return cls(num_envs=4096, initial_steps=5, round_steps=5, rounds=4, chunk_steps=5,
+               cem_preset="simulation", planning_precision="bf16-fused",
+               hidden_sizes=(256, 256, 256), max_epochs=100, heldout_envs=256, heldout_steps=20)
+
+  @property
+  def budget(self) -> int:
+    return self.num_envs * (self.initial_steps + self.rounds * self.round_steps)
+
+  def ensemble_config(self) -> EnsembleConfig:
+    """The model's config (``rundir.MODEL_FIELDS`` of this one, the rest at their defaults)."""
+    return rundir.ensemble_config(dataclasses.asdict(self))
+
+
+# ------------------------------------------------------------------------------------------------
+# Jitted pieces
+# ------------------------------------------------------------------------------------------------
+class Explorer:
+  """The env, model, planner and the jitted chunk functions of one run. ``fit_devices``: fit the
+  model data-parallel over these devices (``ProbabilisticEnsemble``'s ``batch_devices``).
+  ``devices``: the JAX devices the robots are sharded over (None: one); with several, each
+  device plans its own robots (``mpc.MPVICPlanner.plan_batch``'s ``devices``, a ``shard_map``),
+  so 'bf16-fused' planning runs its kernel per device (XLA would not partition it).
+  ``planning_precision``: the precision the planner runs at (the config's)."""
+
+  def __init__(self, config: ExploreConfig, env_config: EnvConfig,
+               fit_devices: list | None = None, devices: list | None = None):
+    self.config, self.env = config, ImpedanceEnv(env_config)
+    self.ensemble = ProbabilisticEnsemble(config.ensemble_config(), batch_devices=fit_devices)
+    self.devices = list(devices) if devices is not None and len(devices) > 1 else None
+    self.planning_precision = config.planning_precision
+    planning_model = self.ensemble  # the same parameters, evaluated at planning_precision
+    if self.planning_precision != self.ensemble.config.matmul_precision:
+      planning_model = ProbabilisticEnsemble(dataclasses.replace(
+          self.ensemble.config, matmul_precision=self.planning_precision))
+    self.planner = mpc.MPVICPlanner(
+        planning_model, mpc.exploration_cost,
+        mpc.PlannerConfig(cem=cem_config_for(config.cem_preset, env_config), propagation="mean",
+                          apply=config.apply))
+    self.predict = jax.jit(self.ensemble.predict)
+    self.random_chunk = jax.jit(self._random_chunk)
+    self.curious_chunk = jax.jit(self._curious_chunk)
+
+  def _random_stiffness(self, key, shape):
+    ec = self.env.config
+    return jax.random.uniform(key, shape, minval=ec.stiffness_min, maxval=ec.stiffness_max)
+
+  def _random_chunk(self, env_state, buf, key):
+    """chunk_steps env steps with uniformly random K, appended to the buffer."""
+    c = self.config
+    stiffness = self._random_stiffness(key, (c.chunk_steps, c.num_envs, 3))
+    env_state, tr = self.env.rollout(env_state, stiffness)
+    return env_state, buffer_lib.append(buf, tr), {"nonfinite_costs": jnp.zeros((), jnp.int32),
+                                                   "stiffness": tr.stiffness}
+
+  def _curious_chunk(self, model_state, env_state, plan_state, buf, key):
+    """chunk_steps env steps, each a batched exploration plan per robot then an env step."""
+    bound = self.config.position_bound
+    cost_params = mpc.ExplorationCostParams(
+        output_scale=model_state.normaliser.target_std ** 2,
+        position_bound=jnp.inf if bound is None else bound)
+
+    def step(carry, k):
+      env_state, plan_state, buf = carry
+      stiffness, plan_state, info = self.planner.plan_batch(
+          model_state, plan_state, env_state.obs, env_state.force, env_state.target, cost_params, k,
+          devices=self.devices)
+      env_state, tr = self.env.step_batch(env_state, stiffness)
+      return (env_state, plan_state, buffer_lib.append(buf, tr)), (
+          jnp.sum(info.nonfinite_costs), tr.stiffness)
+
+    (env_state, plan_state, buf), (nonfinite, stiffness) = jax.lax.scan(
+        step, (env_state, plan_state, buf), jax.random.split(key, self.config.chunk_steps))
+    return env_state, plan_state, buf, {"nonfinite_costs": jnp.sum(nonfinite),
+                                        "stiffness": stiffness}
+
+
+# ------------------------------------------------------------------------------------------------
+# The job
+# ------------------------------------------------------------------------------------------------
+def shard_envs(state: dict, devices: list) -> dict:
+  """Places the run state on ``devices``: the env and planner states split along their env axis,
+  everything else (model, buffer, key) replicated (``sharding``)."""
+  return {name: (sharding.split_batch if name in ("env", "plan") else sharding.replicate)(
+      value, devices) for name, value in state.items()}
+
+
+# Settings added since older runs were saved, with the value those runs had (a resume accepts them).
+LEGACY_SETTINGS = {"explore.planning_precision": "highest", "env.platform": None}
+
+
+def check_out(out: pathlib.Path, config: ExploreConfig, env_config: EnvConfig,
+              resume: bool) -> bool:
+  """Checks the run directory ``out`` before ``run`` writes into it; returns whether the run
+  there is resumed. Raises ``ValueError`` if ``out`` holds a run and ``resume`` is off, holds
+  one with other settings, or is not writable."""
+  out = pathlib.Path(out)
+  held = (out / rundir.CONFIG_FILE).exists()
+  if held and not resume:
+    raise ValueError(f"--out {out} already holds a run; choose another directory or pass --resume")
+  if held:
+    diff = changed_saved_settings(
+        out / rundir.CONFIG_FILE, {"explore": dataclasses.asdict(config),
+                                   "env": dataclasses.asdict(env_config)}, LEGACY_SETTINGS)
+    if diff:
+      raise ValueError(f"--resume with settings that differ from the run's config.json: "
+                       f"{diff}; pass the run's values (see config.json) as flags")
+  require_writable_dir(out, "--out")
+  return held
+
+
+def run(config: ExploreConfig, env_config: EnvConfig, out: pathlib.Path, resume: bool,
+        progress_bar: bool = True, explorer: Explorer | None = None, devices: int = 1,
+        data_parallel_fit: bool = False) -> dict:
+  """Runs (or resumes) one exploration run into ``out``; returns the summary dict.
+
+  ``explorer``: reuse one built for the same configs and devices (its compiled functions are kept).
+  ``devices``: shard the robots over this many devices (0 = all; ``shard_envs``); a run may be
+  resumed on another device count. ``data_parallel_fit``: with several devices, split each
+  training minibatch over them instead of every device fitting all of it (same numbers up to
+  float rounding; ignored where ``explorer`` is given: build it with ``fit_devices``).
+  """
+  device_list = sharding.resolve_devices(devices, config.num_envs, "num_envs")
+  explorer = explorer or Explorer(config, env_config,
+                                  fit_devices=device_list if data_parallel_fit else None,
+                                  devices=device_list)
+  env, ensemble = explorer.env, explorer.ensemble
+  meta = {"explore": dataclasses.asdict(config), "env": dataclasses.asdict(env_config),
+          "resolved_backend": env.backend, "jax_backend": platform.backend(),
+          "device": jax.devices()[0].device_kind,
+          "run": {"devices": len(device_list), "data_parallel_fit": bool(data_parallel_fit),
+                  "planning_precision": explorer.planning_precision}}  # the one planned at
+  primary = sharding.is_primary()  # the one process that writes files (several hosts)
+  if not resume and primary:
+    rundir.write_json(out / rundir.CONFIG_FILE, meta)
+
+  heldout_path = out / "heldout.npz"
+  if heldout_path.exists():
+    heldout = rundir.load_npz_sets(heldout_path, HELDOUT_SETS)
+  else:
+    heldout = heldout_sets(env_config, config)
+    if primary:
+      rundir.save_npz_sets(heldout_path, heldout)
+
+  key_env, key_model, key_loop = jax.random.split(jax.random.PRNGKey(config.seed), 3)
+  state = {"model": ensemble.init(key_model),
+           "buffer": buffer_lib.create(config.budget),
+           "env": env.reset_batch(key_env, config.num_envs),
+           "plan": jax.tree.map(lambda a: jnp.broadcast_to(a, (config.num_envs, *a.shape)),
+                                explorer.planner.init()),
+           "key": key_loop}
+  rows, completed = [], 0
+  ckpt = Checkpointer(out / "checkpoints", max_to_keep=config.keep_checkpoints)
+  if resume and ckpt.latest_step() is not None:
+    state, saved = ckpt.restore(state)
+    rows, completed = saved["rows"], saved["completed"]
+    print(f"resuming {out} after stage {completed} ({int(state['buffer'].size)} transitions)")
+  state = shard_envs(state, device_list)
+
+  total_stages = config.rounds + 2  # random trials, rounds, final fit
+  from tensorboardX import SummaryWriter  # pylint: disable=import-outside-toplevel
+  bar = tqdm(total=config.budget, unit="tr", desc=config.exploration,
+             disable=not (progress_bar and primary),
+             initial=int(state["buffer"].added) + int(state["buffer"].rejected))
+  chosen_k = []
+
+  def collect(steps, random_mode):
+    nonlocal state
+    nonfinite, start = 0, time.perf_counter()
+    for _ in range(steps // config.chunk_steps):
+      key, sub = jax.random.split(state["key"])
+      if random_mode:
+        env_state, buf, info = explorer.random_chunk(state["env"], state["buffer"], sub)
+      else:
+        env_state, plan, buf, info = explorer.curious_chunk(
+            state["model"], state["env"], state["plan"], state["buffer"], sub)
+        state["plan"] = plan
+      state.update(env=env_state, buffer=buf, key=key)
+      nonfinite += int(info["nonfinite_costs"])
+      chosen_k.append(sharding.to_host(info["stiffness"][:, 0]))
+      bar.n = int(buf.added) + int(buf.rejected)
+      bar.refresh()
+    return nonfinite, time.perf_counter() - start
+
+  for stage in range(completed, total_stages):
+    row = {"stage": stage}
+    if stage == 0:
+      row["nonfinite_costs"], row["collect_s"] = collect(config.initial_steps, True)
+    else:
+      start = time.perf_counter()
+      bar.set_postfix_str(f"stage {stage}/{total_stages - 1}: training")
+      fit_key = jax.random.fold_in(state["key"], stage)
+      state["model"], fit = ensemble.fit(state["model"], buffer_lib.to_dataset(state["buffer"]),
+                                         fit_key, capacity=config.budget)
+      row.update(fit_s=time.perf_counter() - start, epochs=fit["epochs"],
+                 skipped_minibatches=fit["skipped_minibatches"],
+                 holdout_mse_norm=float(np.mean(fit["holdout_mse"])))
+      row.update(score_sets(explorer.predict, state["model"], heldout))
+      row["transitions"] = int(state["buffer"].size)
+      bar.set_postfix_str(f"stage {stage}: free-space pos MSE {row['free_space_mse_pos']:.2e}")
+      if stage <= config.rounds:
+        row["nonfinite_costs"], row["collect_s"] = collect(
+            config.round_steps, config.exploration == "random")
+    row.update(buffer_size=int(state["buffer"].size), rejected=int(state["buffer"].rejected),
+               diverged_total=int(jnp.sum(state["env"].diverged)))
+    rows.append(row)
+    ckpt.save(stage, state, {"rows": rows, "completed": stage + 1, "config": meta})
+    if not primary:
+      continue
+    # After the checkpoint (a kill in between loses this stage's events, never duplicates them);
+    # one closed writer per stage, as close() is what waits for tensorboardX's writer thread.
+    events = SummaryWriter(str(out / "tensorboard"), filename_suffix=f".stage{stage}")
+    for name, value in row.items():
+      if name != "stage" and isinstance(value, (int, float)):
+        events.add_scalar(f"explore/{name}", value, global_step=stage)
+    events.close()
+  bar.close()
+  ckpt.close()
+
+  data = buffer_lib.as_numpy(state["buffer"])
+  if primary:
+    rundir.write_csv(out / "metrics.csv", rows)
+    rundir.save_npz(out / "transitions.npz", data)
+    plots.plot_learning_curves({config.exploration: rows}, out / "learning_curve.png")
+    plots.plot_visited(data, out / "visited.png")
+  final = rows[-1]
+  summary = {"exploration": config.exploration, "transitions": int(state["buffer"].size),
+             "rejected_diverged": int(state["buffer"].rejected),
+             "nonfinite_costs": int(sum(r.get("nonfinite_costs", 0) for r in rows)),
+             "skipped_minibatches": int(sum(r.get("skipped_minibatches", 0) for r in rows)),
+             **{k: v for k, v in final.items()
+                if k.startswith(tuple(f"{name}_" for name in HELDOUT_SETS))},
+             "wall_s": {phase: float(sum(r.get(phase, 0.0) for r in rows))
+                        for phase in ("collect_s", "fit_s")}}
+  if primary:
+    rundir.write_json(out / "summary.json", summary)
+  rundir.save_model(out, total_stages - 1, state["model"],
+                    {"explore": meta["explore"], "env": meta["env"]})
+  if chosen_k and primary:
+    _write_video(env, np.concatenate(chosen_k)[-50:], out / "robot0.mp4", config.seed)
+  return summary
+
+
+def _write_video(env: ImpedanceEnv, stiffness: np.ndarray, path: pathlib.Path, seed: int) -> None:
+  """Robot 0's last chosen stiffness sequence replayed from home under the excitation, simulated
+  by the C engine whatever the run's backend (as the held-out sets: on a GPU an MJX replay would
+  compile one more program for 50 steps of one robot)."""
+  from mpvic_jax.sim import render  # pylint: disable=import-outside-toplevel
+  if env.backend != "c":
+    env = ImpedanceEnv(dataclasses.replace(env.config, num_envs=1, backend="c"))
+  state = env.reset(jax.random.PRNGKey(seed + 1))
+  render.write_mp4_or_warn(env.mj_model, render.record_qpos(env, state, stiffness), path)

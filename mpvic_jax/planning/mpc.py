@@ -1,0 +1,450 @@
+"""Deep MPVIC (the paper's Algorithm 2): CEM over stiffness sequences through a learned model.
+
+At each 10 Hz step the planner samples stiffness sequences K_{t:t+H} (``cem``), rolls each through
+the model from the current state s_t with the sensed force f_t and the target s_r held (or given per
+step), scores them with a cost, and applies the first stiffness of the refined mean.
+
+Propagation (``PlannerConfig.propagation``):
+  * ``'ts_inf'`` (PETS TS-inf): ``particles`` P rollouts per sequence, each bound to one ensemble
+    member for the whole horizon, the next state sampled from that member's Gaussian; a sequence
+    costs the mean over its particles. If B divides P each sequence gets P/B particles of every
+    member; otherwise (e.g. P = 1) the population x P particles are dealt to the members in
+    turn (member q // n holds particle q, which follows sequence q mod population; n =
+    population x P / B, so B must divide population x P). Each member evaluates only its own
+    particles. The whole horizon is rolled out first (``rollout_ts_inf``: one kernel with a
+    'bf16-fused' ensemble on a GPU), then every step is costed.
+  * ``'mean'``: one rollout per sequence on the mean of the members' predictions; every member
+    evaluates every sequence, so the step also yields the ensemble's epistemic variance (eq. (6)),
+    which the exploration cost maximises (Algorithm 1).
+
+Costs are plain functions ``cost(params, step: StepInfo) -> (...)`` of one predicted step, summed
+over the horizon (called once per step, or vmapped over the steps); ``params`` is any pytree of
+traced values (weights you can change without recompiling). ``tracking_cost`` is eq. (7);
+``exploration_cost`` is Algorithm 1's. To write a task cost, write such a function, e.g. a cost
+on z only::
+
+  def hold_height(params, step):
+    return params["q"] * (step.target[..., 2] - step.next_obs[..., 2]) ** 2
+
+A model is any object with ``num_members`` and ``predict(model_params, x, per_member)`` returning
+per-member (mean, var) of Δs like ``ProbabilisticEnsemble.predict`` (``analytic.IdealImpedanceModel``
+is one with a known closed form).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Callable, NamedTuple
+
+import flax.struct
+import jax
+import jax.numpy as jnp
+
+from mpvic_jax import sharding
+from mpvic_jax.planning import cem
+from mpvic_jax._checks import require_float, require_positive_int
+from mpvic_jax.model.dataset import model_inputs
+from mpvic_jax.model.ensemble import epistemic_variance
+
+PROPAGATIONS = ("ts_inf", "mean")
+APPLY_MODES = ("mean", "best")
+
+
+def check_propagation(propagation: str) -> None:
+  """Raises ``ValueError`` unless ``propagation`` is one of ``PROPAGATIONS``."""
+  if propagation not in PROPAGATIONS:
+    raise ValueError(f"propagation={propagation!r} must be one of {PROPAGATIONS}")
+
+
+class StepInfo(NamedTuple):
+  """One predicted step of a batch of rollouts (leading shape ``...``), the argument of a cost.
+
+  Attributes:
+    obs: (..., 6) state before the step (m, m/s, relative to home).
+    next_obs: (..., 6) predicted state after it.
+    stiffness: (..., 3) stiffness applied during the step, N/m.
+    force: (..., 3) force assumed during the step, N.
+    target: (..., 3) target during the step, m.
+    epistemic: (..., 6) eq. (6) variance of the members' predicted Δs ('mean' propagation only;
+      None with 'ts_inf').
+    step: index of the step within the horizon (int32 scalar).
+  """
+  obs: jax.Array
+  next_obs: jax.Array
+  stiffness: jax.Array
+  force: jax.Array
+  target: jax.Array
+  epistemic: jax.Array | None
+  step: jax.Array
+
+
+def _check_python_numbers(params, ranges: dict[str, tuple[float, bool, bool, str]]) -> None:
+  """Range checks of a cost-parameter dataclass's fields that hold Python numbers (what a user
+  types). Arrays pass unchecked: JAX rebuilds these pytrees with tracers, gradients and other
+  leaves (``jax.tree.map``, ``jax.grad``) that are not cost weights. ``ranges``: field ->
+  (low, low_open, inf allowed, unit)."""
+  for name, (low, low_open, inf_ok, unit) in ranges.items():
+    value = getattr(params, name)
+    if isinstance(value, (int, float)) and not isinstance(value, bool):
+      require_float(name, value, low, low_open=low_open, allow_inf=inf_ok,
+                    unit=unit + (" or inf" if inf_ok else ""))
+
+
+@flax.struct.dataclass
+class TrackingCostParams:
+  """Weights of eq. (7), all traced. C = α_Q g(δp) (δpᵀQ_p δp + δvᵀQ_v δv) + α_R λ̃ᵀ R λ̃ with
+  δp = s_r - x (m), δv = -ẋ (m/s), λ̃ = K / stiffness_scale (the eigenvalues of the diagonal K,
+  normalised) and g = 1 + q_linear ‖δp‖ (q_linear = 0: constant Q; > 0: Q grows linearly with the
+  deviation, for tracking).
+
+  ``work_scale`` (N m) makes R a function of the state, as eq. (7) allows: on each axis R_i is
+  divided by 1 + (|f_i δp_i| / work_scale)², f the force assumed during the step and δp = s_r - x
+  before it, so compliance is given up on an axis only while the arm holds its target against a
+  resisting force far from it (a push), and comes back at rest (f = 0) and at the target
+  (δp → 0). inf (the default): constant R, the paper's cost.
+
+  With the defaults a constant force F held against stiffness K costs about
+  100 (F/K)² + α_R (K / 3000)², minimised at K ≈ (9e8 F² / α_R)^¼: 970 N/m for F = 10 N and
+  α_R = 0.1, 1730 N/m for α_R = 0.01, K_min without force.
+
+  Fields given as Python numbers are range-checked on construction (ValueError naming the
+  field: weights >= 0, stiffness_scale > 0, work_scale > 0 or inf); arrays are not checked.
+  """
+  q_position: jax.Array = dataclasses.field(default_factory=lambda: jnp.full(3, 100.0))
+  q_velocity: jax.Array = dataclasses.field(default_factory=lambda: jnp.full(3, 1.0))
+  r: jax.Array = dataclasses.field(default_factory=lambda: jnp.ones(3))
+  alpha_q: jax.Array = 1.0
+  alpha_r: jax.Array = 0.1
+  q_linear: jax.Array = 0.0
+  stiffness_scale: jax.Array = 3000.0
+  work_scale: jax.Array = float("inf")
+
+  def __post_init__(self):
+    _check_python_numbers(self, {
+        "alpha_q": (0.0, False, False, ""), "alpha_r": (0.0, False, False, ""),
+        "q_linear": (0.0, False, False, " (1/m)"),
+        "stiffness_scale": (0.0, True, False, " (N/m)"),
+        "work_scale": (0.0, True, True, " (N m)")})
+
+
+def tracking_cost(params: TrackingCostParams, step: StepInfo) -> jax.Array:
+  """Eq. (7) for one step: (...,)."""
+  dpos = step.target - step.next_obs[..., :3]
+  dvel = -step.next_obs[..., 3:]
+  gain = params.alpha_q * (1.0 + params.q_linear * jnp.linalg.norm(dpos, axis=-1))
+  state_cost = jnp.sum(params.q_position * dpos ** 2 + params.q_velocity * dvel ** 2, axis=-1)
+  lam = step.stiffness / params.stiffness_scale
+  work = jnp.abs(step.force * (step.target - step.obs[..., :3]))  # N m per axis
+  r = params.r / (1.0 + (work / params.work_scale) ** 2)  # exactly params.r at work_scale inf
+  return gain * state_cost + params.alpha_r * jnp.sum(r * lam ** 2, axis=-1)
+
+
+@flax.struct.dataclass
+class ExplorationCostParams:
+  """Traced parameters of ``exploration_cost``.
+
+  Attributes:
+    output_scale: (6,) divides the epistemic variance per output (e.g. the normaliser's
+      target_std², so position and velocity count alike).
+    position_bound: m; a predicted TCP position beyond it on an axis (|x_i| from home) costs
+      ``bound_weight`` x (excess, m)² per axis. inf (the default, the paper's cost): no bound.
+    bound_weight: 1/m²; 1e6 makes 1 cm of excess outweigh any variance the cost sees.
+  Python numbers are range-checked on construction (position_bound >= 0 or inf,
+  bound_weight >= 0), as in ``TrackingCostParams``.
+  """
+  output_scale: jax.Array = dataclasses.field(default_factory=lambda: jnp.ones(6))
+  position_bound: jax.Array = float("inf")
+  bound_weight: jax.Array = 1e6
+
+  def __post_init__(self):
+    _check_python_numbers(self, {"position_bound": (0.0, False, True, " (m)"),
+                                 "bound_weight": (0.0, False, False, " (1/m²)")})
+
+
+def exploration_cost(params: ExplorationCostParams, step: StepInfo) -> jax.Array:
+  """Algorithm 1: minus the (scaled) epistemic variance summed over outputs, plus the workspace
+  penalty of predicted positions beyond ``position_bound``: (...,)."""
+  if step.epistemic is None:
+    raise ValueError("exploration_cost needs propagation='mean' (the epistemic variance of all "
+                     "members at each step)")
+  excess = jnp.maximum(jnp.abs(step.next_obs[..., :3]) - params.position_bound, 0.0)
+  return (-jnp.sum(step.epistemic / params.output_scale, axis=-1)
+          + params.bound_weight * jnp.sum(excess ** 2, axis=-1))
+
+
+@dataclasses.dataclass(frozen=True)
+class PlannerConfig:
+  """Static planner settings.
+
+  Attributes:
+    cem: ``cem.CEMConfig`` (bounds are the stiffness range, N/m; ``fixed`` holds axes).
+    particles: P, TS-inf particles per sequence (ignored by 'mean').
+    propagation: 'ts_inf' or 'mean' (see the module doc).
+    apply: 'mean' applies the first step of the refined CEM mean (PETS, the default); 'best' the
+      first step of the cheapest sequence sampled. The mean of the elites of a two-sided objective
+      (the exploration cost is high at both stiffness extremes) lands between the modes; 'best'
+      keeps to one of them.
+  """
+  cem: cem.CEMConfig = cem.CEMConfig.simulation()
+  particles: int = 20
+  propagation: str = "ts_inf"
+  apply: str = "mean"
+
+  def __post_init__(self):
+    if not isinstance(self.cem, cem.CEMConfig):
+      raise ValueError(f"cem={self.cem!r} must be a cem.CEMConfig")
+    require_positive_int("particles", self.particles)
+    check_propagation(self.propagation)
+    if self.apply not in APPLY_MODES:
+      raise ValueError(f"apply={self.apply!r} must be one of {APPLY_MODES}")
+    if self.cem.action_dim != 3:
+      raise ValueError(f"cem bounds have {self.cem.action_dim} axes; stiffness has 3")
+
+
+class PlanState(NamedTuple):
+  """Carried between plans of one robot: the CEM mean of the last plan, (H, 3), N/m."""
+  mean: jax.Array
+
+
+class PlanInfo(NamedTuple):
+  """Diagnostics of one plan (add leading axes for a batch)."""
+  nonfinite_costs: jax.Array  # sequences whose cost was not finite, summed over iterations
+  best_cost: jax.Array
+  elite_cost: jax.Array
+  plan: jax.Array  # (H, 3) the refined mean sequence
+
+
+class MPVICPlanner:
+  """Deep MPVIC: ``init() -> PlanState`` and ``plan(...) -> (K_t, PlanState, PlanInfo)``.
+
+  ``particle_devices`` (optional): split every plan's rollouts over these JAX devices, the
+  TS-inf particles of each member ('ts_inf') or the sequences ('mean'), XLA partitioning the
+  rollout (GSPMD); the plan's numbers are one device's up to float rounding. Meant for one plan
+  on a multi-core CPU started with one JAX device per core (``sharding.start_cpu_devices()``
+  before JAX starts): each core then rolls out its share on its own, which beat XLA's threads
+  of one device on the 2-core machine (docs/speed.md, "One JAX device per CPU core"). The rows
+  split (population x particles / members, or the population) must divide evenly; not with a
+  'bf16-fused' model (XLA cannot partition its kernel) nor with ``plan_batch(devices=...)``.
+  """
+
+  def __init__(self, model, cost_fn: Callable[[Any, StepInfo], jax.Array],
+               config: PlannerConfig = PlannerConfig(), particle_devices: list | None = None):
+    self.model, self.cost_fn, self.config = model, cost_fn, config
+    b = model.num_members
+    total = config.cem.population * config.particles
+    if config.propagation == "ts_inf" and config.particles % b:
+      if total % b:
+        raise ValueError(f"population x particles = {config.cem.population} x {config.particles}"
+                         f" = {total} must be divisible by the model's {b} members for 'ts_inf'")
+    if cost_fn is exploration_cost and config.propagation != "mean":
+      raise ValueError("exploration_cost needs propagation='mean'")
+    devices = list(particle_devices or [])
+    self.particle_devices = devices if len(devices) > 1 else None  # one device: nothing to split
+    if self.particle_devices is not None:
+      if getattr(model, "fused", False):
+        raise ValueError("particle_devices: a 'bf16-fused' model's rollout kernel cannot be "
+                         "partitioned; use another precision or plan_batch(devices=...)")
+      if config.propagation == "ts_inf":
+        sharding.check_divisible(total // b, len(self.particle_devices),
+                                 "particles per member (population x particles / members)")
+      else:
+        sharding.check_divisible(config.cem.population, len(self.particle_devices),
+                                 "population")
+
+  def _split(self, array: jax.Array, axis: int | None) -> jax.Array:
+    """``array`` split along ``axis`` over ``particle_devices``, or whole on each of them if
+    ``axis`` is None (unchanged without them)."""
+    if self.particle_devices is None:
+      return array
+    return jax.lax.with_sharding_constraint(
+        array, sharding.axis_sharding(self.particle_devices, axis, array.ndim))
+
+  def init(self) -> PlanState:
+    return PlanState(cem.init(self.config.cem).mean)
+
+  def flops_per_plan(self, forward_flops_all_members: int) -> int:
+    """Model FLOPs of one plan, given the FLOPs of one input through all members."""
+    c = self.config
+    evaluations = c.cem.iterations * c.cem.population * c.cem.horizon
+    if c.propagation == "mean":
+      return evaluations * forward_flops_all_members
+    return evaluations * c.particles * forward_flops_all_members // self.model.num_members
+
+  def _horizon_inputs(self, force, target):
+    h = self.config.cem.horizon
+    force = jnp.broadcast_to(jnp.asarray(force, jnp.float32), (h, 3))
+    target = jnp.broadcast_to(jnp.asarray(target, jnp.float32), (h, 3))
+    return force, target
+
+  def noise_shape(self, population: int | None = None) -> tuple[int, int, int, int]:
+    """(H, B, n, 6): the TS-inf particles' standard normals of one cost evaluation of
+    ``population`` sequences (default: the CEM's population); n = population x particles / B,
+    each member's particles."""
+    c, b = self.config, self.model.num_members
+    population = c.cem.population if population is None else population
+    return (c.cem.horizon, b, population * c.particles // b, 6)
+
+  def sequence_costs(self, model_params, obs, force, target, cost_params, actions, key=None,
+                     noise=None):
+    """Costs (population,) of ``actions`` (population, H, 3) from state ``obs`` (6,);
+    force / target (3,) held or (H, 3) per step. TS-inf draws its particles' noise from ``key``
+    unless given it as ``noise`` (``noise_shape()`` standard normals); 'mean' needs neither."""
+    force, target = self._horizon_inputs(force, target)
+    # Split rollouts: the sequences and their costs whole on every device, so that the CEM's
+    # sampling and refit run whole on each (left to itself XLA partitions the elite ranking too:
+    # ~7 small collectives an iteration, not one gather of the costs).
+    actions = self._split(actions, None)
+    if self.config.propagation == "mean":
+      costs = self._costs_mean(model_params, obs, force, target, cost_params, actions)
+    else:
+      if noise is None:
+        if key is None:
+          raise ValueError("sequence_costs with propagation='ts_inf' needs a key or the noise")
+        noise = cem.standard_normal(key, self.noise_shape(actions.shape[0]))
+      costs = self._costs_ts_inf(model_params, obs, force, target, cost_params, actions, noise)
+    return self._split(costs, None)
+
+  def _costs_mean(self, model_params, obs, force, target, cost_params, actions):
+    pop = actions.shape[0]
+
+    def step(carry, inputs):
+      (state, total), (k, h) = carry, inputs
+      x = model_inputs(state, k, jnp.broadcast_to(force[h], (pop, 3)),
+                       jnp.broadcast_to(target[h], (pop, 3)))
+      means, _ = self.model.predict(model_params, x)  # (B, pop, 6)
+      next_state = state + jnp.mean(means, axis=0)
+      epistemic = epistemic_variance(means) if self.model.num_members > 1 else jnp.zeros_like(state)
+      info = StepInfo(state, next_state, k, force[h], target[h], epistemic, h)
+      return (next_state, total + self.cost_fn(cost_params, info)), None
+
+    start = (self._split(jnp.broadcast_to(obs, (pop, 6)), 0), jnp.zeros(pop))
+    # the sequences split as the scan's per-step inputs: a split of the closed-over actions
+    # inside the step reached back into the CEM's refit (its ranking partitioned)
+    per_step = (self._split(jnp.swapaxes(actions, 0, 1), 1), jnp.arange(self.config.cem.horizon))
+    (_, total), _ = jax.lax.scan(step, start, per_step, unroll=self.config.cem.unroll_loops)
+    return total
+
+  def _costs_ts_inf(self, model_params, obs, force, target, cost_params, actions, noise):
+    pop, p, b = actions.shape[0], self.config.particles, self.model.num_members
+    h, _, n, _ = self.noise_shape(pop)
+    balanced = p % b == 0  # P/B particles of every member per sequence
+    if balanced:  # particle j of every member follows sequence j // (P/B)
+      k = jnp.broadcast_to(jnp.swapaxes(jnp.repeat(actions, p // b, axis=0), 0, 1)[:, None],
+                           (h, b, n, 3))
+    else:  # particle q = b n + j (member b's j-th) follows sequence q mod pop. The sequences are
+      # iid samples, so dealing them in turn binds them to members as a random deal (PETS)
+      # would, without its sort, gather and scatter (138 of the 400 XLA thunks of a P = 1 plan
+      # split over two CPU devices).
+      k = jnp.moveaxis(jnp.tile(actions, (p, 1, 1)).reshape(b, n, h, 3), 2, 0)  # (H, B, n, 3)
+    noise = self._split(noise, 2)
+    start, k = self._split(jnp.broadcast_to(obs, (b, n, 6)), 1), self._split(k, 2)
+    states = self.rollout_ts_inf(model_params, start, k, force[:, None, None],
+                                 target[:, None, None], noise)
+    before = jnp.concatenate([start[None], states[:-1]], axis=0)
+
+    def step_cost(before, after, k, force, target, step):
+      return self.cost_fn(cost_params, StepInfo(before, after, k, force, target, None, step))
+
+    total = jnp.sum(jax.vmap(step_cost)(before, states, k, force, target, jnp.arange(h)), axis=0)
+    if balanced:
+      return jnp.sum(total.reshape(b, pop, p // b), axis=(0, 2)) / p
+    return jnp.sum(total.reshape(p, pop), axis=0) / p
+
+  def rollout_ts_inf(self, model_params, obs, stiffness, force, target, noise):
+    """TS-inf propagation: member b carries its particles obs[b] (B, n, 6) for H steps, the next
+    state sampled from its Gaussian: s' = s + μ_b + sqrt(var_b) ε.
+
+    Args:
+      stiffness: (H, B, n, 3) per step; force, target: the same or broadcastable to it (e.g.
+        (H, 1, 1, 3), one per step for all particles); noise: (H, B, n, 6) standard normal ε.
+    Returns:
+      (H, B, n, 6) the state after each step. A model with a fused rollout (``fused``, e.g. a
+      'bf16-fused' ``ProbabilisticEnsemble`` on a GPU) runs it as one kernel.
+    """
+    if getattr(self.model, "fused", False):
+      return self.model.fused_rollout(model_params, obs, stiffness, force, target, noise)
+
+    def step(state, inputs):
+      k, f, t, eps = inputs
+      f, t = jnp.broadcast_to(f, k.shape), jnp.broadcast_to(t, k.shape)
+      mean, var = self.model.predict(model_params, model_inputs(state, k, f, t), per_member=True)
+      state = state + mean + jnp.sqrt(var) * eps
+      return state, state
+
+    _, states = jax.lax.scan(step, obs, (stiffness, force, target, noise),
+                             unroll=self.config.cem.unroll_loops)
+    return states
+
+  def plan(self, model_params, plan_state: PlanState, obs, force, target, cost_params,
+           key) -> tuple[jax.Array, PlanState, PlanInfo]:
+    """One MPC step for one robot.
+
+    Args:
+      model_params: the model's parameters (e.g. an ``EnsembleState``).
+      plan_state: ``PlanState`` of the previous plan (or ``init()``).
+      obs: (6,) current state; force: (3,) sensed force or (H, 3); target: (3,) or (H, 3).
+      cost_params: pytree passed to the cost.
+      key: PRNG key.
+    Returns:
+      (stiffness (3,) N/m to apply now, next PlanState (warm start), PlanInfo).
+    """
+    c = self.config.cem
+    start = cem.CEMState(plan_state.mean, cem.init(c).std)
+    if self.config.propagation == "ts_inf":
+      # every iteration's particle noise in one draw, not one per iteration: on a GPU a draw is
+      # a kernel of its own, and a single plan's launch time grows with its kernels
+      # (docs/speed.md, "Where the host time of a single plan goes")
+      key, key_noise = jax.random.split(key)
+      noise = cem.standard_normal(key_noise, (c.iterations,) + self.noise_shape())
+      cost = lambda actions, noise: self.sequence_costs(model_params, obs, force, target,
+                                                        cost_params, actions, noise=noise)
+    else:
+      noise = None
+      cost = lambda actions, k: self.sequence_costs(model_params, obs, force, target, cost_params,
+                                                    actions, k)
+    refined, info = cem.optimise(c, start, cost, key, noise)
+    next_state = PlanState(cem.shift(c, refined).mean)
+    chosen = refined.mean[0] if self.config.apply == "mean" else info.best_actions[0]
+    return chosen, next_state, PlanInfo(info.nonfinite_costs, info.best_cost,
+                                                 info.elite_cost, refined.mean)
+
+  def plan_batch(self, model_params, plan_state, obs, force, target, cost_params, key,
+                 devices: list | None = None):
+    """``plan`` for N robots: plan_state/obs/force/target with a leading N axis, one model and
+    cost_params for all; key is split per robot. ``devices`` (static): split the robots over
+    these JAX devices, each planning its own share (``sharding.map_batch``; N divisible by their
+    count; the arrays best already split so, ``sharding.split_batch``): the numbers of one
+    device, and a 'bf16-fused' model's kernels run per device (XLA cannot partition them)."""
+    if devices is not None:  # before tracing the plan
+      if self.particle_devices is not None:
+        raise ValueError("plan_batch(devices=...) maps whole plans over devices; this planner "
+                         "already splits each plan over its particle_devices")
+      sharding.check_divisible(obs.shape[0], len(devices), "robots (obs.shape[0])")
+    keys = jax.random.split(key, obs.shape[0])
+    plan_all = jax.vmap(self.plan, in_axes=(None, 0, 0, 0, 0, None, 0))
+    if devices is not None:
+      plan_all = sharding.map_batch(plan_all, devices, (False, True, True, True, True, False, True))
+    return plan_all(model_params, plan_state, obs, force, target, cost_params, keys)
+
+  def closed_loop(self, model_params, plant_step, obs, forces, targets, cost_params, key):
+    """Runs the MPC against a plant for T steps (one ``lax.scan``).
+
+    Args:
+      plant_step: ``plant_step(obs, stiffness, force, target) -> next_obs`` (e.g.
+        ``analytic.ideal_impedance_step``).
+      obs: (6,) initial state; forces, targets: (T, 3) per step (the planner sees the current one).
+    Returns:
+      dict of (T, ...) arrays: obs (state at each step), stiffness, nonfinite_costs.
+    """
+    def step(carry, inputs):
+      obs, plan_state = carry
+      force, target, k = inputs
+      stiffness, plan_state, info = self.plan(model_params, plan_state, obs, force, target,
+                                              cost_params, k)
+      next_obs = plant_step(obs, stiffness, force, target)
+      return (next_obs, plan_state), {"obs": obs, "stiffness": stiffness,
+                                      "nonfinite_costs": info.nonfinite_costs}
+
+    keys = jax.random.split(key, forces.shape[0])
+    _, out = jax.lax.scan(step, (obs, self.init()), (forces, targets, keys))
+    return out

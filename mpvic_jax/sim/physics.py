@@ -1,0 +1,322 @@
+"""Physics backends behind one interface: MJX (any JAX device) and MuJoCo's C engine (CPU).
+
+Both expose pure, jittable, vmappable functions of one robot's physics state:
+  init(qpos, qvel) -> phys            a fresh state at rest configuration qpos, velocity qvel
+  sense(phys, mass) -> ArmState       what the VIC needs at the current state
+  advance(phys, ctrl, qfrc, mass) -> phys
+                                      ``substeps`` physics steps with ctrl (nu,) and
+                                      qfrc_applied (nv,) held constant
+  qpos(phys), qvel(phys)              (nq,), (nv,)
+
+``mass`` (k,) kg is this robot's mass of each body in ``mass_bodies`` (the body ids given at
+construction; k = 0, ``None`` or the model's own masses when nothing is randomised), so one batch
+can hold e.g. a cube of a different mass per trial.
+
+MJX is the default on accelerators. On the CPU, batched MJX runs far below MuJoCo's C engine (see
+docs/speed.md, "CPU speed"), so ``backend="auto"`` picks the C engine there: its ``advance`` calls
+``mujoco.rollout`` on all cores and ``sense`` calls mj_fwdPosition / mj_fwdVelocity / mj_fullM /
+mj_jacSite, both through ``jax.pure_callback`` so the env stays one jitted function.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import copy
+import io
+import os
+import sys
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import mujoco.rollout
+import numpy as np
+
+from mpvic_jax import platform as platform_lib
+from mpvic_jax.sim import robot
+from mpvic_jax.sim.controller import ArmState
+
+# MJX prints "Failed to import warp" lines when its optional Warp backend is not installed:
+# import it with those lines dropped (anything else it prints still shows).
+with contextlib.redirect_stdout(io.StringIO()) as _printed:
+  from mujoco import mjx  # pylint: disable=g-import-not-at-top
+sys.stdout.write("".join(line for line in _printed.getvalue().splitlines(True)
+                         if "import warp" not in line and "import mujoco_warp" not in line))
+
+BACKENDS = ("auto", "mjx", "c")
+
+
+def _sensed_fields(n: int):
+  """(name, shape) of the ArmState fields the C engine's sense callback returns."""
+  return (("q", (n,)), ("qd", (n,)), ("mass_matrix", (n, n)), ("jacobian", (6, n)),
+          ("bias", (n,)), ("tcp_pos", (3,)), ("tcp_rot", (3, 3)))
+
+
+def check_backend(name: str) -> None:
+  """``name`` must be one of ``BACKENDS`` (checked without starting JAX's backends)."""
+  if name not in BACKENDS:
+    raise ValueError(f"backend={name!r} is unknown; allowed: {list(BACKENDS)}")
+
+
+def resolve_backend(name: str, platform: str | None = None) -> str:
+  """'auto' -> 'c' on a CPU ``platform`` (None: JAX's default backend), 'mjx' otherwise."""
+  check_backend(name)
+  if name == "auto":
+    return "c" if platform_lib.is_cpu(platform) else "mjx"
+  return name
+
+
+def make_physics(model: mujoco.MjModel, backend: str, substeps: int,
+                 sense_constraints: bool = False, mass_bodies: tuple[int, ...] = ()):
+  """The backend's physics. ``sense_constraints``: the C engine also reports the arm's
+  constraint torques (``ArmState.tau_constraint``; MJX always does). ``mass_bodies``: ids of the
+  bodies whose mass each robot sets (the ``mass`` argument of ``sense`` / ``advance``)."""
+  backend = resolve_backend(backend)
+  if backend == "mjx":
+    return MjxPhysics(model, substeps, mass_bodies)
+  return CPhysics(model, substeps, sense_constraints=sense_constraints, mass_bodies=mass_bodies)
+
+
+def _check_mass_bodies(model: mujoco.MjModel, mass_bodies: tuple[int, ...]) -> tuple[int, ...]:
+  bodies = tuple(int(b) for b in mass_bodies)
+  if any(not 0 < b < model.nbody for b in bodies) or len(set(bodies)) != len(bodies):
+    raise ValueError(f"mass_bodies={bodies} must be distinct body ids in [1, {model.nbody - 1}]")
+  return bodies
+
+
+class MjxPhysics:
+  """MJX backend: the state is an ``mjx.Data``.
+
+  Without per-robot masses the state's position and velocity stages (kinematics, mass matrix,
+  bias forces, constraint Jacobian) are kept current for its qpos/qvel: ``init`` and ``advance``
+  end by computing them, ``sense`` only reads them, and the first physics step of ``advance``
+  starts from them instead of recomputing. That is one forward position/velocity pass fewer per
+  VIC update (1 in 6 of the ones an update runs); with ``mass_bodies`` (masses set per call, so a
+  state may have been computed with others) every call recomputes, as ``mjx.step`` does.
+  """
+
+  name = "mjx"
+
+  def __init__(self, model: mujoco.MjModel, substeps: int, mass_bodies: tuple[int, ...] = ()):
+    self.mj_model = model
+    self.model = mjx.put_model(model)
+    self.substeps = substeps
+    self.mass_bodies = _check_mass_bodies(model, mass_bodies)
+    self._mass_ids = jnp.asarray(self.mass_bodies, jnp.int32)
+    self._tcp_site = model.site(robot.TCP_SITE).id
+    self._tcp_body = int(model.site_bodyid[self._tcp_site])
+    self._template = mjx.make_data(model)
+    self.stages_current = (not self.mass_bodies
+                           and model.opt.integrator == mujoco.mjtIntegrator.mjINT_EULER)
+
+  def init(self, qpos: jax.Array, qvel: jax.Array) -> mjx.Data:
+    data = self._template.replace(qpos=jnp.asarray(qpos, jnp.float32),
+                                  qvel=jnp.asarray(qvel, jnp.float32))
+    return _position_velocity(self.model, data) if self.stages_current else data
+
+  def _model(self, mass: jax.Array | None) -> mjx.Model:
+    """The model with this robot's body masses (a batched model under vmap)."""
+    if mass is None or not self.mass_bodies:
+      return self.model
+    return self.model.replace(
+        body_mass=self.model.body_mass.at[self._mass_ids].set(jnp.asarray(mass, jnp.float32)))
+
+  def sense(self, data: mjx.Data, mass: jax.Array | None = None) -> ArmState:
+    model = self._model(mass)
+    if not self.stages_current:
+      data = _position_velocity(model, data)
+    n = robot.N_JOINTS
+    jacp, jacr = mjx.jac(model, data, data.site_xpos[self._tcp_site], self._tcp_body)
+    return ArmState(
+        q=data.qpos[:n], qd=data.qvel[:n],
+        mass_matrix=mjx.full_m(model, data)[:n, :n],
+        jacobian=jnp.concatenate([jacp.T, jacr.T])[:, :n],
+        bias=data.qfrc_bias[:n],
+        tcp_pos=data.site_xpos[self._tcp_site],
+        tcp_rot=data.site_xmat[self._tcp_site].reshape(3, 3),
+        tau_constraint=data.qfrc_constraint[:n])
+
+  def advance(self, data: mjx.Data, ctrl: jax.Array, qfrc: jax.Array,
+              mass: jax.Array | None = None) -> mjx.Data:
+    model = self._model(mass)
+    data = data.replace(ctrl=ctrl, qfrc_applied=qfrc)
+    if not self.stages_current:
+      return jax.lax.fori_loop(0, self.substeps, lambda _, d: mjx.step(model, d), data)
+    data = _euler_step_from_velocity_stage(model, data)
+    data = jax.lax.fori_loop(1, self.substeps, lambda _, d: mjx.step(model, d), data)
+    return _position_velocity(model, data)
+
+  @staticmethod
+  def qpos(data: mjx.Data) -> jax.Array:
+    return data.qpos
+
+  @staticmethod
+  def qvel(data: mjx.Data) -> jax.Array:
+    return data.qvel
+
+
+def _position_velocity(model: mjx.Model, data: mjx.Data) -> mjx.Data:
+  """MJX's forward position and velocity stages (sensors are disabled, see ``robot``)."""
+  return mjx.fwd_velocity(model, mjx.fwd_position(model, data))
+
+
+def _euler_step_from_velocity_stage(model: mjx.Model, data: mjx.Data) -> mjx.Data:
+  """``mjx.step`` (Euler) for data whose position and velocity stages are current: the rest of
+  ``mjx.forward`` (actuation, acceleration, constraint solve) and the integration."""
+  data = mjx.fwd_acceleration(model, mjx.fwd_actuation(model, data))
+  # As mjx.forward: no constraint rows (a scene without limits or contacts) -> no solve.
+  if data._impl.efc_J.size == 0:  # pylint: disable=protected-access
+    data = data.replace(qacc=data.qacc_smooth)
+  else:
+    data = mjx.solve(model, data)
+  return mjx.euler(model, data)
+
+
+class CState(NamedTuple):
+  """C-engine state of one robot: MuJoCo's mjSTATE_FULLPHYSICS vector (nstate,), float32, and
+  the arm's constraint torques (7,) N m after the last ``advance`` (zeros unless the backend
+  senses them).
+
+  Its time entry is restarted at every ``advance`` (time does not enter the dynamics); use the
+  env's step counter for time.
+  """
+  state: jax.Array
+  tau_constraint: jax.Array
+
+
+_FULLPHYSICS = mujoco.mjtState.mjSTATE_FULLPHYSICS.value
+_CONTROL_SPEC = mujoco.mjtState.mjSTATE_CTRL.value | mujoco.mjtState.mjSTATE_QFRC_APPLIED.value
+
+
+class CPhysics:
+  """MuJoCo C-engine backend (CPU only), called from JAX through ``pure_callback``."""
+
+  name = "c"
+
+  def __init__(self, model: mujoco.MjModel, substeps: int, num_threads: int | None = None,
+               sense_constraints: bool = False, mass_bodies: tuple[int, ...] = ()):
+    self.mj_model = model
+    self.substeps = substeps
+    self.mass_bodies = _check_mass_bodies(model, mass_bodies)
+    self._mass_ids = np.asarray(self.mass_bodies, np.int64)
+    self._robot_models: list[mujoco.MjModel] = []  # per-robot copies when masses vary
+    # One extra mj_forward per robot and VIC update (single-threaded): only where asked.
+    self.sense_constraints = sense_constraints
+    self.nstate = mujoco.mj_stateSize(model, _FULLPHYSICS)
+    self._tcp_site = model.site(robot.TCP_SITE).id
+    self._num_threads = num_threads or os.cpu_count() or 1
+    self._datas = [mujoco.MjData(model) for _ in range(self._num_threads)]
+    self._sense_data = mujoco.MjData(model)
+    self._roller = mujoco.rollout.Rollout(nthread=self._num_threads)
+    data = mujoco.MjData(model)
+    self._qpos_slice = slice(1, 1 + model.nq)  # FULLPHYSICS = [time, qpos, qvel, act, ...]
+    self._qvel_slice = slice(1 + model.nq, 1 + model.nq + model.nv)
+    template = np.empty(self.nstate)
+    mujoco.mj_getState(model, data, template, _FULLPHYSICS)
+    self._template = template
+
+  # --- pure functions ---------------------------------------------------------------------------
+  def init(self, qpos: jax.Array, qvel: jax.Array) -> CState:
+    state = jnp.asarray(self._template, jnp.float32)
+    state = state.at[self._qpos_slice].set(qpos).at[self._qvel_slice].set(qvel)
+    return CState(state, jnp.zeros(robot.N_JOINTS, jnp.float32))
+
+  def qpos(self, phys: CState) -> jax.Array:
+    return phys.state[..., self._qpos_slice]
+
+  def qvel(self, phys: CState) -> jax.Array:
+    return phys.state[..., self._qvel_slice]
+
+  def _mass_arg(self, phys: CState, mass: jax.Array | None) -> jax.Array:
+    """(..., k) masses aligned with the batch of ``phys`` (the model's own when ``None``)."""
+    if mass is None:
+      mass = jnp.asarray(self.mj_model.body_mass[self._mass_ids], jnp.float32)
+    return jnp.broadcast_to(jnp.asarray(mass, jnp.float32),
+                            phys.state.shape[:-1] + (len(self.mass_bodies),))
+
+  def sense(self, phys: CState, mass: jax.Array | None = None) -> ArmState:
+    n = robot.N_JOINTS
+    batch = phys.state.shape[:-1]
+    out_shapes = {k: jax.ShapeDtypeStruct(batch + s, jnp.float32) for k, s in _sensed_fields(n)}
+    sensed = jax.pure_callback(self._sense_host, out_shapes, phys.state,
+                               self._mass_arg(phys, mass), vmap_method="broadcast_all")
+    return ArmState(**sensed, tau_constraint=phys.tau_constraint)
+
+  def advance(self, phys: CState, ctrl: jax.Array, qfrc: jax.Array,
+              mass: jax.Array | None = None) -> CState:
+    out = jax.ShapeDtypeStruct(phys.state.shape[:-1] + (self.nstate + robot.N_JOINTS,),
+                               jnp.float32)
+    packed = jax.pure_callback(self._advance_host, out, phys.state, ctrl, qfrc,
+                               self._mass_arg(phys, mass), vmap_method="broadcast_all")
+    return CState(packed[..., :self.nstate], packed[..., self.nstate:])
+
+  # --- host side --------------------------------------------------------------------------------
+  def _models_for(self, masses: np.ndarray) -> list[mujoco.MjModel]:
+    """One model per robot of the flat batch (masses (count, k)), or the shared one."""
+    if not self.mass_bodies:
+      return [self.mj_model]
+    while len(self._robot_models) < len(masses):
+      self._robot_models.append(copy.copy(self.mj_model))
+    models = self._robot_models[:len(masses)]
+    for model, mass in zip(models, masses):
+      model.body_mass[self._mass_ids] = mass
+    return models
+
+  def _sense_host(self, states: np.ndarray, masses: np.ndarray) -> dict[str, np.ndarray]:
+    batch = states.shape[:-1]
+    flat = np.asarray(states, np.float64).reshape(-1, self.nstate)
+    d, n = self._sense_data, robot.N_JOINTS
+    count = flat.shape[0]
+    models = self._models_for(np.asarray(masses, np.float64).reshape(count, -1))
+    out = {k: np.empty((count,) + s, np.float32) for k, s in _sensed_fields(n)}
+    full_m = np.empty((self.mj_model.nv, self.mj_model.nv))
+    jac = np.empty((6, self.mj_model.nv))
+    for i in range(count):
+      m = models[i % len(models)]
+      mujoco.mj_setState(m, d, flat[i], _FULLPHYSICS)
+      mujoco.mj_fwdPosition(m, d)
+      mujoco.mj_fwdVelocity(m, d)
+      mujoco.mj_fullM(m, d, full_m)
+      mujoco.mj_jacSite(m, d, jac[:3], jac[3:], self._tcp_site)
+      out["q"][i] = d.qpos[:n]
+      out["qd"][i] = d.qvel[:n]
+      out["mass_matrix"][i] = full_m[:n, :n]
+      out["jacobian"][i] = jac[:, :n]
+      out["bias"][i] = d.qfrc_bias[:n]
+      out["tcp_pos"][i] = d.site_xpos[self._tcp_site]
+      out["tcp_rot"][i] = d.site_xmat[self._tcp_site].reshape(3, 3)
+    return {k: v.reshape(batch + v.shape[1:]) for k, v in out.items()}
+
+  def _advance_host(self, states: np.ndarray, ctrl: np.ndarray, qfrc: np.ndarray,
+                    masses: np.ndarray) -> np.ndarray:
+    batch = states.shape[:-1]
+    m = self.mj_model
+    flat = np.asarray(states, np.float64).reshape(-1, self.nstate)
+    models = self._models_for(np.asarray(masses, np.float64).reshape(len(flat), -1))
+    control = np.concatenate([np.asarray(ctrl, np.float64).reshape(-1, m.nu),
+                              np.asarray(qfrc, np.float64).reshape(-1, m.nv)], axis=-1)
+    control = np.repeat(control[:, None, :], self.substeps, axis=1)
+    bad_input = ~(np.isfinite(flat).all(axis=1) & np.isfinite(control[:, 0]).all(axis=1))
+    flat[bad_input] = self._template  # simulate something harmless; the result is NaN below
+    control[bad_input] = 0.0
+    flat[:, 0] = 0.0  # time does not enter the dynamics; restarting it keeps float32 exact
+    traj, _ = self._roller.rollout(models, self._datas, flat, control,
+                                   control_spec=_CONTROL_SPEC, nstep=self.substeps)
+    out = traj[:, -1, :]
+    # MuJoCo resets a diverged mjData to qpos0 with a warning (time restarts at 0). Turn that and
+    # non-finite input into NaN, so the env's divergence check sees it instead of a silent reset.
+    diverged = bad_input | (out[:, 0] < (self.substeps - 0.5) * m.opt.timestep)
+    out[diverged] = np.nan
+    tau = np.zeros((len(out), robot.N_JOINTS))
+    if self.sense_constraints:  # the constraint torques at the end state under the held input
+      d = self._sense_data
+      for i in np.flatnonzero(~diverged):
+        model = models[i % len(models)]
+        mujoco.mj_setState(model, d, out[i], _FULLPHYSICS)
+        d.ctrl[:], d.qfrc_applied[:] = control[i, -1, :m.nu], control[i, -1, m.nu:]
+        mujoco.mj_forward(model, d)
+        tau[i] = d.qfrc_constraint[:robot.N_JOINTS]
+    packed = np.concatenate([out, tau], axis=1).astype(np.float32)
+    return packed.reshape(batch + (self.nstate + robot.N_JOINTS,))
+

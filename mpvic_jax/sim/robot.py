@@ -1,0 +1,174 @@
+"""The Franka Emika Panda: public numbers, and MuJoCo models of it in each scene.
+
+A scene is composed from three MJCF files in ``panda_mjcf/``: the arm (``panda.xml``), an end
+effector attached at the arm's flange (``ee_*.xml``) and the world around it (``scene_*.xml``).
+Names of the end effector get the prefix ``ee/`` and those of the world ``scene/``; the arm keeps
+its own names (``joint1`` ... ``joint7``, ``ft_site``), so the TCP site is always ``ee/tcp``.
+The arm's seven joints are always the first seven qpos/qvel entries.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import pathlib
+
+import mujoco
+import numpy as np
+
+from mpvic_jax._checks import require_positive_int
+
+MJCF_DIR = pathlib.Path(__file__).resolve().parents[2] / "panda_mjcf"
+
+N_JOINTS = 7
+# Franka's documented limits (rad, rad/s, N m).
+Q_MIN = np.array([-2.8973, -1.7628, -2.8973, -3.0718, -2.8973, -0.0175, -2.8973])
+Q_MAX = np.array([2.8973, 1.7628, 2.8973, -0.0698, 2.8973, 3.7525, 2.8973])
+QD_MAX = np.array([2.175, 2.175, 2.175, 2.175, 2.61, 2.61, 2.61])
+TAU_MAX = np.array([87.0, 87.0, 87.0, 87.0, 12.0, 12.0, 12.0])
+Q_HOME = np.array([0.0, -np.pi / 4, 0.0, -3 * np.pi / 4, 0.0, np.pi / 2, np.pi / 4])
+
+# Modified DH (Craig) parameters (a_{i-1}, d_i, alpha_{i-1}) of joints 1..7 and the flange.
+DH_TABLE = np.array([
+    [0.0, 0.333, 0.0],
+    [0.0, 0.0, -np.pi / 2],
+    [0.0, 0.316, np.pi / 2],
+    [0.0825, 0.0, np.pi / 2],
+    [-0.0825, 0.384, -np.pi / 2],
+    [0.0, 0.0, np.pi / 2],
+    [0.088, 0.0, np.pi / 2],
+    [0.0, 0.107, 0.0],  # flange (no joint)
+])
+HAND_TCP_OFFSET = 0.1034  # m beyond the flange along its z axis
+HAND_YAW = -np.pi / 4  # the hand is turned -45 deg about the flange z axis
+
+TCP_SITE = "ee/tcp"
+FT_SITE = "ft_site"
+
+
+# The cup and the tray must open upwards, which Q_HOME (flange pointing down) cannot give and
+# joint 6 cannot flip within its limits: this posture (found by IK, all joints >= 0.15 rad inside
+# their limits) holds the TCP at (0.50, 0.00, 0.40) m with its z axis vertical, up.
+Q_FLANGE_UP = np.array([1.239, 0.926, -1.174, -2.281, -1.902, 0.894, 0.0])
+
+
+@dataclasses.dataclass(frozen=True)
+class SceneSpec:
+  """Which world file and which end effector make up a scene, and the arm's home posture."""
+  world_file: str
+  end_effector: str  # ee_<end_effector>.xml, whose root body has the same name
+  arm_home: tuple[float, ...] = tuple(Q_HOME)
+
+
+SCENES: dict[str, SceneSpec] = {
+    "free_space": SceneSpec("scene_free_space.xml", "hand"),
+    "cup_drop": SceneSpec("scene_cup_drop.xml", "cup", tuple(Q_FLANGE_UP)),
+    "push": SceneSpec("scene_push.xml", "pusher"),
+    "tray": SceneSpec("scene_tray.xml", "tray", tuple(Q_FLANGE_UP)),
+    "drawer": SceneSpec("scene_drawer.xml", "hand"),
+}
+END_EFFECTORS = ("hand", "cup", "tray", "pusher")
+
+
+def check_scene_name(scene: str) -> None:
+  if scene not in SCENES:
+    raise ValueError(f"scene={scene!r} is unknown; allowed: {sorted(SCENES)}")
+
+
+def build_spec(scene: str = "free_space", end_effector: str | None = None,
+               physics_dt: float = 0.002, solver_iterations: int = 4,
+               ls_iterations: int = 8) -> mujoco.MjSpec:
+  """Composes arm + end effector + world into one MjSpec (not yet compiled).
+
+  Args:
+    scene: a key of ``SCENES``.
+    end_effector: overrides the scene's end effector (one of ``END_EFFECTORS``).
+    physics_dt: MuJoCo timestep in seconds.
+    solver_iterations, ls_iterations: MuJoCo's constraint-solver and line-search iterations.
+  """
+  check_scene_name(scene)
+  ee_name = end_effector or SCENES[scene].end_effector
+  if ee_name not in END_EFFECTORS:
+    raise ValueError(f"end_effector={ee_name!r} is unknown; allowed: {list(END_EFFECTORS)}")
+  if not (np.isfinite(physics_dt) and physics_dt > 0):
+    raise ValueError(f"physics_dt={physics_dt} must be a finite number > 0 (seconds)")
+  require_positive_int("solver_iterations", solver_iterations)
+  require_positive_int("ls_iterations", ls_iterations)
+
+  arm = mujoco.MjSpec.from_file(str(MJCF_DIR / "panda.xml"))
+  ee = mujoco.MjSpec.from_file(str(MJCF_DIR / f"ee_{ee_name}.xml"))
+  arm.site("attachment_site").attach_body(ee.body(ee_name), prefix="ee/")
+  world = mujoco.MjSpec.from_file(str(MJCF_DIR / SCENES[scene].world_file))
+  arm.attach(world, frame=arm.worldbody.add_frame(), prefix="scene/")
+
+  arm.modelname = f"panda_{scene}"
+  arm.option.timestep = physics_dt
+  # Few solver iterations suffice: free space has only joint limits, the task scenes a handful of
+  # contacts. Euler damping is off (cheap in MJX; joint damping is small). See DESIGN.md section 5.
+  # The wrist F/T sensors stay in the model but are not computed: nothing reads sensordata (the
+  # wrist force is estimated from qfrc_constraint), and MuJoCo/MJX would otherwise run an extra
+  # post-constraint RNE pass in every physics step. Set the flag back to read them.
+  arm.option.iterations = solver_iterations
+  arm.option.ls_iterations = ls_iterations
+  arm.option.disableflags |= (mujoco.mjtDisableBit.mjDSBL_EULERDAMP
+                              | mujoco.mjtDisableBit.mjDSBL_SENSOR)
+  return arm
+
+
+@functools.lru_cache(maxsize=32)
+def load_model(scene: str = "free_space", end_effector: str | None = None,
+               physics_dt: float = 0.002, solver_iterations: int = 4,
+               ls_iterations: int = 8) -> mujoco.MjModel:
+  """Compiled MjModel of a scene (cached; treat it as read-only), with a keyframe ``home``: the
+  scene's arm home posture, everything else at qpos0."""
+  spec = build_spec(scene, end_effector, physics_dt, solver_iterations, ls_iterations)
+  qpos = spec.compile().qpos0.copy()
+  qpos[:N_JOINTS] = SCENES[scene].arm_home
+  spec.add_key(name="home", qpos=qpos.tolist())
+  model = spec.compile()
+  _check_arm_layout(model)
+  return model
+
+
+def _check_arm_layout(model: mujoco.MjModel) -> None:
+  for i in range(N_JOINTS):
+    jnt = model.joint(f"joint{i + 1}")
+    if int(jnt.qposadr[0]) != i or int(jnt.dofadr[0]) != i:
+      raise AssertionError(f"joint{i + 1} is not at qpos/dof index {i} in {model.names[:40]!r}")
+    act = model.actuator(f"actuator{i + 1}")
+    if int(act.trnid[0]) != jnt.id:
+      raise AssertionError(f"actuator{i + 1} does not drive joint{i + 1}")
+
+
+def home_qpos(model: mujoco.MjModel) -> np.ndarray:
+  """Full qpos of the model's ``home`` keyframe (``load_model``'s: the scene's arm home, the rest
+  at qpos0); for a model without one, the arm at ``Q_HOME``."""
+  if any(model.key(i).name == "home" for i in range(model.nkey)):
+    return model.key("home").qpos.copy()
+  qpos = model.qpos0.copy()
+  qpos[:N_JOINTS] = Q_HOME
+  return qpos
+
+
+def tcp_pose(model: mujoco.MjModel, qpos: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+  """World position (3,) m and rotation matrix (3, 3) of the TCP at ``qpos`` (C engine)."""
+  data = mujoco.MjData(model)
+  data.qpos[:] = qpos
+  mujoco.mj_kinematics(model, data)
+  site = data.site(TCP_SITE)
+  return site.xpos.copy(), site.xmat.reshape(3, 3).copy()
+
+
+def dh_forward_kinematics(q: np.ndarray, tcp_offset: float = HAND_TCP_OFFSET,
+                          yaw: float = HAND_YAW) -> np.ndarray:
+  """4x4 base-to-TCP transform from the modified-DH table: an implementation independent of MJCF."""
+  def link(a, d, alpha, theta):
+    ca, sa, ct, st = np.cos(alpha), np.sin(alpha), np.cos(theta), np.sin(theta)
+    return np.array([[ct, -st, 0, a],
+                     [st * ca, ct * ca, -sa, -d * sa],
+                     [st * sa, ct * sa, ca, d * ca],
+                     [0, 0, 0, 1.0]])
+  transform = np.eye(4)
+  for i, (a, d, alpha) in enumerate(DH_TABLE):
+    transform = transform @ link(a, d, alpha, q[i] if i < N_JOINTS else 0.0)
+  return transform @ link(0.0, tcp_offset, 0.0, yaw)

@@ -1,0 +1,94 @@
+"""``python -m mpvic_jax.evaluate`` on the tiny exploration run: outputs agree with each other, and
+a bad model directory gets a clear error before anything is compiled or written."""
+
+import csv
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+from mpvic_jax.jobs import evaluate
+from mpvic_jax import evaluate as evaluate_cli
+
+FAST = ["--trials", "2", "--duration", "2", "--cem-preset", "real_robot"]
+
+
+@pytest.fixture(scope="module")
+def evaluation(tiny_run, tmp_path_factory):
+  out = tmp_path_factory.mktemp("eval")
+  assert evaluate_cli.main(["--model", str(tiny_run), "--task", "a", "--out", str(out)] + FAST) == 0
+  return out
+
+
+def test_outputs_are_written_and_agree(evaluation):
+  summary = json.loads((evaluation / "summary.json").read_text())
+  assert set(summary["variants"]) == {"a_high", "a_low"}
+  for name, result in summary["variants"].items():
+    for suffix in (".png", ".mp4", ".csv"):
+      assert (evaluation / f"{name}{suffix}").stat().st_size > 0
+    with open(evaluation / f"{name}.csv") as f:
+      rows = list(csv.DictReader(f))
+    assert len(rows) == 2 * 20  # trials x steps
+    returns = [sum(float(r["reward"]) for r in rows if r["trial"] == str(i)) for i in range(2)]
+    np.testing.assert_allclose(np.mean(returns), result["return_mean"], rtol=1e-4)
+    stiffness = np.array([[float(r[f"stiffness_{a}"]) for a in "xyz"] for r in rows])
+    assert stiffness.min() >= 0.0 and stiffness.max() <= 3000.0
+    assert result["diverged"] == 0 and result["nonfinite_costs"] == 0
+  assert summary["variants"]["a_high"]["alpha_r"] == 0.1
+  assert summary["variants"]["a_low"]["alpha_r"] == 0.01
+
+
+def _corrupt_largest(folder):
+  path = max((p for p in folder.rglob("*") if p.is_file()), key=lambda p: p.stat().st_size)
+  raw = bytearray(path.read_bytes())
+  raw[len(raw) // 2] ^= 0xFF
+  path.write_bytes(bytes(raw))
+
+
+@pytest.mark.parametrize("damage, message", [
+    ("missing", "does not exist"),
+    ("no_config", "no config.json"),
+    ("unfinished", "no final model"),
+    ("bad_config", "cannot use"),
+    ("other_shape", "unreadable"),
+    ("corrupt", "checkpoint step"),
+])
+def test_bad_model_directory_is_a_clear_error(tiny_run, tmp_path, capsys, damage, message):
+  run = tmp_path / "run"
+  if damage != "missing":
+    shutil.copytree(tiny_run, run)
+  if damage == "no_config":
+    (run / "config.json").unlink()
+  elif damage == "unfinished":
+    shutil.rmtree(run / "model")
+  elif damage == "bad_config":
+    meta = json.loads((run / "config.json").read_text())
+    meta["explore"]["num_members"] = -1
+    (run / "config.json").write_text(json.dumps(meta))
+  elif damage == "other_shape":  # a config that no longer matches the saved model's arrays
+    meta = json.loads((run / "config.json").read_text())
+    meta["explore"]["hidden_sizes"] = [24]
+    (run / "config.json").write_text(json.dumps(meta))
+  elif damage == "corrupt":
+    _corrupt_largest(run / "model")
+  out = tmp_path / "eval"
+  assert evaluate_cli.main(["--model", str(run), "--out", str(out)] + FAST) == 2
+  assert message in capsys.readouterr().err
+  assert not out.exists()  # nothing written
+
+
+@pytest.mark.parametrize("flags, field", [(["--trials", "0"], "trials"),
+                                          (["--particles", "-1"], "particles"),
+                                          (["--duration", "-2"], "duration"),
+                                          (["--bound-handling", "clip"], "bound_handling")])
+def test_bad_flags_rejected(tiny_run, tmp_path, capsys, flags, field):
+  assert evaluate_cli.main(["--model", str(tiny_run), "--out", str(tmp_path / "e")] + flags) == 2
+  assert field in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("field, value", [("propagation", "sampled"), ("bound_handling", "clip"),
+                                          ("particles", 0)])
+def test_bad_evaluate_config_rejected(field, value):
+  with pytest.raises(ValueError, match=field):
+    evaluate.EvaluateConfig(**{field: value})

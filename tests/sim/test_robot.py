@@ -1,0 +1,81 @@
+"""Panda model: kinematics against an independent DH implementation, limits, scenes load."""
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+from mujoco import mjx
+
+from mpvic_jax.sim import robot
+
+
+def random_configurations(count, seed=0):
+  rng = np.random.default_rng(seed)
+  return rng.uniform(robot.Q_MIN, robot.Q_MAX, size=(count, robot.N_JOINTS))
+
+
+def test_tcp_matches_dh_forward_kinematics_c_engine():
+  model = robot.load_model("free_space")
+  for q in random_configurations(50):
+    pos, rot = robot.tcp_pose(model, q)
+    expected = robot.dh_forward_kinematics(q)
+    np.testing.assert_allclose(pos, expected[:3, 3], atol=1e-9)
+    # The hand quaternion (0.92388, 0, 0, -0.38268) is rounded to 5 digits in the MJCF.
+    np.testing.assert_allclose(rot, expected[:3, :3], atol=2e-5)
+
+
+def test_tcp_matches_dh_forward_kinematics_mjx():
+  model = robot.load_model("free_space")
+  mx = mjx.put_model(model)
+  site = model.site(robot.TCP_SITE).id
+  data = mjx.make_data(model)
+  qs = random_configurations(8, seed=1)
+
+  @jax.jit
+  @jax.vmap
+  def tcp(q):
+    return mjx.kinematics(mx, data.replace(qpos=q)).site_xpos[site]
+
+  got = np.asarray(tcp(jnp.asarray(qs, jnp.float32)))
+  for q, pos in zip(qs, got):
+    np.testing.assert_allclose(pos, robot.dh_forward_kinematics(q)[:3, 3], atol=2e-5)
+
+
+def test_home_pose_is_the_known_panda_home():
+  pos, rot = robot.tcp_pose(robot.load_model(), robot.home_qpos(robot.load_model()))
+  # Franka's "ready" pose puts the hand TCP 0.307 m in front of and 0.487 m above the base,
+  # pointing straight down.
+  np.testing.assert_allclose(pos, [0.3069, 0.0, 0.4869], atol=1e-3)
+  np.testing.assert_allclose(rot[:, 2], [0, 0, -1], atol=1e-6)
+
+
+def test_limits_and_masses_come_from_the_public_numbers():
+  model = robot.load_model()
+  for i in range(robot.N_JOINTS):
+    np.testing.assert_allclose(model.joint(f"joint{i + 1}").range, [robot.Q_MIN[i], robot.Q_MAX[i]])
+    np.testing.assert_allclose(model.actuator(f"actuator{i + 1}").ctrlrange,
+                               [-robot.TAU_MAX[i], robot.TAU_MAX[i]])
+  arm_mass = sum(model.body(f"link{i}").mass[0] for i in range(8))
+  np.testing.assert_allclose(arm_mass, 17.421902 - 0.73, atol=1e-5)
+
+
+@pytest.mark.parametrize("scene", sorted(robot.SCENES))
+def test_scene_loads_in_c_engine_and_mjx(scene):
+  model = robot.load_model(scene)
+  data = mujoco.MjData(model)
+  data.qpos[:] = robot.home_qpos(model)
+  mujoco.mj_step(model, data)
+  assert np.all(np.isfinite(data.qpos))
+  mx = mjx.put_model(model)
+  assert mx.nq == model.nq and mx.nv == model.nv
+  assert model.site(robot.TCP_SITE).id >= 0 and model.sensor("wrist_force").dim[0] == 3
+
+
+def test_unknown_scene_and_end_effector_are_rejected():
+  with pytest.raises(ValueError, match="scene="):
+    robot.load_model("moon")
+  with pytest.raises(ValueError, match="end_effector="):
+    robot.build_spec("free_space", end_effector="hammer")
+  with pytest.raises(ValueError, match="physics_dt="):
+    robot.build_spec("free_space", physics_dt=0.0)
