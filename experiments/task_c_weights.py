@@ -83,7 +83,7 @@ def main():
     summary = report.summarise(out, task_config)
     # the summary's peak is over the path's first half (its window, doubled): the whole path
     dt = task_config.env.env_dt
-    k_push = report.series(out, "stiffness")[..., list(report.PUSH_AXES["c"])]
+    k_push = report.series(out, "stiffness")[..., list(tasks.SPECS["c"].push_axes)]
     t = np.arange(len(k_push)) * dt  # row i applies its K from t = i dt
     on_path = (t >= task_config.rest_s - 1e-6) & (t < task_config.rest_s + max(ramp, dt))
     summary["stiffness_path_peak_mean"] = float(k_push[on_path].max(axis=(0, 2)).mean())

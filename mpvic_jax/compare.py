@@ -29,7 +29,7 @@ def main(argv=None) -> int:
   p = argparse.ArgumentParser(prog="python -m mpvic_jax.compare", description=__doc__.split("\n")[0],
                               formatter_class=argparse.ArgumentDefaultsHelpFormatter)
   p.add_argument("--model", required=True, help="run directory of `python -m mpvic_jax.explore`")
-  p.add_argument("--tasks", nargs="+", default=list(defaults.tasks), choices=list(tasks.TASKS),
+  p.add_argument("--tasks", nargs="+", default=list(defaults.tasks), choices=list(tasks.SPECS),
                  help="tasks every method runs on")
   p.add_argument("--trials", type=int, default=defaults.evaluate.trials,
                  help="episodes per method and task")

@@ -29,7 +29,7 @@ def parse_args(argv):
                               description=__doc__.split("\n")[0],
                               formatter_class=argparse.ArgumentDefaultsHelpFormatter)
   p.add_argument("--model", required=True, help="run directory of `python -m mpvic_jax.explore`")
-  p.add_argument("--task", default="all", choices=[*tasks.TASKS, "all"], help="task to run")
+  p.add_argument("--task", default="all", choices=[*tasks.SPECS, "all"], help="task to run")
   p.add_argument("--trials", type=int, default=defaults.trials, help="episodes per variant")
   p.add_argument("--cem-preset", default=defaults.cem_preset, choices=list(CEM_PRESETS),
                  help="planner's CEM settings")
@@ -67,7 +67,7 @@ def main(argv=None) -> int:
     return 2
   model_dir = pathlib.Path(args.model)
   out_dir = pathlib.Path(args.out) if args.out else model_dir / "eval"
-  task_names = list(tasks.TASKS) if args.task == "all" else [args.task]
+  task_names = list(tasks.SPECS) if args.task == "all" else [args.task]
   try:
     summary = evaluate(model_dir, task_names, config, out_dir, devices)
   except (FileNotFoundError, ValueError, CheckpointError) as err:

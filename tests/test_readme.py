@@ -30,6 +30,7 @@ SHRINK = [
                                      ("20, k))(key)", "2, k))(key)")]),
     ("import functools", [("resolve_devices(0, 1024,", f"resolve_devices(0, {N},")]),
     ("def hold_z", []),
+    ("@tasks.register", [("duration=2.0", "duration=1.0"), ("4, k))(key)", "2, k))(key)")]),
 ]
 
 
@@ -90,3 +91,8 @@ def test_readme_api_examples_run_with_the_shapes_they_state():
     elif first == "def hold_z":  # a cost of the reader's own plans within the planner's bounds
       k = ns["k"]
       assert k.shape == (3,) and np.isfinite(k).all() and (k >= 0).all() and (k <= 3000).all()
+    elif first == "@tasks.register":  # the new task runs, and its force acts on the arm
+      out = ns["out"]
+      assert out["stiffness_x"].shape == (10, 2) and ns["press"].spec.name == "press"
+      np.testing.assert_allclose(out["force_z"], -5.0)
+      assert (out["dpos_z"][-1] < 0).all()  # pushed down from home

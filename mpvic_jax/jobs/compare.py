@@ -47,7 +47,7 @@ class CompareConfig:
   """What the comparison runs (validated on construction).
 
   Attributes:
-    tasks: the tasks every method runs on (``tasks.TASKS``; the baselines train on a).
+    tasks: the tasks every method runs on (``tasks.SPECS``; the baselines train on a).
     sac_steps: SAC training env steps on task a (the paper: 500 000).
     sac_envs: SAC's parallel training envs.
     sac_updates_per_step: SAC's gradient updates per training step of all ``sac_envs`` envs
@@ -74,8 +74,8 @@ class CompareConfig:
                  "pets_trials"):
       require_positive_int(name, getattr(self, name))
     if (not self.tasks or len(set(self.tasks)) != len(self.tasks)
-        or any(t not in tasks.TASKS for t in self.tasks)):
-      raise ValueError(f"tasks={self.tasks} must be distinct names from {tasks.TASKS}")
+        or any(t not in tasks.SPECS for t in self.tasks)):
+      raise ValueError(f"tasks={self.tasks} must be distinct names from {tuple(tasks.SPECS)}")
 
 
 def compare(model_dir: pathlib.Path, config: CompareConfig, out_dir: pathlib.Path,

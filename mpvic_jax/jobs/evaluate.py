@@ -41,9 +41,6 @@ from mpvic_jax.planning.presets import (TASK_BOUND_HANDLING, TASK_PROPAGATION, c
 from mpvic_jax.sim import render
 
 CHUNK_STEPS = 10  # env steps per jitted call (progress granularity)
-VARIANTS = {"a": (("a_high", {"alpha_r": 0.1}), ("a_low", {"alpha_r": 0.01})),
-            "b": (("b", {"alpha_r": 0.1}),), "c": (("c", {"alpha_r": 0.1}),),
-            "d": (("d", {"alpha_r": 0.1}),), "e": (("e", {"alpha_r": 0.1}),)}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -170,8 +167,8 @@ def evaluate(model_dir: pathlib.Path, task_names: list[str], config: EvaluateCon
     # The variants of a task differ only in cost weights, traced: one env and one compile
     task_env = tasks.TaskEnv(tasks.TaskConfig(task=task, env=env_config,
                                               duration=config.duration))
-    for name, overrides in VARIANTS[task]:
-      task_config = dataclasses.replace(task_env.config, **overrides)
+    for name, alpha_r in task_env.spec.variants:
+      task_config = dataclasses.replace(task_env.config, alpha_r=alpha_r)
       print(f"{name}: {config.trials} trials x {task_config.steps} steps "
             f"({config.cem_preset} CEM, {propagation_label(config)}) ...", flush=True)
       out, timing = run_variant(ensemble, model_state, task_env, config,
@@ -198,7 +195,7 @@ def evaluate(model_dir: pathlib.Path, task_names: list[str], config: EvaluateCon
       report.write_csv(out, dt, out_dir / f"{name}.csv")
       plots.plot_variant(out, dt, f"task {name} (α_R = {task_config.alpha_r}), "
                    f"{config.trials} trials, mean ± std", out_dir / f"{name}.png",
-                   moving_target=task in tasks.GOALS)
+                   moving_target=task_env.spec.goal is not None)
       robot = task_env.robot
       home = np.asarray(robot.home_qpos)[None]
       render.write_mp4_or_warn(robot.mj_model, np.concatenate([home, out["qpos"][:, 0]]),

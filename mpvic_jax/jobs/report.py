@@ -11,7 +11,6 @@ import numpy as np
 
 from mpvic_jax import tasks
 
-PUSH_AXES = {"c": (0, 1), "e": (0,)}  # the axes along which tasks c and e move their object
 AXES = "xyz"
 
 
@@ -49,9 +48,9 @@ def summarise(out: dict[str, np.ndarray], task_config: tasks.TaskConfig) -> dict
     summary["check_compliant_at_rest"] = bool(
         summary["stiffness_at_rest_mean"] < summary["stiffness_under_force_mean"])
   summary["check_stiffness_rises_with_force"] = bool(summary["corr_stiffness_abs_force"] > 0)
-  if task_config.task in tasks.DROPPED_BODIES:  # K_z around each drop, where the arm ends up
+  if task_config.spec.dropped_bodies:  # K_z around each drop, where the arm ends up
     t = np.arange(1, len(dpos) + 1) * dt  # row i ends at t = (i + 1) dt
-    drops = task_config.drop_interval * np.arange(1, 5)
+    drops = task_config.drop_interval * np.arange(1, len(task_config.spec.dropped_bodies) + 1)
     drops = drops[drops < t[-1]]
     before = [stiffness[(t > d - 0.5) & (t <= d), :, 2].mean() for d in drops]
     after = [stiffness[(t > d) & (t <= d + 1.0), :, 2].max(axis=0).mean() for d in drops]
@@ -60,19 +59,19 @@ def summarise(out: dict[str, np.ndarray], task_config: tasks.TaskConfig) -> dict
     summary["final_deviation_m"] = float(np.linalg.norm(dpos[-5:], axis=-1).mean())
     summary["check_stiffness_z_rises_at_each_drop"] = bool(all(a > b for a, b in
                                                                zip(after, before)))
-  if task_config.task in PUSH_AXES:
+  if task_config.spec.push_axes:
     summary.update(_push_summary(out, task_config, stiffness))
   return summary
 
 
 def _push_summary(out: dict[str, np.ndarray], task_config: tasks.TaskConfig,
                   stiffness: np.ndarray) -> dict:
-  """Tasks c and e: the success measure at the end, and K along the push axes while the target
+  """Tasks that move an object (c, e): the success measure at the end, and K along the push axes while the target
   moves (the first half of the path, where static friction must be overcome) vs after it
   arrived (the last second)."""
   dt, c = task_config.env.env_dt, task_config
   t = np.arange(stiffness.shape[0]) * dt  # row i applies its K from t = i dt
-  push = stiffness[..., list(PUSH_AXES[c.task])]  # (steps, trials, axes)
+  push = stiffness[..., list(c.spec.push_axes)]  # (steps, trials, axes)
   early = (t >= c.rest_s - 1e-6) & (t < c.rest_s + max(c.target_ramp_s, dt) / 2)
   final = t >= t[-1] - 1.0 + 1e-6
   k_max = c.env.stiffness_max
@@ -82,12 +81,12 @@ def _push_summary(out: dict[str, np.ndarray], task_config: tasks.TaskConfig,
             "stiffness_bound": k_max}
   result["check_stiffness_falls_near_target"] = bool(
       result["stiffness_push_final_mean"] < result["stiffness_push_peak_mean"])
-  if c.task == "c":
+  if "object_error" in out:
     error = out["object_error"][-1]  # (trials,) m
     result.update(object_error_mean_m=float(error.mean()), object_error_std_m=float(error.std()),
                   object_error_max_m=float(error.max()),
                   check_object_within_1cm=bool(error.mean() < 0.01))
-  else:
+  if "drawer_opening" in out:
     opening = out["drawer_opening"][-1]
     result.update(drawer_opening_mean_m=float(opening.mean()),
                   drawer_opening_std_m=float(opening.std()),

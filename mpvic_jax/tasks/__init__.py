@@ -20,7 +20,7 @@ unchanged, and deep MPVIC runs on it through ``step_stiffness`` (the same step, 
   (the config's at reset; ``with_cost_params`` swaps them, e.g. task a's α_R, without a new
   env or compile); ``metrics``: the per-step quantities the paper plots.
 
-Tasks (``TASKS``):
+Tasks (``TASKS``; each a ``TaskEnv`` subclass in ``library``, ``register`` adds more):
   a: Cartesian compliance (paper Fig. 6 a, b). Free space, hold the home pose (target 0) while an
      external force acts on the TCP from ``rest_s`` on: per axis
      f(t) = A sin(2π ν (t - rest_s) + φ) + U(-n, n), A = 10 N, ν = 0.2 Hz, n = 5 N, the noise
@@ -37,7 +37,7 @@ Tasks (``TASKS``):
      moves 10 cm in x and y along a minimum-jerk path of ``target_ramp_s`` (1 s); K_z is held at
      1000 N/m. Success: the cube's final distance to its own target (its start + 10 cm in x, y).
      The cost's compliance weight fades with the work held against the sensed force
-     (``WORK_SCALES``, ``mpc.TrackingCostParams.work_scale``): stiff while pushing, compliant at
+     (``TaskSpec.work_scale``, ``mpc.TrackingCostParams.work_scale``): stiff while pushing, compliant at
      rest and at the target.
      A step target (``target_ramp_s = 0``) is possible, but the M = 1 kg impedance then flings
      the cube 0.3–4 m (measured at K = 500–3000 N/m): no stiffness both overcomes a 3 kg cube's
@@ -52,15 +52,15 @@ Tasks (``TASKS``):
 In c, d and e the observed force is the wrist force estimated from the arm's constraint torques.
 """
 
-from mpvic_jax.tasks.config import (DRAWER_JOINT, DROP_HEIGHTS, DROP_SPOTS, DROPPED_BODIES,
-                                    FIXED_STIFFNESS, GOALS, OBSERVATION_SIZE, PUSHED_BODY, SCENES,
-                                    TASKS, WORK_SCALES, TaskConfig)
-from mpvic_jax.tasks.env import TaskEnv
+from mpvic_jax.tasks.config import OBSERVATION_SIZE, SPECS, TASKS, TaskConfig, TaskSpec
+from mpvic_jax.tasks.env import CLASSES, TaskEnv, register
+from mpvic_jax.tasks.library import (ComplianceTask, CupTask, DrawerTask, DropTask, PushTask,
+                                     TrayTask)
 from mpvic_jax.tasks.rollout import (MPVICCarry, mpvic_start, mpvic_steps, rollout, run_mpvic,
                                      run_policy, run_stiffness, step_record, transitions,
                                      with_cost_params)
 
-__all__ = ["DRAWER_JOINT", "DROP_HEIGHTS", "DROP_SPOTS", "DROPPED_BODIES", "FIXED_STIFFNESS", "GOALS",
-           "OBSERVATION_SIZE", "PUSHED_BODY", "SCENES", "TASKS", "WORK_SCALES", "MPVICCarry",
-           "TaskConfig", "TaskEnv", "mpvic_start", "mpvic_steps", "rollout", "run_mpvic",
+__all__ = ["CLASSES", "OBSERVATION_SIZE", "SPECS", "TASKS", "ComplianceTask", "CupTask",
+           "DrawerTask", "DropTask", "MPVICCarry", "PushTask", "TaskConfig", "TaskEnv", "TaskSpec",
+           "TrayTask", "mpvic_start", "mpvic_steps", "register", "rollout", "run_mpvic",
            "run_policy", "run_stiffness", "step_record", "transitions", "with_cost_params"]

@@ -1,8 +1,15 @@
-"""A task as a brax ``Env`` over one VIC-controlled Panda (see ``mpvic_jax.tasks``)."""
+"""The shared Panda task: a brax ``Env`` over one VIC-controlled Panda (see ``mpvic_jax.tasks``).
+
+``TaskEnv(config)`` builds the class registered for ``config.task`` (``register``, ``CLASSES``):
+each task is a subclass with its ``TaskSpec`` and the hooks where it differs from the base,
+``force`` (an applied force schedule), ``target`` (a moving target), ``_after_step`` (objects
+that appear) and ``_success`` (its success measures).
+"""
 
 from __future__ import annotations
 
 import math
+from typing import ClassVar
 
 import jax
 import jax.numpy as jnp
@@ -10,29 +17,47 @@ import jax.numpy as jnp
 # The simulation before brax: sim.physics imports MJX without its missing-Warp messages.
 from mpvic_jax.sim.env import EnvState, ImpedanceEnv
 from mpvic_jax.planning import mpc
-from mpvic_jax.tasks.config import (DROP_HEIGHTS, DROP_SPOTS, DROPPED_BODIES, DRAWER_JOINT, GOALS,
-                                    OBSERVATION_SIZE, PUSHED_BODY, TaskConfig)
+from mpvic_jax.tasks.config import OBSERVATION_SIZE, SPECS, TaskConfig, TaskSpec
 from brax.envs.base import Env, State  # pylint: disable=wrong-import-order
 
-class TaskEnv(Env):
-  """A task of ``TASKS`` as a brax ``Env`` over one VIC-controlled Panda (see the module doc)."""
+# task name -> its TaskEnv subclass (``register``)
+CLASSES: dict[str, type] = {}
 
-  def __init__(self, config: TaskConfig = TaskConfig()):
+
+def register(cls: type) -> type:
+  """Adds a ``TaskEnv`` subclass (its ``spec`` names it) to ``CLASSES`` and its spec to
+  ``config.SPECS``, so ``TaskConfig(task=name)``, ``TaskEnv`` and the CLIs' ``--task`` know it;
+  usable as a class decorator."""
+  if not (isinstance(cls, type) and issubclass(cls, TaskEnv) and isinstance(cls.spec, TaskSpec)):
+    raise ValueError(f"{cls!r} must be a TaskEnv subclass with a TaskSpec as its spec")
+  SPECS[cls.spec.name] = cls.spec
+  CLASSES[cls.spec.name] = cls
+  return cls
+
+
+class TaskEnv(Env):
+  """A task as a brax ``Env`` over one VIC-controlled Panda (see the module doc);
+  ``TaskEnv(config)`` is the instance of ``CLASSES[config.task]``."""
+  spec: ClassVar[TaskSpec | None] = None
+
+  def __new__(cls, config: TaskConfig | None = None):
+    if cls is TaskEnv:
+      cls = CLASSES[(config or TaskConfig()).task]
+    return super().__new__(cls)
+
+  @classmethod
+  def default_config(cls, **overrides) -> TaskConfig:
+    """The task's ``TaskConfig`` with its defaults (and ``overrides``)."""
+    return TaskConfig(task=cls.spec.name, **overrides)
+
+  def __init__(self, config: TaskConfig | None = None):
+    config = self.default_config() if config is None else config
+    if config.task != self.spec.name:
+      raise ValueError(f"{type(self).__name__} is task {self.spec.name!r}, not "
+                       f"task={config.task!r}")
     self.config = config
     self.robot = ImpedanceEnv(config.robot_config())
     ec = self.robot.config
-    model = self.robot.mj_model
-    if config.task in DROPPED_BODIES:
-      bodies = [model.body(name) for name in DROPPED_BODIES[config.task]]
-      self._drop_qpos = jnp.asarray([model.jnt_qposadr[b.jntadr[0]] for b in bodies])
-      self._drop_dof = jnp.asarray([model.jnt_dofadr[b.jntadr[0]] for b in bodies])
-    home = self.robot.home_qpos
-    if config.task == "c":
-      adr = int(model.jnt_qposadr[model.body(PUSHED_BODY).jntadr[0]])
-      self._object_qpos = adr
-      self.object_target = home[adr:adr + 2] + jnp.asarray(GOALS["c"][:2], jnp.float32)
-    if config.task == "e":
-      self._drawer_qpos = int(model.jnt_qposadr[model.joint(DRAWER_JOINT).id])
     self._k_lo = jnp.full(3, ec.stiffness_min, jnp.float32)
     self._k_hi = jnp.full(3, ec.stiffness_max, jnp.float32)
     fixed = config.fixed_stiffness or (None,) * 3
@@ -56,9 +81,9 @@ class TaskEnv(Env):
     """A robot at rest at home; the trial's random schedule parameters drawn from ``rng``."""
     k_robot, k_phase, k_noise, k_drop = jax.random.split(rng, 4)
     robot_state = self.robot.reset(k_robot)
-    task = self.config.task
-    lo, hi = self.config.drop_height or DROP_HEIGHTS.get(task, (0.5, 1.0))
-    spots = jnp.asarray(DROP_SPOTS.get(task, DROP_SPOTS["b"]), jnp.float32)
+    spec = self.spec
+    lo, hi = self.config.drop_range
+    spots = jnp.asarray(spec.drop_spots or ((0.0, 0.0),) * 4, jnp.float32)
     n = len(spots)
     info = {"t": jnp.zeros((), jnp.int32),
             "cost_params": jax.tree.map(lambda v: jnp.asarray(v, jnp.float32),
@@ -71,10 +96,10 @@ class TaskEnv(Env):
                 jax.random.uniform(jax.random.fold_in(k_drop, 1), (n, 1), minval=lo,
                                    maxval=hi)], axis=1)}
     robot_state = robot_state.replace(force=self.force(info), target=self.target(info))
-    if task == "c":  # a separate stream, so tasks a, b, d draw what they drew before c existed
+    if spec.mass_bodies:  # a stream of its own: the other tasks draw what they drew before
       lo, hi = self.config.object_mass
       robot_state = robot_state.replace(body_mass=jax.random.uniform(
-          jax.random.fold_in(rng, 5), (1,), minval=lo, maxval=hi))
+          jax.random.fold_in(rng, 5), (len(spec.mass_bodies),), minval=lo, maxval=hi))
     zero = jnp.zeros((), jnp.float32)
     obs = self._obs(robot_state)
     return State(pipeline_state=robot_state, obs=obs, reward=zero, done=zero,
@@ -92,9 +117,8 @@ class TaskEnv(Env):
     stiffness = jnp.where(self._fixed_mask, self._fixed_value, stiffness)
     after, transition = self.robot.step(before, stiffness)
     info = {**state.info, "t": state.info["t"] + 1}
-    after = after.replace(force=self.force(info), target=self.target(info))
-    if self.config.task in DROPPED_BODIES:
-      after = self._drop(after, info)
+    after = self._after_step(after.replace(force=self.force(info), target=self.target(info)),
+                             info)
     step = mpc.StepInfo(transition.obs, transition.next_obs, transition.stiffness,
                         transition.force, transition.target, None, jnp.zeros((), jnp.int32))
     reward = -mpc.tracking_cost(state.info["cost_params"], step)
@@ -106,46 +130,18 @@ class TaskEnv(Env):
     return State(pipeline_state=after, obs=obs, reward=reward, done=done,
                  metrics=metrics, info=info)
 
-  def _drop(self, robot_state: EnvState, info: dict) -> EnvState:
-    """Tasks b, d: at t = k drop_interval (k = 1..4) object k - 1 appears at rest above the TCP."""
-    c, dt = self.config, self.robot.config.env_dt
-    drops = info["t"] * dt / c.drop_interval
-    k = jnp.round(drops).astype(jnp.int32) - 1
-    count = len(DROPPED_BODIES[c.task])
-    due = (jnp.abs(drops - jnp.round(drops)) < 1e-6) & (k >= 0) & (k < count)
-    k = jnp.clip(k, 0, count - 1)
-    physics = self.robot.physics
-    qpos, qvel = physics.qpos(robot_state.physics), physics.qvel(robot_state.physics)
-    pose = jnp.concatenate([robot_state.arm.tcp_pos + info["drop_offset"][k],
-                            jnp.array([1.0, 0.0, 0.0, 0.0])])
-    qpos = jax.lax.dynamic_update_slice(qpos, pose, (self._drop_qpos[k],))
-    qvel = jax.lax.dynamic_update_slice(qvel, jnp.zeros(6), (self._drop_dof[k],))
-    dropped = physics.init(qpos, qvel)
-    # A fresh state has no constraint torques yet: keep the last reading for this step's sensor.
-    arm = physics.sense(dropped, robot_state.body_mass)._replace(
-        tau_constraint=robot_state.arm.tau_constraint)
-    dropped_state = robot_state.replace(physics=dropped, arm=arm)
-    return jax.tree.map(lambda a, b: jnp.where(due, a, b), dropped_state, robot_state)
-
+  # --- where the tasks differ ---------------------------------------------------------------------
   def force(self, info: dict) -> jax.Array:
-    """(3,) N, the applied external force during step ``info['t']``: task a's schedule (zero
-    before ``rest_s``), none in tasks b and d (their forces come from contacts)."""
-    c = self.config
-    if c.task != "a":
-      return jnp.zeros(3)
-    t = info["t"] * self.robot.config.env_dt
-    noise = jax.random.uniform(jax.random.fold_in(info["noise_key"], info["t"]), (3,),
-                               minval=-c.force_noise, maxval=c.force_noise)
-    wave = c.force_amplitude * jnp.sin(2 * math.pi * c.force_frequency * (t - c.rest_s)
-                                       + info["phase"])
-    return jnp.where(t >= c.rest_s - 1e-6, wave + noise, 0.0)
+    """(3,) N, the applied external force during step ``info['t']`` (none here: the contact
+    tasks' forces come from their contacts)."""
+    return jnp.zeros(3)
 
   def target(self, info: dict) -> jax.Array:
-    """(3,) m relative to home, the VIC target during step ``info['t']``: zero, or in tasks c
-    and e the minimum-jerk path 10τ³ - 15τ⁴ + 6τ⁵ from home to ``GOALS``, τ = (t - rest_s) /
+    """(3,) m relative to home, the VIC target during step ``info['t']``: home, or with the
+    spec's ``goal`` the minimum-jerk path 10τ³ - 15τ⁴ + 6τ⁵ there, τ = (t - rest_s) /
     target_ramp_s clipped to [0, 1] (a step at rest_s when the ramp is 0)."""
     c = self.config
-    if c.task not in GOALS:
+    if self.spec.goal is None:
       return jnp.zeros(3)
     t = info["t"] * self.robot.config.env_dt - c.rest_s
     if c.target_ramp_s > 0:
@@ -153,7 +149,15 @@ class TaskEnv(Env):
       progress = tau ** 3 * (10.0 - 15.0 * tau + 6.0 * tau ** 2)
     else:
       progress = (t >= -1e-6).astype(jnp.float32)
-    return progress * jnp.asarray(GOALS[c.task], jnp.float32)
+    return progress * jnp.asarray(self.spec.goal, jnp.float32)
+
+  def _after_step(self, robot_state: EnvState, info: dict) -> EnvState:
+    """The robot state after step ``info['t']``'s physics, changed by the task's schedule."""
+    return robot_state
+
+  def _success(self, qpos: jax.Array) -> dict[str, jax.Array]:
+    """The task's success measures from the scene's qpos (nq,)."""
+    return {}
 
   def action_to_stiffness(self, action: jax.Array) -> jax.Array:
     """[-1, 1]^3 -> [K_min, K_max]^3 N/m (clipped)."""
@@ -178,16 +182,10 @@ class TaskEnv(Env):
   def _metrics(self, obs: jax.Array, stiffness: jax.Array,
                robot_state: EnvState) -> dict[str, jax.Array]:
     """Per-step quantities (physical units) from an observation ``_obs``: deviation from the
-    target, K, the force observed, and the task's success measure (c: ``object_error``, m, the
-    cube's xy distance to its target; e: ``drawer_opening``, m)."""
+    target, K, the force observed, and the task's success measures (``_success``)."""
     metrics = {f"dpos_{a}": obs[i] - obs[9 + i] for i, a in enumerate("xyz")}
     metrics.update({f"stiffness_{a}": stiffness[i] for i, a in enumerate("xyz")})
     metrics.update({f"force_{a}": obs[6 + i] for i, a in enumerate("xyz")})
     metrics["diverged"] = jnp.zeros((), jnp.float32)
-    qpos = self.robot.physics.qpos(robot_state.physics)
-    if self.config.task == "c":
-      cube = qpos[self._object_qpos:self._object_qpos + 2]
-      metrics["object_error"] = jnp.linalg.norm(cube - self.object_target)
-    if self.config.task == "e":
-      metrics["drawer_opening"] = qpos[self._drawer_qpos]
+    metrics.update(self._success(self.robot.physics.qpos(robot_state.physics)))
     return metrics

@@ -193,10 +193,10 @@ def drop_runs(request):
 def test_objects_arrive_on_schedule_and_their_weight_is_sensed(drop_runs):
   env, config, out = drop_runs
   model = env.robot.mj_model
-  first = model.body(tasks.DROPPED_BODIES[config.task][0])
+  first = model.body(config.spec.dropped_bodies[0])
   adr = model.jnt_qposadr[first.jntadr[0]]
   assert abs(model.body_mass[first.id] - FIRST_MASSES[config.task][0]) < 1e-9
-  lo, hi = tasks.DROP_HEIGHTS[config.task]
+  lo, hi = config.spec.drop_heights
   height = out["qpos"][19, :, adr + 2] - (out["obs"][19, :, 2] + env.robot.home_tcp_pos[2])
   assert np.all((height > lo - 0.01) & (height < hi + 0.01))  # set above the TCP at t = 2 s
   assert np.all(out["qpos"][18, :, adr] > 1.0)  # parked far away before
