@@ -98,7 +98,7 @@ def main():
   # (``ProbabilisticEnsemble.fit(..., capacity=config.budget)`` compiles each once per run).
   data = buffer_lib.to_dataset(buf_filled)
   n = len(data.inputs)
-  n_hold = jnp.int32(ensemble.holdout_size(n))
+  n_hold = jnp.int32(ensemble.config.holdout_size(n))
   padded = jax.tree.map(lambda a: jnp.asarray(np.pad(a, ((0, config.budget - n), (0, 0)))), data)
   train, hold, normaliser, bootstrap = measure(
       f"fit: split + normaliser + bootstrap ({config.budget} rows)", ensemble._prepare_fit,

@@ -1,7 +1,7 @@
 """Multi-device scaling of exploration: transitions/s and CEM plans/s for 1, 2, 4, 8 devices.
 
 For each device count D (``--devices``, those the host has): the robots (``--num-envs``, divisible
-by every D) are sharded over D devices (``explore.shard_envs``) and one jitted curiosity chunk
+by every D) are sharded over D devices (``ExploreState.sharded``) and one jitted curiosity chunk
 (``--chunk-steps`` env steps, each a batched exploration plan and an env step) is timed, median of
 ``--repeats`` calls after a warm-up call that compiles (compile time reported apart); so is the
 batched exploration planner alone (``MPVICPlanner.plan_batch``, one plan per robot). Scaling
@@ -23,9 +23,7 @@ import json
 import mpvic_jax  # noqa: F401  (XLA flags first)
 
 import jax
-import jax.numpy as jnp
 
-from mpvic_jax.data import buffer as buffer_lib
 from mpvic_jax import sharding
 from mpvic_jax.jobs import explore
 from mpvic_jax.planning import mpc
@@ -55,17 +53,12 @@ def main():
     parser.error(str(err))
 
   explorer = explore.Explorer(config, EnvConfig(num_envs=config.num_envs))
-  keys = jax.random.split(jax.random.PRNGKey(0), 3)
-  base = {"model": explorer.ensemble.init(keys[0]),
-          "env": explorer.env.reset_batch(keys[1], config.num_envs),
-          "plan": jax.tree.map(lambda a: jnp.broadcast_to(a, (config.num_envs, *a.shape)),
-                               explorer.planner.init()),
-          "buffer": buffer_lib.create(config.num_envs * config.chunk_steps), "key": keys[2]}
+  base = explore.initial_state(explorer)
   rows = []
   for d in counts:
     devices = sharding.resolve_devices(d, config.num_envs, "num_envs")
     explorer = explore.Explorer(config, EnvConfig(num_envs=config.num_envs), devices=devices)
-    state = explore.shard_envs(base, devices)
+    state = base.sharded(devices)
 
     def plan_batch(model, plan_state, obs, force, target, key):  # the chunk's planner call
       cost_params = mpc.ExplorationCostParams(output_scale=model.normaliser.target_std ** 2)
@@ -73,12 +66,12 @@ def main():
                                          devices=explorer.devices)
 
     fn = explorer._curious_chunk  # pylint: disable=protected-access
-    call_args = (state["model"], state["env"], state["plan"], state["buffer"], state["key"])
+    call_args = (state.model, state.env, state.plan, state.buffer, state.key)
     compiled, compile_s = compile_timed(fn, *call_args)
     timing = time_calls(compiled, call_args, args.repeats)
     transitions = config.num_envs * config.chunk_steps
-    plan_args = (state["model"], state["plan"], state["env"].obs, state["env"].force,
-                 state["env"].target, state["key"])
+    plan_args = (state.model, state.plan, state.env.obs, state.env.force, state.env.target,
+                 state.key)
     compiled_plan, _ = compile_timed(plan_batch, *plan_args)
     plan_timing = time_calls(compiled_plan, plan_args, args.repeats)
     rows.append({"devices": d, "num_envs": config.num_envs, "compile_s": compile_s,

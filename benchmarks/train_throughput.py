@@ -61,8 +61,8 @@ def epoch_inputs(ensemble, n):
 
 def too_few_rows(n, batch_size):
   """None, or why ``n`` transitions are too few for one minibatch of ``batch_size``:
-  ``epoch_inputs`` trains on what ``split_holdout`` leaves, n less ``holdout_size(n)``."""
-  rows = n - ProbabilisticEnsemble(EnsembleConfig(batch_size=batch_size)).holdout_size(n)
+  ``epoch_inputs`` trains on what ``split_holdout`` leaves, n less ``EnsembleConfig.holdout_size(n)``."""
+  rows = n - EnsembleConfig(batch_size=batch_size).holdout_size(n)
   if rows < batch_size:
     return f"{n} transitions leave {rows} training rows, fewer than batch_size={batch_size}"
   return None

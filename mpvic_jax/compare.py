@@ -1,5 +1,6 @@
-"""``python -m mpvic_jax.compare``: deep MPVIC against SAC and PETS trained on task a, on tasks
-a, b, ... (``jobs.compare``).
+"""``python -m mpvic_jax.compare``: deep MPVIC against SAC and PETS trained on task a.
+
+The command line of ``jobs.compare``: all three run on tasks a, b, ... (the transfer test).
 
   python -m mpvic_jax.compare --model runs/explore --out runs/compare [--tasks a b c d e]
 
@@ -9,32 +10,24 @@ paper's Table 2 (samples to match deep MPVIC), ``--resume`` continues a killed c
 
 from __future__ import annotations
 
-import argparse
 import json
 import pathlib
 import sys
 
 import mpvic_jax  # noqa: F401  (XLA flags before JAX starts)
 
-from mpvic_jax import tasks
+from mpvic_jax import flags, tasks
 from mpvic_jax.compilation_cache import enable_compilation_cache
 from mpvic_jax.data.checkpoint import CheckpointError
 from mpvic_jax.jobs.compare import CompareConfig, compare
-from mpvic_jax.jobs.evaluate import EvaluateConfig
-from mpvic_jax.planning import cem, mpc
-from mpvic_jax.planning.presets import CEM_PRESETS
 
-def main(argv=None) -> int:
+def parse_args(argv):
   defaults = CompareConfig()
-  p = argparse.ArgumentParser(prog="python -m mpvic_jax.compare", description=__doc__.split("\n")[0],
-                              formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-  p.add_argument("--model", required=True, help="run directory of `python -m mpvic_jax.explore`")
+  p = flags.parser("python -m mpvic_jax.compare", __doc__)
+  flags.add_model(p)
   p.add_argument("--tasks", nargs="+", default=list(defaults.tasks), choices=list(tasks.SPECS),
                  help="tasks every method runs on")
-  p.add_argument("--trials", type=int, default=defaults.evaluate.trials,
-                 help="episodes per method and task")
-  p.add_argument("--duration", type=float, default=defaults.evaluate.duration,
-                 help="episode length, s")
+  flags.add_task_runs(p, defaults.evaluate, "MPVIC's and PETS's")
   p.add_argument("--sac-steps", type=int, default=defaults.sac_steps, help="SAC env steps on task a")
   p.add_argument("--sac-envs", type=int, default=defaults.sac_envs, help="SAC parallel envs")
   p.add_argument("--sac-updates-per-step", type=int, default=defaults.sac_updates_per_step,
@@ -45,42 +38,31 @@ def main(argv=None) -> int:
                  help="PETS rounds on task a")
   p.add_argument("--pets-trials", type=int, default=defaults.pets_trials,
                  help="PETS episodes per round")
-  p.add_argument("--cem-preset", default=defaults.evaluate.cem_preset,
-                 choices=list(CEM_PRESETS), help="MPVIC's and PETS's CEM settings")
-  p.add_argument("--particles", type=int, default=defaults.evaluate.particles,
-                 help="TS-inf particles (PETS's, and MPVIC's with --propagation ts_inf)")
-  p.add_argument("--propagation", default=defaults.evaluate.propagation,
-                 choices=list(mpc.PROPAGATIONS), help="MPVIC's model rollouts (PETS: TS-inf)")
-  p.add_argument("--seed", type=int, default=defaults.evaluate.seed, help="the one seed")
-  p.add_argument("--bound-handling", default=defaults.evaluate.bound_handling,
-                 help=f"MPVIC's and PETS's CEM sampler at the stiffness bounds, one of "
-                      f"{cem.BOUND_HANDLING}")
   p.add_argument("--table2", action="store_true",
                  help="also train SAC and PETS on each task and report the samples they need to "
                       "match deep MPVIC there (the paper's Table 2)")
   p.add_argument("--out", default="runs/compare", help="output directory")
   p.add_argument("--resume", action="store_true",
                  help="continue the comparison in --out (same settings) after a kill")
-  args = p.parse_args(sys.argv[1:] if argv is None else argv)
+  return p.parse_args(sys.argv[1:] if argv is None else argv)
+
+
+def main(argv=None) -> int:
+  args = parse_args(argv)
   enable_compilation_cache()
   try:
     config = CompareConfig(
         tasks=tuple(args.tasks), sac_steps=args.sac_steps, sac_envs=args.sac_envs,
         sac_updates_per_step=args.sac_updates_per_step, sac_evals=args.sac_evals,
         pets_iterations=args.pets_iterations, pets_trials=args.pets_trials,
-        table2=args.table2, evaluate=EvaluateConfig(trials=args.trials, cem_preset=args.cem_preset,
-                                         particles=args.particles, duration=args.duration,
-                                         seed=args.seed, bound_handling=args.bound_handling,
-                                         propagation=args.propagation))
+        table2=args.table2, evaluate=flags.evaluate_config(args))
     result = compare(pathlib.Path(args.model), config, pathlib.Path(args.out),
                      resume=args.resume)
   except (FileNotFoundError, ValueError, CheckpointError) as err:
-    print(f"error: {err}", file=sys.stderr)
-    return 2
+    return flags.fail(err)
   print((pathlib.Path(args.out) / "compare.md").read_text())
   print(json.dumps({"relative_to_mpvic": result["relative_to_mpvic"]}))
   return 0
-
 
 if __name__ == "__main__":
   sys.exit(main())

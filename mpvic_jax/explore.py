@@ -8,14 +8,13 @@ The command line of ``jobs.explore``: flags -> ``ExploreConfig`` and ``EnvConfig
 
 from __future__ import annotations
 
-import argparse
 import json
 import pathlib
 import sys
 
 import mpvic_jax  # noqa: F401  (XLA flags before JAX starts)
 
-from mpvic_jax import platform, sharding
+from mpvic_jax import flags, platform, sharding
 from mpvic_jax.compilation_cache import enable_compilation_cache
 from mpvic_jax.data import rundir
 from mpvic_jax.jobs import plots
@@ -29,8 +28,7 @@ from mpvic_jax.sim.env import EnvConfig
 def parse_args(argv):
   defaults = ExploreConfig.default_for(platform.backend())
   env_defaults = EnvConfig()
-  p = argparse.ArgumentParser(prog="python -m mpvic_jax.explore", description=__doc__.split("\n")[0],
-                              formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+  p = flags.parser("python -m mpvic_jax.explore", __doc__)
   p.add_argument("--num-envs", type=int, default=defaults.num_envs, help="parallel robots")
   p.add_argument("--initial-steps", type=int, default=defaults.initial_steps,
                  help="env steps of random-stiffness trials before the first fit")
@@ -70,13 +68,7 @@ def parse_args(argv):
                       "target at home; see EnvConfig)")
   p.add_argument("--rest-stay", type=float, default=env_defaults.rest_stay,
                  help="probability that a quiet step is followed by another")
-  p.add_argument("--devices", default="1",
-                 help="devices to shard the robots over: a count or 'all' (JAX devices of this "
-                      "host; num-envs must divide evenly)")
-  p.add_argument("--distributed", action="store_true",
-                 help="one process of a multi-host run (jax.distributed): set JAX_COORDINATOR_"
-                      "ADDRESS, JAX_NUM_PROCESSES and JAX_PROCESS_ID or run under SLURM / MPI; "
-                      "--devices then counts every host's devices; process 0 writes the files")
+  flags.add_devices(p, "robots", "--num-envs")
   p.add_argument("--data-parallel-fit", action="store_true",
                  help="with --devices > 1: split each training minibatch over the devices "
                       "(gradients summed across them) instead of every device fitting all of it")
@@ -111,8 +103,7 @@ def main(argv=None) -> int:
     if args.data_parallel_fit:  # checks that the minibatch splits over the devices
       ProbabilisticEnsemble(configs[explorations[0]][0].ensemble_config(), device_list)
   except ValueError as err:
-    print(f"error: {err}", file=sys.stderr)
-    return 2
+    return flags.fail(err)
   root = pathlib.Path(args.out)
   outs = {name: (root / name if len(explorations) > 1 else root) for name in explorations}
   resumes = {}  # read before any process writes: the same answer on every host
@@ -120,8 +111,7 @@ def main(argv=None) -> int:
     for name, out in outs.items():
       resumes[name] = check_out(out, *configs[name], args.resume)
   except ValueError as err:
-    print(f"error: {err}", file=sys.stderr)
-    return 2
+    return flags.fail(err)
   sharding.barrier("explore: --out checked")  # before any process writes into it
 
   summaries, curves = {}, {}

@@ -10,7 +10,8 @@ import mpvic_jax
 PACKAGE = pathlib.Path(mpvic_jax.__file__).resolve().parent
 # Lowest first; a module may import its own layer and those before it.
 LAYERS = ("base", "sim", "model", "data", "planning", "tasks", "baselines", "jobs", "command line")
-COMMANDS = ("explore", "evaluate", "compare")  # mpvic_jax/<name>.py: python -m mpvic_jax.<name>
+# mpvic_jax/<name>.py: python -m mpvic_jax.<name>, and the flag groups they share
+COMMANDS = ("explore", "evaluate", "compare", "flags")
 MAX_LINES = 450
 
 

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import math
 import os
 import pathlib
 import time
@@ -80,7 +79,7 @@ def train_pets(task_config: tasks.TaskConfig, config: PETSConfig = PETSConfig(),
   same directory and settings continues after the last complete one (``progress_fn`` is called
   only for the rounds it runs); other settings raise ``ValueError``."""
   first = config.trials * task_config.steps
-  training = first - math.ceil(config.ensemble.holdout_fraction * first)
+  training = first - config.ensemble.holdout_size(first)
   if training < config.ensemble.batch_size:
     raise ValueError(f"trials={config.trials} x {task_config.steps} steps give the first fit "
                      f"{training} training transitions, fewer than the ensemble's batch_size="

@@ -89,6 +89,19 @@ def _number(text: str):
   return int(value) if value.is_integer() and "." not in text else value
 
 
+def write_events(run_dir: pathlib.Path, prefix: str, step: int, row: dict) -> None:
+  """The numbers of ``row`` as TensorBoard scalars ``prefix/<name>`` at ``step`` in
+  ``run_dir/tensorboard`` (one events file per step, closed: ``close()`` is what waits for
+  tensorboardX's writer thread)."""
+  from tensorboardX import SummaryWriter  # pylint: disable=import-outside-toplevel
+  events = SummaryWriter(str(pathlib.Path(run_dir) / "tensorboard"),
+                         filename_suffix=f".stage{step}")
+  for name, value in row.items():
+    if name != "stage" and isinstance(value, (int, float)):
+      events.add_scalar(f"{prefix}/{name}", value, global_step=step)
+  events.close()
+
+
 def save_model(run_dir: pathlib.Path, step: int, model_state, settings: dict) -> None:
   """The final model (``model/``) with the run's ``settings``; a step already saved is kept
   (a resumed run that had finished)."""

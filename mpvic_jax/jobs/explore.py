@@ -33,10 +33,11 @@ over them too, and ``--distributed`` makes this one process of a multi-host run.
 from __future__ import annotations
 
 import dataclasses
-import math
 import pathlib
 import time
+from typing import Any
 
+import flax.struct
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -137,7 +138,7 @@ class ExploreConfig:
                          f"{self.chunk_steps}")
     ensemble = self.ensemble_config()  # validates members / widths
     first = self.num_envs * self.initial_steps
-    if first - math.ceil(ensemble.holdout_fraction * first) < self.batch_size:
+    if first - ensemble.holdout_size(first) < self.batch_size:
       raise ValueError(f"batch_size={self.batch_size} must be <= the training part of the first "
                        f"fit's num_envs x initial_steps = {first} transitions (90%)")
 
@@ -227,13 +228,6 @@ class Explorer:
 # ------------------------------------------------------------------------------------------------
 # The job
 # ------------------------------------------------------------------------------------------------
-def shard_envs(state: dict, devices: list) -> dict:
-  """Places the run state on ``devices``: the env and planner states split along their env axis,
-  everything else (model, buffer, key) replicated (``sharding``)."""
-  return {name: (sharding.split_batch if name in ("env", "plan") else sharding.replicate)(
-      value, devices) for name, value in state.items()}
-
-
 # Settings added since older runs were saved, with the value those runs had (a resume accepts them).
 LEGACY_SETTINGS = {"explore.planning_precision": "highest", "env.platform": None}
 
@@ -258,14 +252,107 @@ def check_out(out: pathlib.Path, config: ExploreConfig, env_config: EnvConfig,
   return held
 
 
+@flax.struct.dataclass
+class ExploreState:
+  """Everything a run carries from stage to stage (checkpointed after each one).
+
+  Attributes:
+    model: the ensemble's ``EnsembleState``.
+    buffer: every kept transition (``TransitionBuffer`` of the run's budget).
+    env: the robots' ``EnvState`` (leading axis: num_envs).
+    plan: the exploration planner's warm starts (``PlanState``, leading axis: num_envs).
+    key: the PRNG key the next chunk splits.
+  """
+  model: Any
+  buffer: buffer_lib.TransitionBuffer
+  env: Any
+  plan: Any
+  key: jax.Array
+
+  def as_dict(self) -> dict:
+    """The fields as a dict (the checkpoints' layout)."""
+    return {field.name: getattr(self, field.name) for field in dataclasses.fields(self)}
+
+  def sharded(self, devices: list) -> "ExploreState":
+    """On ``devices``: the env and planner states split along their robot axis, the rest
+    (model, buffer, key) replicated (``sharding``)."""
+    return self.replace(env=sharding.split_batch(self.env, devices),
+                        plan=sharding.split_batch(self.plan, devices),
+                        **{name: sharding.replicate(getattr(self, name), devices)
+                           for name in ("model", "buffer", "key")})
+
+
+def initial_state(explorer: Explorer) -> ExploreState:
+  """The run's start: a fresh model, an empty buffer, the robots at home, cold planners; all
+  from ``config.seed``."""
+  config, env = explorer.config, explorer.env
+  key_env, key_model, key_loop = jax.random.split(jax.random.PRNGKey(config.seed), 3)
+  return ExploreState(
+      model=explorer.ensemble.init(key_model), buffer=buffer_lib.create(config.budget),
+      env=env.reset_batch(key_env, config.num_envs),
+      plan=jax.tree.map(lambda a: jnp.broadcast_to(a, (config.num_envs, *a.shape)),
+                        explorer.planner.init()),
+      key=key_loop)
+
+
+def collect(explorer: Explorer, state: ExploreState, steps: int, random_mode: bool,
+            on_chunk=lambda state, stiffness: None) -> tuple[ExploreState, dict]:
+  """``steps`` env steps of every robot (random or curious K), in jitted chunks; after each
+  ``on_chunk(state, robot 0's stiffness (chunk, 3))``. Returns (state, {nonfinite_costs,
+  collect_s})."""
+  nonfinite, start = 0, time.perf_counter()
+  for _ in range(steps // explorer.config.chunk_steps):
+    key, sub = jax.random.split(state.key)
+    if random_mode:
+      env_state, buf, info = explorer.random_chunk(state.env, state.buffer, sub)
+      state = state.replace(env=env_state, buffer=buf, key=key)
+    else:
+      env_state, plan, buf, info = explorer.curious_chunk(state.model, state.env, state.plan,
+                                                          state.buffer, sub)
+      state = state.replace(env=env_state, plan=plan, buffer=buf, key=key)
+    nonfinite += int(info["nonfinite_costs"])
+    on_chunk(state, sharding.to_host(info["stiffness"][:, 0]))
+  return state, {"nonfinite_costs": nonfinite, "collect_s": time.perf_counter() - start}
+
+
+def fit_and_score(explorer: Explorer, state: ExploreState, stage: int,
+                  heldout: dict) -> tuple[ExploreState, dict]:
+  """Stage ``stage``'s fit on the whole buffer (warm start, holdout early stop) and the model's
+  held-out scores. Returns (state, the stage's row entries)."""
+  start = time.perf_counter()
+  fit_key = jax.random.fold_in(state.key, stage)
+  model, fit = explorer.ensemble.fit(state.model, buffer_lib.to_dataset(state.buffer), fit_key,
+                                     capacity=explorer.config.budget)
+  row = {"fit_s": time.perf_counter() - start, "epochs": fit["epochs"],
+         "skipped_minibatches": fit["skipped_minibatches"],
+         "holdout_mse_norm": float(np.mean(fit["holdout_mse"]))}
+  row.update(score_sets(explorer.predict, model, heldout))
+  row["transitions"] = int(state.buffer.size)
+  return state.replace(model=model), row
+
+
+def summarise(config: ExploreConfig, state: ExploreState, rows: list[dict]) -> dict:
+  """The run's summary: transitions kept and lost, fault counts, the last held-out scores and
+  the wall time of collection and fitting."""
+  return {"exploration": config.exploration, "transitions": int(state.buffer.size),
+          "rejected_diverged": int(state.buffer.rejected),
+          "nonfinite_costs": int(sum(r.get("nonfinite_costs", 0) for r in rows)),
+          "skipped_minibatches": int(sum(r.get("skipped_minibatches", 0) for r in rows)),
+          **{k: v for k, v in rows[-1].items()
+             if k.startswith(tuple(f"{name}_" for name in HELDOUT_SETS))},
+          "wall_s": {phase: float(sum(r.get(phase, 0.0) for r in rows))
+                     for phase in ("collect_s", "fit_s")}}
+
+
 def run(config: ExploreConfig, env_config: EnvConfig, out: pathlib.Path, resume: bool,
         progress_bar: bool = True, explorer: Explorer | None = None, devices: int = 1,
         data_parallel_fit: bool = False) -> dict:
   """Runs (or resumes) one exploration run into ``out``; returns the summary dict.
 
-  ``explorer``: reuse one built for the same configs and devices (its compiled functions are kept).
-  ``devices``: shard the robots over this many devices (0 = all; ``shard_envs``); a run may be
-  resumed on another device count. ``data_parallel_fit``: with several devices, split each
+  Stage 0 collects random trials; stages 1..rounds fit, score and explore; the last stage fits
+  and scores. ``explorer``: reuse one built for the same configs and devices (its compiled
+  functions are kept). ``devices``: shard the robots over this many devices (0 = all); a run may
+  be resumed on another device count. ``data_parallel_fit``: with several devices, split each
   training minibatch over them instead of every device fitting all of it (same numbers up to
   float rounding; ignored where ``explorer`` is given: build it with ``fit_devices``).
   """
@@ -273,9 +360,8 @@ def run(config: ExploreConfig, env_config: EnvConfig, out: pathlib.Path, resume:
   explorer = explorer or Explorer(config, env_config,
                                   fit_devices=device_list if data_parallel_fit else None,
                                   devices=device_list)
-  env, ensemble = explorer.env, explorer.ensemble
   meta = {"explore": dataclasses.asdict(config), "env": dataclasses.asdict(env_config),
-          "resolved_backend": env.backend, "jax_backend": platform.backend(),
+          "resolved_backend": explorer.env.backend, "jax_backend": platform.backend(),
           "device": jax.devices()[0].device_kind,
           "run": {"devices": len(device_list), "data_parallel_fit": bool(data_parallel_fit),
                   "planning_precision": explorer.planning_precision}}  # the one planned at
@@ -291,102 +377,60 @@ def run(config: ExploreConfig, env_config: EnvConfig, out: pathlib.Path, resume:
     if primary:
       rundir.save_npz_sets(heldout_path, heldout)
 
-  key_env, key_model, key_loop = jax.random.split(jax.random.PRNGKey(config.seed), 3)
-  state = {"model": ensemble.init(key_model),
-           "buffer": buffer_lib.create(config.budget),
-           "env": env.reset_batch(key_env, config.num_envs),
-           "plan": jax.tree.map(lambda a: jnp.broadcast_to(a, (config.num_envs, *a.shape)),
-                                explorer.planner.init()),
-           "key": key_loop}
-  rows, completed = [], 0
+  state, rows, completed = initial_state(explorer), [], 0
   ckpt = Checkpointer(out / "checkpoints", max_to_keep=config.keep_checkpoints)
   if resume and ckpt.latest_step() is not None:
-    state, saved = ckpt.restore(state)
-    rows, completed = saved["rows"], saved["completed"]
-    print(f"resuming {out} after stage {completed} ({int(state['buffer'].size)} transitions)")
-  state = shard_envs(state, device_list)
+    restored, saved = ckpt.restore(state.as_dict())
+    state, rows, completed = ExploreState(**restored), saved["rows"], saved["completed"]
+    print(f"resuming {out} after stage {completed} ({int(state.buffer.size)} transitions)")
+  state = state.sharded(device_list)
 
   total_stages = config.rounds + 2  # random trials, rounds, final fit
-  from tensorboardX import SummaryWriter  # pylint: disable=import-outside-toplevel
   bar = tqdm(total=config.budget, unit="tr", desc=config.exploration,
              disable=not (progress_bar and primary),
-             initial=int(state["buffer"].added) + int(state["buffer"].rejected))
-  chosen_k = []
+             initial=int(state.buffer.added) + int(state.buffer.rejected))
+  chosen_k = []  # robot 0's stiffness, for the video
 
-  def collect(steps, random_mode):
-    nonlocal state
-    nonfinite, start = 0, time.perf_counter()
-    for _ in range(steps // config.chunk_steps):
-      key, sub = jax.random.split(state["key"])
-      if random_mode:
-        env_state, buf, info = explorer.random_chunk(state["env"], state["buffer"], sub)
-      else:
-        env_state, plan, buf, info = explorer.curious_chunk(
-            state["model"], state["env"], state["plan"], state["buffer"], sub)
-        state["plan"] = plan
-      state.update(env=env_state, buffer=buf, key=key)
-      nonfinite += int(info["nonfinite_costs"])
-      chosen_k.append(sharding.to_host(info["stiffness"][:, 0]))
-      bar.n = int(buf.added) + int(buf.rejected)
-      bar.refresh()
-    return nonfinite, time.perf_counter() - start
+  def on_chunk(state, stiffness):
+    chosen_k.append(stiffness)
+    bar.n = int(state.buffer.added) + int(state.buffer.rejected)
+    bar.refresh()
 
   for stage in range(completed, total_stages):
     row = {"stage": stage}
     if stage == 0:
-      row["nonfinite_costs"], row["collect_s"] = collect(config.initial_steps, True)
+      state, collected = collect(explorer, state, config.initial_steps, True, on_chunk)
+      row.update(collected)
     else:
-      start = time.perf_counter()
       bar.set_postfix_str(f"stage {stage}/{total_stages - 1}: training")
-      fit_key = jax.random.fold_in(state["key"], stage)
-      state["model"], fit = ensemble.fit(state["model"], buffer_lib.to_dataset(state["buffer"]),
-                                         fit_key, capacity=config.budget)
-      row.update(fit_s=time.perf_counter() - start, epochs=fit["epochs"],
-                 skipped_minibatches=fit["skipped_minibatches"],
-                 holdout_mse_norm=float(np.mean(fit["holdout_mse"])))
-      row.update(score_sets(explorer.predict, state["model"], heldout))
-      row["transitions"] = int(state["buffer"].size)
+      state, fitted = fit_and_score(explorer, state, stage, heldout)
+      row.update(fitted)
       bar.set_postfix_str(f"stage {stage}: free-space pos MSE {row['free_space_mse_pos']:.2e}")
       if stage <= config.rounds:
-        row["nonfinite_costs"], row["collect_s"] = collect(
-            config.round_steps, config.exploration == "random")
-    row.update(buffer_size=int(state["buffer"].size), rejected=int(state["buffer"].rejected),
-               diverged_total=int(jnp.sum(state["env"].diverged)))
+        state, collected = collect(explorer, state, config.round_steps,
+                                   config.exploration == "random", on_chunk)
+        row.update(collected)
+    row.update(buffer_size=int(state.buffer.size), rejected=int(state.buffer.rejected),
+               diverged_total=int(jnp.sum(state.env.diverged)))
     rows.append(row)
-    ckpt.save(stage, state, {"rows": rows, "completed": stage + 1, "config": meta})
-    if not primary:
-      continue
-    # After the checkpoint (a kill in between loses this stage's events, never duplicates them);
-    # one closed writer per stage, as close() is what waits for tensorboardX's writer thread.
-    events = SummaryWriter(str(out / "tensorboard"), filename_suffix=f".stage{stage}")
-    for name, value in row.items():
-      if name != "stage" and isinstance(value, (int, float)):
-        events.add_scalar(f"explore/{name}", value, global_step=stage)
-    events.close()
+    ckpt.save(stage, state.as_dict(), {"rows": rows, "completed": stage + 1, "config": meta})
+    if primary:  # after the checkpoint: a kill in between loses this stage's events, never
+      rundir.write_events(out, "explore", stage, row)  # duplicates them
   bar.close()
   ckpt.close()
 
-  data = buffer_lib.as_numpy(state["buffer"])
+  data = buffer_lib.as_numpy(state.buffer)
+  summary = summarise(config, state, rows)
   if primary:
     rundir.write_csv(out / "metrics.csv", rows)
     rundir.save_npz(out / "transitions.npz", data)
     plots.plot_learning_curves({config.exploration: rows}, out / "learning_curve.png")
     plots.plot_visited(data, out / "visited.png")
-  final = rows[-1]
-  summary = {"exploration": config.exploration, "transitions": int(state["buffer"].size),
-             "rejected_diverged": int(state["buffer"].rejected),
-             "nonfinite_costs": int(sum(r.get("nonfinite_costs", 0) for r in rows)),
-             "skipped_minibatches": int(sum(r.get("skipped_minibatches", 0) for r in rows)),
-             **{k: v for k, v in final.items()
-                if k.startswith(tuple(f"{name}_" for name in HELDOUT_SETS))},
-             "wall_s": {phase: float(sum(r.get(phase, 0.0) for r in rows))
-                        for phase in ("collect_s", "fit_s")}}
-  if primary:
     rundir.write_json(out / "summary.json", summary)
-  rundir.save_model(out, total_stages - 1, state["model"],
+  rundir.save_model(out, total_stages - 1, state.model,
                     {"explore": meta["explore"], "env": meta["env"]})
   if chosen_k and primary:
-    _write_video(env, np.concatenate(chosen_k)[-50:], out / "robot0.mp4", config.seed)
+    _write_video(explorer.env, np.concatenate(chosen_k)[-50:], out / "robot0.mp4", config.seed)
   return summary
 
 

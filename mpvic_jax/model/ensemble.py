@@ -94,6 +94,10 @@ class EnsembleConfig:
     if self.matmul_precision == "bf16-fused":
       fused_mlp.check_hidden_sizes(self.hidden_sizes, self.input_dim, 2 * self.output_dim)
 
+  def holdout_size(self, n: int) -> int:
+    """Rows ``fit`` holds out of n transitions: ceil(holdout_fraction * n), at least 1."""
+    return max(1, math.ceil(self.holdout_fraction * n))
+
   def forward_flops(self) -> int:
     """Multiply-add FLOPs (2 per MAC) of one input through all members."""
     widths = (self.input_dim, *self.hidden_sizes, 2 * self.output_dim)

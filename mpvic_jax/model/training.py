@@ -13,7 +13,6 @@ parameters.
 
 from __future__ import annotations
 
-import math
 from typing import TYPE_CHECKING, Callable
 
 import jax
@@ -145,25 +144,21 @@ class Trainer:
         raise ValueError(f"{name}.{field} has {len(rows)} row(s) with non-finite values "
                          f"(first: row {rows[0]}); drop them before training")
 
-  def holdout_size(self, n: int) -> int:
-    """Rows ``fit`` holds out of n: ceil(holdout_fraction * n), at least 1."""
-    return max(1, math.ceil(self.config.holdout_fraction * n))
-
   def split_holdout(self, data: Dataset, key: jax.Array, n: jax.Array | int | None = None,
                     n_hold: jax.Array | int | None = None) -> tuple[Dataset, Dataset]:
     """Random (train, holdout) split of the first ``n`` rows of ``data`` (default: all) with
-    ``n_hold`` (default ``holdout_size(n)``) held out; both may be traced. Without ``n``:
+    ``n_hold`` (default ``config.holdout_size(n)``) held out; both may be traced. Without ``n``:
     train has n - n_hold rows, holdout n_hold. With ``n``: train keeps ``data``'s row count
-    (its first n - n_hold rows are the split) and holdout has ``holdout_size(rows)`` (its first
+    (its first n - n_hold rows are the split) and holdout has ``config.holdout_size(rows)`` (its first
     n_hold). Padding rows past n never change the split of the first n."""
     rows = data.inputs.shape[0]
     take = lambda idx: Dataset(data.inputs[idx], data.targets[idx])
     if n is None:
-      n_hold = self.holdout_size(rows) if n_hold is None else n_hold
+      n_hold = self.config.holdout_size(rows) if n_hold is None else n_hold
       order = _row_order(key, rows, rows)
       return take(order[n_hold:]), take(order[:n_hold])
     order = _row_order(key, rows, n)
-    return take(jnp.roll(order, -n_hold)), take(order[:self.holdout_size(rows)])
+    return take(jnp.roll(order, -n_hold)), take(order[:self.config.holdout_size(rows)])
 
   def _prepare_fit(self, data: Dataset, n: jax.Array, n_hold: jax.Array, key_split: jax.Array,
                    key_boot: jax.Array):
@@ -214,7 +209,7 @@ class Trainer:
     _require_optimiser_state(state)  # before any compile (train_steps again, at trace time)
     self.check_data(data)
     n = len(data.inputs)
-    n_hold = self.holdout_size(n)
+    n_hold = self.config.holdout_size(n)
     n_train = n - n_hold
     if n_train < c.batch_size:
       raise ValueError(f"batch_size={c.batch_size} is larger than the {n_train} training "

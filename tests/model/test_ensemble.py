@@ -300,7 +300,7 @@ def test_padding_never_changes_the_split_bootstrap_or_shuffle(tiny):
   n, rows, key = 600, 1000, jax.random.PRNGKey(3)
   exact = jax.tree.map(lambda a: a[:n], data)
   padded = jax.tree.map(lambda a: jnp.zeros_like(a).at[:n].set(a[:n]), data)  # rows 600+ zero
-  n_hold = ensemble.holdout_size(n)
+  n_hold = ensemble.config.holdout_size(n)
   train, hold = ensemble.split_holdout(exact, key)
   train_p, hold_p = ensemble.split_holdout(padded, key, jnp.int32(n), jnp.int32(n_hold))
   assert len(train.inputs) == n - n_hold and len(hold.inputs) == n_hold
