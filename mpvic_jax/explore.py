@@ -78,7 +78,7 @@ def parse_args(argv):
   return p.parse_args(argv)
 
 
-def _configs(args, exploration):
+def build_configs(args, exploration):
   config = ExploreConfig(num_envs=args.num_envs, initial_steps=args.initial_steps,
                          round_steps=args.round_steps, rounds=args.rounds, exploration=exploration,
                          num_members=args.members, hidden_sizes=tuple(args.hidden),
@@ -97,7 +97,7 @@ def main(argv=None) -> int:
   enable_compilation_cache()
   explorations = list(EXPLORATIONS) if args.exploration == "both" else [args.exploration]
   try:
-    configs = {name: _configs(args, name) for name in explorations}
+    configs = {name: build_configs(args, name) for name in explorations}
     args.devices = sharding.parse_devices(args.devices)
     device_list = sharding.resolve_devices(args.devices, args.num_envs, "num_envs")
     if args.data_parallel_fit:  # checks that the minibatch splits over the devices

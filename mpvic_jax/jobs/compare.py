@@ -85,7 +85,7 @@ def compare(model_dir: pathlib.Path, config: CompareConfig, out_dir: pathlib.Pat
   ``resume``: continue the comparison in ``out_dir`` (see the module doc). Raises ``ValueError``
   if ``out_dir`` holds a comparison and ``resume`` is off, or one with other settings."""
   ensemble, model_state, meta = rundir.load_model(model_dir)
-  done = _prepare_out(out_dir, {"model": str(model_dir), "config": dataclasses.asdict(config)},
+  done = prepare_out(out_dir, {"model": str(model_dir), "config": dataclasses.asdict(config)},
                       resume)
   env_config = dataclasses.replace(meta["env_config"], num_envs=1, backend="auto")
   ev = config.evaluate
@@ -163,7 +163,7 @@ def compare(model_dir: pathlib.Path, config: CompareConfig, out_dir: pathlib.Pat
   return result
 
 
-def _prepare_out(out_dir: pathlib.Path, settings: dict, resume: bool) -> dict:
+def prepare_out(out_dir: pathlib.Path, settings: dict, resume: bool) -> dict:
   """Creates ``out_dir`` for a new comparison, or checks a resumed one's settings; returns what
   was done before: {"returns": {"METHOD/task": [...]}, "timings_s": {...}}."""
   path = out_dir / "settings.json"

@@ -89,7 +89,7 @@ def test_compare_resumes_a_cut_short_run_to_the_same_numbers(compared, tiny_run,
   err = capsys.readouterr().err  # and sampled with 'truncate', today's default
   assert "config.evaluate.propagation" in err and "bound_handling" not in err
   settings["config"]["evaluate"].update(bound_handling="truncate", propagation="ts_inf")
-  assert compare._prepare_out(out, settings, resume=True)["returns"] == after["returns"]
+  assert compare.prepare_out(out, settings, resume=True)["returns"] == after["returns"]
 
 
 def test_samples_to_match_is_the_first_curve_point_at_or_above_the_goal():

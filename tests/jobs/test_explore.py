@@ -155,7 +155,7 @@ def test_planning_precision_applies_to_the_planner_only(reference, tmp_path, cap
   with pytest.raises(ValueError, match=r"hidden_sizes=\(100, 100\).*'bf16' plans any width"):
     explore.ExploreConfig(planning_precision="bf16-fused", hidden_sizes=(100, 100))
   assert explore.ExploreConfig.default_for("cpu").planning_precision == "highest"
-  config, env_config = explore_cli._configs(explore_cli.parse_args(TINY + ["--planning-precision",
+  config, env_config = explore_cli.build_configs(explore_cli.parse_args(TINY + ["--planning-precision",
                                                                    "bf16"]), "curiosity")
   explorer = explore.Explorer(config, env_config)
   assert explorer.planner.model.config.matmul_precision == "bf16"
@@ -186,7 +186,7 @@ def test_unwritable_output_is_reported(tmp_path, capsys):
 
 def test_learning_curves_plot_from_metrics_csv(reference, tmp_path):
   """The comparison plot reads metrics.csv back; the stage-0 row (no fit) must not be plotted."""
-  rows = [{k: rundir._number(v) for k, v in r.items()} for r in read_rows(reference)]
+  rows = rundir.read_csv(reference / "metrics.csv")
   assert rows[0]["transitions"] == "" and isinstance(rows[1]["transitions"], int)
   plots.plot_learning_curves({"a": rows, "b": rows}, tmp_path / "cmp.png")
   assert (tmp_path / "cmp.png").stat().st_size > 10_000
