@@ -9,7 +9,8 @@ import mpvic_jax
 
 PACKAGE = pathlib.Path(mpvic_jax.__file__).resolve().parent
 # Lowest first; a module may import its own layer and those before it.
-LAYERS = ("base", "sim", "model", "data", "planning", "tasks", "baselines", "jobs", "command line")
+LAYERS = ("base", "sim", "model", "data", "planning", "tasks", "baselines", "franka", "jobs",
+          "command line")
 # mpvic_jax/<name>.py: python -m mpvic_jax.<name>, and the flag groups they share
 COMMANDS = ("explore", "evaluate", "compare", "flags")
 MAX_LINES = 450

@@ -1,0 +1,170 @@
+"""A Franka (or the stand-in robot) driven through franky-control: the state the model uses, and
+stiffness and target applied through franky's own Cartesian impedance controller.
+
+``FrankaArm(ArmConfig(address="172.16.0.2"))`` connects (``franky.Robot``); ``reading()`` is the
+model's view of the arm: the robot's clock (s), the TCP position relative to where the arm was
+at connection (m) and its velocity (m/s), and the wrist force (N: the robot's own estimate
+``O_F_ext_hat_K``, or the stand-in's reading). ``impedance(stiffness)`` starts
+``franky.CartesianImpedanceTracker`` (its 1 kHz loop is C++; Python only sets its gains and
+target) and ``ImpedanceSession.apply(stiffness, target)`` changes both with the safety limits
+of ``ArmConfig``: stiffness clipped to [stiffness_min, stiffness_max] and rate-limited, the target
+clipped to a box around home. Pace a model-rate loop with ``wait_until`` on the robot's clock:
+on a slow host the stand-in runs slower than the wall clock.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import time
+from typing import NamedTuple
+
+import numpy as np
+
+from mpvic_jax._checks import require_float
+
+FORCE_SOURCES = ("robot", "standin")
+# N/m: the highest translational stiffness libfranka's Cartesian impedance accepts.
+ROBOT_STIFFNESS_LIMIT = 3000.0
+
+
+@dataclasses.dataclass(frozen=True)
+class ArmConfig:
+  """How the arm is reached and what it may do (validated on construction, before any motion).
+
+  Attributes:
+    address: the robot's (FCI) address; the stand-in's loopback address for franky-sim.
+    stiffness_min, stiffness_max: N/m per axis; ``apply`` clips to them (max at most
+      ``ROBOT_STIFFNESS_LIMIT``).
+    stiffness_rate: N/m per s, the fastest the stiffness may change on an axis.
+    rotational_stiffness: N m/rad, held constant.
+    workspace: m, the target stays within this box (per axis) around home.
+    force_source: the wrist force: 'robot' (``O_F_ext_hat_K``, a real Franka) or 'standin'
+      (the stand-in's readings, ``standin.ForceReader``).
+    realtime: require a real-time kernel (franky's ``RealtimeConfig.Enforce``); off for
+      franky-sim and machines without one.
+  """
+  address: str
+  stiffness_min: float = 0.0
+  stiffness_max: float = 3000.0
+  stiffness_rate: float = 10_000.0
+  rotational_stiffness: float = 30.0
+  workspace: float = 0.15
+  force_source: str = "robot"
+  realtime: bool = False
+
+  def __post_init__(self):
+    if not isinstance(self.address, str) or not self.address:
+      raise ValueError(f"address={self.address!r} must be the robot's host name or IP address")
+    require_float("stiffness_max", self.stiffness_max, 0.0, ROBOT_STIFFNESS_LIMIT,
+                  low_open=True, unit=" (N/m; the robot's limit)")
+    require_float("stiffness_min", self.stiffness_min, 0.0, self.stiffness_max, unit=" (N/m)")
+    require_float("stiffness_rate", self.stiffness_rate, 0.0, low_open=True, unit=" (N/m per s)")
+    require_float("rotational_stiffness", self.rotational_stiffness, 0.0, 300.0,
+                  low_open=True, unit=" (N m/rad)")
+    require_float("workspace", self.workspace, 0.0, 0.5, low_open=True, unit=" (m)")
+    if self.force_source not in FORCE_SOURCES:
+      raise ValueError(f"force_source={self.force_source!r} must be one of {FORCE_SOURCES}")
+
+
+class Reading(NamedTuple):
+  """The arm as the model sees it: ``time`` s (the robot's clock), ``position`` (3,) m of the TCP
+  relative to home, ``velocity`` (3,) m/s, ``force`` (3,) N acting on the hand."""
+  time: float
+  position: np.ndarray
+  velocity: np.ndarray
+  force: np.ndarray
+
+
+class FrankaArm:
+  """The connected arm (see the module doc). ``force_reader``: the stand-in's readings
+  (``standin.ForceReader``), required with ``force_source='standin'``."""
+
+  def __init__(self, config: ArmConfig, force_reader=None):
+    import franky  # pylint: disable=import-outside-toplevel
+    if config.force_source == "standin" and force_reader is None:
+      raise ValueError("force_source='standin' needs the stand-in's force_reader")
+    self.config, self._franky, self._force_reader = config, franky, force_reader
+    realtime = franky.RealtimeConfig.Enforce if config.realtime else franky.RealtimeConfig.Ignore
+    try:
+      self.robot = franky.Robot(config.address, realtime_config=realtime)
+      self.robot.recover_from_errors()
+      pose = self.robot.current_pose.end_effector_pose
+    except Exception as err:  # libfranka raises its own types for an unreachable robot
+      raise ConnectionError(f"cannot reach the robot at address={config.address!r} "
+                            f"({type(err).__name__}: {err}); check the address and that the "
+                            f"robot (or `python -m mpvic_jax.franka.standin`) is up") from err
+    self.home = np.asarray(pose.translation, float).reshape(3)
+    self.orientation = np.asarray(pose.quaternion, float).reshape(4)
+
+  def time(self) -> float:
+    """The robot's clock, s."""
+    return float(self.robot.state.time.to_sec())
+
+  def reading(self) -> Reading:
+    state = self.robot.state
+    pose = np.asarray(state.O_T_EE.translation, float).reshape(3)
+    velocity = np.asarray(self.robot.current_cartesian_state.velocity.end_effector_twist.linear,
+                          float).reshape(3)
+    if self.config.force_source == "standin":
+      force = self._force_reader.latest()[1]
+    else:  # the robot's estimate of the force the environment exerts on it
+      force = np.asarray(state.O_F_ext_hat_K, float).reshape(6)[:3]
+    return Reading(float(state.time.to_sec()), pose - self.home, velocity, np.asarray(force))
+
+  def wait_until(self, t: float, timeout: float = 60.0) -> float:
+    """Blocks until the robot's clock reaches ``t`` s; returns the clock then. Raises
+    ``TimeoutError`` when it has not after ``timeout`` s of wall clock (a stalled robot)."""
+    deadline = time.monotonic() + timeout
+    while (now := self.time()) < t:
+      if time.monotonic() > deadline:
+        raise TimeoutError(f"the robot's clock stayed at {now:.3f} s, short of {t:.3f} s")
+      time.sleep(0.0005)
+    return now
+
+  @contextlib.contextmanager
+  def impedance(self, stiffness):
+    """An ``ImpedanceSession`` holding home with ``stiffness`` (3,) N/m (clipped to the limits);
+    on leaving, the tracker stops."""
+    session = ImpedanceSession(self, stiffness)
+    try:
+      yield session
+    finally:
+      session.close()
+
+
+class ImpedanceSession:
+  """franky's Cartesian impedance tracker on the arm, with the ``ArmConfig`` limits applied to
+  every change."""
+
+  def __init__(self, arm: FrankaArm, stiffness):
+    self.arm, c = arm, arm.config
+    self.stiffness = np.clip(np.asarray(stiffness, float), c.stiffness_min, c.stiffness_max)
+    self._time = arm.time()
+    self.tracker = arm._franky.CartesianImpedanceTracker(
+        arm.robot, gains=self._gains(self.stiffness))
+
+  def _gains(self, stiffness: np.ndarray):
+    rot = self.arm.config.rotational_stiffness
+    return self.arm._franky.CartesianImpedanceGains.diagonal([*stiffness, rot, rot, rot])
+
+  def apply(self, stiffness, target) -> np.ndarray:
+    """Sets stiffness (3,) N/m and target (3,) m relative to home, within the limits; returns
+    the stiffness applied."""
+    c, now = self.arm.config, self.arm.time()
+    wanted = np.asarray(stiffness, float)
+    if not np.all(np.isfinite(wanted)):
+      wanted = self.stiffness  # a non-finite plan keeps the last stiffness
+    step = c.stiffness_rate * max(now - self._time, 0.0)
+    applied = np.clip(np.clip(wanted, self.stiffness - step, self.stiffness + step),
+                      c.stiffness_min, c.stiffness_max)
+    target = np.clip(np.nan_to_num(np.asarray(target, float)), -c.workspace, c.workspace)
+    franky = self.arm._franky
+    self.tracker.set_gains(gains=self._gains(applied))
+    self.tracker.set_target(franky.Affine(self.arm.home + target, self.arm.orientation))
+    self.stiffness, self._time = applied, now
+    return applied
+
+  def close(self) -> None:
+    with contextlib.suppress(Exception):  # already stopped by a reflex: nothing to stop
+      self.tracker.stop()

@@ -1,0 +1,85 @@
+"""franky drives the stand-in robot (franky-sim's FR3 over the libfranka protocol, in its own
+process on a loopback address) through the impedance session: the arm yields to the scenario's
+force by F / K, and bad settings or an unreachable robot are clear errors before any motion."""
+
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+pytest.importorskip("franky")
+pytest.importorskip("franky_sim")
+
+from mpvic_jax.franka import standin  # noqa: E402
+from mpvic_jax.franka.arm import ArmConfig, FrankaArm  # noqa: E402
+
+HOST = "127.0.0.61"
+FORCE = (0.0, 0.0, -10.0)  # N on the hand, downward
+
+
+@pytest.fixture(scope="module")
+def robot():
+  """The stand-in robot under a constant force, and the reader of its wrist-force reports."""
+  reader = standin.ForceReader()
+  host, port = reader.address
+  proc = subprocess.Popen(
+      [sys.executable, "-m", "mpvic_jax.franka.standin", "--host", HOST, "--scenario",
+       "constant", "--force", *map(str, FORCE), "--report", f"{host}:{port}"],
+      stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+  line = proc.stdout.readline()
+  assert "ready" in line, line + proc.stdout.read()
+  yield reader
+  proc.terminate()
+  proc.wait(timeout=30)
+  reader.close()
+
+
+def settled_z(arm, session, stiffness, seconds=2.0):
+  session.apply(stiffness, np.zeros(3))
+  arm.wait_until(arm.time() + seconds)
+  return arm.reading()
+
+
+def test_arm_yields_by_force_over_stiffness(robot):
+  arm = FrankaArm(ArmConfig(address=HOST, force_source="standin"), force_reader=robot)
+  with arm.impedance([1000.0, 1000.0, 1000.0]) as session:
+    stiff = settled_z(arm, session, [1000.0, 1000.0, 1000.0])
+    soft = settled_z(arm, session, [1000.0, 1000.0, 500.0], seconds=3.0)
+  np.testing.assert_allclose(stiff.force, FORCE)  # the wrist-force reading is the force applied
+  # An impedance at rest settles at F / K (FR3's own controller: within 35%).
+  assert stiff.position[2] == pytest.approx(FORCE[2] / 1000.0, rel=0.35)
+  assert soft.position[2] == pytest.approx(FORCE[2] / 500.0, rel=0.35)
+  assert abs(stiff.position[0]) < 2e-3 and abs(stiff.position[1]) < 2e-3
+  assert stiff.time > 0 and soft.time > stiff.time + 2.9  # the robot's clock
+
+
+def test_stiffness_and_target_limits(robot):
+  arm = FrankaArm(ArmConfig(address=HOST, force_source="standin", stiffness_max=2000.0,
+                            stiffness_rate=1000.0, workspace=0.05), force_reader=robot)
+  with arm.impedance([500.0, 500.0, 500.0]) as session:
+    start = arm.time()
+    applied = session.apply([5000.0, np.nan, 0.0], [0.0, 0.0, 0.0])
+    dt = arm.time() - start
+    assert applied[0] <= 500.0 + 1000.0 * (dt + 0.05)  # rate-limited on the robot's clock
+    assert applied[1] == 500.0  # a non-finite plan keeps the last stiffness
+    arm.wait_until(arm.time() + 2.0)
+    applied = session.apply([5000.0, 500.0, 500.0], [0.0, 0.0, 1.0])
+    assert applied[0] == 2000.0  # clipped to stiffness_max
+    arm.wait_until(arm.time() + 1.5)
+    z = arm.reading().position[2]
+  assert z < 0.05 + 0.01  # the target was clipped to the 5 cm workspace box
+
+
+@pytest.mark.parametrize("field, value", [("stiffness_max", 5000.0), ("stiffness_min", -1.0),
+                                          ("workspace", 0.0), ("force_source", "wrist"),
+                                          ("address", "")])
+def test_bad_settings_rejected_before_connecting(field, value):
+  kwargs = {"address": "127.0.0.62", field: value}
+  with pytest.raises(ValueError, match=field):
+    ArmConfig(**kwargs)
+
+
+def test_unreachable_robot_is_a_clear_error():
+  with pytest.raises(ConnectionError, match="cannot reach the robot at address='127.0.0.63'"):
+    FrankaArm(ArmConfig(address="127.0.0.63"))
