@@ -2,8 +2,10 @@
 process on a loopback address) through the impedance session: the arm yields to the scenario's
 force by F / K, and bad settings or an unreachable robot are clear errors before any motion."""
 
+import dataclasses
 import subprocess
 import sys
+import time
 
 import numpy as np
 import pytest
@@ -11,7 +13,7 @@ import pytest
 pytest.importorskip("franky")
 pytest.importorskip("franky_sim")
 
-from mpvic_jax.franka import standin  # noqa: E402
+from mpvic_jax.franka import runtime, standin  # noqa: E402
 from mpvic_jax.franka.arm import ArmConfig, FrankaArm  # noqa: E402
 
 HOST = "127.0.0.61"
@@ -20,7 +22,7 @@ FORCE = (0.0, 0.0, -10.0)  # N on the hand, downward
 
 @pytest.fixture(scope="module")
 def robot():
-  """The stand-in robot under a constant force, and the reader of its wrist-force reports."""
+  """The stand-in robot under a constant force, connected (its wrist-force reports read)."""
   reader = standin.ForceReader()
   host, port = reader.address
   proc = subprocess.Popen(
@@ -29,7 +31,8 @@ def robot():
       stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
   line = proc.stdout.readline()
   assert "ready" in line, line + proc.stdout.read()
-  yield reader
+  # One client for the robot, as on a real Franka (libfranka serves one at a time).
+  yield FrankaArm(ArmConfig(address=HOST, force_source="standin"), force_reader=reader)
   proc.terminate()
   proc.wait(timeout=30)
   reader.close()
@@ -42,7 +45,7 @@ def settled_z(arm, session, stiffness, seconds=2.0):
 
 
 def test_arm_yields_by_force_over_stiffness(robot):
-  arm = FrankaArm(ArmConfig(address=HOST, force_source="standin"), force_reader=robot)
+  arm = robot
   with arm.impedance([1000.0, 1000.0, 1000.0]) as session:
     stiff = settled_z(arm, session, [1000.0, 1000.0, 1000.0])
     soft = settled_z(arm, session, [1000.0, 1000.0, 500.0], seconds=3.0)
@@ -55,20 +58,25 @@ def test_arm_yields_by_force_over_stiffness(robot):
 
 
 def test_stiffness_and_target_limits(robot):
-  arm = FrankaArm(ArmConfig(address=HOST, force_source="standin", stiffness_max=2000.0,
-                            stiffness_rate=1000.0, workspace=0.05), force_reader=robot)
-  with arm.impedance([500.0, 500.0, 500.0]) as session:
-    start = arm.time()
-    applied = session.apply([5000.0, np.nan, 0.0], [0.0, 0.0, 0.0])
-    dt = arm.time() - start
-    assert applied[0] <= 500.0 + 1000.0 * (dt + 0.05)  # rate-limited on the robot's clock
-    assert applied[1] == 500.0  # a non-finite plan keeps the last stiffness
-    arm.wait_until(arm.time() + 2.0)
-    applied = session.apply([5000.0, 500.0, 500.0], [0.0, 0.0, 1.0])
-    assert applied[0] == 2000.0  # clipped to stiffness_max
-    arm.wait_until(arm.time() + 1.5)
-    z = arm.reading().position[2]
-  assert z < 0.05 + 0.01  # the target was clipped to the 5 cm workspace box
+  arm, default = robot, robot.config
+  arm.config = dataclasses.replace(default, stiffness_max=2000.0, stiffness_rate=1000.0,
+                                   workspace=0.05)
+  try:
+    with arm.impedance([500.0, 500.0, 500.0]) as session:
+      start = arm.time()
+      applied = session.apply([5000.0, np.nan, 0.0], [0.0, 0.0, 0.0])
+      dt = arm.time() - start
+      assert applied[0] <= 500.0 + 1000.0 * (dt + 0.05)  # rate-limited on the robot's clock
+      assert applied[1] == 500.0  # a non-finite plan keeps the last stiffness
+      arm.wait_until(arm.time() + 2.0)
+      applied = session.apply([5000.0, 500.0, 500.0], [0.0, 0.0, 1.0])
+      assert applied[0] == 2000.0  # clipped to stiffness_max
+      arm.wait_until(arm.time() + 1.5)
+      z = arm.reading().position[2]
+  finally:
+    arm.config = default
+  # The 1 m target was clipped to the 5 cm box: the arm rose toward 5 cm (less F / K), no more.
+  assert 0.01 < z < 0.05 + 0.005
 
 
 @pytest.mark.parametrize("field, value", [("stiffness_max", 5000.0), ("stiffness_min", -1.0),
@@ -83,3 +91,34 @@ def test_bad_settings_rejected_before_connecting(field, value):
 def test_unreachable_robot_is_a_clear_error():
   with pytest.raises(ConnectionError, match="cannot reach the robot at address='127.0.0.63'"):
     FrankaArm(ArmConfig(address="127.0.0.63"))
+
+
+def test_loop_logs_transitions_of_the_robot_period(robot):
+  """Ten 5 Hz steps on the robot's clock: consecutive transitions chain, each spans 0.2 s of
+  robot time, a stiffer step deflects less, and a choice slower than the period is a counted
+  miss that keeps the last stiffness."""
+  arm = robot
+  schedule = [800.0] * 5 + [2000.0] * 5
+
+  def choose(k, reading):
+    if k == 3:
+      time.sleep(0.25)  # a plan that misses the 0.2 s deadline (the wall clock's)
+    return np.full(3, schedule[k]), np.zeros(3)
+
+  with arm.impedance([800.0] * 3) as session:
+    out, stats = runtime.run_loop(arm, session, choose, runtime.LoopConfig(rate=5.0, steps=10))
+  assert out["obs"].shape == out["next_obs"].shape == (10, 6) and out["stiffness"].shape == (10, 3)
+  np.testing.assert_allclose(out["next_obs"][:-1], out["obs"][1:])
+  np.testing.assert_allclose(np.diff(out["time"]), 0.2, atol=0.01)
+  assert out["valid"].all() and stats["misses"] == 1
+  np.testing.assert_allclose(out["stiffness"][3], 800.0)  # the missed plan's K is not applied
+  np.testing.assert_allclose(out["force"], np.broadcast_to(FORCE, (10, 3)))
+  assert out["next_obs"][-1, 2] > out["next_obs"][4, 2]  # stiffer: less deflection
+
+
+def test_model_period_must_match_the_loop():
+  runtime.check_model_period(0.2, 5.0)
+  with pytest.raises(ValueError, match="rate=5.0 Hz does not match the model's transition period"):
+    runtime.check_model_period(0.1, 5.0)
+  with pytest.raises(ValueError, match="rate"):
+    runtime.LoopConfig(rate=0.0)
