@@ -63,6 +63,10 @@ def parse_args(argv):
   p.add_argument("--backend", default=env_defaults.backend, choices=["auto", "mjx", "c"],
                  help="physics: auto = MuJoCo's C engine on a CPU-only JAX, MJX otherwise")
   p.add_argument("--stiffness-max", type=float, default=env_defaults.stiffness_max, help="N/m")
+  p.add_argument("--env-dt", type=float, default=env_defaults.env_dt,
+                 help="s, the model's transition period (a multiple of the VIC's 0.01 s): 0.1 "
+                      "is the paper's simulation rate, 0.2 its robot's 5 Hz (a prior for "
+                      "mpvic_jax.franka)")
   p.add_argument("--rest-start", type=float, default=env_defaults.rest_start,
                  help="probability that an excited step is followed by a quiet one (no force, "
                       "target at home; see EnvConfig)")
@@ -87,8 +91,8 @@ def build_configs(args, exploration):
                          planning_precision=args.planning_precision, heldout_envs=args.heldout_envs, heldout_steps=args.heldout_steps,
                          chunk_steps=args.chunk_steps, seed=args.seed)
   env_config = EnvConfig(num_envs=args.num_envs, backend=args.backend,
-                         stiffness_max=args.stiffness_max, rest_start=args.rest_start,
-                         rest_stay=args.rest_stay)
+                         stiffness_max=args.stiffness_max, env_dt=args.env_dt,
+                         rest_start=args.rest_start, rest_stay=args.rest_stay)
   return config, env_config
 
 

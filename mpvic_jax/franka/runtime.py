@@ -1,19 +1,22 @@
 """The model-rate loop on a robot: read the state, choose the stiffness, apply it, log the
 transition, at ``rate`` Hz of the robot's own clock.
 
-``run_loop(arm, session, choose, steps, rate)`` runs ``steps`` steps of period 1 / rate s: at step
-k it waits for the robot's clock to reach t0 + k / rate, reads the arm (``Reading``), calls
-``choose(k, reading) -> (stiffness (3,) N/m, target (3,) m)`` and applies them within the arm's
-limits. A choice that took longer than the period (wall clock: a plan that missed its deadline)
-is not applied, the last stiffness is kept, and the miss is counted. The transitions
-``(s, K, f, s_r) -> s'`` between consecutive readings are returned in the simulation's
-``Transition`` layout, so the data layer's buffer, datasets and checkpoints take them as they
-take simulated ones. A step whose wait overran the period (the robot's clock jumped by more than
-1.5 periods) is marked invalid: its transition is not of the model's period.
+``run_loop(arm, session, choose, target, config)`` runs ``config.steps`` steps of period
+1 / rate s: at step k it waits for the robot's clock to reach t0 + k / rate, reads the arm
+(``Reading``) and applies ``target(k)`` (3,) m and the stiffness that ``choose(k, reading)``
+(3,) N/m returns, within the arm's limits. ``choose`` (the planner) runs on a thread of its own
+while the last stiffness keeps acting: a plan not done by the step's end (the robot's clock) has
+missed its deadline, is counted and discarded, and the last stiffness stays; while it still
+runs, later steps plan nothing and count as misses too. So the readings stay on the robot's
+schedule whatever the planner does, and the transitions ``(s, K, f, s_r) -> s'`` between them
+are of the model's period; they come in the simulation's ``Transition`` layout, so the data
+layer's buffer, datasets and checkpoints take them as they take simulated ones. A step read
+more than half a period late (a stalled host) is marked invalid.
 """
 
 from __future__ import annotations
 
+import concurrent.futures
 import dataclasses
 import time
 from typing import Callable
@@ -23,7 +26,7 @@ import numpy as np
 from mpvic_jax._checks import require_float, require_positive_int
 from mpvic_jax.franka.arm import FrankaArm, ImpedanceSession, Reading
 
-Choose = Callable[[int, Reading], tuple[np.ndarray, np.ndarray]]
+Choose = Callable[[int, Reading], np.ndarray]  # (step, reading) -> stiffness (3,) N/m
 
 
 @dataclasses.dataclass(frozen=True)
@@ -57,41 +60,50 @@ def check_model_period(env_dt: float, rate: float) -> None:
 
 
 def run_loop(arm: FrankaArm, session: ImpedanceSession, choose: Choose,
-             config: LoopConfig) -> tuple[dict[str, np.ndarray], dict]:
+             target: Callable[[int], np.ndarray], config: LoopConfig):
   """Runs the loop (see the module doc). Returns (transitions: dict of (steps, ...) arrays with
   the ``Transition`` fields obs, stiffness, force, target, next_obs, valid, and ``time`` s of
-  each step's start; stats: deadline ``misses``, ``choose_ms`` of every step, ``late_steps``)."""
+  each step's start; stats: deadline ``misses``, ``plan_ms`` (wall clock of every plan that
+  finished, on time or not), ``late_steps``)."""
   period = config.period
-  start = arm.time()
-  readings, stiffness, targets, choose_ms, valid = [], [], [], [], []
-  misses = late = 0
-  reading = arm.reading()
-  for k in range(config.steps):
-    due = start + k * period
-    if k:
+  readings, stiffness, targets, valid, plan_ms = [], [], [], [], []
+  misses = 0
+
+  def timed(k, reading):
+    clock = time.perf_counter()
+    result = np.asarray(choose(k, reading), float)
+    plan_ms.append(1e3 * (time.perf_counter() - clock))
+    return result
+
+  with concurrent.futures.ThreadPoolExecutor(max_workers=1) as planner:
+    pending, start = None, arm.time()
+    for k in range(config.steps):
+      due = start + k * period
       arm.wait_until(due)
       reading = arm.reading()
-    on_time = reading.time - due < 0.5 * period
-    clock = time.perf_counter()
-    wanted, target = choose(k, reading)
-    spent = time.perf_counter() - clock
-    choose_ms.append(1e3 * spent)
-    if spent > period:  # the plan is stale: keep acting with the last stiffness
-      misses += 1
       wanted = session.stiffness
-    applied = session.apply(wanted, target)
-    readings.append(reading)
-    stiffness.append(applied)
-    targets.append(np.clip(np.asarray(target, float), -arm.config.workspace,
-                           arm.config.workspace))
-    late += not on_time
-    valid.append(on_time)
-  arm.wait_until(start + config.steps * period)
-  readings.append(arm.reading())
+      if pending is None or pending.done():
+        pending = planner.submit(timed, k, reading)
+        while not pending.done() and arm.time() < due + period:
+          time.sleep(0.0002)
+        if pending.done():
+          wanted, pending = pending.result(), None
+        else:
+          misses += 1  # late: discarded when it finishes
+      else:
+        misses += 1  # the planner still runs a late plan
+      goal = np.asarray(target(k), float)
+      stiffness.append(session.apply(wanted, goal))
+      targets.append(np.clip(goal, -arm.config.workspace, arm.config.workspace))
+      readings.append(reading)
+      valid.append(reading.time - due < 0.5 * period)
+    arm.wait_until(start + config.steps * period)
+    readings.append(arm.reading())
   states = np.stack([np.concatenate([r.position, r.velocity]) for r in readings])
-  transitions = {
-      "obs": states[:-1], "next_obs": states[1:], "stiffness": np.stack(stiffness),
-      "force": np.stack([r.force for r in readings[:-1]]), "target": np.stack(targets),
-      "time": np.asarray([r.time for r in readings[:-1]]),
-      "valid": np.asarray(valid) & (np.diff([r.time for r in readings]) < 1.5 * period)}
-  return transitions, {"misses": misses, "choose_ms": np.asarray(choose_ms), "late_steps": late}
+  times = np.asarray([r.time for r in readings])
+  transitions = {"obs": states[:-1], "next_obs": states[1:], "stiffness": np.stack(stiffness),
+                 "force": np.stack([r.force for r in readings[:-1]]),
+                 "target": np.stack(targets), "time": times[:-1],
+                 "valid": np.asarray(valid) & (np.diff(times) < 1.5 * period)}
+  return transitions, {"misses": misses, "plan_ms": np.asarray(plan_ms),
+                       "late_steps": int(np.sum(~np.asarray(valid)))}

@@ -21,11 +21,13 @@ interpreter with JAX compiles) and stops on SIGTERM / SIGINT.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import math
 import signal
 import socket
 import struct
+import subprocess
 import sys
 
 import numpy as np
@@ -103,6 +105,28 @@ def serve(host: str, scenario: Scenario, report: tuple[str, int] | None = None,
           sock.sendto(READING.pack(t, *force), report)
   if sock is not None:
     sock.close()
+
+
+@contextlib.contextmanager
+def running(host: str, scenario: Scenario = Scenario(), report: tuple[str, int] | None = None):
+  """The stand-in robot at ``host`` in a process of its own while the block runs (yields the
+  process); ``report``: where its wrist-force readings go (``ForceReader.address``). Raises
+  ``RuntimeError`` with the process's output if it does not start."""
+  args = [sys.executable, "-m", "mpvic_jax.franka.standin", "--host", host, "--scenario",
+          scenario.kind, "--force", *map(str, scenario.force), "--hold", str(scenario.hold),
+          "--seed", str(scenario.seed)]
+  if report is not None:
+    args += ["--report", f"{report[0]}:{report[1]}"]
+  proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+  line = proc.stdout.readline()
+  if "ready" not in line:
+    proc.kill()
+    raise RuntimeError(f"the stand-in robot at {host} did not start: {line}{proc.stdout.read()}")
+  try:
+    yield proc
+  finally:
+    proc.terminate()
+    proc.wait(timeout=30)
 
 
 class ForceReader:

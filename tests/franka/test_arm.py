@@ -3,9 +3,6 @@ process on a loopback address) through the impedance session: the arm yields to 
 force by F / K, and bad settings or an unreachable robot are clear errors before any motion."""
 
 import dataclasses
-import subprocess
-import sys
-import time
 
 import numpy as np
 import pytest
@@ -22,19 +19,11 @@ FORCE = (0.0, 0.0, -10.0)  # N on the hand, downward
 
 @pytest.fixture(scope="module")
 def robot():
-  """The stand-in robot under a constant force, connected (its wrist-force reports read)."""
+  """The stand-in robot under a constant force, connected (its wrist-force reports read). One
+  client for the robot, as on a real Franka (libfranka serves one at a time)."""
   reader = standin.ForceReader()
-  host, port = reader.address
-  proc = subprocess.Popen(
-      [sys.executable, "-m", "mpvic_jax.franka.standin", "--host", HOST, "--scenario",
-       "constant", "--force", *map(str, FORCE), "--report", f"{host}:{port}"],
-      stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-  line = proc.stdout.readline()
-  assert "ready" in line, line + proc.stdout.read()
-  # One client for the robot, as on a real Franka (libfranka serves one at a time).
-  yield FrankaArm(ArmConfig(address=HOST, force_source="standin"), force_reader=reader)
-  proc.terminate()
-  proc.wait(timeout=30)
+  with standin.running(HOST, standin.Scenario("constant", force=FORCE), reader.address):
+    yield FrankaArm(ArmConfig(address=HOST, force_source="standin"), force_reader=reader)
   reader.close()
 
 
@@ -95,23 +84,27 @@ def test_unreachable_robot_is_a_clear_error():
 
 def test_loop_logs_transitions_of_the_robot_period(robot):
   """Ten 5 Hz steps on the robot's clock: consecutive transitions chain, each spans 0.2 s of
-  robot time, a stiffer step deflects less, and a choice slower than the period is a counted
-  miss that keeps the last stiffness."""
+  robot time, a stiffer step deflects less, and a plan still running at its step's end (0.3 s
+  of robot time) is a counted miss, as is the next step (the planner is busy): both keep the
+  last stiffness, and the readings stay on schedule."""
   arm = robot
   schedule = [800.0] * 5 + [2000.0] * 5
 
   def choose(k, reading):
     if k == 3:
-      time.sleep(0.25)  # a plan that misses the 0.2 s deadline (the wall clock's)
-    return np.full(3, schedule[k]), np.zeros(3)
+      arm.wait_until(reading.time + 0.3)
+    return np.full(3, schedule[k])
 
   with arm.impedance([800.0] * 3) as session:
-    out, stats = runtime.run_loop(arm, session, choose, runtime.LoopConfig(rate=5.0, steps=10))
+    out, stats = runtime.run_loop(arm, session, choose, lambda k: np.zeros(3),
+                                  runtime.LoopConfig(rate=5.0, steps=10))
   assert out["obs"].shape == out["next_obs"].shape == (10, 6) and out["stiffness"].shape == (10, 3)
   np.testing.assert_allclose(out["next_obs"][:-1], out["obs"][1:])
   np.testing.assert_allclose(np.diff(out["time"]), 0.2, atol=0.01)
-  assert out["valid"].all() and stats["misses"] == 1
-  np.testing.assert_allclose(out["stiffness"][3], 800.0)  # the missed plan's K is not applied
+  assert out["valid"].all() and stats["misses"] == 2 and stats["late_steps"] == 0
+  assert len(stats["plan_ms"]) == 9  # step 4 planned nothing
+  np.testing.assert_allclose(out["stiffness"][:5, 2], 800.0)  # the late plan's K never acts
+  np.testing.assert_allclose(out["stiffness"][5:, 2], 2000.0)
   np.testing.assert_allclose(out["force"], np.broadcast_to(FORCE, (10, 3)))
   assert out["next_obs"][-1, 2] > out["next_obs"][4, 2]  # stiffer: less deflection
 

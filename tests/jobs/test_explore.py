@@ -190,3 +190,13 @@ def test_learning_curves_plot_from_metrics_csv(reference, tmp_path):
   assert rows[0]["transitions"] == "" and isinstance(rows[1]["transitions"], int)
   plots.plot_learning_curves({"a": rows, "b": rows}, tmp_path / "cmp.png")
   assert (tmp_path / "cmp.png").stat().st_size > 10_000
+
+
+def test_model_period_is_a_setting_of_the_exploration(capsys):
+  """--env-dt sets the model's transition period (the robot's 5 Hz: 20 VIC updates a step); a
+  period that is no whole number of VIC updates is refused, naming the setting."""
+  _, env_config = explore_cli.build_configs(explore_cli.parse_args(TINY + ["--env-dt", "0.2"]),
+                                            "curiosity")
+  assert env_config.env_dt == 0.2 and env_config.control_steps == 20
+  assert explore_cli.main(TINY + ["--env-dt", "0.015", "--out", "/nonexistent/x"]) == 2
+  assert "env_dt=0.015" in capsys.readouterr().err
