@@ -5,7 +5,7 @@ shrinking its sizes (every shrink must still find its text, so a README edit tha
 here instead of silently running the full size). The names the README leaves to the reader (an
 observation, a force, a target, a key, model inputs, per-robot planner states) are given before
 the block that uses them. The block that starts one JAX device per CPU core must run before JAX
-starts, so it is skipped here; `test_sharding` runs that path in its own processes."""
+starts; it and the devices examples live in docs/devices.md, `test_sharding` runs those paths."""
 
 import pathlib
 import re
@@ -24,11 +24,9 @@ SHRINK = [
     ("from mpvic_jax.data import buffer", [("EnsembleConfig())",
                                        "EnsembleConfig(hidden_sizes=(32, 32), batch_size=32, "
                                        "max_epochs=3))")]),
-    ("sharding.start_cpu_devices()", None),  # None: skipped (must run before JAX starts)
     ("from mpvic_jax import tasks", [('task="a", alpha_r=0.1)',
                                       'task="a", alpha_r=0.1, duration=1.0)'),
                                      ("20, k))(key)", "2, k))(key)")]),
-    ("import functools", [("resolve_devices(0, 1024,", f"resolve_devices(0, {N},")]),
     ("def hold_z", []),
     ("@tasks.register", [("duration=2.0", "duration=1.0"), ("4, k))(key)", "2, k))(key)")]),
 ]
@@ -56,17 +54,6 @@ def test_readme_api_examples_run_with_the_shapes_they_state():
       tr = ns["tr"]
       ns.update(x=jnp.zeros((7, 15)), obs=tr.obs[0, 0], force=tr.force[0, 0],
                 target=tr.target[0, 0], key=jax.random.PRNGKey(3))
-    elif first == "from mpvic_jax import tasks":
-      ns["env_state"] = ns["state"]
-      ns["cost_params"] = jax.device_put(ns["mpc"].TrackingCostParams(alpha_r=0.1))
-    elif first == "import functools":
-      tr = ns["tr"]
-      ns.update(state=ns["env_state"], obs=tr.obs[0], force=tr.force[0], target=tr.target[0],
-                plan_states=jax.tree.map(lambda a: jnp.broadcast_to(a, (N, *a.shape)),
-                                         ns["planner"].init()))
-    elif first == "def hold_z":  # one robot again
-      tr = ns["tr"]
-      ns.update(obs=tr.obs[0, 0], force=tr.force[0, 0], target=tr.target[0, 0])
     exec(compile(block, str(README), "exec"), ns)  # pylint: disable=exec-used
 
     if first == "import mpvic_jax":  # the shapes the README's comments state
@@ -84,10 +71,6 @@ def test_readme_api_examples_run_with_the_shapes_they_state():
     elif first == "from mpvic_jax import tasks":
       assert ns["state"].obs.shape == (12,)
       assert ns["out"]["stiffness_x"].shape == (10, 2)  # 1 s of 10 Hz steps, 2 trials
-    elif first == "import functools":
-      k = ns["k"]
-      assert k.shape == (N, 3) and np.isfinite(k).all()
-      assert ns["tr"].obs.shape == (20, N, 6)
     elif first == "def hold_z":  # a cost of the reader's own plans within the planner's bounds
       k = ns["k"]
       assert k.shape == (3,) and np.isfinite(k).all() and (k >= 0).all() and (k <= 3000).all()
