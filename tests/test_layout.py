@@ -12,7 +12,7 @@ PACKAGE = pathlib.Path(mpvic_jax.__file__).resolve().parent
 LAYERS = ("base", "sim", "model", "data", "planning", "tasks", "baselines", "franka", "jobs",
           "command line")
 # mpvic_jax/<name>.py: python -m mpvic_jax.<name>, and the flag groups they share
-COMMANDS = ("explore", "evaluate", "compare", "flags")
+COMMANDS = ("explore", "evaluate", "compare", "deploy", "flags")
 MAX_LINES = 450
 
 

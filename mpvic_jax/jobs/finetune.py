@@ -1,0 +1,184 @@
+"""Fine-tuning the simulation prior on a robot: the paper's Algorithm 1 on the arm.
+
+The prior (the final model of a ``jobs.explore`` run, ``rundir.load_model``) is the start: its
+weights, its optimiser state and its model settings. Rounds of ``round_steps`` robot steps at
+``rate`` Hz (``franka.runtime.run_loop``: random stiffness, or curiosity, a CEM plan per step that
+maximises the ensemble's disagreement, real-robot preset) each end with a fit of the ensemble on
+every robot transition so far (warm start, early stopping on robot transitions held out, the
+prior's epoch budget). The force comes from the robot (a person pushes, as in the paper) or, on
+the stand-in, from its excitation scenario.
+
+Run directory (``rundir``): ``config.json`` (the prior's ``explore`` / ``env`` settings, so
+``load_model`` and ``python -m mpvic_jax.evaluate`` read the result like any run, and this job's
+``finetune`` settings), ``checkpoints/`` (model, buffer and key after every round), ``model/``
+(the final model), ``metrics.csv`` (per round: transitions, holdout MSE, epochs, deadline misses,
+plan latency median / p99), ``transitions.npz``, ``plan_ms.npy`` (every plan's latency) and
+``summary.json``. A resume continues after the last complete round with the same settings.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import pathlib
+from typing import Any
+
+import jax
+import numpy as np
+
+from mpvic_jax._checks import (changed_saved_settings, require_nonnegative_int,
+                               require_positive_int, require_writable_dir)
+from mpvic_jax.data import buffer as buffer_lib
+from mpvic_jax.data import rundir
+from mpvic_jax.data.checkpoint import Checkpointer
+from mpvic_jax.franka import runtime
+from mpvic_jax.franka.arm import FrankaArm
+from mpvic_jax.planning import mpc
+from mpvic_jax.planning.presets import cem_config_for
+from mpvic_jax.sim.env import Transition
+
+EXPLORATIONS = ("random", "curiosity")
+
+
+@dataclasses.dataclass(frozen=True)
+class FinetuneConfig:
+  """What the fine-tuning runs (validated on construction).
+
+  Attributes:
+    steps: robot transitions in all (the paper: 10 000, at 5 Hz 33 min).
+    round_steps: robot steps between fits (``steps`` must be a multiple of it).
+    rate: Hz of the robot's clock; must be the prior's transition rate (1 / env_dt).
+    exploration: 'random' (uniform K in the prior's bounds) or 'curiosity'.
+    seed: the one seed.
+  """
+  steps: int = 10_000
+  round_steps: int = 500
+  rate: float = 5.0
+  exploration: str = "random"
+  seed: int = 0
+
+  def __post_init__(self):
+    require_positive_int("steps", self.steps)
+    require_positive_int("round_steps", self.round_steps)
+    if self.steps % self.round_steps:
+      raise ValueError(f"steps={self.steps} must be a multiple of round_steps={self.round_steps}")
+    runtime.LoopConfig(rate=self.rate)  # validates the rate
+    if self.exploration not in EXPLORATIONS:
+      raise ValueError(f"exploration={self.exploration!r} must be one of {EXPLORATIONS}")
+    require_nonnegative_int("seed", self.seed)
+
+  @property
+  def rounds(self) -> int:
+    return self.steps // self.round_steps
+
+
+def load_prior(prior: pathlib.Path, config: FinetuneConfig):
+  """(ensemble, model state, the prior's config.json dict) of ``prior``, checked against the
+  loop (before the robot moves): its transition period must be 1 / rate
+  (``runtime.check_model_period``) and a round must fill one training minibatch."""
+  ensemble, model, meta = rundir.load_model(prior)
+  runtime.check_model_period(meta["env_config"].env_dt, config.rate)
+  c = ensemble.config
+  if config.round_steps - c.holdout_size(config.round_steps) < c.batch_size:
+    raise ValueError(f"round_steps={config.round_steps} leaves fewer training transitions than "
+                     f"the prior's batch_size={c.batch_size} after its holdout")
+  return ensemble, model, meta
+
+
+def check_out(out: pathlib.Path, settings: dict, resume: bool) -> bool:
+  """Whether the run in ``out`` is resumed; raises ``ValueError`` if it holds one and
+  ``resume`` is off, or one with other settings, or is not writable."""
+  held = (out / rundir.CONFIG_FILE).exists()
+  if held and not resume:
+    raise ValueError(f"--out {out} already holds a run; choose another directory or pass --resume")
+  if held:
+    diff = changed_saved_settings(out / rundir.CONFIG_FILE,
+                                  {k: settings[k] for k in ("finetune", "prior")})
+    if diff:
+      raise ValueError(f"--resume with settings that differ from {out}/config.json: {diff}")
+  require_writable_dir(out, "--out")
+  return held
+
+
+def _chooser(config: FinetuneConfig, ensemble, env_config, key: jax.Array):
+  """``choose(k, reading, model) -> stiffness`` of the round's exploration (see the module doc)."""
+  lo, hi = env_config.stiffness_min, env_config.stiffness_max
+  if config.exploration == "random":
+    rng = np.random.default_rng(np.asarray(key).ravel().tolist())
+    return lambda k, reading, model: rng.uniform(lo, hi, 3)
+  planner = mpc.MPVICPlanner(ensemble, mpc.exploration_cost, mpc.PlannerConfig(
+      cem=cem_config_for("real_robot", env_config), propagation="mean", apply="best"))
+  plan = jax.jit(planner.plan)
+  state = {"plan": planner.init()}
+  zeros = np.zeros(3, np.float32)
+
+  def choose(k, reading, model):
+    cost = mpc.ExplorationCostParams(output_scale=model.normaliser.target_std ** 2)
+    obs = np.concatenate([reading.position, reading.velocity]).astype(np.float32)
+    stiffness, state["plan"], _ = plan(model, state["plan"], obs, reading.force.astype(np.float32),
+                                       zeros, cost, jax.random.fold_in(key, k))
+    return np.asarray(stiffness)
+
+  return choose
+
+
+def finetune(arm: FrankaArm, prior: pathlib.Path, config: FinetuneConfig, out: pathlib.Path,
+             resume: bool = False, log=print) -> dict:
+  """Runs (or resumes) the fine-tuning into ``out`` on the connected ``arm``; returns the
+  summary. A control exception of the robot stops the round (franky's controller stops the
+  arm); what was checkpointed stays, and the error propagates."""
+  ensemble, model, meta = load_prior(prior, config)
+  env_config = meta["env_config"]
+  settings = {"explore": meta["explore"], "env": meta["env"],
+              "finetune": dataclasses.asdict(config), "prior": str(prior),
+              "robot": arm.config.address}
+  if not resume:
+    rundir.write_json(out / rundir.CONFIG_FILE, settings)
+  key = jax.random.PRNGKey(config.seed)
+  state: dict[str, Any] = {"model": model, "buffer": buffer_lib.create(config.steps), "key": key}
+  rows, plan_ms = [], []
+  ckpt = Checkpointer(out / "checkpoints", max_to_keep=2)
+  if resume and ckpt.latest_step() is not None:
+    state, saved = ckpt.restore(state)
+    rows, plan_ms = saved["rows"], saved["plan_ms"]
+    log(f"resuming {out} after round {len(rows)} ({int(state['buffer'].size)} transitions)")
+  append = jax.jit(buffer_lib.append)
+  loop = runtime.LoopConfig(rate=config.rate, steps=config.round_steps)
+  for round_ in range(len(rows), config.rounds):
+    round_key = jax.random.fold_in(state["key"], round_)
+    choose = _chooser(config, ensemble, env_config, round_key)
+    model_now = state["model"].for_inference()
+    with arm.impedance(np.full(3, 0.5 * (env_config.stiffness_min + env_config.stiffness_max))) \
+        as session:
+      out_round, stats = runtime.run_loop(arm, session,
+                                          lambda k, reading: choose(k, reading, model_now),
+                                          lambda k: np.zeros(3), loop)
+    transitions = Transition(**{f: np.asarray(out_round[f], np.float32) for f in buffer_lib.FIELDS},
+                             valid=out_round["valid"],
+                             saturation=np.zeros(loop.steps, np.float32))
+    state["buffer"] = append(state["buffer"], transitions)
+    state["model"], fit = ensemble.fit(state["model"], buffer_lib.to_dataset(state["buffer"]),
+                                       jax.random.fold_in(round_key, 1), capacity=config.steps)
+    ms = stats["plan_ms"]
+    plan_ms += [float(v) for v in ms]
+    rows.append({"round": round_, "transitions": int(state["buffer"].size),
+                 "invalid": int(np.sum(~out_round["valid"])), "epochs": fit["epochs"],
+                 "holdout_mse_norm": float(np.mean(fit["holdout_mse"])),
+                 "misses": stats["misses"], "plan_median_ms": float(np.median(ms)) if len(ms) else None,
+                 "plan_p99_ms": float(np.percentile(ms, 99)) if len(ms) else None,
+                 "robot_time_s": float(out_round["time"][-1])})
+    ckpt.save(round_, state, {"rows": rows, "plan_ms": plan_ms})
+    log(f"round {round_ + 1}/{config.rounds}: {rows[-1]['transitions']} transitions, holdout "
+        f"MSE {rows[-1]['holdout_mse_norm']:.3g} (normalised), {stats['misses']} missed plans")
+  ckpt.close()
+  rundir.write_csv(out / "metrics.csv", rows)
+  rundir.save_npz(out / "transitions.npz", buffer_lib.as_numpy(state["buffer"]))
+  np.save(out / "plan_ms.npy", np.asarray(plan_ms))
+  rundir.save_model(out, config.rounds - 1, state["model"],
+                    {"explore": meta["explore"], "env": meta["env"]})
+  summary = {"prior": str(prior), "transitions": int(state["buffer"].size),
+             "rejected": int(state["buffer"].rejected),
+             "misses": int(sum(r["misses"] for r in rows)),
+             "plan_median_ms": float(np.median(plan_ms)) if plan_ms else None,
+             "holdout_mse_norm": rows[-1]["holdout_mse_norm"]}
+  rundir.write_json(out / "summary.json", summary)
+  return summary

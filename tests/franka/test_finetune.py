@@ -1,0 +1,114 @@
+"""Fine-tuning a prior on the stand-in robot (``python -m mpvic_jax.deploy finetune --robot sim``):
+rounds of robot steps and fits into a run directory the evaluation reads, a resume after the
+process is killed that loses and repeats nothing, a robot fault that stops, keeps what was saved
+and says how to resume, and bad input refused before the robot moves."""
+
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+pytest.importorskip("franky")
+pytest.importorskip("franky_sim")
+
+from mpvic_jax import deploy  # noqa: E402
+from mpvic_jax.data import rundir  # noqa: E402
+from mpvic_jax.franka import runtime  # noqa: E402
+
+# The tiny prior (conftest's tiny_run) is a 10 Hz model; a round of 10 steps fills its minibatch.
+RUN = ["finetune", "--robot", "sim", "--rate", "10", "--round-steps", "10"]
+
+
+@pytest.fixture(scope="module")
+def finetuned(tiny_run, tmp_path_factory):
+  out = tmp_path_factory.mktemp("ft") / "run"
+  assert deploy.main(RUN + ["--prior", str(tiny_run), "--steps", "20", "--sim-host",
+                            "127.0.0.91", "--out", str(out)]) == 0
+  return out
+
+
+def test_rounds_of_robot_steps_and_fits(finetuned, tiny_run):
+  rows = rundir.read_csv(finetuned / "metrics.csv")
+  assert [r["round"] for r in rows] == [0, 1]
+  data = np.load(finetuned / "transitions.npz")
+  assert 15 <= len(data["obs"]) == rows[-1]["transitions"] <= 20  # late steps dropped
+  assert np.abs(data["force"]).max() <= 20.0 and np.abs(data["force"]).max() > 1.0  # excitation
+  assert (data["stiffness"] >= 0).all() and (data["stiffness"] <= 3000).all()
+  _, model, meta = rundir.load_model(finetuned)  # what evaluate reads
+  _, prior, _ = rundir.load_model(tiny_run)
+  assert meta["finetune"]["steps"] == 20 and meta["robot"] == "127.0.0.91"
+  assert int(model.steps) > int(prior.steps)  # trained on from the prior's weights and Adam
+  assert int(model.epochs) > int(prior.epochs)
+
+
+def test_resume_after_a_kill_loses_and_repeats_nothing(tiny_run, tmp_path):
+  out = tmp_path / "run"
+  args = [sys.executable, "-m", "mpvic_jax.deploy", *RUN, "--prior", str(tiny_run), "--steps",
+          "30", "--sim-host", "127.0.0.92", "--out", str(out)]
+  proc = subprocess.Popen(args, start_new_session=True, stdout=subprocess.DEVNULL,
+                          stderr=subprocess.DEVNULL)
+  deadline = time.monotonic() + 240
+  while not (out / "checkpoints" / "0").exists() and time.monotonic() < deadline:
+    time.sleep(0.2)
+  time.sleep(1.0)  # into round 1
+  os.killpg(proc.pid, signal.SIGKILL)  # the job and its stand-in robot
+  proc.wait()
+  assert (out / "checkpoints" / "0").exists() and not (out / "model").exists()
+  assert deploy.main(RUN + ["--prior", str(tiny_run), "--steps", "30", "--sim-host", "127.0.0.93",
+                            "--out", str(out), "--resume"]) == 0
+  rows = rundir.read_csv(out / "metrics.csv")
+  assert [r["round"] for r in rows] == [0, 1, 2]
+  data = np.load(out / "transitions.npz")
+  assert len(data["obs"]) == rows[-1]["transitions"]
+  # No transition twice: every recorded state is a distinct reading of the robot.
+  assert len(np.unique(data["obs"], axis=0)) == len(data["obs"])
+
+
+def test_a_robot_fault_stops_keeps_the_saved_rounds_and_says_how_to_resume(
+    tiny_run, tmp_path, monkeypatch, capsys):
+  calls = []
+  real = runtime.run_loop
+
+  def faulty(*args, **kwargs):
+    calls.append(1)
+    if len(calls) == 2:
+      raise RuntimeError("planted control exception (a reflex)")
+    return real(*args, **kwargs)
+
+  monkeypatch.setattr(runtime, "run_loop", faulty)
+  out = tmp_path / "run"
+  code = deploy.main(RUN + ["--prior", str(tiny_run), "--steps", "20", "--sim-host", "127.0.0.94",
+                            "--out", str(out)])
+  err = capsys.readouterr().err
+  assert code == 3 and "planted control exception" in err and "--resume" in err
+  assert (out / "checkpoints" / "0").exists() and not (out / "checkpoints" / "1").exists()
+
+
+@pytest.mark.parametrize("flags, message", [
+    (["--prior", "/nonexistent/run"], "does not exist"),
+    (["--rate", "0"], "rate=0.0"),
+    (["--rate", "5"], "does not match the model's transition period"),
+    (["--stiffness-max", "5000"], "stiffness_max=5000.0"),
+    (["--steps", "15"], "multiple of round_steps"),
+])
+def test_bad_input_is_refused_before_the_robot_moves(tiny_run, tmp_path, capsys, flags, message):
+  args = RUN + ["--prior", str(tiny_run), "--steps", "20", "--out", str(tmp_path / "x")]
+  for i in range(0, len(flags), 2):
+    if flags[i] in args:
+      args[args.index(flags[i]) + 1] = flags[i + 1]
+    else:
+      args += flags[i:i + 2]
+  assert deploy.main(args) == 2
+  assert message in capsys.readouterr().err
+  assert not (tmp_path / "x").exists()
+
+
+def test_an_unreachable_robot_is_a_clear_error(tiny_run, tmp_path, capsys):
+  args = ["finetune", "--robot", "127.0.0.95", "--rate", "10", "--round-steps", "10", "--prior",
+          str(tiny_run), "--steps", "20", "--out", str(tmp_path / "x")]
+  assert deploy.main(args) == 2
+  assert "cannot reach the robot at address='127.0.0.95'" in capsys.readouterr().err
