@@ -1,0 +1,82 @@
+"""Sim-to-robot transfer: the position prediction error on held-out stand-in robot data of
+(i) the Panda-simulation prior alone, (ii) the prior fine-tuned on the robot, (iii) the same
+model trained from scratch on the fine-tuning's robot transitions.
+
+The held-out data: ``--steps`` robot steps at the prior's rate under uniformly random stiffness
+and the stand-in's random excitation with another seed (``--seed``) than the fine-tuning's, so
+other forces. Errors in physical units (``jobs.heldout.score``: MSE of the ensemble-mean Δs,
+position m², velocity (m/s)², and the mixture's NLL).
+
+  python experiments/transfer.py --prior PRIOR_RUN --finetuned FINETUNE_RUN [--steps 300]
+
+Prints a table, then one JSON line.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import pathlib
+
+import mpvic_jax  # noqa: F401  (XLA flags first)
+
+import jax
+import numpy as np
+
+from mpvic_jax.data import buffer as buffer_lib
+from mpvic_jax.data import rundir
+from mpvic_jax.franka import runtime, standin
+from mpvic_jax.franka.arm import ArmConfig, FrankaArm
+from mpvic_jax.jobs.benchmarking import device_info, print_table
+from mpvic_jax.jobs.heldout import score
+from mpvic_jax.model.dataset import dataset_from_transitions
+
+
+def heldout_robot_data(prior_meta: dict, steps: int, seed: int, host: str) -> dict:
+  env = prior_meta["env_config"]
+  loop = runtime.LoopConfig(rate=1.0 / env.env_dt, steps=steps)
+  rng = np.random.default_rng(seed)
+  reader = standin.ForceReader()
+  scenario = standin.Scenario("excitation", force=(20.0, 20.0, 20.0), hold=loop.period, seed=seed)
+  with standin.running(host, scenario, reader.address):
+    arm = FrankaArm(ArmConfig(address=host, force_source="standin"), force_reader=reader)
+    with arm.impedance(np.full(3, 1500.0)) as session:
+      out, _ = runtime.run_loop(arm, session,
+                                lambda k, r: rng.uniform(env.stiffness_min, env.stiffness_max, 3),
+                                lambda k: np.zeros(3), loop)
+  reader.close()
+  valid = out["valid"]
+  return {f: out[f][valid] for f in buffer_lib.FIELDS}
+
+
+def main() -> None:
+  p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+  p.add_argument("--prior", required=True, help="the prior's exploration run directory")
+  p.add_argument("--finetuned", required=True, help="its `deploy finetune` run directory")
+  p.add_argument("--steps", type=int, default=300, help="held-out robot steps")
+  p.add_argument("--seed", type=int, default=12345, help="the held-out data's seed")
+  p.add_argument("--host", default="127.0.0.82")
+  args = p.parse_args()
+  ensemble, prior, meta = rundir.load_model(args.prior)
+  _, finetuned, ft_meta = rundir.load_model(args.finetuned)
+  data = heldout_robot_data(meta, args.steps, args.seed, args.host)
+  robot = np.load(pathlib.Path(args.finetuned) / "transitions.npz")
+  scratch, fit = ensemble.fit(ensemble.init(jax.random.PRNGKey(7)),
+                              dataset_from_transitions(*(robot[f] for f in buffer_lib.FIELDS),
+                                                       xp=np),
+                              jax.random.PRNGKey(8))
+  predict = jax.jit(ensemble.predict)
+  rows = [{"model": name, **score(predict, model, data)} for name, model in
+          (("prior alone", prior), ("prior fine-tuned", finetuned), ("from scratch", scratch))]
+  print_table(rows, [("model", "model", "s"), ("mse_pos", "pos MSE m²", ".3e"),
+                     ("mse_vel", "vel MSE (m/s)²", ".3e"), ("nll", "NLL", ".2f")])
+  print(f"held-out: {len(data['obs'])} robot transitions; fine-tuned on "
+        f"{len(robot['obs'])}; scratch fit {fit['epochs']} epochs")
+  print(json.dumps({"experiment": "transfer", **device_info(), "prior": args.prior,
+                    "finetuned": args.finetuned, "heldout": len(data["obs"]),
+                    "robot_transitions": len(robot["obs"]),
+                    "finetune": ft_meta.get("finetune"), "rows": rows}))
+
+
+if __name__ == "__main__":
+  main()
