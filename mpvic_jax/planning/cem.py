@@ -6,14 +6,16 @@ action sequences (H, A) in ``config.iterations`` CEM iterations (one ``lax.scan`
 ``cost_fn`` in one batched call, keep the ``elites`` cheapest, and move the mean and variance
 toward the elites' with smoothing ``alpha``: ``mean <- alpha mean + (1 - alpha) elite_mean``
 (same for the variance; the PETS convention, so the paper's "learning rate 0.1" is alpha = 0.1).
-Non-finite costs rank last (+inf, never elite) and are counted.
+Non-finite costs rank last (+inf, never elite) and are counted. The iteration is the
+ask / tell pair (evosax's shape): ``sample`` or ``sample_from_uniform`` asks for a population,
+``tell`` refits to its costs; ``optimise`` is a scan over them.
 
 Bounds. ``bound_handling='cap'`` is PETS's sampler: a normal truncated at ±2σ with σ capped by half
 the distance from the mean to the nearer bound. Its σ collapses to 0 when the mean reaches a
 bound, so a plan whose optimum is K_min (an arm at rest) can never leave it again once warm started
 there. The default ``'truncate'`` instead truncates the normal at ±2σ *and* at the bounds, so the
 distribution stays one-sided but alive at a bound. Both keep every sample within the bounds.
-The task planner (``evaluate.TASK_BOUND_HANDLING``) uses 'truncate' too: with TS-inf 'cap' let K
+The task planner (``presets.TASK_BOUND_HANDLING``) uses 'truncate' too: with TS-inf 'cap' let K
 settle lower at rest, but with the ensemble-mean propagation the tasks now use it slows K's rise
 from near K_min when a push begins (docs/tasks.md, "The ensemble mean for the tasks").
 
@@ -259,9 +261,61 @@ class CEMInfo(NamedTuple):
   final_std: jax.Array  # (H, A) std after the last iteration
 
 
+class CEMRecord(NamedTuple):
+  """What ``tell`` keeps across iterations: the lowest finite cost seen (inf if none), the
+  (H, A) sequence that had it, and the non-finite costs counted so far (int32)."""
+  best_cost: jax.Array
+  best_actions: jax.Array
+  nonfinite: jax.Array
+
+
+def start_record(state: CEMState) -> CEMRecord:
+  """The record before the first iteration (no cost seen)."""
+  return CEMRecord(jnp.asarray(jnp.inf, jnp.float32), state.mean, jnp.zeros((), jnp.int32))
+
+
+def tell(config: CEMConfig, state: CEMState, actions: jax.Array, costs: jax.Array,
+         record: CEMRecord) -> tuple[CEMState, CEMRecord, jax.Array]:
+  """One refit: the distribution moved toward the ``elites`` cheapest of ``actions``
+  (population, H, A) by their ``costs`` (population,) (non-finite costs never elite), smoothed
+  by ``alpha``, fixed axes held. Returns (new state, record updated with this population's best,
+  the elites' mean cost). ``sample`` / ``sample_from_uniform`` is the matching ask."""
+  mask, values = _fixed_mask(config)
+  lower, upper = _bounds(config)
+  finite = jnp.isfinite(costs)
+  costs = jnp.where(finite, costs, jnp.inf)
+  is_elite, is_best = select(costs, config.elites)
+  # Everything the refit and the record need in one reduction over the population (one kernel
+  # on a GPU, not one for each sum, the argmin and the best sequence's gather): the elites'
+  # sums of d and d² about the sampling mean (so E[d²] - E[d]² does not cancel: the samples lie
+  # within a few std of it) and of their costs, and the best sequence and its cost (a sum
+  # with one weight 1). Non-elite costs are zeroed first: 0 x inf would be NaN.
+  pop, cells = config.population, config.horizon * config.action_dim
+  offset = (actions - state.mean).reshape(pop, cells)
+  columns = jnp.concatenate([offset, offset ** 2, actions.reshape(pop, cells),
+                             jnp.where(is_elite, costs, 0.0)[:, None]], axis=1)
+  weights = jnp.stack([is_elite, is_best]).astype(columns.dtype)  # (2, population)
+  sums = jnp.sum(weights[:, :, None] * columns[None], axis=1)  # (2, 3 cells + 1)
+  shift = sums[0, :cells].reshape(state.mean.shape) / config.elites
+  elite_mean = state.mean + shift
+  elite_var = jnp.maximum(sums[0, cells:2 * cells].reshape(state.mean.shape) / config.elites
+                          - shift ** 2, 0.0)
+  new_mean = config.alpha * state.mean + (1 - config.alpha) * elite_mean
+  new_mean = jnp.where(mask, values, jnp.clip(new_mean, lower, upper))  # exact under rounding
+  new_var = config.alpha * state.std ** 2 + (1 - config.alpha) * elite_var
+  new_std = jnp.where(mask, 0.0, jnp.sqrt(new_var))
+  cheapest_cost = sums[1, -1]
+  better = cheapest_cost < record.best_cost
+  record = CEMRecord(jnp.where(better, cheapest_cost, record.best_cost),
+                     jnp.where(better, sums[1, 2 * cells:3 * cells].reshape(state.mean.shape),
+                               record.best_actions),
+                     record.nonfinite + jnp.sum(~finite).astype(jnp.int32))
+  return CEMState(new_mean, new_std), record, sums[0, -1] / config.elites
+
+
 def optimise(config: CEMConfig, state: CEMState, cost_fn: Callable[[jax.Array, Any], jax.Array],
              key: jax.Array, cost_inputs: Any = None) -> tuple[CEMState, CEMInfo]:
-  """Runs the CEM iterations.
+  """Runs the CEM iterations: a ``lax.scan`` of ask (``sample_from_uniform``), cost, ``tell``.
 
   Args:
     config: static settings.
@@ -291,44 +345,16 @@ def optimise(config: CEMConfig, state: CEMState, cost_fn: Callable[[jax.Array, A
   uniforms = jax.random.uniform(
       key_sample, (config.iterations, config.population, config.horizon, config.action_dim))
 
-  def iteration(carry, inputs):
-    state, best_cost, best_actions, nonfinite = carry
+  def iteration(carry, inputs):  # ask, cost, tell
+    state, record = carry
     uniform, cost_input = inputs
     actions = sample_from_uniform(config, state, uniform)
-    costs = cost_fn(actions, cost_input)
-    finite = jnp.isfinite(costs)
-    costs = jnp.where(finite, costs, jnp.inf)
-    is_elite, is_best = select(costs, config.elites)
-    # Everything the refit and the record need in one reduction over the population (one kernel
-    # on a GPU, not one for each sum, the argmin and the best sequence's gather): the elites'
-    # sums of d and d² about the sampling mean (so E[d²] - E[d]² does not cancel: the samples lie
-    # within a few std of it) and of their costs, and the best sequence and its cost (a sum
-    # with one weight 1). Non-elite costs are zeroed first: 0 x inf would be NaN.
-    pop, cells = config.population, config.horizon * config.action_dim
-    offset = (actions - state.mean).reshape(pop, cells)
-    columns = jnp.concatenate([offset, offset ** 2, actions.reshape(pop, cells),
-                               jnp.where(is_elite, costs, 0.0)[:, None]], axis=1)
-    weights = jnp.stack([is_elite, is_best]).astype(columns.dtype)  # (2, population)
-    sums = jnp.sum(weights[:, :, None] * columns[None], axis=1)  # (2, 3 cells + 1)
-    shift = sums[0, :cells].reshape(state.mean.shape) / config.elites
-    elite_mean = state.mean + shift
-    elite_var = jnp.maximum(sums[0, cells:2 * cells].reshape(state.mean.shape) / config.elites
-                            - shift ** 2, 0.0)
-    new_mean = config.alpha * state.mean + (1 - config.alpha) * elite_mean
-    new_mean = jnp.where(mask, values, jnp.clip(new_mean, lower, upper))  # exact under rounding
-    new_var = config.alpha * state.std ** 2 + (1 - config.alpha) * elite_var
-    new_std = jnp.where(mask, 0.0, jnp.sqrt(new_var))
-    cheapest_cost = sums[1, -1]
-    better = cheapest_cost < best_cost
-    carry = (CEMState(new_mean, new_std), jnp.where(better, cheapest_cost, best_cost),
-             jnp.where(better, sums[1, 2 * cells:3 * cells].reshape(state.mean.shape),
-                       best_actions),
-             nonfinite + jnp.sum(~finite).astype(jnp.int32))
-    return carry, sums[0, -1] / config.elites
+    state, record, elite_cost = tell(config, state, actions, cost_fn(actions, cost_input), record)
+    return (state, record), elite_cost
 
-  carry = (state, jnp.asarray(jnp.inf, jnp.float32), state.mean, jnp.zeros((), jnp.int32))
-  (state, best_cost, best_actions, nonfinite), elite_costs = jax.lax.scan(
-      iteration, carry, (uniforms, jax.random.split(key_cost, config.iterations)
-                         if cost_inputs is None else cost_inputs),
+  (state, (best_cost, best_actions, nonfinite)), elite_costs = jax.lax.scan(
+      iteration, (state, start_record(state)),
+      (uniforms, jax.random.split(key_cost, config.iterations)
+       if cost_inputs is None else cost_inputs),
       unroll=config.unroll_loops)
   return state, CEMInfo(nonfinite, best_cost, best_actions, elite_costs[-1], state.std)

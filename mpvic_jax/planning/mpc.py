@@ -425,26 +425,3 @@ class MPVICPlanner:
     if devices is not None:
       plan_all = sharding.map_batch(plan_all, devices, (False, True, True, True, True, False, True))
     return plan_all(model_params, plan_state, obs, force, target, cost_params, keys)
-
-  def closed_loop(self, model_params, plant_step, obs, forces, targets, cost_params, key):
-    """Runs the MPC against a plant for T steps (one ``lax.scan``).
-
-    Args:
-      plant_step: ``plant_step(obs, stiffness, force, target) -> next_obs`` (e.g.
-        ``analytic.ideal_impedance_step``).
-      obs: (6,) initial state; forces, targets: (T, 3) per step (the planner sees the current one).
-    Returns:
-      dict of (T, ...) arrays: obs (state at each step), stiffness, nonfinite_costs.
-    """
-    def step(carry, inputs):
-      obs, plan_state = carry
-      force, target, k = inputs
-      stiffness, plan_state, info = self.plan(model_params, plan_state, obs, force, target,
-                                              cost_params, k)
-      next_obs = plant_step(obs, stiffness, force, target)
-      return (next_obs, plan_state), {"obs": obs, "stiffness": stiffness,
-                                      "nonfinite_costs": info.nonfinite_costs}
-
-    keys = jax.random.split(key, forces.shape[0])
-    _, out = jax.lax.scan(step, (obs, self.init()), (forces, targets, keys))
-    return out

@@ -28,6 +28,21 @@ def planner():
                           mpc.PlannerConfig(particles=5))
 
 
+def closed_loop(planner, plant_step, obs, forces, targets, cost_params, key):
+  """The planner against a plant ``plant_step(obs, stiffness, force, target) -> next_obs`` for T
+  steps (one ``lax.scan``; obs (6,), forces and targets (T, 3), the planner seeing the current
+  one). Returns dict of (T, ...) arrays: obs (state at each step), stiffness, nonfinite_costs."""
+  def step(carry, inputs):
+    obs, plan_state = carry
+    force, target, k = inputs
+    stiffness, plan_state, info = planner.plan(None, plan_state, obs, force, target, cost_params, k)
+    return (plant_step(obs, stiffness, force, target), plan_state), {
+        "obs": obs, "stiffness": stiffness, "nonfinite_costs": info.nonfinite_costs}
+
+  keys = jax.random.split(key, forces.shape[0])
+  return jax.lax.scan(step, (obs, planner.init()), (forces, targets, keys))[1]
+
+
 @pytest.fixture(scope="module")
 def closed_loops(planner):
   """Closed loops for (force along x, alpha_r, initial x offset): one compile for all."""
@@ -39,7 +54,7 @@ def closed_loops(planner):
 
   def one(obs, forces, alpha_r):
     params = mpc.TrackingCostParams(alpha_r=alpha_r)
-    return planner.closed_loop(None, analytic.ideal_impedance_step, obs, forces,
+    return closed_loop(planner, analytic.ideal_impedance_step, obs, forces,
                                jnp.zeros((T, 3)), params, jax.random.PRNGKey(0))
 
   out = jax.jit(jax.vmap(one))(obs, forces, alpha_r)
@@ -64,7 +79,7 @@ def test_capped_sampler_settles_closer_to_k_min_at_rest_and_still_reacts(closed_
                             mpc.PlannerConfig(cem=cem.CEMConfig.simulation(bound_handling="cap"),
                                               particles=5))
   force = jnp.zeros((T, 3)).at[T // 2:, 0].set(10.0)
-  run = jax.jit(lambda key: capped.closed_loop(None, analytic.ideal_impedance_step, jnp.zeros(6),
+  run = jax.jit(lambda key: closed_loop(capped, analytic.ideal_impedance_step, jnp.zeros(6),
                                                force, jnp.zeros((T, 3)),
                                                mpc.TrackingCostParams(), key))(
       jax.random.PRNGKey(0))
