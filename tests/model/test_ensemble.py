@@ -124,6 +124,28 @@ def test_bf16_prediction_matches_float32_within_bfloat16_rounding(fitted):
   np.testing.assert_allclose(var16, var, rtol=0.1)
 
 
+def test_the_accelerator_layout_builds_on_the_cpu_with_the_same_predictions(fitted):
+  """``platform='gpu'`` builds the accelerator's layer structure (one matmul for both output
+  heads, split after; bf16 hidden activations) on any backend: a CPU test of the GPU program's
+  numbers. At 'highest' it predicts what the CPU layout predicts; at 'bf16' its hidden layers
+  hand bfloat16 on, where the CPU layout keeps float32, within bf16 rounding."""
+  ensemble, state, _ = fitted
+  x = model_inputs(*sample_inputs(8, 200))
+  gpu = ProbabilisticEnsemble(dataclasses.replace(ensemble.config, platform="gpu"))
+  for a, b in zip(ensemble.predict(state, x), gpu.predict(state, x)):
+    np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-7)
+  lowered = jax.jit(gpu.predict).lower(state, x).as_text()
+  cpu_lowered = jax.jit(ensemble.predict).lower(state, x).as_text()
+  assert lowered.count("dot_general") < cpu_lowered.count("dot_general")  # heads in one matmul
+  bf16 = {p: ProbabilisticEnsemble(dataclasses.replace(ensemble.config, matmul_precision="bf16",
+                                                       platform=p)) for p in ("cpu", "gpu")}
+  gpu_text = jax.jit(bf16["gpu"].predict).lower(state, x).as_text()
+  assert "bf16" in gpu_text.split("dot_general", 2)[1][:400]  # a hidden layer's bf16 output
+  (m_cpu, _), (m_gpu, _) = bf16["cpu"].predict(state, x), bf16["gpu"].predict(state, x)
+  error = np.abs(np.asarray(m_gpu) - np.asarray(m_cpu)).max(axis=(0, 1))
+  assert np.all(error < 0.25 * NOISE_STD), error / NOISE_STD
+
+
 def _float64_forward(params, xn):
   """The raw last-layer output of EnsembleMLP in float64 numpy (an independent forward pass)."""
   h = np.asarray(xn, np.float64)
