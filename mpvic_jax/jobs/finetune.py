@@ -12,8 +12,8 @@ Run directory (``rundir``): ``config.json`` (the prior's ``explore`` / ``env`` s
 ``load_model`` and ``python -m mpvic_jax.evaluate`` read the result like any run, and this job's
 ``finetune`` settings), ``checkpoints/`` (model, buffer and key after every round), ``model/``
 (the final model), ``metrics.csv`` (per round: transitions, holdout MSE, epochs, deadline misses,
-plan latency median / p99), ``transitions.npz``, ``plan_ms.npy`` (every plan's latency) and
-``summary.json``. A resume continues after the last complete round with the same settings.
+plan latency median / p99), ``transitions.npz``, ``plan_ms.npy`` (every plan's latency) with its histogram
+``latency.png``, and ``summary.json``. A resume continues after the last complete round with the same settings.
 """
 
 from __future__ import annotations
@@ -32,6 +32,7 @@ from mpvic_jax.data import rundir
 from mpvic_jax.data.checkpoint import Checkpointer
 from mpvic_jax.franka import runtime
 from mpvic_jax.franka.arm import FrankaArm
+from mpvic_jax.jobs import plots
 from mpvic_jax.planning import mpc
 from mpvic_jax.planning.presets import cem_config_for
 from mpvic_jax.sim.env import Transition
@@ -173,6 +174,7 @@ def finetune(arm: FrankaArm, prior: pathlib.Path, config: FinetuneConfig, out: p
   rundir.write_csv(out / "metrics.csv", rows)
   rundir.save_npz(out / "transitions.npz", buffer_lib.as_numpy(state["buffer"]))
   np.save(out / "plan_ms.npy", np.asarray(plan_ms))
+  plots.plot_latency(plan_ms, loop.period, sum(r["misses"] for r in rows), out / "latency.png")
   rundir.save_model(out, config.rounds - 1, state["model"],
                     {"explore": meta["explore"], "env": meta["env"]})
   summary = {"prior": str(prior), "transitions": int(state["buffer"].size),

@@ -108,3 +108,18 @@ def plot_returns(returns, methods, task_names, path: pathlib.Path) -> None:
   fig.tight_layout()
   fig.savefig(path, dpi=110)
   plt.close(fig)
+
+
+def plot_latency(plan_ms, period_s: float, misses: int, path: pathlib.Path) -> None:
+  """Histogram of the robot loop's plan latencies (ms) with the period (the deadline) marked."""
+  plt = _pyplot()
+  fig, ax = plt.subplots(figsize=(6, 3.5))
+  ax.hist(np.asarray(plan_ms), bins=50)
+  ax.axvline(1e3 * period_s, color="k", ls="--", label=f"deadline {1e3 * period_s:.0f} ms")
+  ax.set_xlabel("plan latency (ms, wall clock)")
+  ax.set_ylabel("plans")
+  ax.set_title(f"{len(plan_ms)} plans, {misses} missed deadlines")
+  ax.legend()
+  fig.tight_layout()
+  fig.savefig(path, dpi=100)
+  plt.close(fig)

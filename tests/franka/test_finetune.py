@@ -34,6 +34,8 @@ def finetuned(tiny_run, tmp_path_factory):
 def test_rounds_of_robot_steps_and_fits(finetuned, tiny_run):
   rows = rundir.read_csv(finetuned / "metrics.csv")
   assert [r["round"] for r in rows] == [0, 1]
+  assert len(np.load(finetuned / "plan_ms.npy")) == 20 - sum(r["misses"] for r in rows)
+  assert (finetuned / "latency.png").stat().st_size > 5_000
   data = np.load(finetuned / "transitions.npz")
   assert 15 <= len(data["obs"]) == rows[-1]["transitions"] <= 20  # late steps dropped
   assert np.abs(data["force"]).max() <= 20.0 and np.abs(data["force"]).max() > 1.0  # excitation
