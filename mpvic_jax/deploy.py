@@ -63,7 +63,7 @@ def main(argv=None) -> int:
     arm_config = ArmConfig(address=args.sim_host if sim else args.robot,
                            stiffness_max=args.stiffness_max,
                            force_source="standin" if sim else "robot")
-    finetune.load_prior(pathlib.Path(args.prior), config)
+    prior = finetune.load_prior(pathlib.Path(args.prior), config)
     resume = finetune.check_out(out, {"finetune": dataclasses.asdict(config),
                                       "prior": str(pathlib.Path(args.prior))}, args.resume)
   except (FileNotFoundError, ValueError, CheckpointError) as err:
@@ -81,7 +81,8 @@ def main(argv=None) -> int:
     except ConnectionError as err:
       return flags.fail(err)
     try:
-      summary = finetune.finetune(arm, pathlib.Path(args.prior), config, out, resume)
+      summary = finetune.finetune(arm, pathlib.Path(args.prior), config, out, resume,
+                                  loaded=prior)
     except Exception as err:  # a robot fault: franky's controller has stopped the arm
       print(f"error: the robot stopped ({type(err).__name__}: {err}); every finished round is "
             f"saved in {out}; after `robot.recover_from_errors()` (or the robot's unlock) "

@@ -123,11 +123,12 @@ def _chooser(config: FinetuneConfig, ensemble, env_config, key: jax.Array):
 
 
 def finetune(arm: FrankaArm, prior: pathlib.Path, config: FinetuneConfig, out: pathlib.Path,
-             resume: bool = False, log=print) -> dict:
+             resume: bool = False, log=print, loaded=None) -> dict:
   """Runs (or resumes) the fine-tuning into ``out`` on the connected ``arm``; returns the
-  summary. A control exception of the robot stops the round (franky's controller stops the
-  arm); what was checkpointed stays, and the error propagates."""
-  ensemble, model, meta = load_prior(prior, config)
+  summary. ``loaded``: ``load_prior(prior, config)``'s result where the caller has it already
+  (else it is loaded here). A control exception of the robot stops the round (franky's
+  controller stops the arm); what was checkpointed stays, and the error propagates."""
+  ensemble, model, meta = load_prior(prior, config) if loaded is None else loaded
   env_config = meta["env_config"]
   settings = {"explore": meta["explore"], "env": meta["env"],
               "finetune": dataclasses.asdict(config), "prior": str(prior),
