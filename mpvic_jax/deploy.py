@@ -1,12 +1,15 @@
 """``python -m mpvic_jax.deploy``: deep MPVIC on a Franka, or on the stand-in robot.
 
   python -m mpvic_jax.deploy finetune --robot sim --prior runs/explore --steps 10000 --out runs/ft
+  python -m mpvic_jax.deploy run --robot sim --model runs/ft --task a d e
 
-``finetune`` fine-tunes a simulation prior on the robot (``jobs.finetune``; ``--robot sim``
-starts the stand-in robot, franky-sim behind the libfranka protocol, with its random
-excitation; ``--robot HOST`` drives the Franka at HOST through franky, the force its own wrist
-estimate). Bad input is an error before the robot moves; a robot fault stops the arm (franky's
-controller), keeps what was saved and says how to resume.
+``finetune`` fine-tunes a simulation prior on the robot (``jobs.finetune``); ``run`` runs the
+tasks on it with a model, never retrained (``jobs.robot_tasks``: Fig. 6-style PNG, CSV, MP4 and
+a JSON summary per variant). ``--robot sim`` starts the stand-in robot (franky-sim behind the
+libfranka protocol, with the task's force, tray or drawer); ``--robot HOST`` drives the Franka at
+HOST through franky, the force its own wrist estimate. Bad input is an error before the robot
+moves (exit 2); a robot fault or the force limit stops the arm compliantly, keeps what was saved
+and says how to go on (exit 3).
 """
 
 from __future__ import annotations
@@ -21,12 +24,26 @@ import mpvic_jax  # noqa: F401  (XLA flags before JAX starts)
 
 from mpvic_jax import flags
 from mpvic_jax.compilation_cache import enable_compilation_cache
+from mpvic_jax.data import rundir
 from mpvic_jax.data.checkpoint import CheckpointError
 from mpvic_jax.franka import standin
 from mpvic_jax.franka.arm import ArmConfig, FrankaArm
-from mpvic_jax.jobs import finetune
+from mpvic_jax.jobs import finetune, robot_tasks
 
 SIM_HOST = "127.0.0.2"
+
+
+def _add_robot(p) -> None:
+  p.add_argument("--robot", required=True,
+                 help="'sim' (start the stand-in robot) or the robot's address")
+  p.add_argument("--rate", type=float, default=finetune.FinetuneConfig.rate,
+                 help="Hz of the robot's clock (the model's transition rate)")
+  p.add_argument("--stiffness-max", type=float, default=ArmConfig.stiffness_max,
+                 help="N/m per axis, at most the robot's 3000")
+  p.add_argument("--force-limit", type=float, default=ArmConfig.force_limit,
+                 help="N: a larger wrist force stops the arm")
+  p.add_argument("--sim-host", default=SIM_HOST, help="loopback address of the stand-in robot")
+  p.add_argument("--out", help="run directory")
 
 
 def parse_args(argv):
@@ -34,61 +51,125 @@ def parse_args(argv):
   commands = p.add_subparsers(dest="command", required=True)
   ft = commands.add_parser("finetune", help="fine-tune a simulation prior on the robot")
   defaults = finetune.FinetuneConfig()
-  ft.add_argument("--robot", required=True,
-                  help="'sim' (start the stand-in robot) or the robot's address")
+  _add_robot(ft)
   ft.add_argument("--prior", required=True, help="run directory of `python -m mpvic_jax.explore`")
   ft.add_argument("--steps", type=int, default=defaults.steps, help="robot transitions")
   ft.add_argument("--round-steps", type=int, default=defaults.round_steps,
                   help="robot steps between fits")
-  ft.add_argument("--rate", type=float, default=defaults.rate,
-                  help="Hz of the robot's clock (the prior's transition rate)")
   ft.add_argument("--exploration", default=defaults.exploration, choices=finetune.EXPLORATIONS)
-  ft.add_argument("--stiffness-max", type=float, default=ArmConfig.stiffness_max,
-                  help="N/m per axis, at most the robot's 3000")
   ft.add_argument("--seed", type=int, default=defaults.seed, help="the one seed")
-  ft.add_argument("--sim-host", default=SIM_HOST, help="loopback address of the stand-in robot")
-  ft.add_argument("--out", required=True, help="run directory")
   ft.add_argument("--resume", action="store_true", help="continue the run in --out")
-  return p.parse_args(sys.argv[1:] if argv is None else argv)
+  run = commands.add_parser("run", help="run deep MPVIC's tasks on the robot")
+  run_defaults = robot_tasks.RobotTaskConfig()
+  _add_robot(run)
+  flags.add_model(run)
+  run.add_argument("--task", nargs="+", default=list(robot_tasks.ROBOT_TASKS),
+                   help=f"tasks, of {tuple(robot_tasks.ROBOT_TASKS)}")
+  run.add_argument("--trials", type=int, default=run_defaults.trials, help="episodes per variant")
+  run.add_argument("--duration", type=float, default=run_defaults.duration,
+                   help="episode length, s")
+  run.add_argument("--cem-preset", default=run_defaults.cem_preset,
+                   choices=("real_robot", "simulation"), help="the planner's CEM settings")
+  run.add_argument("--seed", type=int, default=run_defaults.seed, help="the one seed")
+  args = p.parse_args(sys.argv[1:] if argv is None else argv)
+  if args.out is None:
+    if args.command == "finetune":
+      p.error("finetune needs --out")
+    args.out = str(pathlib.Path(args.model) / "robot")
+  return args
+
+
+@contextlib.contextmanager
+def _connected(args, scenario: standin.Scenario, scene: str = "none"):
+  """The arm of ``--robot`` (with ``sim``, the stand-in started for it) and the stand-in's
+  handle (None on a real arm). Raises ``ConnectionError`` for an unreachable robot."""
+  sim, arm_config = args.robot == "sim", _arm_config(args)
+  with contextlib.ExitStack() as stack:
+    reader, robot = None, None
+    if sim:
+      reader = standin.ForceReader()
+      stack.callback(reader.close)
+      robot = stack.enter_context(standin.running(arm_config.address, scenario, reader.address,
+                                                  scene=scene))
+    yield FrankaArm(arm_config, force_reader=reader), robot
+
+
+def _arm_config(args) -> ArmConfig:
+  """The ``ArmConfig`` of the flags (validated: ValueError names a field)."""
+  sim = args.robot == "sim"
+  return ArmConfig(address=args.sim_host if sim else args.robot, stiffness_max=args.stiffness_max,
+                   force_limit=args.force_limit, force_source="standin" if sim else "robot")
+
+
+def _stopped(err: Exception, out: pathlib.Path, how: str) -> int:
+  print(f"error: the robot stopped ({type(err).__name__}: {err}); what was finished is saved "
+        f"in {out}; after `robot.recover_from_errors()` (or the robot's unlock) {how}",
+        file=sys.stderr)
+  return 3
 
 
 def main(argv=None) -> int:
   args = parse_args(argv)
   enable_compilation_cache()
-  sim = args.robot == "sim"
+  return _finetune(args) if args.command == "finetune" else _run(args)
+
+
+def _finetune(args) -> int:
   out = pathlib.Path(args.out)
   try:  # everything that can be checked before the robot moves
     config = finetune.FinetuneConfig(steps=args.steps, round_steps=args.round_steps,
                                      rate=args.rate, exploration=args.exploration, seed=args.seed)
-    arm_config = ArmConfig(address=args.sim_host if sim else args.robot,
-                           stiffness_max=args.stiffness_max,
-                           force_source="standin" if sim else "robot")
+    _arm_config(args)
     prior = finetune.load_prior(pathlib.Path(args.prior), config)
     resume = finetune.check_out(out, {"finetune": dataclasses.asdict(config),
                                       "prior": str(pathlib.Path(args.prior))}, args.resume)
   except (FileNotFoundError, ValueError, CheckpointError) as err:
     return flags.fail(err)
-  with contextlib.ExitStack() as stack:
-    reader = None
-    if sim:
-      reader = standin.ForceReader()
-      stack.callback(reader.close)
-      stack.enter_context(standin.running(arm_config.address, standin.Scenario(
-          "excitation", force=(20.0, 20.0, 20.0), hold=1.0 / config.rate, seed=config.seed),
-          reader.address))
+  excitation = standin.Scenario("excitation", force=(20.0, 20.0, 20.0), hold=1.0 / config.rate,
+                                seed=config.seed)
+  try:
+    with _connected(args, excitation) as (arm, _):
+      try:
+        summary = finetune.finetune(arm, pathlib.Path(args.prior), config, out, resume,
+                                    loaded=prior)
+      except Exception as err:  # a robot fault: franky's controller has stopped the arm
+        return _stopped(err, out, "continue with the same command and --resume")
+  except ConnectionError as err:
+    return flags.fail(err)
+  print(json.dumps(summary))
+  return 0
+
+
+def _run(args) -> int:
+  out, model_dir = pathlib.Path(args.out), pathlib.Path(args.model)
+  try:  # everything that can be checked before the robot moves
+    config = robot_tasks.RobotTaskConfig(trials=args.trials, duration=args.duration,
+                                         cem_preset=args.cem_preset, seed=args.seed)
+    _arm_config(args)
+    loaded = rundir.load_model(model_dir)
+    for task in args.task:
+      robot_tasks.task_config(task, loaded[2]["env_config"], config, args.rate)
+  except (FileNotFoundError, ValueError, CheckpointError) as err:
+    return flags.fail(err)
+  summary = {"model": str(model_dir), "robot": args.robot, "rate": args.rate,
+             "config": dataclasses.asdict(config), "tasks": {}}
+  for task in args.task:
     try:
-      arm = FrankaArm(arm_config, force_reader=reader)
+      with _connected(args, standin.Scenario(), robot_tasks.check_task(task)) as (arm, robot):
+        try:
+          summary["tasks"][task] = robot_tasks.run_task(arm, robot, model_dir, task, config,
+                                                        args.rate, out, loaded=loaded)
+        except Exception as err:  # a robot fault or the force limit: the arm has stopped
+          rundir.write_json(out / "summary.json", summary)
+          rest = args.task[args.task.index(task):]
+          return _stopped(err, out, f"run the tasks left with --task {' '.join(rest)}")
     except ConnectionError as err:
       return flags.fail(err)
-    try:
-      summary = finetune.finetune(arm, pathlib.Path(args.prior), config, out, resume,
-                                  loaded=prior)
-    except Exception as err:  # a robot fault: franky's controller has stopped the arm
-      print(f"error: the robot stopped ({type(err).__name__}: {err}); every finished round is "
-            f"saved in {out}; after `robot.recover_from_errors()` (or the robot's unlock) "
-            f"continue with the same command and --resume", file=sys.stderr)
-      return 3
-  print(json.dumps(summary))
+    rundir.write_json(out / "summary.json", summary)
+  print(json.dumps({task: {name: {k: v for k, v in result.items() if k.startswith("check")
+                                  or k in ("return_mean", "misses")}
+                           for name, result in variants.items() if isinstance(result, dict)}
+                    for task, variants in summary["tasks"].items()}))
   return 0
 
 

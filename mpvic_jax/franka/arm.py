@@ -8,14 +8,18 @@ at connection (m) and its velocity (m/s), and the wrist force (N: the robot's ow
 ``franky.CartesianImpedanceTracker`` (its 1 kHz loop is C++; Python only sets its gains and
 target) and ``ImpedanceSession.apply(stiffness, target)`` changes both with the safety limits
 of ``ArmConfig``: stiffness clipped to [stiffness_min, stiffness_max] and rate-limited, the target
-clipped to a box around home. Pace a model-rate loop with ``wait_until`` on the robot's clock:
-on a slow host the stand-in runs slower than the wall clock.
+clipped to a box around home, the joints kept off their limits by franky's own soft joint-limit
+torques (the limits the robot reports in its URDF); ``check_force`` stops the arm compliantly and
+raises ``ForceLimitError`` when the wrist force exceeds ``force_limit``. Pace a model-rate loop
+with ``wait_until`` on the robot's clock: the stand-in's runs at its own pace, not the wall
+clock's.
 """
 
 from __future__ import annotations
 
 import contextlib
 import dataclasses
+import re
 import time
 from typing import NamedTuple
 
@@ -43,6 +47,9 @@ class ArmConfig:
       (the stand-in's readings, ``standin.ForceReader``).
     realtime: require a real-time kernel (franky's ``RealtimeConfig.Enforce``); off for
       franky-sim and machines without one.
+    force_limit: N, a wrist force of larger norm stops the motion (``ForceLimitError``).
+    joint_limit_margin: rad, franky's tracker pushes a joint back once it is this close to its
+      limit (``joint_limit_activation_distance``); 0: off.
   """
   address: str
   stiffness_min: float = 0.0
@@ -52,6 +59,8 @@ class ArmConfig:
   workspace: float = 0.15
   force_source: str = "robot"
   realtime: bool = False
+  force_limit: float = 60.0
+  joint_limit_margin: float = 0.1
 
   def __post_init__(self):
     if not isinstance(self.address, str) or not self.address:
@@ -63,17 +72,38 @@ class ArmConfig:
     require_float("rotational_stiffness", self.rotational_stiffness, 0.0, 300.0,
                   low_open=True, unit=" (N m/rad)")
     require_float("workspace", self.workspace, 0.0, 0.5, low_open=True, unit=" (m)")
+    require_float("force_limit", self.force_limit, 0.0, 200.0, low_open=True, unit=" (N)")
+    require_float("joint_limit_margin", self.joint_limit_margin, 0.0, 0.5, unit=" (rad)")
     if self.force_source not in FORCE_SOURCES:
       raise ValueError(f"force_source={self.force_source!r} must be one of {FORCE_SOURCES}")
 
 
 class Reading(NamedTuple):
   """The arm as the model sees it: ``time`` s (the robot's clock), ``position`` (3,) m of the TCP
-  relative to home, ``velocity`` (3,) m/s, ``force`` (3,) N acting on the hand."""
+  relative to home, ``velocity`` (3,) m/s, ``force`` (3,) N acting on the hand, ``measure``
+  the stand-in scene's measure (the drawer's opening, m; NaN on a robot)."""
   time: float
   position: np.ndarray
   velocity: np.ndarray
   force: np.ndarray
+  measure: float = float("nan")
+
+
+class ForceLimitError(RuntimeError):
+  """The wrist force exceeded ``ArmConfig.force_limit``; the arm was stopped compliantly."""
+
+
+def joint_limits(urdf: str) -> tuple[np.ndarray, np.ndarray] | None:
+  """(lower, upper) (7,) rad of the arm's revolute joints 1-7 in the robot's URDF, or None."""
+  found = {}
+  for name, attrs in re.findall(r'<joint\s+name="[^"]*?joint(\d)"\s+type="revolute".*?<limit'
+                                r'([^>]*)>', urdf, re.S):
+    lower, upper = re.search(r'lower="([^"]+)"', attrs), re.search(r'upper="([^"]+)"', attrs)
+    if lower and upper:
+      found[int(name)] = (float(lower.group(1)), float(upper.group(1)))
+  if sorted(found) != list(range(1, 8)):
+    return None
+  return tuple(np.asarray([found[i][j] for i in range(1, 8)]) for j in (0, 1))
 
 
 class FrankaArm:
@@ -96,6 +126,11 @@ class FrankaArm:
                             f"robot (or `python -m mpvic_jax.franka.standin`) is up") from err
     self.home = np.asarray(pose.translation, float).reshape(3)
     self.orientation = np.asarray(pose.quaternion, float).reshape(4)
+    self.home_joints = np.asarray(self.robot.current_joint_positions, float).reshape(7)
+    self.joint_limits = joint_limits(self.robot.model_urdf)
+    if self.joint_limits is None and config.joint_limit_margin > 0:
+      raise ConnectionError(f"the robot at {config.address!r} reports no joint limits in its "
+                            f"URDF; set joint_limit_margin=0 to run without franky's soft limits")
 
   def time(self) -> float:
     """The robot's clock, s."""
@@ -106,11 +141,19 @@ class FrankaArm:
     pose = np.asarray(state.O_T_EE.translation, float).reshape(3)
     velocity = np.asarray(self.robot.current_cartesian_state.velocity.end_effector_twist.linear,
                           float).reshape(3)
+    measure = float("nan")
     if self.config.force_source == "standin":
-      force = self._force_reader.latest()[1]
+      force, measure = self._force_reader.latest()[1], self._force_reader.measure
     else:  # the robot's estimate of the force the environment exerts on it
       force = np.asarray(state.O_F_ext_hat_K, float).reshape(6)[:3]
-    return Reading(float(state.time.to_sec()), pose - self.home, velocity, np.asarray(force))
+    return Reading(float(state.time.to_sec()), pose - self.home, velocity, np.asarray(force),
+                   measure)
+
+  def go_home(self, speed: float = 0.1) -> None:
+    """Moves the joints back to where they were at connection (franky's ``JointMotion`` at
+    ``speed`` of the robot's dynamics limits); no impedance session may be open."""
+    self.robot.relative_dynamics_factor = speed
+    self.robot.move(self._franky.JointMotion(self.home_joints))
 
   def wait_until(self, t: float, timeout: float = 60.0) -> float:
     """Blocks until the robot's clock reaches ``t`` s; returns the clock then. Raises
@@ -140,9 +183,15 @@ class ImpedanceSession:
   def __init__(self, arm: FrankaArm, stiffness):
     self.arm, c = arm, arm.config
     self.stiffness = np.clip(np.asarray(stiffness, float), c.stiffness_min, c.stiffness_max)
+    self.target = np.zeros(3)
     self._time = arm.time()
+    limits = {}
+    if c.joint_limit_margin > 0:
+      limits = {"lower_joint_limits": arm.joint_limits[0],
+                "upper_joint_limits": arm.joint_limits[1],
+                "joint_limit_activation_distance": c.joint_limit_margin}
     self.tracker = arm._franky.CartesianImpedanceTracker(
-        arm.robot, gains=self._gains(self.stiffness))
+        arm.robot, gains=self._gains(self.stiffness), **limits)
 
   def _gains(self, stiffness: np.ndarray):
     rot = self.arm.config.rotational_stiffness
@@ -150,7 +199,7 @@ class ImpedanceSession:
 
   def apply(self, stiffness, target) -> np.ndarray:
     """Sets stiffness (3,) N/m and target (3,) m relative to home, within the limits; returns
-    the stiffness applied."""
+    the stiffness applied (the target set is ``self.target``)."""
     c, now = self.arm.config, self.arm.time()
     wanted = np.asarray(stiffness, float)
     if not np.all(np.isfinite(wanted)):
@@ -162,8 +211,29 @@ class ImpedanceSession:
     franky = self.arm._franky
     self.tracker.set_gains(gains=self._gains(applied))
     self.tracker.set_target(franky.Affine(self.arm.home + target, self.arm.orientation))
-    self.stiffness, self._time = applied, now
+    self.stiffness, self.target, self._time = applied, target, now
     return applied
+
+  def check_force(self, reading: Reading) -> None:
+    """Raises ``ForceLimitError`` after ``soften`` if ``reading``'s force is over the limit."""
+    norm, limit = float(np.linalg.norm(reading.force)), self.arm.config.force_limit
+    if not np.isfinite(norm) or norm > limit:
+      self.soften(reading)
+      raise ForceLimitError(f"the wrist force reached {norm:.1f} N at robot time "
+                            f"{reading.time:.2f} s, over force_limit={limit:g} N; the arm was "
+                            f"stopped compliantly (stiffness {self.arm.config.stiffness_min:g} "
+                            f"N/m at the pose it was pushed to)")
+
+  def soften(self, reading: Reading) -> None:
+    """Stops the motion compliantly: the target where the arm is, the stiffness at its minimum
+    (no rate limit on the way down), then the tracker stops."""
+    c, franky = self.arm.config, self.arm._franky
+    with contextlib.suppress(Exception):  # stopped by a reflex already: nothing to soften
+      self.tracker.set_target(franky.Affine(self.arm.home + reading.position,
+                                            self.arm.orientation))
+      self.tracker.set_gains(gains=self._gains(np.full(3, c.stiffness_min)))
+      self.arm.wait_until(reading.time + 0.3, timeout=2.0)  # franky's gains_time_constant 0.1 s
+    self.close()
 
   def close(self) -> None:
     with contextlib.suppress(Exception):  # already stopped by a reflex: nothing to stop

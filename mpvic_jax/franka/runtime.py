@@ -11,7 +11,8 @@ runs, later steps plan nothing and count as misses too. So the readings stay on 
 schedule whatever the planner does, and the transitions ``(s, K, f, s_r) -> s'`` between them
 are of the model's period; they come in the simulation's ``Transition`` layout, so the data
 layer's buffer, datasets and checkpoints take them as they take simulated ones. A step read
-more than half a period late (a stalled host) is marked invalid.
+more than half a period late (a stalled host) is marked invalid. A wrist force over the arm's
+``force_limit`` stops the arm compliantly and raises ``arm.ForceLimitError``.
 """
 
 from __future__ import annotations
@@ -23,8 +24,11 @@ from typing import Callable
 
 import numpy as np
 
+import jax
+
 from mpvic_jax._checks import require_float, require_positive_int
 from mpvic_jax.franka.arm import FrankaArm, ImpedanceSession, Reading
+from mpvic_jax.planning import mpc
 
 Choose = Callable[[int, Reading], np.ndarray]  # (step, reading) -> stiffness (3,) N/m
 
@@ -59,15 +63,49 @@ def check_model_period(env_dt: float, rate: float) -> None:
                      f"--rate {1.0 / env_dt:g}")
 
 
+class PlanChooser:
+  """A ``Choose`` of deep MPVIC: ``chooser(k, reading)`` is the planner's stiffness (3,) N/m
+  from the reading (s, f) and the target ``target(k)`` (3,) m, warm-started from the last plan,
+  with the key ``fold_in(key, k)``, weighted by ``cost_params`` (traced: change the attribute
+  between episodes without a compile). The plan is compiled on construction (a first call,
+  which also runs the target's array ops once), before the arm moves; ``reset(key)`` starts a
+  new episode."""
+
+  def __init__(self, planner: mpc.MPVICPlanner, model_state, cost_params,
+               target: Callable[[int], np.ndarray], key: jax.Array):
+    self.planner, self.model_state, self.cost_params, self.target = (planner, model_state,
+                                                                     cost_params, target)
+    self._plan = jax.jit(planner.plan)
+    self.reset(key)
+    zeros = np.zeros(3)
+    self(0, Reading(0.0, zeros, zeros, zeros))  # compiles the plan (and the target's ops)
+    self.reset(key)
+
+  def reset(self, key: jax.Array) -> None:
+    self._state, self._key = self.planner.init(), key
+
+  def __call__(self, k: int, reading: Reading) -> np.ndarray:
+    obs = np.concatenate([reading.position, reading.velocity]).astype(np.float32)
+    stiffness, self._state, _ = self._plan(self.model_state, self._state, obs,
+                                           np.asarray(reading.force, np.float32),
+                                           np.asarray(self.target(k), np.float32),
+                                           self.cost_params, jax.random.fold_in(self._key, k))
+    return np.asarray(stiffness)  # waits for the plan
+
+
 def run_loop(arm: FrankaArm, session: ImpedanceSession, choose: Choose,
-             target: Callable[[int], np.ndarray], config: LoopConfig):
-  """Runs the loop (see the module doc). Returns (transitions: dict of (steps, ...) arrays with
-  the ``Transition`` fields obs, stiffness, force, target, next_obs, valid, and ``time`` s of
-  each step's start; stats: deadline ``misses``, ``plan_ms`` (wall clock of every plan that
-  finished, on time or not), ``late_steps``)."""
+             target: Callable[[int], np.ndarray], config: LoopConfig,
+             on_start: Callable[[float], None] = lambda t0: None):
+  """Runs the loop (see the module doc); ``on_start(t0)`` is called with the robot time of step
+  0 before its reading (an episode's schedule starts there). Returns (transitions: dict of
+  (steps, ...) arrays with the ``Transition`` fields obs, stiffness, force, target, next_obs,
+  valid, and ``time`` s of each step's start, ``next_force`` (3,) N read at its end, ``measure``
+  (the reading's scene measure at its end); stats: deadline ``misses``, ``plan_ms`` (wall clock
+  of every plan that finished, on time or not), ``nonfinite_plans`` (plans with a non-finite
+  stiffness: the last one kept), ``late_steps``)."""
   period = config.period
   readings, stiffness, targets, valid, plan_ms = [], [], [], [], []
-  misses = 0
+  misses = nonfinite = 0
 
   def timed(k, reading):
     clock = time.perf_counter()
@@ -77,10 +115,12 @@ def run_loop(arm: FrankaArm, session: ImpedanceSession, choose: Choose,
 
   with concurrent.futures.ThreadPoolExecutor(max_workers=1) as planner:
     pending, start = None, arm.time()
+    on_start(start)
     for k in range(config.steps):
       due = start + k * period
       arm.wait_until(due)
       reading = arm.reading()
+      session.check_force(reading)
       wanted = session.stiffness
       if pending is None or pending.done():
         pending = planner.submit(timed, k, reading)
@@ -88,13 +128,14 @@ def run_loop(arm: FrankaArm, session: ImpedanceSession, choose: Choose,
           time.sleep(0.0002)
         if pending.done():
           wanted, pending = pending.result(), None
+          nonfinite += int(not np.all(np.isfinite(wanted)))
         else:
           misses += 1  # late: discarded when it finishes
       else:
         misses += 1  # the planner still runs a late plan
       goal = np.asarray(target(k), float)
       stiffness.append(session.apply(wanted, goal))
-      targets.append(np.clip(goal, -arm.config.workspace, arm.config.workspace))
+      targets.append(session.target)
       readings.append(reading)
       valid.append(reading.time - due < 0.5 * period)
     arm.wait_until(start + config.steps * period)
@@ -104,6 +145,9 @@ def run_loop(arm: FrankaArm, session: ImpedanceSession, choose: Choose,
   transitions = {"obs": states[:-1], "next_obs": states[1:], "stiffness": np.stack(stiffness),
                  "force": np.stack([r.force for r in readings[:-1]]),
                  "target": np.stack(targets), "time": times[:-1],
-                 "valid": np.asarray(valid) & (np.diff(times) < 1.5 * period)}
+                 "valid": np.asarray(valid) & (np.diff(times) < 1.5 * period),
+                 "next_force": np.stack([r.force for r in readings[1:]]),
+                 "measure": np.asarray([r.measure for r in readings[1:]])}
   return transitions, {"misses": misses, "plan_ms": np.asarray(plan_ms),
+                       "nonfinite_plans": nonfinite,
                        "late_steps": int(np.sum(~np.asarray(valid)))}

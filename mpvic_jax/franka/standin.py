@@ -1,21 +1,28 @@
 """The stand-in robot: franky-sim's MuJoCo FR3 behind the libfranka protocol, plus the external
-force a scenario applies to its hand and a wrist-force reading of it.
+force of a scenario on its hand, the objects of a task's scene, and a wrist-force reading.
 
 franky-sim serves its arm over the robot's own network protocol at 1 kHz, so franky (and any
 libfranka client) drives it as it drives a real Franka; its state's ``O_F_ext_hat_K`` is always
-zero, where a real Franka reports its sensed wrist force. This process therefore also applies the
+zero, where a real Franka reports its sensed wrist force. This process therefore applies the
 scenario's force to the hand (``data.xfrc_applied`` of ``robot0_hand``, world frame, N: what a
-person pushing does on the real arm) and sends it back, with the robot's time, as the
-wrist-force reading: one UDP datagram per 1 ms tick to ``report`` on the loopback address
-(``ForceReader`` receives it).
+person pushing does on the real arm), adds the scene's objects (``scenes``: task d's tray and
+boxes, task e's drawer) and sends back, with the robot's time, the wrist-force reading (the
+applied force plus the objects' contact force on the hand, the latter low-passed with a 20 ms
+time constant as a force sensor's filter would) and the scene's measure (the drawer's opening,
+m): one UDP datagram per 1 ms tick to ``report`` on the loopback address (``ForceReader``).
+Times are the robot's clock (``state.time`` of franky).
 
   python -m mpvic_jax.franka.standin --host 127.0.0.2 --scenario excitation --seed 0
 
 Scenarios (``SCENARIOS``): ``none``; ``constant`` (``--force FX FY FZ``); ``excitation`` (a new
 uniform force in [-f, f]^3 N every ``--hold`` s, the fine-tuning phase's random pushes);
-``sinusoid`` (task a's 10 N sine at 0.2 Hz with ±5 N uniform noise per axis, from 1 s). It runs
-in a process of its own (the robot is another machine: its 1 kHz loop must not share an
-interpreter with JAX compiles) and stops on SIGTERM / SIGINT.
+``sinusoid`` (task a's 10 N sine at 0.2 Hz plus uniform noise in ±5 N per axis, drawn anew every
+``--hold`` s, from ``start`` s). A client starts an episode (``Standin.episode``: UDP to the
+control port the process prints) with a scenario whose clock starts at a given robot time, box
+drops at given times and offsets from the TCP, and optionally a recording of the scene's joint
+positions (for a video); the scene's objects are reset then. It runs in a process of its own (the
+robot is another machine: its 1 kHz loop must not share an interpreter with JAX compiles) and
+stops on SIGTERM / SIGINT.
 """
 
 from __future__ import annotations
@@ -23,18 +30,24 @@ from __future__ import annotations
 import argparse
 import contextlib
 import dataclasses
+import json
 import math
+import pathlib
 import signal
 import socket
 import struct
 import subprocess
 import sys
+import threading
 
 import numpy as np
 
+from mpvic_jax.franka import scenes
+
 SCENARIOS = ("none", "constant", "excitation", "sinusoid")
-HAND_BODY = "robot0_hand"
-READING = struct.Struct("<4d")  # robot time s, fx, fy, fz N
+READING = struct.Struct("<5d")  # robot time s, fx, fy, fz N, the scene's measure
+CONTACT_FILTER_S = 0.02  # s, the contact force's low-pass time constant
+RECORD_FPS = 10.0  # the recording's frames per s (the model's steps at 10 Hz)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -45,7 +58,7 @@ class Scenario:
   Attributes:
     kind: one of ``SCENARIOS``.
     force: N, the constant force (``constant``) or the excitation's bound per axis.
-    hold: s, how long each excitation force is held.
+    hold: s, how long each excitation force (and each sinusoid noise draw) is held.
     amplitude, frequency, noise, start: the sinusoid's N, Hz, N and s.
     seed: the excitation's and the noise's seed.
   """
@@ -63,27 +76,54 @@ class Scenario:
       raise ValueError(f"scenario={self.kind!r} must be one of {SCENARIOS}")
     if len(self.force) != 3 or not all(math.isfinite(f) for f in self.force):
       raise ValueError(f"force={self.force} must be three finite numbers, N")
-    if not (math.isfinite(self.hold) and self.hold > 0):
-      raise ValueError(f"hold={self.hold} must be a finite number > 0 (seconds)")
+    for name in ("hold", "amplitude", "frequency", "noise", "start"):
+      value = getattr(self, name)
+      if not (math.isfinite(value) and value >= 0 and (value > 0 or name != "hold")):
+        raise ValueError(f"{name}={value} must be a finite number "
+                         f"{'> 0' if name == 'hold' else '>= 0'}")
 
-  def force_at(self, t: float) -> np.ndarray:
-    """(3,) N at robot time ``t`` s (deterministic in t and the seed)."""
+  def draw(self, t: float) -> np.ndarray:
+    """(3,) the uniform draw in [-1, 1] of the hold period holding robot time ``t`` s
+    (deterministic in the period and the seed)."""
+    rng = np.random.default_rng([self.seed, int(math.floor(t / self.hold))])
+    return rng.uniform(-1.0, 1.0, 3)
+
+  def force_at(self, t: float, draw: np.ndarray | None = None) -> np.ndarray:
+    """(3,) N at robot time ``t`` s; ``draw``: ``self.draw(t)`` where the caller has it."""
     if self.kind == "constant":
       return np.asarray(self.force, float)
+    if self.kind in ("excitation", "sinusoid"):
+      draw = self.draw(t) if draw is None else draw
     if self.kind == "excitation":
-      rng = np.random.default_rng([self.seed, int(t / self.hold)])
-      return rng.uniform(-1.0, 1.0, 3) * np.abs(np.asarray(self.force, float))
-    if self.kind == "sinusoid" and t >= self.start:
-      rng = np.random.default_rng([self.seed, int(round(t * 1000))])
+      return draw * np.abs(np.asarray(self.force, float))
+    if self.kind == "sinusoid" and t >= self.start - 1e-9:
       wave = self.amplitude * math.sin(2 * math.pi * self.frequency * (t - self.start))
-      return wave + rng.uniform(-self.noise, self.noise, 3)
+      return wave + self.noise * draw
     return np.zeros(3)
 
 
+class _Forces:
+  """A scenario's force from robot time ``origin`` until ``until``, its random draw made once
+  per hold period (not at every tick of the 1 kHz loop)."""
+
+  def __init__(self, scenario: Scenario, origin: float = 0.0, until: float = math.inf):
+    self.scenario, self.origin, self.until = scenario, origin, until
+    self._period, self._draw = None, None
+
+  def at(self, t: float) -> np.ndarray:
+    s, local = self.scenario, t - self.origin
+    if t >= self.until:
+      return np.zeros(3)
+    period = math.floor(local / s.hold)
+    if period != self._period:
+      self._period, self._draw = period, s.draw(local)
+    return s.force_at(local, self._draw)
+
+
 def serve(host: str, scenario: Scenario, report: tuple[str, int] | None = None,
-          realtime: bool | float = False, ready=lambda: None) -> None:
+          realtime: bool | float = False, scene: str = "none", ready=lambda port: None) -> None:
   """Runs the stand-in robot at ``host`` until SIGTERM / SIGINT (see the module doc);
-  ``ready()`` is called once clients can connect."""
+  ``ready(control_port)`` is called once clients can connect."""
   import franky_sim  # pylint: disable=import-outside-toplevel
   from franky_sim.mujoco_simulator import MujocoSimulator  # pylint: disable=import-outside-toplevel
 
@@ -91,30 +131,95 @@ def serve(host: str, scenario: Scenario, report: tuple[str, int] | None = None,
   for sig in (signal.SIGTERM, signal.SIGINT):
     signal.signal(sig, lambda *_: stop.append(True))
   sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM) if report else None
+  control = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+  control.bind((host, 0))
+  control.setblocking(False)
+  forces, drops, record = _Forces(scenario), [], None
   with MujocoSimulator(enable_visualization=False) as sim:
     sim.add_robot()
+    scenes.add(sim, scene)
     with franky_sim.SimulationServer(sim, hostname_candidates=[host]) as server:
-      hand = sim.model.body(HAND_BODY).id
-      ready()
+      model, data = sim.model, sim.data
+      objects = scenes.SceneObjects(model, scene)
+      objects.reset(data)
+      hand = model.body(scenes.HAND_BODY).id
+      contact, blend = np.zeros(3), 1.0 - math.exp(-model.opt.timestep / CONTACT_FILTER_S)
+      # The robot's clock (franky's ``state.time``): the state messages sent, one per 1 ms tick
+      # from the first client's connection on (franky-sim 1.0.4 counts them in this field).
+      link = server.robot_servers[0]
+      ready(control.getsockname()[1])
       while not stop:
-        t = float(sim.data.time)
-        force = scenario.force_at(t)
-        sim.data.xfrc_applied[hand, :3] = force
+        t = 1e-3 * link._FrankaServer__message_id  # pylint: disable=protected-access
+        with contextlib.suppress(BlockingIOError):
+          message = json.loads(control.recv(65536))
+          _save(record)
+          objects.reset(data)
+          given = message["scenario"]
+          origin, until = message["origin"], message["origin"] + message["duration"]
+          forces = _Forces(Scenario(**{**given, "force": tuple(given["force"])}), origin, until)
+          drops = sorted((origin + at, box, offset)
+                         for box, (at, offset) in enumerate(message["drops"]) if at < until)
+          record = ({"path": message["record"], "until": until, "next": t, "frames": []}
+                    if message["record"] else None)
+        while drops and t >= drops[0][0]:
+          _, box, offset = drops.pop(0)
+          objects.drop(data, box, offset)
+        force = forces.at(t)
+        data.xfrc_applied[hand, :3] = force
         server.run_once(realtime)
+        contact += blend * (objects.hand_contact_force(data) - contact)
+        if record is not None and t >= record["next"]:
+          record["frames"].append(data.qpos.copy())
+          record["next"] += 1.0 / RECORD_FPS
+          if t >= record["until"]:
+            record = _save(record)
         if sock is not None:
-          sock.sendto(READING.pack(t, *force), report)
+          sock.sendto(READING.pack(t, *(force + contact), objects.measure(data)), report)
+  _save(record)
   if sock is not None:
     sock.close()
+  control.close()
+
+
+def _save(record: dict | None) -> None:
+  """Writes a recording's qpos frames (frames, nq) to its path (``.npy``)."""
+  if record is not None and record["frames"]:
+    path = pathlib.Path(record["path"])
+    np.save(path.with_suffix(".tmp.npy"), np.stack(record["frames"]))
+    path.with_suffix(".tmp.npy").replace(path)  # whole or not at all
+
+
+@dataclasses.dataclass
+class Standin:
+  """A running stand-in robot (``running``): its process and its control address."""
+  proc: subprocess.Popen
+  control: tuple[str, int]
+
+  def episode(self, scenario: Scenario, origin: float, duration: float, drops=(),
+              record=None) -> None:
+    """An episode of ``duration`` s from robot time ``origin`` s: the scene reset, then
+    ``scenario``'s force on its own clock from ``origin`` (none after the episode), box i set
+    down at ``drops[i] = (t s after origin, (dx, dy, dz) m from the TCP)``, and with ``record``
+    (a ``.npy`` path) the scene's qpos at ``RECORD_FPS`` written there at the episode's end."""
+    message = {"scenario": dataclasses.asdict(scenario), "origin": float(origin),
+               "duration": float(duration),
+               "drops": [[float(at), [float(v) for v in offset]] for at, offset in drops],
+               "record": str(record) if record else None}
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+      sock.sendto(json.dumps(message).encode(), self.control)
 
 
 @contextlib.contextmanager
-def running(host: str, scenario: Scenario = Scenario(), report: tuple[str, int] | None = None):
-  """The stand-in robot at ``host`` in a process of its own while the block runs (yields the
-  process); ``report``: where its wrist-force readings go (``ForceReader.address``). Raises
-  ``RuntimeError`` with the process's output if it does not start."""
+def running(host: str, scenario: Scenario = Scenario(), report: tuple[str, int] | None = None,
+            scene: str = "none"):
+  """The stand-in robot at ``host`` in a process of its own while the block runs (yields its
+  ``Standin``); ``report``: where its wrist-force readings go (``ForceReader.address``);
+  ``scene``: ``scenes.SCENES``. Raises ``RuntimeError`` with the process's output if it does not
+  start."""
+  scenes.check_scene(scene)
   args = [sys.executable, "-m", "mpvic_jax.franka.standin", "--host", host, "--scenario",
           scenario.kind, "--force", *map(str, scenario.force), "--hold", str(scenario.hold),
-          "--seed", str(scenario.seed)]
+          "--seed", str(scenario.seed), "--scene", scene]
   if report is not None:
     args += ["--report", f"{report[0]}:{report[1]}"]
   proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
@@ -123,7 +228,7 @@ def running(host: str, scenario: Scenario = Scenario(), report: tuple[str, int] 
     proc.kill()
     raise RuntimeError(f"the stand-in robot at {host} did not start: {line}{proc.stdout.read()}")
   try:
-    yield proc
+    yield Standin(proc, (host, int(line.rsplit("control port", 1)[1].strip(" )\n"))))
   finally:
     proc.terminate()
     proc.wait(timeout=30)
@@ -131,29 +236,39 @@ def running(host: str, scenario: Scenario = Scenario(), report: tuple[str, int] 
 
 class ForceReader:
   """The stand-in's wrist-force readings, received on ``(host, port)`` (port 0: any free one,
-  ``address`` tells which). ``latest()`` drains what arrived and returns the newest reading."""
+  ``address`` tells which) by a thread of its own, so none is lost to a full socket buffer
+  while the caller waits. ``latest()`` is the newest reading; ``measure`` its scene measure."""
 
   def __init__(self, host: str = "127.0.0.1", port: int = 0):
     self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     self._sock.bind((host, port))
-    self._sock.setblocking(False)
+    self._sock.settimeout(0.05)
     self._last = (0.0, np.zeros(3))
+    self.measure = 0.0
+    self._open = True
+    self._thread = threading.Thread(target=self._receive, daemon=True)
+    self._thread.start()
 
   @property
   def address(self) -> tuple[str, int]:
     return self._sock.getsockname()
 
-  def latest(self) -> tuple[float, np.ndarray]:
-    """(robot time s, force (3,) N) of the newest reading (zeros before the first)."""
-    while True:
+  def _receive(self) -> None:
+    while self._open:
       try:
         data = self._sock.recv(READING.size)
-      except BlockingIOError:
-        return self._last
-      t, *force = READING.unpack(data)
-      self._last = (t, np.asarray(force))
+      except (socket.timeout, OSError):
+        continue
+      t, *force, measure = READING.unpack(data)
+      self._last, self.measure = (t, np.asarray(force)), measure
+
+  def latest(self) -> tuple[float, np.ndarray]:
+    """(robot time s, force (3,) N) of the newest reading (zeros before the first)."""
+    return self._last
 
   def close(self) -> None:
+    self._open = False
+    self._thread.join(timeout=1.0)
     self._sock.close()
 
 
@@ -166,6 +281,8 @@ def main(argv=None) -> int:
                  help="N: constant force, or the excitation's bound per axis")
   p.add_argument("--hold", type=float, default=0.2, help="s each excitation force is held")
   p.add_argument("--seed", type=int, default=0)
+  p.add_argument("--scene", default="none", choices=scenes.SCENES,
+                 help="objects beside the arm: task d's tray, task e's drawer")
   p.add_argument("--report", default=None,
                  help="HOST:PORT to send the wrist-force readings to (UDP)")
   p.add_argument("--realtime", action="store_true",
@@ -181,8 +298,9 @@ def main(argv=None) -> int:
   except ValueError as err:
     print(f"error: {err}", file=sys.stderr)
     return 2
-  serve(args.host, scenario, report, realtime=args.realtime,
-        ready=lambda: print(f"stand-in robot ready at {args.host}", flush=True))
+  serve(args.host, scenario, report, realtime=args.realtime, scene=args.scene,
+        ready=lambda port: print(f"stand-in robot ready at {args.host} (control port {port})",
+                                 flush=True))
   return 0
 
 

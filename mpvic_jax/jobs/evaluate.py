@@ -200,10 +200,7 @@ def evaluate(model_dir: pathlib.Path, task_names: list[str], config: EvaluateCon
       home = np.asarray(robot.home_qpos)[None]
       render.write_mp4_or_warn(robot.mj_model, np.concatenate([home, out["qpos"][:, 0]]),
                                out_dir / f"{name}.mp4")
-  if "a_high" in summary["variants"] and "a_low" in summary["variants"]:
-    summary["check_high_compliance_deviates_more"] = bool(
-        summary["variants"]["a_high"]["deviation_mean_m"]
-        > summary["variants"]["a_low"]["deviation_mean_m"])
+  summary.update(report.variant_checks(summary["variants"]))
   if sharding.is_primary():
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=2))
   return summary

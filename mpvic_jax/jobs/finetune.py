@@ -100,26 +100,16 @@ def check_out(out: pathlib.Path, settings: dict, resume: bool) -> bool:
   return held
 
 
-def _chooser(config: FinetuneConfig, ensemble, env_config, key: jax.Array):
-  """``choose(k, reading, model) -> stiffness`` of the round's exploration (see the module doc)."""
+def _chooser(config: FinetuneConfig, ensemble, env_config, model, key: jax.Array):
+  """``choose(k, reading) -> stiffness`` of the round's exploration (see the module doc)."""
   lo, hi = env_config.stiffness_min, env_config.stiffness_max
   if config.exploration == "random":
     rng = np.random.default_rng(np.asarray(key).ravel().tolist())
-    return lambda k, reading, model: rng.uniform(lo, hi, 3)
+    return lambda k, reading: rng.uniform(lo, hi, 3)
   planner = mpc.MPVICPlanner(ensemble, mpc.exploration_cost, mpc.PlannerConfig(
       cem=cem_config_for("real_robot", env_config), propagation="mean", apply="best"))
-  plan = jax.jit(planner.plan)
-  state = {"plan": planner.init()}
-  zeros = np.zeros(3, np.float32)
-
-  def choose(k, reading, model):
-    cost = mpc.ExplorationCostParams(output_scale=model.normaliser.target_std ** 2)
-    obs = np.concatenate([reading.position, reading.velocity]).astype(np.float32)
-    stiffness, state["plan"], _ = plan(model, state["plan"], obs, reading.force.astype(np.float32),
-                                       zeros, cost, jax.random.fold_in(key, k))
-    return np.asarray(stiffness)
-
-  return choose
+  cost = mpc.ExplorationCostParams(output_scale=model.normaliser.target_std ** 2)
+  return runtime.PlanChooser(planner, model, cost, lambda k: np.zeros(3), key)
 
 
 def finetune(arm: FrankaArm, prior: pathlib.Path, config: FinetuneConfig, out: pathlib.Path,
@@ -145,32 +135,32 @@ def finetune(arm: FrankaArm, prior: pathlib.Path, config: FinetuneConfig, out: p
     log(f"resuming {out} after round {len(rows)} ({int(state['buffer'].size)} transitions)")
   append = jax.jit(buffer_lib.append)
   loop = runtime.LoopConfig(rate=config.rate, steps=config.round_steps)
-  for round_ in range(len(rows), config.rounds):
-    round_key = jax.random.fold_in(state["key"], round_)
-    choose = _chooser(config, ensemble, env_config, round_key)
-    model_now = state["model"].for_inference()
-    with arm.impedance(np.full(3, 0.5 * (env_config.stiffness_min + env_config.stiffness_max))) \
-        as session:
-      out_round, stats = runtime.run_loop(arm, session,
-                                          lambda k, reading: choose(k, reading, model_now),
-                                          lambda k: np.zeros(3), loop)
-    transitions = Transition(**{f: np.asarray(out_round[f], np.float32) for f in buffer_lib.FIELDS},
-                             valid=out_round["valid"],
-                             saturation=np.zeros(loop.steps, np.float32))
-    state["buffer"] = append(state["buffer"], transitions)
-    state["model"], fit = ensemble.fit(state["model"], buffer_lib.to_dataset(state["buffer"]),
-                                       jax.random.fold_in(round_key, 1), capacity=config.steps)
-    ms = stats["plan_ms"]
-    plan_ms += [float(v) for v in ms]
-    rows.append({"round": round_, "transitions": int(state["buffer"].size),
-                 "invalid": int(np.sum(~out_round["valid"])), "epochs": fit["epochs"],
-                 "holdout_mse_norm": float(np.mean(fit["holdout_mse"])),
-                 "misses": stats["misses"], "plan_median_ms": float(np.median(ms)) if len(ms) else None,
-                 "plan_p99_ms": float(np.percentile(ms, 99)) if len(ms) else None,
-                 "robot_time_s": float(out_round["time"][-1])})
-    ckpt.save(round_, state, {"rows": rows, "plan_ms": plan_ms})
-    log(f"round {round_ + 1}/{config.rounds}: {rows[-1]['transitions']} transitions, holdout "
-        f"MSE {rows[-1]['holdout_mse_norm']:.3g} (normalised), {stats['misses']} missed plans")
+  # One impedance session for all rounds: the arm holds its last stiffness while the model
+  # fits (on a real arm, as the person keeps pushing).
+  k_mid = 0.5 * (env_config.stiffness_min + env_config.stiffness_max)
+  with arm.impedance(np.full(3, k_mid)) as session:
+    for round_ in range(len(rows), config.rounds):
+      round_key = jax.random.fold_in(state["key"], round_)
+      choose = _chooser(config, ensemble, env_config, state["model"].for_inference(), round_key)
+      out_round, stats = runtime.run_loop(arm, session, choose, lambda k: np.zeros(3), loop)
+      transitions = Transition(**{f: np.asarray(out_round[f], np.float32)
+                                  for f in buffer_lib.FIELDS}, valid=out_round["valid"],
+                               saturation=np.zeros(loop.steps, np.float32))
+      state["buffer"] = append(state["buffer"], transitions)
+      state["model"], fit = ensemble.fit(state["model"], buffer_lib.to_dataset(state["buffer"]),
+                                         jax.random.fold_in(round_key, 1), capacity=config.steps)
+      ms = stats["plan_ms"]
+      plan_ms += [float(v) for v in ms]
+      rows.append({"round": round_, "transitions": int(state["buffer"].size),
+                   "invalid": int(np.sum(~out_round["valid"])), "epochs": fit["epochs"],
+                   "holdout_mse_norm": float(np.mean(fit["holdout_mse"])),
+                   "misses": stats["misses"],
+                   "plan_median_ms": float(np.median(ms)) if len(ms) else None,
+                   "plan_p99_ms": float(np.percentile(ms, 99)) if len(ms) else None,
+                   "robot_time_s": float(out_round["time"][-1])})
+      ckpt.save(round_, state, {"rows": rows, "plan_ms": plan_ms})
+      log(f"round {round_ + 1}/{config.rounds}: {rows[-1]['transitions']} transitions, holdout "
+          f"MSE {rows[-1]['holdout_mse_norm']:.3g} (normalised), {stats['misses']} missed plans")
   ckpt.close()
   rundir.write_csv(out / "metrics.csv", rows)
   rundir.save_npz(out / "transitions.npz", buffer_lib.as_numpy(state["buffer"]))

@@ -64,6 +64,15 @@ def summarise(out: dict[str, np.ndarray], task_config: tasks.TaskConfig) -> dict
   return summary
 
 
+def variant_checks(variants: dict[str, dict]) -> dict:
+  """The claims that compare variants of one task (``summarise``'s dicts by name): with a_high
+  and a_low, that α_R = 0.1 deviates more than 0.01."""
+  if "a_high" in variants and "a_low" in variants:
+    return {"check_high_compliance_deviates_more": bool(
+        variants["a_high"]["deviation_mean_m"] > variants["a_low"]["deviation_mean_m"])}
+  return {}
+
+
 def _push_summary(out: dict[str, np.ndarray], task_config: tasks.TaskConfig,
                   stiffness: np.ndarray) -> dict:
   """Tasks that move an object (c, e): the success measure at the end, and K along the push axes while the target

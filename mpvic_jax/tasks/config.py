@@ -204,6 +204,20 @@ class TaskConfig:
       return self.work_scale
     return self.spec.work_scale
 
+  def target_at(self, t) -> jnp.ndarray:
+    """(3,) m relative to home, the target at ``t`` s after the episode's start: home, or with
+    the spec's ``goal`` the minimum-jerk path 10τ³ - 15τ⁴ + 6τ⁵ there, τ = (t - rest_s) /
+    target_ramp_s clipped to [0, 1] (a step at rest_s when the ramp is 0)."""
+    if self.spec.goal is None:
+      return jnp.zeros(3)
+    t = t - self.rest_s
+    if self.target_ramp_s > 0:
+      tau = jnp.clip(t / self.target_ramp_s, 0.0, 1.0)
+      progress = tau ** 3 * (10.0 - 15.0 * tau + 6.0 * tau ** 2)
+    else:
+      progress = (t >= -1e-6).astype(jnp.float32)
+    return progress * jnp.asarray(self.spec.goal, jnp.float32)
+
   def cost_params(self) -> mpc.TrackingCostParams:
     return mpc.TrackingCostParams(alpha_r=jnp.float32(self.alpha_r),
                                   q_linear=jnp.float32(self.q_linear),

@@ -137,19 +137,9 @@ class TaskEnv(Env):
     return jnp.zeros(3)
 
   def target(self, info: dict) -> jax.Array:
-    """(3,) m relative to home, the VIC target during step ``info['t']``: home, or with the
-    spec's ``goal`` the minimum-jerk path 10τ³ - 15τ⁴ + 6τ⁵ there, τ = (t - rest_s) /
-    target_ramp_s clipped to [0, 1] (a step at rest_s when the ramp is 0)."""
-    c = self.config
-    if self.spec.goal is None:
-      return jnp.zeros(3)
-    t = info["t"] * self.robot.config.env_dt - c.rest_s
-    if c.target_ramp_s > 0:
-      tau = jnp.clip(t / c.target_ramp_s, 0.0, 1.0)
-      progress = tau ** 3 * (10.0 - 15.0 * tau + 6.0 * tau ** 2)
-    else:
-      progress = (t >= -1e-6).astype(jnp.float32)
-    return progress * jnp.asarray(self.spec.goal, jnp.float32)
+    """(3,) m relative to home, the VIC target during step ``info['t']``
+    (``TaskConfig.target_at``)."""
+    return self.config.target_at(info["t"] * self.robot.config.env_dt)
 
   def _after_step(self, robot_state: EnvState, info: dict) -> EnvState:
     """The robot state after step ``info['t']``'s physics, changed by the task's schedule."""

@@ -11,7 +11,7 @@ pytest.importorskip("franky")
 pytest.importorskip("franky_sim")
 
 from mpvic_jax.franka import runtime, standin  # noqa: E402
-from mpvic_jax.franka.arm import ArmConfig, FrankaArm  # noqa: E402
+from mpvic_jax.franka.arm import ArmConfig, FrankaArm, ForceLimitError  # noqa: E402
 
 HOST = "127.0.0.61"
 FORCE = (0.0, 0.0, -10.0)  # N on the hand, downward
@@ -115,3 +115,46 @@ def test_model_period_must_match_the_loop():
     runtime.check_model_period(0.1, 5.0)
   with pytest.raises(ValueError, match="rate"):
     runtime.LoopConfig(rate=0.0)
+
+
+def test_joint_limits_are_the_robots_own(robot):
+  """franky's soft joint limits get the limits the robot reports (its URDF): the FR3 datasheet's."""
+  lower, upper = robot.joint_limits
+  np.testing.assert_allclose(lower, [-2.9007, -1.8361, -2.9007, -3.0770, -2.8763, 0.4398, -3.0508])
+  np.testing.assert_allclose(upper, [2.9007, 1.8361, 2.9007, -0.1169, 2.8763, 4.6216, 3.0508])
+  np.testing.assert_allclose(robot.home_joints, [0.0, 0.0, 0.0, -1.57, 0.0, 1.57, 0.785], atol=0.02)
+
+
+def test_a_force_over_the_limit_stops_the_arm_compliantly(robot):
+  """The 10 N on the hand is over a 5 N limit: the loop stops at its first reading, the
+  tracker is stopped with the stiffness at its minimum, and the error says what happened."""
+  arm, default = robot, robot.config
+  arm.config = dataclasses.replace(default, force_limit=5.0, stiffness_min=50.0)
+  try:
+    with arm.impedance([800.0] * 3) as session:
+      with pytest.raises(ForceLimitError, match=r"10.0 N .* over force_limit=5 N"):
+        runtime.run_loop(arm, session, lambda k, r: np.full(3, 800.0), lambda k: np.zeros(3),
+                         runtime.LoopConfig(rate=5.0, steps=5))
+      assert not arm.robot.is_in_control
+    arm.go_home()  # the arm takes new motions after the stop
+  finally:
+    arm.config = default
+  np.testing.assert_allclose(arm.reading().position, 0.0, atol=0.02)
+
+
+def test_scenarios_are_deterministic_and_hold_their_draws():
+  """Task a's sinusoid: zero before its start, then the 0.2 Hz sine plus noise within ±noise
+  that changes only between hold periods; the excitation stays within its bound."""
+  s = standin.Scenario("sinusoid", hold=0.2, start=1.0, seed=3)
+  assert (s.force_at(0.99) == 0).all()
+  t = np.arange(1.0, 11.0, 0.001)
+  forces = np.stack([s.force_at(v) for v in t])
+  wave = 10.0 * np.sin(2 * np.pi * 0.2 * (t - 1.0))
+  noise = forces - wave[:, None]
+  assert np.abs(noise).max() <= 5.0 and np.abs(noise.mean(axis=0)).max() < 0.6
+  periods = np.floor(t / 0.2).astype(int)
+  assert len(np.unique(noise.round(9), axis=0)) == len(np.unique(periods))  # one draw per period
+  np.testing.assert_array_equal(forces[123], s.force_at(t[123]))
+  e = standin.Scenario("excitation", force=(20.0, 5.0, 1.0), hold=0.5)
+  draws = np.stack([e.force_at(v) for v in np.arange(0, 50, 0.5)])
+  assert (np.abs(draws) <= [20.0, 5.0, 1.0]).all() and np.abs(draws[:, 0]).max() > 15.0

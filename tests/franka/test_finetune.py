@@ -15,6 +15,7 @@ import pytest
 pytest.importorskip("franky")
 pytest.importorskip("franky_sim")
 
+from flag_args import replaced  # noqa: E402
 from mpvic_jax import deploy  # noqa: E402
 from mpvic_jax.data import rundir  # noqa: E402
 from mpvic_jax.franka import runtime  # noqa: E402
@@ -56,10 +57,12 @@ def test_resume_after_a_kill_loses_and_repeats_nothing(tiny_run, tmp_path):
   deadline = time.monotonic() + 240
   while not (out / "checkpoints" / "0").exists() and time.monotonic() < deadline:
     time.sleep(0.2)
-  time.sleep(1.0)  # into round 1
+  time.sleep(0.3)  # into round 1
   os.killpg(proc.pid, signal.SIGKILL)  # the job and its stand-in robot
   proc.wait()
-  assert (out / "checkpoints" / "0").exists() and not (out / "model").exists()
+  # A fast stand-in may have finished round 1 or 2 (orbax then keeps the newest two): the
+  # run was killed before its end either way.
+  assert any((out / "checkpoints").iterdir()) and not (out / "model").exists()
   assert deploy.main(RUN + ["--prior", str(tiny_run), "--steps", "30", "--sim-host", "127.0.0.93",
                             "--out", str(out), "--resume"]) == 0
   rows = rundir.read_csv(out / "metrics.csv")
@@ -99,12 +102,7 @@ def test_a_robot_fault_stops_keeps_the_saved_rounds_and_says_how_to_resume(
 ])
 def test_bad_input_is_refused_before_the_robot_moves(tiny_run, tmp_path, capsys, flags, message):
   args = RUN + ["--prior", str(tiny_run), "--steps", "20", "--out", str(tmp_path / "x")]
-  for i in range(0, len(flags), 2):
-    if flags[i] in args:
-      args[args.index(flags[i]) + 1] = flags[i + 1]
-    else:
-      args += flags[i:i + 2]
-  assert deploy.main(args) == 2
+  assert deploy.main(replaced(args, flags)) == 2
   assert message in capsys.readouterr().err
   assert not (tmp_path / "x").exists()
 

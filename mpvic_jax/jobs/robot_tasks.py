@@ -1,0 +1,207 @@
+"""Deep MPVIC's tasks on a robot: the model of a run (a fine-tuned prior, or any ``explore`` run
+at the robot's rate) plans the stiffness at every step of the robot loop
+(``franka.runtime.run_loop``), with the tasks' own costs and schedules, never retrained
+(``python -m mpvic_jax.deploy run`` is its command line).
+
+Tasks on the robot (``ROBOT_TASKS``, with the stand-in's scene for each): a, the sinusoidal
+force of ``tasks.TaskConfig`` on the hand (applied by the stand-in; on a real arm, by a person);
+d, boxes set onto a tray the hand holds; e, the hand pulls a drawer 15 cm. Each variant of a
+task (a: ``a_high`` and ``a_low``) runs ``trials`` episodes, the arm moved home before each, the
+stand-in's scene reset and its schedule started with the episode. Into ``out`` it writes per
+variant V, as ``jobs.evaluate`` does: ``V.png`` (Fig. 6 style), ``V.csv``, ``V.mp4`` (the
+stand-in's scene in trial 0), ``V_transitions.npz`` (the robot transitions, ``rundir`` layout);
+and ``latency.png``, ``plan_ms.npy`` and ``summary.json`` (per variant ``report.summarise``'s
+numbers and checks, deadline misses, plan latency).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import pathlib
+import time
+
+import jax
+import numpy as np
+
+from mpvic_jax import tasks
+from mpvic_jax._checks import require_nonnegative_int, require_positive_int
+from mpvic_jax.data import rundir
+from mpvic_jax.franka import runtime, scenes, standin
+from mpvic_jax.franka.arm import FrankaArm
+from mpvic_jax.jobs import plots, report
+from mpvic_jax.planning import mpc
+from mpvic_jax.planning.presets import check_cem_preset, tracking_planner
+from mpvic_jax.sim import render
+
+# task -> the stand-in's scene for it
+ROBOT_TASKS = {"a": "none", "d": "tray", "e": "drawer"}
+
+
+@dataclasses.dataclass(frozen=True)
+class RobotTaskConfig:
+  """How the tasks run on the robot (validated on construction).
+
+  Attributes:
+    trials: episodes per variant.
+    duration: s per episode (``tasks.TaskConfig.duration``; a whole number of the model's steps).
+    cem_preset: 'real_robot' (the paper's robot preset, 64 / 32 / 0.5 / 5 / 5) or 'simulation'.
+    seed: the one seed (plans, the force noise, the drop spots).
+  """
+  trials: int = 1
+  duration: float = 10.0
+  cem_preset: str = "real_robot"
+  seed: int = 0
+
+  def __post_init__(self):
+    require_positive_int("trials", self.trials)
+    tasks.TaskConfig(duration=self.duration)  # validates it
+    check_cem_preset(self.cem_preset)
+    require_nonnegative_int("seed", self.seed)
+
+
+def check_task(task: str) -> str:
+  """The stand-in's scene of ``task``; ``ValueError`` for a task the robot path lacks."""
+  if task not in ROBOT_TASKS:
+    raise ValueError(f"task={task!r} does not run on the robot; allowed: {tuple(ROBOT_TASKS)}")
+  return ROBOT_TASKS[task]
+
+
+def task_config(task: str, env_config, config: RobotTaskConfig, rate: float) -> tasks.TaskConfig:
+  """The task's ``TaskConfig`` at the model's period, which must be the loop's (``rate`` Hz)."""
+  check_task(task)
+  runtime.check_model_period(env_config.env_dt, rate)
+  return tasks.TaskConfig(task=task, env=env_config, duration=config.duration)
+
+
+def schedule(task_config: tasks.TaskConfig, rng: np.random.Generator, rate: float):
+  """The stand-in's side of one episode: (the force ``standin.Scenario``, the drops: (t s,
+  (dx, dy, dz) m from the TCP) per box), as the simulated task draws them."""
+  c, spec = task_config, task_config.spec
+  scenario = standin.Scenario()
+  if spec.name == "a":
+    scenario = standin.Scenario("sinusoid", hold=1.0 / rate, amplitude=c.force_amplitude,
+                                frequency=c.force_frequency, noise=c.force_noise, start=c.rest_s,
+                                seed=int(rng.integers(2 ** 31)))
+  drops = []
+  if spec.dropped_bodies:
+    lo, hi = c.drop_range
+    for i, spot in enumerate(spec.drop_spots):
+      offset = (*(np.asarray(spot) + rng.uniform(-0.01, 0.01, 2)), rng.uniform(lo, hi))
+      drops.append((c.drop_interval * (i + 1), offset))
+  return scenario, drops
+
+
+def episode_record(transitions: dict, task_config: tasks.TaskConfig,
+                   cost_params: mpc.TrackingCostParams) -> dict[str, np.ndarray]:
+  """One robot episode (``run_loop``'s transitions) as the task runner's records
+  (``tasks.rollout``: row i after step i, (steps, 1) arrays), so ``report`` and ``plots`` take it
+  as a simulated trial: the deviation and force after the step, the stiffness during it, the
+  reward -eq. (7) of the step, and the task's success measure."""
+  after = np.concatenate([transitions["next_obs"], transitions["next_force"],
+                          np.concatenate([transitions["target"][1:],
+                                          np.asarray(task_config.target_at(
+                                              len(transitions["target"])
+                                              * task_config.env.env_dt))[None]])], axis=1)
+  step = mpc.StepInfo(*(np.asarray(transitions[f], np.float32) for f in
+                        ("obs", "next_obs", "stiffness", "force", "target")), None, 0)
+  cost = mpc.tracking_cost(cost_params, step)  # (steps,): eq. (7) broadcasts over steps
+  out = {"reward": -np.asarray(cost), "obs": after,
+         "diverged": np.zeros(len(after)), "nonfinite_costs": np.zeros(len(after))}
+  for i, axis in enumerate(report.AXES):
+    out[f"dpos_{axis}"] = after[:, i] - after[:, 9 + i]
+    out[f"stiffness_{axis}"] = transitions["stiffness"][:, i]
+    out[f"force_{axis}"] = after[:, 6 + i]
+  if task_config.spec.name == "e" and np.all(np.isfinite(transitions["measure"])):
+    out["drawer_opening"] = transitions["measure"]
+  return {k: np.asarray(v)[:, None] for k, v in out.items()}
+
+
+def run_task(arm: FrankaArm, robot: standin.Standin | None, model_dir: pathlib.Path, task: str,
+             config: RobotTaskConfig, rate: float, out: pathlib.Path, loaded=None,
+             log=functools.partial(print, flush=True)) -> dict:
+  """Runs every variant of ``task`` on the connected ``arm`` (``robot``: the stand-in's handle,
+  or None on a real arm) into ``out``; returns the task's summary (its variants'). ``loaded``:
+  ``rundir.load_model(model_dir)`` where the caller has it. A control exception (a reflex, the
+  force limit) stops the arm and propagates; the variants finished are saved."""
+  ensemble, model, meta = rundir.load_model(model_dir) if loaded is None else loaded
+  base = task_config(task, meta["env_config"], config, rate)
+  model = model.for_inference()
+  planner = tracking_planner(ensemble, base.env, config.cem_preset, particles=5,
+                             fixed=base.fixed_stiffness)
+  key = jax.random.PRNGKey(config.seed)
+  clock = time.perf_counter()
+  chooser = runtime.PlanChooser(planner, model, base.cost_params(),
+                                lambda k: base.target_at(k * base.env.env_dt), key)
+  log(f"task {task}: the {config.cem_preset} plan compiled in {time.perf_counter() - clock:.1f} s")
+  out.mkdir(parents=True, exist_ok=True)
+  loop = runtime.LoopConfig(rate=rate, steps=base.steps)
+  k_mid = 0.5 * (base.env.stiffness_min + base.env.stiffness_max)
+  summary, plan_ms, misses = {}, [], 0
+  for v, (name, alpha_r) in enumerate(base.spec.variants):
+    variant = dataclasses.replace(base, alpha_r=alpha_r)
+    chooser.cost_params = variant.cost_params()
+    records, raw, stats_all = [], [], []
+    for trial in range(config.trials):
+      rng = np.random.default_rng([config.seed, v, trial])
+      arm.go_home()
+      chooser.reset(jax.random.fold_in(key, v * config.trials + trial))
+      video = out / f"{name}_qpos.npy" if robot is not None and trial == 0 else None
+      start = lambda t0: None  # noqa: E731  (a real arm: the person's or the scene's own)
+      if robot is not None:
+        scenario, drops = schedule(variant, rng, rate)
+        start = lambda t0: robot.episode(scenario, t0, variant.duration, drops,  # noqa: E731
+                                         record=video)
+      with arm.impedance(np.full(3, k_mid)) as session:
+        transitions, stats = runtime.run_loop(arm, session, chooser, chooser.target, loop,
+                                              on_start=start)
+      records.append(episode_record(transitions, variant, chooser.cost_params))
+      raw.append(transitions)
+      stats_all.append(stats)
+      log(f"{name} trial {trial + 1}/{config.trials}: return "
+          f"{records[-1]['reward'].sum():.3f}, {stats['misses']} missed plans")
+    result = _write_variant(records, raw, stats_all, variant, name, out, video)
+    summary[name] = result
+    plan_ms += [float(x) for s in stats_all for x in s["plan_ms"]]
+    misses += result["misses"]
+  summary.update(report.variant_checks(summary))
+  np.save(out / f"plan_ms_{task}.npy", np.asarray(plan_ms))
+  plots.plot_latency(plan_ms, loop.period, misses, out / f"latency_{task}.png")
+  return summary
+
+
+def _write_variant(records, raw, stats_all, variant: tasks.TaskConfig, name: str,
+                   out: pathlib.Path, video: pathlib.Path | None) -> dict:
+  """One variant's files (see the module doc) and its summary."""
+  records = {k: np.concatenate([r[k] for r in records], axis=1) for k in records[0]}
+  dt = variant.env.env_dt
+  result = report.summarise(records, variant)
+  ms = np.concatenate([s["plan_ms"] for s in stats_all])
+  result.update(alpha_r=variant.alpha_r, misses=int(sum(s["misses"] for s in stats_all)),
+                late_steps=int(sum(s["late_steps"] for s in stats_all)),
+                nonfinite_plans=int(sum(s["nonfinite_plans"] for s in stats_all)),
+                plan_median_ms=float(np.median(ms)) if len(ms) else None,
+                plan_p99_ms=float(np.percentile(ms, 99)) if len(ms) else None)
+  report.write_csv(records, dt, out / f"{name}.csv")
+  plots.plot_variant(records, dt, f"task {name} on the robot (α_R = {variant.alpha_r}), "
+                     f"{len(raw)} trials, mean ± std", out / f"{name}.png",
+                     moving_target=variant.spec.goal is not None)
+  rundir.save_npz(out / f"{name}_transitions.npz",
+                  {k: np.concatenate([r[k] for r in raw]) for k in raw[0]})
+  if video is not None:
+    _render(video, ROBOT_TASKS[variant.spec.name], out / f"{name}.mp4")
+  return result
+
+
+def _render(qpos_path: pathlib.Path, scene: str, path: pathlib.Path, timeout: float = 30.0):
+  """The stand-in's recording of an episode (its scene's qpos at ``standin.RECORD_FPS``) as an
+  MP4."""
+  deadline = time.monotonic() + timeout
+  while not qpos_path.exists() and time.monotonic() < deadline:
+    time.sleep(0.1)
+  if not qpos_path.exists():
+    print(f"{path.name} not written (the stand-in saved no recording); every other output is "
+          f"saved")
+    return
+  render.write_mp4_or_warn(scenes.build_model(scene), np.load(qpos_path), path,
+                           fps=standin.RECORD_FPS, camera=scenes.CAMERA)

@@ -1,0 +1,106 @@
+"""Deep MPVIC's tasks on the stand-in robot (``python -m mpvic_jax.deploy run --robot sim``):
+task a under the stand-in's sinusoidal force, d with boxes set onto the tray, e pulling the
+drawer; the evaluation's files per variant; the force limit stopping the arm; bad input refused
+before the robot moves."""
+
+import csv
+import json
+
+import numpy as np
+import pytest
+
+pytest.importorskip("franky")
+pytest.importorskip("franky_sim")
+
+from flag_args import replaced  # noqa: E402
+from mpvic_jax import deploy  # noqa: E402
+from mpvic_jax.franka import scenes  # noqa: E402
+
+# The tiny prior (conftest's tiny_run) is a 10 Hz model: 10 Hz episodes of 3 s.
+RUN = ["run", "--robot", "sim", "--rate", "10", "--duration", "3"]
+
+
+@pytest.fixture(scope="module")
+def ran(tiny_run, tmp_path_factory):
+  out = tmp_path_factory.mktemp("robot") / "eval"
+  assert deploy.main(RUN + ["--model", str(tiny_run), "--task", "a", "d", "e", "--sim-host",
+                            "127.0.0.96", "--out", str(out)]) == 0
+  return out, json.loads((out / "summary.json").read_text())
+
+
+def rows(path):
+  with open(path) as f:
+    return list(csv.DictReader(f))
+
+
+def test_each_variant_writes_the_evaluations_files(ran):
+  out, summary = ran
+  for name in ("a_high", "a_low", "d", "e"):
+    assert (out / f"{name}.png").stat().st_size > 10_000
+    assert (out / f"{name}.mp4").stat().st_size > 10_000
+    assert len(rows(out / f"{name}.csv")) == 30
+    assert len(np.load(out / f"{name}_transitions.npz")["obs"]) == 30
+  for task in "ade":
+    assert (out / f"latency_{task}.png").exists()
+  a = summary["tasks"]["a"]
+  assert set(a) >= {"a_high", "a_low", "check_high_compliance_deviates_more"}
+  for result in (a["a_high"], a["a_low"], summary["tasks"]["d"]["d"]):
+    assert result["trials"] == 1 and result["steps"] == 30 and result["nonfinite_plans"] == 0
+    assert np.isfinite(result["return_mean"]) and result["return_mean"] < 0
+
+
+def test_task_a_force_is_the_stand_ins_sinusoid(ran):
+  out, _ = ran
+  data = rows(out / "a_high.csv")
+  t = np.array([float(r["t"]) for r in data])
+  fz = np.array([float(r["force_z"]) for r in data])
+  # Row i holds the force read at the end of step i: zero until rest_s = 1 s, then the wave
+  # 10 sin(2π 0.2 (t - 1)) plus at most 5 N of noise.
+  assert (fz[t < 0.95] == 0).all()
+  wave = 10 * np.sin(2 * np.pi * 0.2 * (t - 1.0))
+  assert np.abs(fz - wave)[t > 1.05].max() <= 5.0 + 0.5 and np.abs(fz[t > 1.05]).max() > 5.0
+
+
+def test_task_d_box_presses_the_tray_down(ran):
+  out, summary = ran
+  data = rows(out / "d.csv")
+  t = np.array([float(r["t"]) for r in data])
+  fz = np.array([float(r["force_z"]) for r in data])
+  # The first box (0.2 kg) is set down at 2 s: its weight on the hand once it has landed.
+  assert np.abs(fz[t < 1.95]).max() < 0.1
+  assert fz[t > 2.6].mean() == pytest.approx(-9.81 * scenes.BOX_MASSES[0], rel=0.25)
+  assert len(summary["tasks"]["d"]["d"]["stiffness_z_before_drops"]) == 1
+
+
+def test_task_e_pulls_the_drawer_open(ran):
+  out, summary = ran
+  e = summary["tasks"]["e"]["e"]
+  data = np.load(out / "e_transitions.npz")
+  moved = -(data["next_obs"][-1, 0])  # m, the hand toward the robot
+  assert moved > 0.05  # the target ramps to -15 cm from 1 s to 2 s
+  # The drawer followed the fingers that hook its handle.
+  assert e["drawer_opening_mean_m"] == pytest.approx(moved, abs=0.01)
+
+
+def test_the_force_limit_stops_the_arm_and_says_how_to_go_on(tiny_run, tmp_path, capsys):
+  out = tmp_path / "x"
+  code = deploy.main(RUN + ["--model", str(tiny_run), "--task", "a", "d", "--force-limit", "3",
+                            "--sim-host", "127.0.0.97", "--out", str(out)])
+  err = capsys.readouterr().err
+  assert code == 3 and "over force_limit=3 N" in err and "--task a d" in err
+  assert json.loads((out / "summary.json").read_text())["tasks"] == {}
+
+
+@pytest.mark.parametrize("flags, message", [
+    (["--task", "b"], "task='b' does not run on the robot"),
+    (["--rate", "5"], "does not match the model's transition period"),
+    (["--trials", "0"], "trials=0"),
+    (["--duration", "2.05"], "whole number of env_dt"),
+    (["--force-limit", "-1"], "force_limit=-1.0"),
+    (["--model", "/nonexistent/run"], "does not exist"),
+])
+def test_bad_input_is_refused_before_the_robot_moves(tiny_run, tmp_path, capsys, flags, message):
+  args = RUN + ["--model", str(tiny_run), "--out", str(tmp_path / "x")]
+  assert deploy.main(replaced(args, flags)) == 2
+  assert message in capsys.readouterr().err
+  assert not (tmp_path / "x").exists()
