@@ -121,8 +121,8 @@ def _finetune(args) -> int:
                                      rate=args.rate, exploration=args.exploration, seed=args.seed)
     _arm_config(args)
     prior = finetune.load_prior(pathlib.Path(args.prior), config)
-    resume = finetune.check_out(out, {"finetune": dataclasses.asdict(config),
-                                      "prior": str(pathlib.Path(args.prior))}, args.resume)
+    resume = rundir.check_out(out, {"finetune": dataclasses.asdict(config),
+                                    "prior": str(pathlib.Path(args.prior))}, args.resume)
   except (FileNotFoundError, ValueError, CheckpointError) as err:
     return flags.fail(err)
   excitation = standin.Scenario("excitation", force=(20.0, 20.0, 20.0), hold=1.0 / config.rate,

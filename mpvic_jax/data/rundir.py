@@ -18,6 +18,7 @@ from typing import Any
 import jax
 import numpy as np
 
+from mpvic_jax._checks import changed_saved_settings, require_writable_dir
 from mpvic_jax.data.checkpoint import Checkpointer
 from mpvic_jax.model.ensemble import EnsembleConfig, ProbabilisticEnsemble
 from mpvic_jax.sim.env import EnvConfig
@@ -26,6 +27,25 @@ CONFIG_FILE = "config.json"
 MODEL_DIR = "model"  # the final model of a run: an orbax checkpoint of the EnsembleState alone
 # The fields of the job's saved settings that are the model's (``ensemble_config``).
 MODEL_FIELDS = ("num_members", "hidden_sizes", "max_epochs", "batch_size")
+
+
+def check_out(out: pathlib.Path, settings: dict, resume: bool,
+              legacy_defaults: dict | None = None) -> bool:
+  """Checks the run directory ``out`` before a job writes into it; returns whether the run there
+  is resumed. Raises ``ValueError`` if ``out`` holds a run and ``resume`` is off, holds one whose
+  ``config.json`` differs from ``settings`` (its ``legacy_defaults`` filled in:
+  ``_checks.changed_saved_settings``), or is not writable."""
+  out = pathlib.Path(out)
+  held = (out / CONFIG_FILE).exists()
+  if held and not resume:
+    raise ValueError(f"--out {out} already holds a run; choose another directory or pass --resume")
+  if held:
+    diff = changed_saved_settings(out / CONFIG_FILE, settings, legacy_defaults)
+    if diff:
+      raise ValueError(f"--resume with settings that differ from the run's config.json: "
+                       f"{diff}; pass the run's values (see config.json) as flags")
+  require_writable_dir(out, "--out")
+  return held
 
 
 def ensemble_config(settings: dict[str, Any]) -> EnsembleConfig:

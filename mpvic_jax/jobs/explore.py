@@ -44,8 +44,7 @@ import numpy as np
 from tqdm import tqdm
 
 from mpvic_jax import platform, sharding
-from mpvic_jax._checks import (changed_saved_settings, require_float, require_nonnegative_int,
-                               require_positive_int, require_writable_dir)
+from mpvic_jax._checks import require_float, require_nonnegative_int, require_positive_int
 from mpvic_jax.data import buffer as buffer_lib
 from mpvic_jax.data import rundir
 from mpvic_jax.data.checkpoint import Checkpointer
@@ -234,22 +233,10 @@ LEGACY_SETTINGS = {"explore.planning_precision": "highest", "env.platform": None
 
 def check_out(out: pathlib.Path, config: ExploreConfig, env_config: EnvConfig,
               resume: bool) -> bool:
-  """Checks the run directory ``out`` before ``run`` writes into it; returns whether the run
-  there is resumed. Raises ``ValueError`` if ``out`` holds a run and ``resume`` is off, holds
-  one with other settings, or is not writable."""
-  out = pathlib.Path(out)
-  held = (out / rundir.CONFIG_FILE).exists()
-  if held and not resume:
-    raise ValueError(f"--out {out} already holds a run; choose another directory or pass --resume")
-  if held:
-    diff = changed_saved_settings(
-        out / rundir.CONFIG_FILE, {"explore": dataclasses.asdict(config),
-                                   "env": dataclasses.asdict(env_config)}, LEGACY_SETTINGS)
-    if diff:
-      raise ValueError(f"--resume with settings that differ from the run's config.json: "
-                       f"{diff}; pass the run's values (see config.json) as flags")
-  require_writable_dir(out, "--out")
-  return held
+  """``rundir.check_out`` of the main job's settings (older runs' missing keys at their legacy
+  values): whether the run in ``out`` is resumed."""
+  return rundir.check_out(out, {"explore": dataclasses.asdict(config),
+                                "env": dataclasses.asdict(env_config)}, resume, LEGACY_SETTINGS)
 
 
 @flax.struct.dataclass

@@ -19,14 +19,14 @@ plan latency median / p99), ``transitions.npz``, ``plan_ms.npy`` (every plan's l
 from __future__ import annotations
 
 import dataclasses
+import functools
 import pathlib
 from typing import Any
 
 import jax
 import numpy as np
 
-from mpvic_jax._checks import (changed_saved_settings, require_nonnegative_int,
-                               require_positive_int, require_writable_dir)
+from mpvic_jax._checks import require_nonnegative_int, require_positive_int
 from mpvic_jax.data import buffer as buffer_lib
 from mpvic_jax.data import rundir
 from mpvic_jax.data.checkpoint import Checkpointer
@@ -85,21 +85,6 @@ def load_prior(prior: pathlib.Path, config: FinetuneConfig):
   return ensemble, model, meta
 
 
-def check_out(out: pathlib.Path, settings: dict, resume: bool) -> bool:
-  """Whether the run in ``out`` is resumed; raises ``ValueError`` if it holds one and
-  ``resume`` is off, or one with other settings, or is not writable."""
-  held = (out / rundir.CONFIG_FILE).exists()
-  if held and not resume:
-    raise ValueError(f"--out {out} already holds a run; choose another directory or pass --resume")
-  if held:
-    diff = changed_saved_settings(out / rundir.CONFIG_FILE,
-                                  {k: settings[k] for k in ("finetune", "prior")})
-    if diff:
-      raise ValueError(f"--resume with settings that differ from {out}/config.json: {diff}")
-  require_writable_dir(out, "--out")
-  return held
-
-
 def _chooser(config: FinetuneConfig, ensemble, env_config, model, key: jax.Array):
   """``choose(k, reading) -> stiffness`` of the round's exploration (see the module doc)."""
   lo, hi = env_config.stiffness_min, env_config.stiffness_max
@@ -113,7 +98,8 @@ def _chooser(config: FinetuneConfig, ensemble, env_config, model, key: jax.Array
 
 
 def finetune(arm: FrankaArm, prior: pathlib.Path, config: FinetuneConfig, out: pathlib.Path,
-             resume: bool = False, log=print, loaded=None) -> dict:
+             resume: bool = False, log=functools.partial(print, flush=True),
+             loaded=None) -> dict:
   """Runs (or resumes) the fine-tuning into ``out`` on the connected ``arm``; returns the
   summary. ``loaded``: ``load_prior(prior, config)``'s result where the caller has it already
   (else it is loaded here). A control exception of the robot stops the round (franky's

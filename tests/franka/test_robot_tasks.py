@@ -49,26 +49,30 @@ def test_each_variant_writes_the_evaluations_files(ran):
     assert np.isfinite(result["return_mean"]) and result["return_mean"] < 0
 
 
+def read_forces(out, name):
+  """(t s since the episode's start, force (3,) N) of every reading of a variant's trial."""
+  data = np.load(out / f"{name}_transitions.npz")
+  return data["time"] - data["time"][0], data["force"]
+
+
 def test_task_a_force_is_the_stand_ins_sinusoid(ran):
   out, _ = ran
-  data = rows(out / "a_high.csv")
-  t = np.array([float(r["t"]) for r in data])
-  fz = np.array([float(r["force_z"]) for r in data])
-  # Row i holds the force read at the end of step i: zero until rest_s = 1 s, then the wave
-  # 10 sin(2π 0.2 (t - 1)) plus at most 5 N of noise.
-  assert (fz[t < 0.95] == 0).all()
+  t, force = read_forces(out, "a_high")
+  # Zero until rest_s = 1 s of the robot's clock, then 10 sin(2π 0.2 (t - 1)) plus at most 5 N
+  # of noise per axis.
+  assert (force[t < 0.999] == 0).all()
   wave = 10 * np.sin(2 * np.pi * 0.2 * (t - 1.0))
-  assert np.abs(fz - wave)[t > 1.05].max() <= 5.0 + 0.5 and np.abs(fz[t > 1.05]).max() > 5.0
+  late = t > 1.001
+  assert np.abs(force - wave[:, None])[late].max() <= 5.0 + 1e-6
+  assert np.abs(force[late]).max() > 5.0
 
 
 def test_task_d_box_presses_the_tray_down(ran):
   out, summary = ran
-  data = rows(out / "d.csv")
-  t = np.array([float(r["t"]) for r in data])
-  fz = np.array([float(r["force_z"]) for r in data])
-  # The first box (0.2 kg) is set down at 2 s: its weight on the hand once it has landed.
-  assert np.abs(fz[t < 1.95]).max() < 0.1
-  assert fz[t > 2.6].mean() == pytest.approx(-9.81 * scenes.BOX_MASSES[0], rel=0.25)
+  t, force = read_forces(out, "d")
+  # The first box (0.2 kg) is set down 2 s into the episode: its weight on the hand once landed.
+  assert np.abs(force[t < 1.999]).max() < 0.1
+  assert force[t > 2.6, 2].mean() == pytest.approx(-9.81 * scenes.BOX_MASSES[0], rel=0.25)
   assert len(summary["tasks"]["d"]["d"]["stiffness_z_before_drops"]) == 1
 
 
