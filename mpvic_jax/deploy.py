@@ -101,6 +101,12 @@ def _arm_config(args) -> ArmConfig:
                    force_limit=args.force_limit, force_source="standin" if sim else "robot")
 
 
+def _ready(name: str, trial: int) -> None:
+  """On a real arm: a person sets the scene up for the trial (task d: the tray empty; e: the
+  drawer closed, the fingers behind its handle) while the arm holds home."""
+  input(f"{name} trial {trial + 1}: set the scene up (tray empty, drawer closed), then Enter ")
+
+
 def _stopped(err: Exception, out: pathlib.Path, how: str) -> int:
   print(f"error: the robot stopped ({type(err).__name__}: {err}); what was finished is saved "
         f"in {out}; after `robot.recover_from_errors()` (or the robot's unlock) {how}",
@@ -157,8 +163,10 @@ def _run(args) -> int:
     try:
       with _connected(args, standin.Scenario(), robot_tasks.check_task(task)) as (arm, robot):
         try:
-          summary["tasks"][task] = robot_tasks.run_task(arm, robot, model_dir, task, config,
-                                                        args.rate, out, loaded=loaded)
+          summary["tasks"][task] = robot_tasks.run_task(
+              arm, robot, model_dir, task, config, args.rate, out, loaded=loaded,
+              before_trial=_ready if robot is None and sys.stdin.isatty() else
+              lambda name, trial: None)
         except Exception as err:  # a robot fault or the force limit: the arm has stopped
           rundir.write_json(out / "summary.json", summary)
           rest = args.task[args.task.index(task):]

@@ -119,11 +119,14 @@ def episode_record(transitions: dict, task_config: tasks.TaskConfig,
 
 def run_task(arm: FrankaArm, robot: standin.Standin | None, model_dir: pathlib.Path, task: str,
              config: RobotTaskConfig, rate: float, out: pathlib.Path, loaded=None,
-             log=functools.partial(print, flush=True)) -> dict:
+             log=functools.partial(print, flush=True),
+             before_trial=lambda name, trial: None) -> dict:
   """Runs every variant of ``task`` on the connected ``arm`` (``robot``: the stand-in's handle,
   or None on a real arm) into ``out``; returns the task's summary (its variants'). ``loaded``:
-  ``rundir.load_model(model_dir)`` where the caller has it. A control exception (a reflex, the
-  force limit) stops the arm and propagates; the variants finished are saved."""
+  ``rundir.load_model(model_dir)`` where the caller has it; ``before_trial(variant, trial)``
+  runs after the arm is home, before each trial (on a real arm: a person resets the scene). A
+  control exception (a reflex, the force limit) stops the arm and propagates; the variants
+  finished are saved."""
   ensemble, model, meta = rundir.load_model(model_dir) if loaded is None else loaded
   base = task_config(task, meta["env_config"], config, rate)
   model = model.for_inference()
@@ -145,6 +148,7 @@ def run_task(arm: FrankaArm, robot: standin.Standin | None, model_dir: pathlib.P
     for trial in range(config.trials):
       rng = np.random.default_rng([config.seed, v, trial])
       arm.go_home()
+      before_trial(name, trial)
       chooser.reset(jax.random.fold_in(key, v * config.trials + trial))
       video = out / f"{name}_qpos.npy" if robot is not None and trial == 0 else None
       start = lambda t0: None  # noqa: E731  (a real arm: the person's or the scene's own)
