@@ -67,7 +67,8 @@ class PlanChooser:
   """A ``Choose`` of deep MPVIC: ``chooser(k, reading)`` is the planner's stiffness (3,) N/m
   from the reading (s, f) and the target ``target(k)`` (3,) m, warm-started from the last plan,
   with the key ``fold_in(key, k)``, weighted by ``cost_params`` (traced: change the attribute
-  between episodes without a compile). The plan is compiled on construction (a first call,
+  between episodes without a compile); ``nonfinite_costs[k]`` counts step k's non-finite
+  sampled costs (CEM drops them). The plan is compiled on construction (a first call,
   which also runs the target's array ops once), before the arm moves; ``reset(key)`` starts a
   new episode."""
 
@@ -83,13 +84,15 @@ class PlanChooser:
 
   def reset(self, key: jax.Array) -> None:
     self._state, self._key = self.planner.init(), key
+    self.nonfinite_costs: dict[int, int] = {}  # step -> the plan's non-finite sampled costs
 
   def __call__(self, k: int, reading: Reading) -> np.ndarray:
     obs = np.concatenate([reading.position, reading.velocity]).astype(np.float32)
-    stiffness, self._state, _ = self._plan(self.model_state, self._state, obs,
-                                           np.asarray(reading.force, np.float32),
-                                           np.asarray(self.target(k), np.float32),
-                                           self.cost_params, jax.random.fold_in(self._key, k))
+    stiffness, self._state, info = self._plan(self.model_state, self._state, obs,
+                                              np.asarray(reading.force, np.float32),
+                                              np.asarray(self.target(k), np.float32),
+                                              self.cost_params, jax.random.fold_in(self._key, k))
+    self.nonfinite_costs[k] = int(info.nonfinite_costs)
     return np.asarray(stiffness)  # waits for the plan
 
 

@@ -93,11 +93,13 @@ def schedule(task_config: tasks.TaskConfig, rng: np.random.Generator, rate: floa
 
 
 def episode_record(transitions: dict, task_config: tasks.TaskConfig,
-                   cost_params: mpc.TrackingCostParams) -> dict[str, np.ndarray]:
+                   cost_params: mpc.TrackingCostParams,
+                   nonfinite_costs: dict[int, int] | None = None) -> dict[str, np.ndarray]:
   """One robot episode (``run_loop``'s transitions) as the task runner's records
   (``tasks.rollout``: row i after step i, (steps, 1) arrays), so ``report`` and ``plots`` take it
   as a simulated trial: the deviation and force after the step, the stiffness during it, the
-  reward -eq. (7) of the step, and the task's success measure."""
+  reward -eq. (7) of the step, the task's success measure, and each step's non-finite sampled
+  costs (``PlanChooser.nonfinite_costs``; a missed plan's count as 0)."""
   after = np.concatenate([transitions["next_obs"], transitions["next_force"],
                           np.concatenate([transitions["target"][1:],
                                           np.asarray(task_config.target_at(
@@ -106,8 +108,9 @@ def episode_record(transitions: dict, task_config: tasks.TaskConfig,
   step = mpc.StepInfo(*(np.asarray(transitions[f], np.float32) for f in
                         ("obs", "next_obs", "stiffness", "force", "target")), None, 0)
   cost = mpc.tracking_cost(cost_params, step)  # (steps,): eq. (7) broadcasts over steps
+  nonfinite = [(nonfinite_costs or {}).get(k, 0) for k in range(len(after))]
   out = {"reward": -np.asarray(cost), "obs": after,
-         "diverged": np.zeros(len(after)), "nonfinite_costs": np.zeros(len(after))}
+         "diverged": np.zeros(len(after)), "nonfinite_costs": np.asarray(nonfinite)}
   for i, axis in enumerate(report.AXES):
     out[f"dpos_{axis}"] = after[:, i] - after[:, 9 + i]
     out[f"stiffness_{axis}"] = transitions["stiffness"][:, i]
@@ -145,21 +148,23 @@ def run_task(arm: FrankaArm, robot: standin.Standin | None, model_dir: pathlib.P
     variant = dataclasses.replace(base, alpha_r=alpha_r)
     chooser.cost_params = variant.cost_params()
     records, raw, stats_all = [], [], []
+    video = out / f"{name}_qpos.npy" if robot is not None else None  # trial 0's recording
     for trial in range(config.trials):
       rng = np.random.default_rng([config.seed, v, trial])
       arm.go_home()
       before_trial(name, trial)
       chooser.reset(jax.random.fold_in(key, v * config.trials + trial))
-      video = out / f"{name}_qpos.npy" if robot is not None and trial == 0 else None
       start = lambda t0: None  # noqa: E731  (a real arm: the person's or the scene's own)
       if robot is not None:
         scenario, drops = schedule(variant, rng, rate)
+        record = video if trial == 0 else None
         start = lambda t0: robot.episode(scenario, t0, variant.duration, drops,  # noqa: E731
-                                         record=video)
+                                         record=record)
       with arm.impedance(np.full(3, k_mid)) as session:
         transitions, stats = runtime.run_loop(arm, session, chooser, chooser.target, loop,
                                               on_start=start)
-      records.append(episode_record(transitions, variant, chooser.cost_params))
+      records.append(episode_record(transitions, variant, chooser.cost_params,
+                                    chooser.nonfinite_costs))
       raw.append(transitions)
       stats_all.append(stats)
       log(f"{name} trial {trial + 1}/{config.trials}: return "
