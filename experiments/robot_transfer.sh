@@ -1,0 +1,26 @@
+#!/usr/bin/env bash
+# The paper's robot experiment on the stand-in robot (franky-sim's FR3 over the libfranka
+# protocol): a prior explored in simulation at the robot's 5 Hz, fine-tuned on STEPS robot steps
+# (the paper: 10 000, 33 min of robot time), the transfer table (prior alone / fine-tuned / from
+# scratch on the same robot steps, on held-out robot data), then tasks a, d, e on the robot with
+# the fine-tuned model. Each step's output is appended to OUT/all.log. On 2 CPU cores: the prior
+# ~7 min, the fine-tuning ~1 h for 10 000 steps, the rest ~10 min.
+#   bash experiments/robot_transfer.sh [OUT] [STEPS]
+set -euo pipefail
+OUT=${1:-runs/robot_transfer}
+STEPS=${2:-10000}
+mkdir -p "$OUT"
+log() { echo "== $* ($(date -u))" | tee -a "$OUT/all.log"; }
+log "prior: python -m mpvic_jax.explore --env-dt 0.2"
+[ -d "$OUT/prior/model" ] || python -m mpvic_jax.explore --env-dt 0.2 --out "$OUT/prior" 2>&1 | tee -a "$OUT/all.log"
+log "fine-tuning: $STEPS stand-in steps"
+resume=""
+[ -f "$OUT/finetuned/config.json" ] && resume="--resume"
+[ -d "$OUT/finetuned/model" ] || python -m mpvic_jax.deploy finetune --robot sim --prior "$OUT/prior" \
+  --steps "$STEPS" --round-steps 500 --out "$OUT/finetuned" $resume 2>&1 | tee -a "$OUT/all.log"
+log "transfer"
+python experiments/transfer.py --prior "$OUT/prior" --finetuned "$OUT/finetuned" --steps 300 \
+  2>&1 | tee -a "$OUT/all.log"
+log "tasks a, d, e on the stand-in"
+python -m mpvic_jax.deploy run --robot sim --model "$OUT/finetuned" --task a d e --out "$OUT/tasks" \
+  2>&1 | tee -a "$OUT/all.log"
