@@ -28,6 +28,7 @@ from mpvic_jax.data import rundir
 from mpvic_jax.franka import runtime, standin
 from mpvic_jax.franka.arm import ArmConfig, FrankaArm
 from mpvic_jax.jobs.benchmarking import device_info, print_table
+from mpvic_jax.jobs import finetune
 from mpvic_jax.jobs.heldout import score
 from mpvic_jax.model.dataset import dataset_from_transitions
 
@@ -52,15 +53,22 @@ def heldout_robot_data(prior_meta: dict, steps: int, seed: int, host: str) -> di
 def main() -> None:
   p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
   p.add_argument("--prior", required=True, help="the prior's exploration run directory")
-  p.add_argument("--finetuned", required=True, help="its `deploy finetune` run directory")
+  p.add_argument("--finetuned", required=True,
+                 help="its `deploy finetune` run directory (without model/: its last checkpoint)")
   p.add_argument("--steps", type=int, default=300, help="held-out robot steps")
   p.add_argument("--seed", type=int, default=12345, help="the held-out data's seed")
   p.add_argument("--host", default="127.0.0.82")
   args = p.parse_args()
   ensemble, prior, meta = rundir.load_model(args.prior)
-  _, finetuned, ft_meta = rundir.load_model(args.finetuned)
+  ft_dir = pathlib.Path(args.finetuned)
+  ft_meta = json.loads((ft_dir / rundir.CONFIG_FILE).read_text())
+  if (ft_dir / rundir.MODEL_DIR).exists():
+    _, finetuned, _ = rundir.load_model(ft_dir)
+    robot = dict(np.load(ft_dir / "transitions.npz"))
+  else:  # a run still going (or stopped): its last round's checkpoint
+    _, finetuned, robot, rounds = finetune.last_round(ft_dir)
+    print(f"{ft_dir} has no model/ yet: its checkpoint after round {rounds}")
   data = heldout_robot_data(meta, args.steps, args.seed, args.host)
-  robot = np.load(pathlib.Path(args.finetuned) / "transitions.npz")
   scratch, fit = ensemble.fit(ensemble.init(jax.random.PRNGKey(7)),
                               dataset_from_transitions(*(robot[f] for f in buffer_lib.FIELDS),
                                                        xp=np),

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import json
 import pathlib
 from typing import Any
 
@@ -83,6 +84,23 @@ def load_prior(prior: pathlib.Path, config: FinetuneConfig):
     raise ValueError(f"round_steps={config.round_steps} leaves fewer training transitions than "
                      f"the prior's batch_size={c.batch_size} after its holdout")
   return ensemble, model, meta
+
+
+def last_round(out: pathlib.Path):
+  """(ensemble, model state, robot transitions (numpy dict of ``buffer.FIELDS``), rounds done)
+  at the last checkpoint of the fine-tuning run in ``out`` (one still going, or stopped before
+  its ``model/``). Raises ``CheckpointError`` if it has none."""
+  settings = json.loads((out / rundir.CONFIG_FILE).read_text())
+  config = FinetuneConfig(**settings["finetune"])
+  ensemble, model, _ = rundir.load_model(pathlib.Path(settings["prior"]))
+  template = {"model": model, "buffer": buffer_lib.create(config.steps),
+              "key": jax.random.PRNGKey(config.seed)}
+  ckpt = Checkpointer(out / "checkpoints", max_to_keep=2)
+  try:
+    state, saved = ckpt.restore(template)
+  finally:
+    ckpt.close()
+  return ensemble, state["model"], buffer_lib.as_numpy(state["buffer"]), len(saved["rows"])
 
 
 def _chooser(config: FinetuneConfig, ensemble, env_config, model, key: jax.Array):

@@ -19,6 +19,7 @@ from flag_args import replaced  # noqa: E402
 from mpvic_jax import deploy  # noqa: E402
 from mpvic_jax.data import rundir  # noqa: E402
 from mpvic_jax.franka import runtime  # noqa: E402
+from mpvic_jax.jobs import finetune  # noqa: E402
 
 # The tiny prior (conftest's tiny_run) is a 10 Hz model; a round of 10 steps fills its minibatch.
 RUN = ["finetune", "--robot", "sim", "--rate", "10", "--round-steps", "10"]
@@ -46,6 +47,17 @@ def test_rounds_of_robot_steps_and_fits(finetuned, tiny_run):
   assert meta["finetune"]["steps"] == 20 and meta["robot"] == "127.0.0.91"
   assert int(model.steps) > int(prior.steps)  # trained on from the prior's weights and Adam
   assert int(model.epochs) > int(prior.epochs)
+
+
+def test_the_last_round_of_a_run_reads_back_as_its_end(finetuned):
+  """A run's last checkpoint (what a run still going or stopped has) holds the run's final
+  model and every robot transition."""
+  _, model, robot, rounds = finetune.last_round(finetuned)
+  _, final, _ = rundir.load_model(finetuned)
+  data = np.load(finetuned / "transitions.npz")
+  assert rounds == 2 and int(model.steps) == int(final.steps)
+  for field in data.files:
+    np.testing.assert_array_equal(robot[field], data[field])
 
 
 def test_resume_after_a_kill_loses_and_repeats_nothing(tiny_run, tmp_path):
