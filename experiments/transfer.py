@@ -8,6 +8,10 @@ other forces. Errors in physical units (``jobs.heldout.score``: MSE of the ensem
 position m², velocity (m/s)², and the mixture's NLL).
 
   python experiments/transfer.py --prior PRIOR_RUN --finetuned FINETUNE_RUN [--steps 300]
+      [--other-priors RUN ...]
+
+``--other-priors``: more simulation priors of the same rate (e.g. explored with domain
+randomisation, ``explore --dr-*``) scored alone on the same held-out data, one row each.
 
 Prints a table, then one JSON line.
 """
@@ -56,10 +60,19 @@ def main() -> None:
   p.add_argument("--finetuned", required=True,
                  help="its `deploy finetune` run directory (without model/: its last checkpoint)")
   p.add_argument("--steps", type=int, default=300, help="held-out robot steps")
+  p.add_argument("--other-priors", nargs="+", default=[],
+                 help="more prior run directories, each scored alone on the same data")
   p.add_argument("--seed", type=int, default=12345, help="the held-out data's seed")
   p.add_argument("--host", default="127.0.0.82")
   args = p.parse_args()
   ensemble, prior, meta = rundir.load_model(args.prior)
+  others = []
+  for run in args.other_priors:
+    other_ensemble, other, other_meta = rundir.load_model(run)
+    if other_meta["env_config"].env_dt != meta["env_config"].env_dt:
+      p.error(f"--other-priors {run}: env_dt {other_meta['env_config'].env_dt} s, not the "
+              f"prior's {meta['env_config'].env_dt} s")
+    others.append((f"prior alone: {run}", jax.jit(other_ensemble.predict), other))
   ft_dir = pathlib.Path(args.finetuned)
   ft_meta = json.loads((ft_dir / rundir.CONFIG_FILE).read_text())
   if (ft_dir / rundir.MODEL_DIR).exists():
@@ -74,13 +87,15 @@ def main() -> None:
                                                        xp=np),
                               jax.random.PRNGKey(8))
   predict = jax.jit(ensemble.predict)
-  rows = [{"model": name, **score(predict, model, data)} for name, model in
-          (("prior alone", prior), ("prior fine-tuned", finetuned), ("from scratch", scratch))]
+  rows = [{"model": name, **score(fn, model, data)} for name, fn, model in
+          (("prior alone", predict, prior), *others, ("prior fine-tuned", predict, finetuned),
+           ("from scratch", predict, scratch))]
   print_table(rows, [("model", "model", "s"), ("mse_pos", "pos MSE m²", ".3e"),
                      ("mse_vel", "vel MSE (m/s)²", ".3e"), ("nll", "NLL", ".2f")])
   print(f"held-out: {len(data['obs'])} robot transitions; fine-tuned on "
         f"{len(robot['obs'])}; scratch fit {fit['epochs']} epochs")
   print(json.dumps({"experiment": "transfer", **device_info(), "prior": args.prior,
+                    "other_priors": args.other_priors,
                     "finetuned": args.finetuned, "heldout": len(data["obs"]),
                     "robot_transitions": len(robot["obs"]),
                     "finetune": ft_meta.get("finetune"), "rows": rows}))

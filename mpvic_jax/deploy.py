@@ -42,6 +42,8 @@ def _add_robot(p) -> None:
                  help="N/m per axis, at most the robot's 3000")
   p.add_argument("--force-limit", type=float, default=ArmConfig.force_limit,
                  help="N: a larger wrist force stops the arm")
+  p.add_argument("--gains-time-constant", type=float, default=ArmConfig.gains_time_constant,
+                 help="s: franky's tracker moves K to each new setting with this time constant")
   p.add_argument("--sim-host", default=SIM_HOST, help="loopback address of the stand-in robot")
   p.add_argument("--out", help="run directory")
 
@@ -98,7 +100,8 @@ def _arm_config(args) -> ArmConfig:
   """The ``ArmConfig`` of the flags (validated: ValueError names a field)."""
   sim = args.robot == "sim"
   return ArmConfig(address=args.sim_host if sim else args.robot, stiffness_max=args.stiffness_max,
-                   force_limit=args.force_limit, force_source="standin" if sim else "robot")
+                   force_limit=args.force_limit, gains_time_constant=args.gains_time_constant,
+                   force_source="standin" if sim else "robot")
 
 
 def _ready(name: str, trial: int) -> None:
@@ -125,10 +128,12 @@ def _finetune(args) -> int:
   try:  # everything that can be checked before the robot moves
     config = finetune.FinetuneConfig(steps=args.steps, round_steps=args.round_steps,
                                      rate=args.rate, exploration=args.exploration, seed=args.seed)
-    _arm_config(args)
+    arm_config = _arm_config(args)
     prior = finetune.load_prior(pathlib.Path(args.prior), config)
     resume = rundir.check_out(out, {"finetune": dataclasses.asdict(config),
-                                    "prior": str(pathlib.Path(args.prior))}, args.resume)
+                                    "prior": str(pathlib.Path(args.prior)),
+                                    "gains_time_constant": arm_config.gains_time_constant},
+                              args.resume, {"gains_time_constant": 0.1})  # runs saved before
   except (FileNotFoundError, ValueError, CheckpointError) as err:
     return flags.fail(err)
   excitation = standin.Scenario("excitation", force=(20.0, 20.0, 20.0), hold=1.0 / config.rate,
@@ -161,7 +166,7 @@ def _run(args) -> int:
              "config": dataclasses.asdict(config), "tasks": {}}
   for task in args.task:
     try:
-      with _connected(args, standin.Scenario(), robot_tasks.check_task(task)) as (arm, robot):
+      with _connected(args, standin.Scenario(), robot_tasks.check_task(task).scene) as (arm, robot):
         try:
           summary["tasks"][task] = robot_tasks.run_task(
               arm, robot, model_dir, task, config, args.rate, out, loaded=loaded,

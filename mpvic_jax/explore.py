@@ -72,6 +72,17 @@ def parse_args(argv):
                       "target at home; see EnvConfig)")
   p.add_argument("--rest-stay", type=float, default=env_defaults.rest_stay,
                  help="probability that a quiet step is followed by another")
+  dr = p.add_argument_group("domain randomisation of the arm, drawn per robot (EnvConfig.dr_*)")
+  dr.add_argument("--dr-link-mass", type=float, default=env_defaults.dr_link_mass,
+                  help="r: each link's mass x U[1-r, 1+r] (the VIC keeps the nominal masses)")
+  dr.add_argument("--dr-damping", type=float, nargs=2, metavar=("LO", "HI"),
+                  help="joint damping U[LO, HI] N m s/rad (default: the model's 0.1)")
+  dr.add_argument("--dr-friction", type=float, nargs=2, metavar=("LO", "HI"),
+                  help="dry joint friction U[LO, HI] N m (default: none)")
+  dr.add_argument("--dr-delay", type=float, default=env_defaults.dr_delay,
+                  help="s, the largest actuation delay (whole 2 ms physics steps, <= 0.01)")
+  dr.add_argument("--dr-force-noise", type=float, default=env_defaults.dr_force_noise,
+                  help="N, standard deviation of the noise on the recorded force")
   flags.add_devices(p, "robots", "--num-envs")
   p.add_argument("--data-parallel-fit", action="store_true",
                  help="with --devices > 1: split each training minibatch over the devices "
@@ -92,7 +103,11 @@ def build_configs(args, exploration):
                          chunk_steps=args.chunk_steps, seed=args.seed)
   env_config = EnvConfig(num_envs=args.num_envs, backend=args.backend,
                          stiffness_max=args.stiffness_max, env_dt=args.env_dt,
-                         rest_start=args.rest_start, rest_stay=args.rest_stay)
+                         rest_start=args.rest_start, rest_stay=args.rest_stay,
+                         dr_link_mass=args.dr_link_mass,
+                         dr_damping=args.dr_damping and tuple(args.dr_damping),
+                         dr_friction=args.dr_friction and tuple(args.dr_friction),
+                         dr_delay=args.dr_delay, dr_force_noise=args.dr_force_noise)
   return config, env_config
 
 

@@ -50,6 +50,8 @@ class ArmConfig:
     force_limit: N, a wrist force of larger norm stops the motion (``ForceLimitError``).
     joint_limit_margin: rad, franky's tracker pushes a joint back once it is this close to its
       limit (``joint_limit_activation_distance``); 0: off.
+    gains_time_constant: s, franky's tracker moves the stiffness to each new setting with this
+      first-order time constant (franky's default 0.1 s: half of a 5 Hz step).
   """
   address: str
   stiffness_min: float = 0.0
@@ -61,6 +63,7 @@ class ArmConfig:
   realtime: bool = False
   force_limit: float = 60.0
   joint_limit_margin: float = 0.1
+  gains_time_constant: float = 0.1
 
   def __post_init__(self):
     if not isinstance(self.address, str) or not self.address:
@@ -74,6 +77,8 @@ class ArmConfig:
     require_float("workspace", self.workspace, 0.0, 0.5, low_open=True, unit=" (m)")
     require_float("force_limit", self.force_limit, 0.0, 200.0, low_open=True, unit=" (N)")
     require_float("joint_limit_margin", self.joint_limit_margin, 0.0, 0.5, unit=" (rad)")
+    require_float("gains_time_constant", self.gains_time_constant, 0.0, 1.0, low_open=True,
+                  unit=" (s)")
     if self.force_source not in FORCE_SOURCES:
       raise ValueError(f"force_source={self.force_source!r} must be one of {FORCE_SOURCES}")
 
@@ -143,7 +148,7 @@ class FrankaArm:
                           float).reshape(3)
     measure = float("nan")
     if self.config.force_source == "standin":
-      force, measure = self._force_reader.latest()[1], self._force_reader.measure
+      _, force, measure = self._force_reader.latest()
     else:  # the robot's estimate of the force the environment exerts on it
       force = np.asarray(state.O_F_ext_hat_K, float).reshape(6)[:3]
     return Reading(float(state.time.to_sec()), pose - self.home, velocity, np.asarray(force),
@@ -191,7 +196,8 @@ class ImpedanceSession:
                 "upper_joint_limits": arm.joint_limits[1],
                 "joint_limit_activation_distance": c.joint_limit_margin}
     self.tracker = arm._franky.CartesianImpedanceTracker(
-        arm.robot, gains=self._gains(self.stiffness), **limits)
+        arm.robot, gains=self._gains(self.stiffness), gains_time_constant=c.gains_time_constant,
+        **limits)
 
   def _gains(self, stiffness: np.ndarray):
     rot = self.arm.config.rotational_stiffness
@@ -214,6 +220,16 @@ class ImpedanceSession:
     self.stiffness, self.target, self._time = applied, target, now
     return applied
 
+  def hold(self, stiffness) -> None:
+    """Between episodes: the target at home and stiffness (3,) N/m (clipped to the limits) set
+    at once, not rate-limited (franky's tracker moves to it over its ``gains_time_constant``),
+    so the arm stays near home whatever pushes it while nothing plans."""
+    c = self.arm.config
+    self.stiffness = np.clip(np.asarray(stiffness, float), c.stiffness_min, c.stiffness_max)
+    self.target, self._time = np.zeros(3), self.arm.time()
+    self.tracker.set_gains(gains=self._gains(self.stiffness))
+    self.tracker.set_target(self.arm._franky.Affine(self.arm.home, self.arm.orientation))
+
   def check_force(self, reading: Reading) -> None:
     """Raises ``ForceLimitError`` after ``soften`` if ``reading``'s force is over the limit."""
     norm, limit = float(np.linalg.norm(reading.force)), self.arm.config.force_limit
@@ -232,7 +248,7 @@ class ImpedanceSession:
       self.tracker.set_target(franky.Affine(self.arm.home + reading.position,
                                             self.arm.orientation))
       self.tracker.set_gains(gains=self._gains(np.full(3, c.stiffness_min)))
-      self.arm.wait_until(reading.time + 0.3, timeout=2.0)  # franky's gains_time_constant 0.1 s
+      self.arm.wait_until(reading.time + 3 * c.gains_time_constant, timeout=2.0)  # K settles
     self.close()
 
   def close(self) -> None:

@@ -121,8 +121,10 @@ class SceneObjects:
       for name in BOXES:
         joint = model.body(name).jntadr[0]
         self._boxes.append((int(model.jnt_qposadr[joint]), int(model.jnt_dofadr[joint])))
-    self._drawer = (int(model.jnt_qposadr[model.joint(DRAWER_JOINT).id])
-                    if scene == "drawer" else None)
+    self._drawer = None  # (qpos, dof) address of the drawer's slide
+    if scene == "drawer":
+      joint = model.joint(DRAWER_JOINT).id
+      self._drawer = (int(model.jnt_qposadr[joint]), int(model.jnt_dofadr[joint]))
     self._parked = None
 
   def tcp(self, data) -> np.ndarray:
@@ -138,8 +140,8 @@ class SceneObjects:
       data.qpos[q:q + 7] = pose
       data.qvel[v:v + 6] = 0.0
     if self._drawer is not None:
-      data.qpos[self._drawer] = 0.0
-      data.qvel[self.model.jnt_dofadr[self.model.joint(DRAWER_JOINT).id]] = 0.0
+      data.qpos[self._drawer[0]] = 0.0
+      data.qvel[self._drawer[1]] = 0.0
 
   def drop(self, data, box: int, offset) -> None:
     """Box ``box`` appears at rest ``offset`` (3,) m from the TCP (upright)."""
@@ -170,4 +172,4 @@ class SceneObjects:
 
   def measure(self, data) -> float:
     """The scene's success measure: the drawer's opening (m), else 0."""
-    return float(data.qpos[self._drawer]) if self._drawer is not None else 0.0
+    return float(data.qpos[self._drawer[0]]) if self._drawer is not None else 0.0

@@ -237,14 +237,14 @@ def running(host: str, scenario: Scenario = Scenario(), report: tuple[str, int] 
 class ForceReader:
   """The stand-in's wrist-force readings, received on ``(host, port)`` (port 0: any free one,
   ``address`` tells which) by a thread of its own, so none is lost to a full socket buffer
-  while the caller waits. ``latest()`` is the newest reading; ``measure`` its scene measure."""
+  while the caller waits. ``latest()`` is the newest reading (one datagram's time, force and
+  scene measure, replaced as one)."""
 
   def __init__(self, host: str = "127.0.0.1", port: int = 0):
     self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     self._sock.bind((host, port))
     self._sock.settimeout(0.05)
-    self._last = (0.0, np.zeros(3))
-    self.measure = 0.0
+    self._last = (0.0, np.zeros(3), 0.0)
     self._open = True
     self._thread = threading.Thread(target=self._receive, daemon=True)
     self._thread.start()
@@ -260,10 +260,11 @@ class ForceReader:
       except (socket.timeout, OSError):
         continue
       t, *force, measure = READING.unpack(data)
-      self._last, self.measure = (t, np.asarray(force)), measure
+      self._last = (t, np.asarray(force), measure)
 
-  def latest(self) -> tuple[float, np.ndarray]:
-    """(robot time s, force (3,) N) of the newest reading (zeros before the first)."""
+  def latest(self) -> tuple[float, np.ndarray, float]:
+    """(robot time s, force (3,) N, the scene's measure) of the newest reading (zeros before the
+    first)."""
     return self._last
 
   def close(self) -> None:

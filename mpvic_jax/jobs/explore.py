@@ -228,7 +228,9 @@ class Explorer:
 # The job
 # ------------------------------------------------------------------------------------------------
 # Settings added since older runs were saved, with the value those runs had (a resume accepts them).
-LEGACY_SETTINGS = {"explore.planning_precision": "highest", "env.platform": None}
+LEGACY_SETTINGS = {"explore.planning_precision": "highest", "env.platform": None,
+                   "env.dr_link_mass": 0.0, "env.dr_damping": None, "env.dr_friction": None,
+                   "env.dr_delay": 0.0, "env.dr_force_noise": 0.0}
 
 
 def check_out(out: pathlib.Path, config: ExploreConfig, env_config: EnvConfig,

@@ -126,7 +126,8 @@ def finetune(arm: FrankaArm, prior: pathlib.Path, config: FinetuneConfig, out: p
   env_config = meta["env_config"]
   settings = {"explore": meta["explore"], "env": meta["env"],
               "finetune": dataclasses.asdict(config), "prior": str(prior),
-              "robot": arm.config.address}
+              "robot": arm.config.address,
+              "gains_time_constant": arm.config.gains_time_constant}
   if not resume:
     rundir.write_json(out / rundir.CONFIG_FILE, settings)
   key = jax.random.PRNGKey(config.seed)
@@ -139,14 +140,16 @@ def finetune(arm: FrankaArm, prior: pathlib.Path, config: FinetuneConfig, out: p
     log(f"resuming {out} after round {len(rows)} ({int(state['buffer'].size)} transitions)")
   append = jax.jit(buffer_lib.append)
   loop = runtime.LoopConfig(rate=config.rate, steps=config.round_steps)
-  # One impedance session for all rounds: the arm holds its last stiffness while the model
-  # fits (on a real arm, as the person keeps pushing).
+  # One impedance session for all rounds. While the model fits, the arm is held at home at the
+  # mid stiffness: at a round's last random K (down to K_min) the excitation that goes on (the
+  # stand-in's; on a real arm, the person's) would push it far (and into the floor).
   k_mid = 0.5 * (env_config.stiffness_min + env_config.stiffness_max)
   with arm.impedance(np.full(3, k_mid)) as session:
     for round_ in range(len(rows), config.rounds):
       round_key = jax.random.fold_in(state["key"], round_)
       choose = _chooser(config, ensemble, env_config, state["model"].for_inference(), round_key)
       out_round, stats = runtime.run_loop(arm, session, choose, lambda k: np.zeros(3), loop)
+      session.hold(np.full(3, k_mid))
       transitions = Transition(**{f: np.asarray(out_round[f], np.float32)
                                   for f in buffer_lib.FIELDS}, valid=out_round["valid"],
                                saturation=np.zeros(loop.steps, np.float32))

@@ -20,6 +20,7 @@ import dataclasses
 import functools
 import pathlib
 import time
+from typing import NamedTuple
 
 import jax
 import numpy as np
@@ -34,8 +35,18 @@ from mpvic_jax.planning import mpc
 from mpvic_jax.planning.presets import check_cem_preset, tracking_planner
 from mpvic_jax.sim import render
 
-# task -> the stand-in's scene for it
-ROBOT_TASKS = {"a": "none", "d": "tray", "e": "drawer"}
+class RobotTask(NamedTuple):
+  """A task's robot side: the stand-in's scene (``scenes.SCENES``), whether the stand-in applies
+  the task's sinusoidal force (``tasks.TaskConfig.force_*``), and the record name of the scene's
+  measure (None: the task has none)."""
+  scene: str
+  sinusoid: bool = False
+  measure: str | None = None
+
+
+# The tasks that run on the robot (a task of ``tasks.SPECS`` with an entry here runs there too).
+ROBOT_TASKS = {"a": RobotTask("none", sinusoid=True), "d": RobotTask("tray"),
+               "e": RobotTask("drawer", measure="drawer_opening")}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -60,8 +71,8 @@ class RobotTaskConfig:
     require_nonnegative_int("seed", self.seed)
 
 
-def check_task(task: str) -> str:
-  """The stand-in's scene of ``task``; ``ValueError`` for a task the robot path lacks."""
+def check_task(task: str) -> RobotTask:
+  """The robot side of ``task``; ``ValueError`` for a task the robot path lacks."""
   if task not in ROBOT_TASKS:
     raise ValueError(f"task={task!r} does not run on the robot; allowed: {tuple(ROBOT_TASKS)}")
   return ROBOT_TASKS[task]
@@ -79,7 +90,7 @@ def schedule(task_config: tasks.TaskConfig, rng: np.random.Generator, rate: floa
   (dx, dy, dz) m from the TCP) per box), as the simulated task draws them."""
   c, spec = task_config, task_config.spec
   scenario = standin.Scenario()
-  if spec.name == "a":
+  if ROBOT_TASKS[spec.name].sinusoid:
     scenario = standin.Scenario("sinusoid", hold=1.0 / rate, amplitude=c.force_amplitude,
                                 frequency=c.force_frequency, noise=c.force_noise, start=c.rest_s,
                                 seed=int(rng.integers(2 ** 31)))
@@ -115,8 +126,9 @@ def episode_record(transitions: dict, task_config: tasks.TaskConfig,
     out[f"dpos_{axis}"] = after[:, i] - after[:, 9 + i]
     out[f"stiffness_{axis}"] = transitions["stiffness"][:, i]
     out[f"force_{axis}"] = after[:, 6 + i]
-  if task_config.spec.name == "e" and np.all(np.isfinite(transitions["measure"])):
-    out["drawer_opening"] = transitions["measure"]
+  measure = ROBOT_TASKS[task_config.spec.name].measure
+  if measure and np.all(np.isfinite(transitions["measure"])):  # NaN on a real arm
+    out[measure] = transitions["measure"]
   return {k: np.asarray(v)[:, None] for k, v in out.items()}
 
 
@@ -198,7 +210,7 @@ def _write_variant(records, raw, stats_all, variant: tasks.TaskConfig, name: str
   rundir.save_npz(out / f"{name}_transitions.npz",
                   {k: np.concatenate([r[k] for r in raw]) for k in raw[0]})
   if video is not None:
-    _render(video, ROBOT_TASKS[variant.spec.name], out / f"{name}.mp4")
+    _render(video, ROBOT_TASKS[variant.spec.name].scene, out / f"{name}.mp4")
   return result
 
 

@@ -64,7 +64,17 @@ class EnvConfig:
       space has only joint limits, for which 1 / 4 suffices (and is faster in MJX than 4 / 8);
       raise them for contact-rich scenes.
     mass_bodies: names of bodies (e.g. ``"scene/cube"``) whose mass each robot carries in
-      ``EnvState.body_mass`` (domain randomisation; the model's masses at ``reset``).
+      ``EnvState.body_mass`` (a task's object masses; the model's masses at ``reset``).
+    dr_link_mass, dr_damping, dr_friction, dr_delay, dr_force_noise: domain randomisation of the
+      arm, drawn per robot at ``reset`` (``EnvState.dynamics``, kept through divergence resets)
+      from the reset key's own stream: each link's mass x U[1 - r, 1 + r] (r = dr_link_mass in
+      [0, 0.9]); joint damping U[lo, hi] N m s/rad and dry friction U[lo, hi] N m per joint
+      ((lo, hi) pairs; None: the model's own); an actuation delay of whole physics steps in
+      [0, dr_delay] s (at most control_dt): each new VIC torque waits, the last one acting
+      meanwhile. The VIC keeps the nominal model (it senses the mass matrix and gravity with the
+      model's masses) while the physics uses the drawn one, as a real robot's controller does.
+      ``dr_force_noise``: N, the standard deviation of Gaussian noise, drawn per step and axis,
+      on the force reading a transition records (the VIC still compensates the applied force).
     platform: whose program structure to build (``platform.PLATFORMS``; None: JAX's default
       backend): 'auto' physics is the C engine on 'cpu' and MJX elsewhere, and on 'cpu' MJX
       robots step one after another (``ImpedanceEnv.batch_by_map``).
@@ -86,6 +96,11 @@ class EnvConfig:
   solver_iterations: int = 1
   ls_iterations: int = 4
   mass_bodies: tuple[str, ...] = ()
+  dr_link_mass: float = 0.0
+  dr_damping: tuple[float, float] | None = None
+  dr_friction: tuple[float, float] | None = None
+  dr_delay: float = 0.0
+  dr_force_noise: float = 0.0
   platform: str | None = None
 
   def __post_init__(self):
@@ -115,6 +130,22 @@ class EnvConfig:
     if not isinstance(self.mass_bodies, tuple) or not all(
         isinstance(b, str) for b in self.mass_bodies):
       raise ValueError(f"mass_bodies={self.mass_bodies!r} must be a tuple of body names")
+    require_float("dr_link_mass", self.dr_link_mass, 0.0, 0.9, unit=" (a fraction of each mass)")
+    for name in ("dr_damping", "dr_friction"):
+      value = getattr(self, name)
+      if isinstance(value, list):  # as read back from a run's config.json
+        object.__setattr__(self, name, value := tuple(value))
+      if value is not None:
+        _range(name, value, " N m s/rad" if name == "dr_damping" else " N m")
+    require_float("dr_delay", self.dr_delay, 0.0, self.control_dt,
+                  unit=f" s (at most control_dt={self.control_dt})")
+    require_float("dr_force_noise", self.dr_force_noise, 0.0, unit=" N")
+
+  @property
+  def randomizes_joints(self) -> bool:
+    """Whether each robot has its own joint damping, friction or actuation delay."""
+    return (self.dr_damping is not None or self.dr_friction is not None
+            or self.dr_delay > 0.0)
 
   @property
   def substeps(self) -> int:
@@ -125,6 +156,15 @@ class EnvConfig:
   def control_steps(self) -> int:
     """VIC updates per env step."""
     return round(self.env_dt / self.control_dt)
+
+
+def _range(name: str, value, unit: str) -> None:
+  ok = isinstance(value, tuple) and len(value) == 2
+  if ok:
+    for bound in value:
+      require_float(name, bound, 0.0, unit=unit)
+  if not ok or value[0] > value[1]:
+    raise ValueError(f"{name}={value!r} must be a pair (lo, hi) with 0 <= lo <= hi{unit}")
 
 
 def _ratio(name: str, value: float, base_name: str, base: float) -> None:
@@ -149,6 +189,8 @@ class EnvState:
     nonfinite_stiffness: number of steps whose stiffness was not finite (replaced by K_min).
     body_mass: (k,) kg, this robot's mass of each of ``EnvConfig.mass_bodies`` (kept through
       divergence resets).
+    dynamics: this robot's drawn arm (``Dynamics``; kept through divergence resets).
+    torque: (7,) N m, the last VIC torque (it acts through the next update's actuation delay).
   """
   physics: Any
   arm: ArmState
@@ -160,6 +202,24 @@ class EnvState:
   diverged: jax.Array
   nonfinite_stiffness: jax.Array
   body_mass: jax.Array
+  dynamics: "Dynamics"
+  torque: jax.Array
+
+
+class Dynamics(NamedTuple):
+  """One robot's arm where domain randomisation draws it (``EnvConfig.dr_*``; the model's own
+  values otherwise).
+
+  Attributes:
+    link_mass: (L,) kg of ``robot.LINK_BODIES`` (L = 7 with ``dr_link_mass``, else 0).
+    damping: (7,) joint damping, N m s/rad.
+    friction: (7,) dry joint friction, N m.
+    delay: () int32, physics steps each VIC torque waits.
+  """
+  link_mass: jax.Array
+  damping: jax.Array
+  friction: jax.Array
+  delay: jax.Array
 
 
 class Transition(NamedTuple):
@@ -192,10 +252,20 @@ class ImpedanceEnv:
         mass_bodies.append(self.mj_model.body(name).id)
       except KeyError:
         raise ValueError(f"mass_bodies: no body {name!r} in scene {config.scene!r}") from None
+    # Randomised link masses are the physics' mass bodies after the task's objects.
+    links = ([self.mj_model.body(name).id for name in robot.LINK_BODIES]
+             if config.dr_link_mass else [])
     self.physics = physics_lib.make_physics(self.mj_model, self.backend, config.substeps,
                                             sense_constraints=config.sense_contact_force,
-                                            mass_bodies=tuple(mass_bodies))
+                                            mass_bodies=tuple(mass_bodies + links),
+                                            joint_params=config.randomizes_joints)
     self.default_body_mass = jnp.asarray(self.mj_model.body_mass[mass_bodies], jnp.float32)
+    n = robot.N_JOINTS
+    self.nominal_dynamics = Dynamics(
+        link_mass=jnp.asarray(self.mj_model.body_mass[links], jnp.float32),
+        damping=jnp.asarray(self.mj_model.dof_damping[:n], jnp.float32),
+        friction=jnp.asarray(self.mj_model.dof_frictionloss[:n], jnp.float32),
+        delay=jnp.zeros((), jnp.int32))
     # XLA's CPU code for a vmapped MJX step is several times slower per robot than its code for
     # one robot (docs/speed.md, "CPU speed"), so on the CPU ``step_batch`` runs MJX robots one
     # after another (lax.map).
@@ -221,7 +291,39 @@ class ImpedanceEnv:
     physics = self.physics.init(qpos, qvel)
     return physics, self.physics.sense(physics)
 
+  def sense(self, physics: Any, body_mass: jax.Array) -> ArmState:
+    """The arm as the VIC senses it: with the task objects' ``body_mass`` (k,) kg and the
+    nominal link masses (a randomised robot's controller does not know its own)."""
+    return self.physics.sense(physics, jnp.concatenate([body_mass,
+                                                        self.nominal_dynamics.link_mass]))
+
+  def draw_dynamics(self, key: jax.Array) -> Dynamics:
+    """One robot's arm drawn by the config's ``dr_*`` ranges (the nominal one where unset)."""
+    cfg, nominal = self.config, self.nominal_dynamics
+    k_mass, k_damp, k_fric, k_delay = jax.random.split(key, 4)
+    n = robot.N_JOINTS
+
+    def uniform(k, bounds, fallback):
+      if bounds is None:
+        return fallback
+      return jax.random.uniform(k, (n,), minval=bounds[0], maxval=bounds[1])
+
+    r = cfg.dr_link_mass
+    max_delay = round(cfg.dr_delay / cfg.physics_dt + 1e-9)
+    return Dynamics(
+        link_mass=nominal.link_mass * jax.random.uniform(k_mass, nominal.link_mass.shape,
+                                                         minval=1.0 - r, maxval=1.0 + r),
+        damping=uniform(k_damp, cfg.dr_damping, nominal.damping),
+        friction=uniform(k_fric, cfg.dr_friction, nominal.friction),
+        delay=jax.random.randint(k_delay, (), 0, max_delay + 1))
+
   # ----------------------------------------------------------------------------------------------
+  @property
+  def randomized(self) -> bool:
+    """Whether ``reset`` draws each robot's arm (``EnvConfig.dr_*``)."""
+    cfg = self.config
+    return bool(cfg.dr_link_mass or cfg.randomizes_joints)
+
   def clip_stiffness(self, stiffness: jax.Array) -> tuple[jax.Array, jax.Array]:
     """Clips K to the bounds; non-finite entries become K_min. Returns (K, any_nonfinite)."""
     cfg = self.config
@@ -263,31 +365,42 @@ class ImpedanceEnv:
     else:
       force, target = jnp.zeros(3), jnp.zeros(3)
     zero = jnp.zeros((), jnp.int32)
+    # The reset key's own stream: without randomisation the other draws are what they were.
+    dynamics = (self.draw_dynamics(jax.random.fold_in(k_cmd, 13)) if self.randomized
+                else self.nominal_dynamics)
     return EnvState(physics=phys, arm=arm, obs=self._observe(arm), force=force, target=target,
                     key=key, steps=zero, diverged=zero, nonfinite_stiffness=zero,
-                    body_mass=self.default_body_mass)
+                    body_mass=self.default_body_mass, dynamics=dynamics,
+                    torque=arm.bias)  # at rest the VIC's torque is gravity's
 
   def step(self, state: EnvState, stiffness: jax.Array) -> tuple[EnvState, Transition]:
     """Applies stiffness (3,) N/m for env_dt with the state's force and target."""
     stiffness, nonfinite = self.clip_stiffness(jnp.asarray(stiffness, jnp.float32))
     target_world = self.home_tcp_pos + state.target
-    force, mass = state.force, state.body_mass
+    force, mass, dyn = state.force, state.body_mass, state.dynamics
+    true_mass = jnp.concatenate([mass, dyn.link_mass])  # what the physics simulates
     nv = self.mj_model.nv
 
     def control_update(carry, _):
-      phys, arm = carry
+      phys, arm, last_tau = carry
       sensed = self.sensed_force(arm, force)
       tau, info = vic_torque(arm, stiffness, target_world, self.home_tcp_rot, force,
                              self.vic_params)
       qfrc = jnp.zeros(nv).at[:robot.N_JOINTS].set(
           jnp.matmul(arm.jacobian[:3].T, force, precision=jax.lax.Precision.HIGHEST))
-      phys = self.physics.advance(phys, tau, qfrc, mass)
-      return (phys, self.physics.sense(phys, mass)), (info["saturation"], sensed)
+      joints = (physics_lib.Joints(dyn.damping, dyn.friction, dyn.delay, last_tau)
+                if self.config.randomizes_joints else None)
+      phys = self.physics.advance(phys, tau, qfrc, true_mass, joints)
+      return (phys, self.sense(phys, mass), tau), (info["saturation"], sensed)
 
-    (phys, arm), (saturation, sensed) = jax.lax.scan(
-        control_update, (state.physics, state.arm), None, length=self.config.control_steps)
+    (phys, arm, torque), (saturation, sensed) = jax.lax.scan(
+        control_update, (state.physics, state.arm, state.torque), None,
+        length=self.config.control_steps)
     if self.config.sense_contact_force:
       force = jnp.mean(sensed, axis=0)
+    if self.config.dr_force_noise:
+      force = force + self.config.dr_force_noise * jax.random.normal(
+          jax.random.fold_in(state.key, 11), (3,))
 
     qpos, qvel = self.physics.qpos(phys), self.physics.qvel(phys)
     q = qpos[:robot.N_JOINTS]
@@ -297,13 +410,13 @@ class ImpedanceEnv:
 
     key, k_cmd, k_reset = jax.random.split(state.key, 3)
     stepped = state.replace(physics=phys, arm=arm, obs=self._observe(arm), key=key,
-                            steps=state.steps + 1)
+                            steps=state.steps + 1, torque=torque)
     if self.config.excitation:
       quiet_now = jnp.all(state.force == 0.0) & jnp.all(state.target == 0.0)
       force_next, target_next = self._sample_command(k_cmd, quiet_now)
       stepped = stepped.replace(force=force_next, target=target_next)
     fresh = self.reset(k_reset)
-    fresh = fresh.replace(key=key, diverged=state.diverged + 1, body_mass=mass)
+    fresh = fresh.replace(key=key, diverged=state.diverged + 1, body_mass=mass, dynamics=dyn)
     new_state = jax.tree.map(lambda a, b: jnp.where(healthy, a, b), stepped, fresh)
     new_state = new_state.replace(
         nonfinite_stiffness=state.nonfinite_stiffness + nonfinite.astype(jnp.int32))

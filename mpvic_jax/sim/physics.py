@@ -3,14 +3,16 @@
 Both expose pure, jittable, vmappable functions of one robot's physics state:
   init(qpos, qvel) -> phys            a fresh state at rest configuration qpos, velocity qvel
   sense(phys, mass) -> ArmState       what the VIC needs at the current state
-  advance(phys, ctrl, qfrc, mass) -> phys
+  advance(phys, ctrl, qfrc, mass, joints) -> phys
                                       ``substeps`` physics steps with ctrl (nu,) and
                                       qfrc_applied (nv,) held constant
   qpos(phys), qvel(phys)              (nq,), (nv,)
 
 ``mass`` (k,) kg is this robot's mass of each body in ``mass_bodies`` (the body ids given at
 construction; k = 0, ``None`` or the model's own masses when nothing is randomised), so one batch
-can hold e.g. a cube of a different mass per trial.
+can hold e.g. a cube of a different mass per trial. ``joints`` (``Joints``, backends built with
+``joint_params=True``; ``None``: the model's own) is this robot's arm-joint damping, friction and
+actuation delay.
 
 MJX is the default on accelerators. On the CPU, batched MJX runs far below MuJoCo's C engine (see
 docs/speed.md, "CPU speed"), so ``backend="auto"`` picks the C engine there: its ``advance`` calls
@@ -47,6 +49,21 @@ sys.stdout.write("".join(line for line in _printed.getvalue().splitlines(True)
 BACKENDS = ("auto", "mjx", "c")
 
 
+class Joints(NamedTuple):
+  """One robot's own arm-joint dynamics (domain randomisation).
+
+  Attributes:
+    damping: (7,) viscous joint damping, N m s / rad (MuJoCo's ``dof_damping``).
+    friction: (7,) dry joint friction, N m (MuJoCo's ``dof_frictionloss``).
+    delay: () int32, physics steps (0 to ``substeps``) each new ctrl waits before it acts.
+    prev_ctrl: (nu,) the ctrl that acts meanwhile (the last update's).
+  """
+  damping: jax.Array
+  friction: jax.Array
+  delay: jax.Array
+  prev_ctrl: jax.Array
+
+
 def _sensed_fields(n: int):
   """(name, shape) of the ArmState fields the C engine's sense callback returns."""
   return (("q", (n,)), ("qd", (n,)), ("mass_matrix", (n, n)), ("jacobian", (6, n)),
@@ -68,14 +85,17 @@ def resolve_backend(name: str, platform: str | None = None) -> str:
 
 
 def make_physics(model: mujoco.MjModel, backend: str, substeps: int,
-                 sense_constraints: bool = False, mass_bodies: tuple[int, ...] = ()):
+                 sense_constraints: bool = False, mass_bodies: tuple[int, ...] = (),
+                 joint_params: bool = False):
   """The backend's physics. ``sense_constraints``: the C engine also reports the arm's
   constraint torques (``ArmState.tau_constraint``; MJX always does). ``mass_bodies``: ids of the
-  bodies whose mass each robot sets (the ``mass`` argument of ``sense`` / ``advance``)."""
+  bodies whose mass each robot sets (the ``mass`` argument of ``sense`` / ``advance``).
+  ``joint_params``: each robot sets its arm joints' damping, friction and delay (``Joints``)."""
   backend = resolve_backend(backend)
   if backend == "mjx":
-    return MjxPhysics(model, substeps, mass_bodies)
-  return CPhysics(model, substeps, sense_constraints=sense_constraints, mass_bodies=mass_bodies)
+    return MjxPhysics(model, substeps, mass_bodies, joint_params)
+  return CPhysics(model, substeps, sense_constraints=sense_constraints, mass_bodies=mass_bodies,
+                  joint_params=joint_params)
 
 
 def _check_mass_bodies(model: mujoco.MjModel, mass_bodies: tuple[int, ...]) -> tuple[int, ...]:
@@ -92,14 +112,24 @@ class MjxPhysics:
   bias forces, constraint Jacobian) are kept current for its qpos/qvel: ``init`` and ``advance``
   end by computing them, ``sense`` only reads them, and the first physics step of ``advance``
   starts from them instead of recomputing. That is one forward position/velocity pass fewer per
-  VIC update (1 in 6 of the ones an update runs); with ``mass_bodies`` (masses set per call, so a
-  state may have been computed with others) every call recomputes, as ``mjx.step`` does.
+  VIC update (1 in 6 of the ones an update runs); with ``mass_bodies`` or ``joint_params``
+  (parameters set per call, so a state may have been computed with others) every call
+  recomputes, as ``mjx.step`` does.
+
+  MJX sizes its constraint rows from the model: with ``joint_params`` the arm's joints get
+  friction rows (their friction set per call), so the model put on the device has a placeholder
+  friction there.
   """
 
   name = "mjx"
 
-  def __init__(self, model: mujoco.MjModel, substeps: int, mass_bodies: tuple[int, ...] = ()):
+  def __init__(self, model: mujoco.MjModel, substeps: int, mass_bodies: tuple[int, ...] = (),
+               joint_params: bool = False):
     self.mj_model = model
+    self.joint_params = joint_params
+    if joint_params:
+      model = copy.copy(model)
+      model.dof_frictionloss[:robot.N_JOINTS] = 1.0  # rows for every arm joint; set per call
     self.model = mjx.put_model(model)
     self.substeps = substeps
     self.mass_bodies = _check_mass_bodies(model, mass_bodies)
@@ -107,7 +137,7 @@ class MjxPhysics:
     self._tcp_site = model.site(robot.TCP_SITE).id
     self._tcp_body = int(model.site_bodyid[self._tcp_site])
     self._template = mjx.make_data(model)
-    self.stages_current = (not self.mass_bodies
+    self.stages_current = (not self.mass_bodies and not joint_params
                            and model.opt.integrator == mujoco.mjtIntegrator.mjINT_EULER)
 
   def init(self, qpos: jax.Array, qvel: jax.Array) -> mjx.Data:
@@ -115,12 +145,20 @@ class MjxPhysics:
                                   qvel=jnp.asarray(qvel, jnp.float32))
     return _position_velocity(self.model, data) if self.stages_current else data
 
-  def _model(self, mass: jax.Array | None) -> mjx.Model:
-    """The model with this robot's body masses (a batched model under vmap)."""
-    if mass is None or not self.mass_bodies:
-      return self.model
-    return self.model.replace(
-        body_mass=self.model.body_mass.at[self._mass_ids].set(jnp.asarray(mass, jnp.float32)))
+  def _model(self, mass: jax.Array | None, joints: Joints | None = None) -> mjx.Model:
+    """The model with this robot's body masses and joints (a batched model under vmap)."""
+    model = self.model
+    if mass is not None and self.mass_bodies:
+      model = model.replace(
+          body_mass=model.body_mass.at[self._mass_ids].set(jnp.asarray(mass, jnp.float32)))
+    if self.joint_params:
+      n = robot.N_JOINTS
+      damping = self.mj_model.dof_damping[:n] if joints is None else joints.damping
+      friction = self.mj_model.dof_frictionloss[:n] if joints is None else joints.friction
+      model = model.replace(
+          dof_damping=model.dof_damping.at[:n].set(jnp.asarray(damping, jnp.float32)),
+          dof_frictionloss=model.dof_frictionloss.at[:n].set(jnp.asarray(friction, jnp.float32)))
+    return model
 
   def sense(self, data: mjx.Data, mass: jax.Array | None = None) -> ArmState:
     model = self._model(mass)
@@ -138,10 +176,15 @@ class MjxPhysics:
         tau_constraint=data.qfrc_constraint[:n])
 
   def advance(self, data: mjx.Data, ctrl: jax.Array, qfrc: jax.Array,
-              mass: jax.Array | None = None) -> mjx.Data:
-    model = self._model(mass)
+              mass: jax.Array | None = None, joints: Joints | None = None) -> mjx.Data:
+    model = self._model(mass, joints)
     data = data.replace(ctrl=ctrl, qfrc_applied=qfrc)
     if not self.stages_current:
+      if self.joint_params and joints is not None:  # the last ctrl acts for ``delay`` steps
+        def step(i, d):
+          return mjx.step(model, d.replace(ctrl=jnp.where(i < joints.delay, joints.prev_ctrl,
+                                                          ctrl)))
+        return jax.lax.fori_loop(0, self.substeps, step, data)
       return jax.lax.fori_loop(0, self.substeps, lambda _, d: mjx.step(model, d), data)
     data = _euler_step_from_velocity_stage(model, data)
     data = jax.lax.fori_loop(1, self.substeps, lambda _, d: mjx.step(model, d), data)
@@ -195,12 +238,14 @@ class CPhysics:
   name = "c"
 
   def __init__(self, model: mujoco.MjModel, substeps: int, num_threads: int | None = None,
-               sense_constraints: bool = False, mass_bodies: tuple[int, ...] = ()):
+               sense_constraints: bool = False, mass_bodies: tuple[int, ...] = (),
+               joint_params: bool = False):
     self.mj_model = model
     self.substeps = substeps
     self.mass_bodies = _check_mass_bodies(model, mass_bodies)
+    self.joint_params = joint_params
     self._mass_ids = np.asarray(self.mass_bodies, np.int64)
-    self._robot_models: list[mujoco.MjModel] = []  # per-robot copies when masses vary
+    self._robot_models: list[mujoco.MjModel] = []  # per-robot copies when parameters vary
     # One extra mj_forward per robot and VIC update (single-threaded): only where asked.
     self.sense_constraints = sense_constraints
     self.nstate = mujoco.mj_stateSize(model, _FULLPHYSICS)
@@ -244,23 +289,35 @@ class CPhysics:
     return ArmState(**sensed, tau_constraint=phys.tau_constraint)
 
   def advance(self, phys: CState, ctrl: jax.Array, qfrc: jax.Array,
-              mass: jax.Array | None = None) -> CState:
-    out = jax.ShapeDtypeStruct(phys.state.shape[:-1] + (self.nstate + robot.N_JOINTS,),
-                               jnp.float32)
-    packed = jax.pure_callback(self._advance_host, out, phys.state, ctrl, qfrc,
-                               self._mass_arg(phys, mass), vmap_method="broadcast_all")
+              mass: jax.Array | None = None, joints: Joints | None = None) -> CState:
+    batch = phys.state.shape[:-1]
+    out = jax.ShapeDtypeStruct(batch + (self.nstate + robot.N_JOINTS,), jnp.float32)
+    args = [phys.state, ctrl, qfrc, self._mass_arg(phys, mass)]
+    if self.joint_params:
+      if joints is None:
+        n, m = robot.N_JOINTS, self.mj_model
+        joints = Joints(m.dof_damping[:n], m.dof_frictionloss[:n], 0, ctrl)
+      args += [jnp.broadcast_to(jnp.asarray(v, jnp.float32), batch + jnp.shape(v))
+               for v in joints]
+    packed = jax.pure_callback(self._advance_host, out, *args, vmap_method="broadcast_all")
     return CState(packed[..., :self.nstate], packed[..., self.nstate:])
 
   # --- host side --------------------------------------------------------------------------------
-  def _models_for(self, masses: np.ndarray) -> list[mujoco.MjModel]:
-    """One model per robot of the flat batch (masses (count, k)), or the shared one."""
-    if not self.mass_bodies:
+  def _models_for(self, masses: np.ndarray, damping: np.ndarray | None = None,
+                  friction: np.ndarray | None = None) -> list[mujoco.MjModel]:
+    """One model per robot of the flat batch (masses (count, k); damping and friction
+    (count, 7), ``None``: as last set), or the shared one."""
+    if not self.mass_bodies and not self.joint_params:
       return [self.mj_model]
     while len(self._robot_models) < len(masses):
       self._robot_models.append(copy.copy(self.mj_model))
     models = self._robot_models[:len(masses)]
-    for model, mass in zip(models, masses):
-      model.body_mass[self._mass_ids] = mass
+    n = robot.N_JOINTS
+    for i, model in enumerate(models):
+      model.body_mass[self._mass_ids] = masses[i]
+      if damping is not None:
+        model.dof_damping[:n] = damping[i]
+        model.dof_frictionloss[:n] = friction[i]
     return models
 
   def _sense_host(self, states: np.ndarray, masses: np.ndarray) -> dict[str, np.ndarray]:
@@ -289,14 +346,21 @@ class CPhysics:
     return {k: v.reshape(batch + v.shape[1:]) for k, v in out.items()}
 
   def _advance_host(self, states: np.ndarray, ctrl: np.ndarray, qfrc: np.ndarray,
-                    masses: np.ndarray) -> np.ndarray:
+                    masses: np.ndarray, *joints: np.ndarray) -> np.ndarray:
     batch = states.shape[:-1]
     m = self.mj_model
     flat = np.asarray(states, np.float64).reshape(-1, self.nstate)
-    models = self._models_for(np.asarray(masses, np.float64).reshape(len(flat), -1))
+    count = len(flat)
+    damping, friction, delay, prev = (
+        [np.asarray(v, np.float64).reshape(count, -1) for v in joints] or [None] * 4)
+    models = self._models_for(np.asarray(masses, np.float64).reshape(count, -1), damping,
+                              friction)
     control = np.concatenate([np.asarray(ctrl, np.float64).reshape(-1, m.nu),
                               np.asarray(qfrc, np.float64).reshape(-1, m.nv)], axis=-1)
     control = np.repeat(control[:, None, :], self.substeps, axis=1)
+    if delay is not None:  # the last ctrl acts for each robot's first ``delay`` steps
+      waiting = np.arange(self.substeps)[None, :] < np.rint(delay)
+      control[..., :m.nu] = np.where(waiting[..., None], prev[:, None, :], control[..., :m.nu])
     bad_input = ~(np.isfinite(flat).all(axis=1) & np.isfinite(control[:, 0]).all(axis=1))
     flat[bad_input] = self._template  # simulate something harmless; the result is NaN below
     control[bad_input] = 0.0

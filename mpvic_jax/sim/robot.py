@@ -42,6 +42,9 @@ DH_TABLE = np.array([
 HAND_TCP_OFFSET = 0.1034  # m beyond the flange along its z axis
 HAND_YAW = -np.pi / 4  # the hand is turned -45 deg about the flange z axis
 
+# The arm's moving links (bodies of joints 1..7), whose masses domain randomisation scales.
+LINK_BODIES = tuple(f"link{i}" for i in range(1, N_JOINTS + 1))
+
 TCP_SITE = "ee/tcp"
 FT_SITE = "ft_site"
 

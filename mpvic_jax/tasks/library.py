@@ -58,7 +58,7 @@ class DropTask(TaskEnv):
     qvel = jax.lax.dynamic_update_slice(qvel, jnp.zeros(6), (self._drop_dof[k],))
     dropped = physics.init(qpos, qvel)
     # A fresh state has no constraint torques yet: keep the last reading for this step's sensor.
-    arm = physics.sense(dropped, robot_state.body_mass)._replace(
+    arm = self.robot.sense(dropped, robot_state.body_mass)._replace(
         tau_constraint=robot_state.arm.tau_constraint)
     dropped_state = robot_state.replace(physics=dropped, arm=arm)
     return jax.tree.map(lambda a, b: jnp.where(due, a, b), dropped_state, robot_state)

@@ -70,7 +70,8 @@ def test_stiffness_and_target_limits(robot):
 
 @pytest.mark.parametrize("field, value", [("stiffness_max", 5000.0), ("stiffness_min", -1.0),
                                           ("workspace", 0.0), ("force_source", "wrist"),
-                                          ("address", "")])
+                                          ("address", ""), ("gains_time_constant", 0.0),
+                                          ("gains_time_constant", float("nan"))])
 def test_bad_settings_rejected_before_connecting(field, value):
   kwargs = {"address": "127.0.0.62", field: value}
   with pytest.raises(ValueError, match=field):

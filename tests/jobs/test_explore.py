@@ -16,6 +16,7 @@ from mpvic_jax import explore as explore_cli
 from mpvic_jax.data import rundir
 from mpvic_jax.jobs import heldout
 from mpvic_jax.jobs import plots
+from mpvic_jax.sim.env import EnvConfig
 
 from conftest import TINY_EXPLORE as TINY
 
@@ -138,6 +139,8 @@ def test_killed_run_resumes_with_nothing_lost_or_duplicated(tmp_path, reference,
     (["--hidden", "0"], "hidden_sizes"),
     (["--position-bound", "-0.1"], "position_bound=-0.1 must be a finite number > 0.0"),
     (["--planning-precision", "fp8"], "planning_precision='fp8' must be one of"),
+    (["--dr-damping", "0.5", "0.1"], "dr_damping=(0.5, 0.1) must be a pair (lo, hi)"),
+    (["--dr-delay", "0.05"], "dr_delay=0.05 must be a finite number in [0.0, 0.01]"),
 ])
 def test_bad_flags_are_rejected_before_anything_runs(tmp_path, capsys, flags, message):
   out = tmp_path / "never"
@@ -169,6 +172,8 @@ def test_planning_precision_applies_to_the_planner_only(reference, tmp_path, cap
   shutil.copytree(reference, old)
   meta = json.loads((old / "config.json").read_text())
   del meta["explore"]["planning_precision"]
+  for key in [k for k in meta["env"] if k.startswith("dr_")]:  # saved before randomisation
+    del meta["env"][key]
   (old / "config.json").write_text(json.dumps(meta))
   assert explore_cli.main(TINY + ["--out", str(old), "--resume"]) == 0
   capsys.readouterr()
@@ -198,5 +203,14 @@ def test_model_period_is_a_setting_of_the_exploration(capsys):
   _, env_config = explore_cli.build_configs(explore_cli.parse_args(TINY + ["--env-dt", "0.2"]),
                                             "curiosity")
   assert env_config.env_dt == 0.2 and env_config.control_steps == 20
+  _, randomized = explore_cli.build_configs(explore_cli.parse_args(TINY + [
+      "--dr-link-mass", "0.3", "--dr-damping", "0", "0.5", "--dr-friction", "0.1", "1.5",
+      "--dr-delay", "0.004", "--dr-force-noise", "1"]), "curiosity")
+  assert (randomized.dr_link_mass, randomized.dr_damping, randomized.dr_friction,
+          randomized.dr_delay, randomized.dr_force_noise) == (0.3, (0.0, 0.5), (0.1, 1.5),
+                                                              0.004, 1.0)
+  assert env_config.dr_damping is None and not env_config.randomizes_joints
+  saved = json.loads(json.dumps(dataclasses.asdict(randomized)))  # config.json's round trip
+  assert EnvConfig(**saved) == randomized
   assert explore_cli.main(TINY + ["--env-dt", "0.015", "--out", "/nonexistent/x"]) == 2
   assert "env_dt=0.015" in capsys.readouterr().err
