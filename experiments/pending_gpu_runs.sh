@@ -13,6 +13,9 @@
 #   7. issue 3: an epoch with Adam on one flat vector vs the tree (experiments/flat_adam.py; it
 #      cannot reach the 2x floor on its own, docs/speed.md, so it comes after issue 4's levers).
 #   8. the default again (the card's drift over the run).
+#   9-10. the main job at the GPU's paper scale without and with domain randomisation of the arm
+#      (explore --dr-*: per-robot masses, damping, friction and delay make MJX recompute every
+#      stage each call); wall time and held-out errors of each, for docs/robot.md.
 # ~9 min on one H100. MODEL: a run directory of the GPU-sized model (5 x 3 x 256), e.g. from
 # `python -m mpvic_jax.explore --hidden 256 256 256 --out MODEL` on a CPU (~3 min on 2 cores).
 # The device image lacks mujoco, mujoco-mjx and brax: carry their wheels and install them first
@@ -48,4 +51,10 @@ step "7 epoch, tree vs flat Adam (issue 3)"
 python experiments/flat_adam.py --n 100000 --repeats 10 --pairs 2 2>&1 | quiet | tee -a "$log"
 step "8 one plan, default again"
 latency
+step "9 main job, paper scale (the DR run's baseline)"
+( time python -m mpvic_jax.explore --out "$out/explore" ) 2>&1 | quiet | tail -n 5 | tee -a "$log"
+step "10 main job, paper scale, domain randomisation"
+( time python -m mpvic_jax.explore --dr-link-mass 0.3 --dr-damping 0 0.5 --dr-friction 0 1.5 \
+    --dr-delay 0.004 --dr-force-noise 1 --out "$out/explore_dr" ) 2>&1 | quiet | tail -n 5 \
+  | tee -a "$log"
 step "done"

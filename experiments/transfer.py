@@ -43,12 +43,13 @@ def heldout_robot_data(prior_meta: dict, steps: int, seed: int, host: str) -> di
   rng = np.random.default_rng(seed)
   reader = standin.ForceReader()
   scenario = standin.Scenario("excitation", force=(20.0, 20.0, 20.0), hold=loop.period, seed=seed)
-  with standin.running(host, scenario, reader.address):
+  with standin.running(host, standin.Scenario(), reader.address) as robot:
     arm = FrankaArm(ArmConfig(address=host, force_source="standin"), force_reader=reader)
     with arm.impedance(np.full(3, 1500.0)) as session:
       out, _ = runtime.run_loop(arm, session,
                                 lambda k, r: rng.uniform(env.stiffness_min, env.stiffness_max, 3),
-                                lambda k: np.zeros(3), loop)
+                                lambda k: np.zeros(3), loop,
+                                on_start=lambda t0: robot.episode(scenario, t0, steps * loop.period))
   reader.close()
   valid = out["valid"]
   return {f: out[f][valid] for f in buffer_lib.FIELDS}

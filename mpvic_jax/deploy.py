@@ -136,13 +136,11 @@ def _finetune(args) -> int:
                               args.resume, {"gains_time_constant": 0.1})  # runs saved before
   except (FileNotFoundError, ValueError, CheckpointError) as err:
     return flags.fail(err)
-  excitation = standin.Scenario("excitation", force=(20.0, 20.0, 20.0), hold=1.0 / config.rate,
-                                seed=config.seed)
-  try:
-    with _connected(args, excitation) as (arm, _):
+  try:  # on the stand-in each round is an episode of its excitation (finetune.excitation)
+    with _connected(args, standin.Scenario()) as (arm, robot):
       try:
         summary = finetune.finetune(arm, pathlib.Path(args.prior), config, out, resume,
-                                    loaded=prior)
+                                    loaded=prior, robot=robot)
       except Exception as err:  # a robot fault: franky's controller has stopped the arm
         return _stopped(err, out, "continue with the same command and --resume")
   except ConnectionError as err:

@@ -31,6 +31,9 @@ from mpvic_jax.franka.arm import FrankaArm, ImpedanceSession, Reading
 from mpvic_jax.planning import mpc
 
 Choose = Callable[[int, Reading], np.ndarray]  # (step, reading) -> stiffness (3,) N/m
+# s of robot time between starting a loop and its step 0: what ``on_start`` sends the stand-in
+# (a UDP message, taken up at its next 1 kHz tick) is in place by then.
+START_DELAY = 0.02
 
 
 @dataclasses.dataclass(frozen=True)
@@ -100,7 +103,8 @@ def run_loop(arm: FrankaArm, session: ImpedanceSession, choose: Choose,
              target: Callable[[int], np.ndarray], config: LoopConfig,
              on_start: Callable[[float], None] = lambda t0: None):
   """Runs the loop (see the module doc); ``on_start(t0)`` is called with the robot time of step
-  0 before its reading (an episode's schedule starts there). Returns (transitions: dict of
+  0, ``START_DELAY`` s ahead, so what it starts (an episode's schedule) is in place at step 0's
+  reading. Returns (transitions: dict of
   (steps, ...) arrays with the ``Transition`` fields obs, stiffness, force, target, next_obs,
   valid, and ``time`` s of each step's start, ``next_force`` (3,) N read at its end, ``measure``
   (the reading's scene measure at its end); stats: deadline ``misses``, ``plan_ms`` (wall clock
@@ -117,7 +121,7 @@ def run_loop(arm: FrankaArm, session: ImpedanceSession, choose: Choose,
     return result
 
   with concurrent.futures.ThreadPoolExecutor(max_workers=1) as planner:
-    pending, start = None, arm.time()
+    pending, start = None, arm.time() + START_DELAY
     on_start(start)
     for k in range(config.steps):
       due = start + k * period

@@ -48,6 +48,10 @@ SCENARIOS = ("none", "constant", "excitation", "sinusoid")
 READING = struct.Struct("<5d")  # robot time s, fx, fy, fz N, the scene's measure
 CONTACT_FILTER_S = 0.02  # s, the contact force's low-pass time constant
 RECORD_FPS = 10.0  # the recording's frames per s (the model's steps at 10 Hz)
+# s: an episode's schedule runs this far ahead of the loop's steps, so each change of the force
+# (at a step boundary when its hold is the loop's period) is in place before the reading that
+# starts the step (a reading may be a tick older than the robot state the loop waited for).
+FORCE_LEAD = 0.002
 
 
 @dataclasses.dataclass(frozen=True)
@@ -103,8 +107,8 @@ class Scenario:
 
 
 class _Forces:
-  """A scenario's force from robot time ``origin`` until ``until``, its random draw made once
-  per hold period (not at every tick of the 1 kHz loop)."""
+  """A scenario's force from robot time ``origin`` until ``until`` (zero outside), its random
+  draw made once per hold period (not at every tick of the 1 kHz loop)."""
 
   def __init__(self, scenario: Scenario, origin: float = 0.0, until: float = math.inf):
     self.scenario, self.origin, self.until = scenario, origin, until
@@ -112,7 +116,7 @@ class _Forces:
 
   def at(self, t: float) -> np.ndarray:
     s, local = self.scenario, t - self.origin
-    if t >= self.until:
+    if not self.origin <= t < self.until:  # the episode not begun (its start may lie ahead) or over
       return np.zeros(3)
     period = math.floor(local / s.hold)
     if period != self._period:
@@ -197,12 +201,13 @@ class Standin:
 
   def episode(self, scenario: Scenario, origin: float, duration: float, drops=(),
               record=None) -> None:
-    """An episode of ``duration`` s from robot time ``origin`` s: the scene reset, then
-    ``scenario``'s force on its own clock from ``origin`` (none after the episode), box i set
-    down at ``drops[i] = (t s after origin, (dx, dy, dz) m from the TCP)``, and with ``record``
-    (a ``.npy`` path) the scene's qpos at ``RECORD_FPS`` written there at the episode's end."""
-    message = {"scenario": dataclasses.asdict(scenario), "origin": float(origin),
-               "duration": float(duration),
+    """An episode of ``duration`` s from robot time ``origin`` s (a loop's first step): the
+    scene reset, then ``scenario``'s force on its own clock from ``origin - FORCE_LEAD`` until
+    ``origin + duration`` (none after), box i set down at ``drops[i] = (t s after origin,
+    (dx, dy, dz) m from the TCP)``, and with ``record`` (a ``.npy`` path) the scene's qpos at
+    ``RECORD_FPS`` written there at the episode's end."""
+    message = {"scenario": dataclasses.asdict(scenario), "origin": float(origin) - FORCE_LEAD,
+               "duration": float(duration) + FORCE_LEAD,
                "drops": [[float(at), [float(v) for v in offset]] for at, offset in drops],
                "record": str(record) if record else None}
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:

@@ -31,7 +31,7 @@ from mpvic_jax._checks import require_nonnegative_int, require_positive_int
 from mpvic_jax.data import buffer as buffer_lib
 from mpvic_jax.data import rundir
 from mpvic_jax.data.checkpoint import Checkpointer
-from mpvic_jax.franka import runtime
+from mpvic_jax.franka import runtime, standin
 from mpvic_jax.franka.arm import FrankaArm
 from mpvic_jax.jobs import plots
 from mpvic_jax.planning import mpc
@@ -103,6 +103,14 @@ def last_round(out: pathlib.Path):
   return ensemble, state["model"], buffer_lib.as_numpy(state["buffer"]), len(saved["rows"])
 
 
+def excitation(config: FinetuneConfig, round_: int) -> standin.Scenario:
+  """The stand-in's random excitation for round ``round_``: a uniform force in [-20, 20] N per
+  axis, a new one every step (the simulation's excitation), its own draws in each round."""
+  seed = int(np.random.default_rng([config.seed, round_]).integers(2 ** 31))
+  return standin.Scenario("excitation", force=(20.0, 20.0, 20.0), hold=1.0 / config.rate,
+                          seed=seed)
+
+
 def _chooser(config: FinetuneConfig, ensemble, env_config, model, key: jax.Array):
   """``choose(k, reading) -> stiffness`` of the round's exploration (see the module doc)."""
   lo, hi = env_config.stiffness_min, env_config.stiffness_max
@@ -117,11 +125,13 @@ def _chooser(config: FinetuneConfig, ensemble, env_config, model, key: jax.Array
 
 def finetune(arm: FrankaArm, prior: pathlib.Path, config: FinetuneConfig, out: pathlib.Path,
              resume: bool = False, log=functools.partial(print, flush=True),
-             loaded=None) -> dict:
+             loaded=None, robot: standin.Standin | None = None) -> dict:
   """Runs (or resumes) the fine-tuning into ``out`` on the connected ``arm``; returns the
   summary. ``loaded``: ``load_prior(prior, config)``'s result where the caller has it already
-  (else it is loaded here). A control exception of the robot stops the round (franky's
-  controller stops the arm); what was checkpointed stays, and the error propagates."""
+  (else it is loaded here). ``robot``: the stand-in, which then applies ``excitation`` over each
+  round, its force changes on the loop's step boundaries (None: a real arm, where a person
+  pushes). A control exception of the robot stops the round (franky's controller stops the
+  arm); what was checkpointed stays, and the error propagates."""
   ensemble, model, meta = load_prior(prior, config) if loaded is None else loaded
   env_config = meta["env_config"]
   settings = {"explore": meta["explore"], "env": meta["env"],
@@ -148,7 +158,12 @@ def finetune(arm: FrankaArm, prior: pathlib.Path, config: FinetuneConfig, out: p
     for round_ in range(len(rows), config.rounds):
       round_key = jax.random.fold_in(state["key"], round_)
       choose = _chooser(config, ensemble, env_config, state["model"].for_inference(), round_key)
-      out_round, stats = runtime.run_loop(arm, session, choose, lambda k: np.zeros(3), loop)
+      on_start = lambda t0: None  # noqa: E731  (a real arm: the person pushes)
+      if robot is not None:
+        scenario = excitation(config, round_)
+        on_start = lambda t0: robot.episode(scenario, t0, loop.steps * loop.period)  # noqa: E731
+      out_round, stats = runtime.run_loop(arm, session, choose, lambda k: np.zeros(3), loop,
+                                          on_start=on_start)
       session.hold(np.full(3, k_mid))
       transitions = Transition(**{f: np.asarray(out_round[f], np.float32)
                                   for f in buffer_lib.FIELDS}, valid=out_round["valid"],

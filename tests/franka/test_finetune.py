@@ -49,6 +49,24 @@ def test_rounds_of_robot_steps_and_fits(finetuned, tiny_run):
   assert int(model.epochs) > int(prior.epochs)
 
 
+def test_each_step_records_the_force_the_stand_in_applied_during_it(finetuned):
+  """On the stand-in each round is an episode of ``finetune.excitation``: a new force on every
+  step boundary, so step k's reading is the round's k-th draw (the force over the whole step;
+  a step read late and dropped leaves a gap), not the one before it."""
+  rows = rundir.read_csv(finetuned / "metrics.csv")
+  config = finetune.FinetuneConfig(steps=20, round_steps=10, rate=10.0)
+  force = np.load(finetuned / "transitions.npz")["force"]
+  first = 0
+  for round_, row in enumerate(rows):
+    scenario = finetune.excitation(config, round_)
+    draws = np.stack([scenario.force_at((k + 0.5) * 0.1) for k in range(10)])
+    recorded = force[first:row["transitions"]]
+    first = row["transitions"]
+    steps = [int(np.flatnonzero(np.abs(draws - f).max(axis=1) < 1e-4)[0]) for f in recorded]
+    assert steps == sorted(set(steps)) and len(steps) >= 7, steps  # every step's own draw
+    assert steps[0] <= 1  # the first step reads the episode's first force
+
+
 def test_the_last_round_of_a_run_reads_back_as_its_end(finetuned):
   """A run's last checkpoint (what a run still going or stopped has) holds the run's final
   model and every robot transition."""
