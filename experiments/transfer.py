@@ -7,8 +7,8 @@ and the stand-in's random excitation with another seed (``--seed``) than the fin
 other forces. Errors in physical units (``jobs.heldout.score``: MSE of the ensemble-mean Δs,
 position m², velocity (m/s)², and the mixture's NLL).
 
-  python experiments/transfer.py --prior PRIOR_RUN --finetuned FINETUNE_RUN [--steps 300]
-      [--other-priors RUN ...]
+  python experiments/transfer.py --prior PRIOR_RUN --finetuned FINETUNE_RUN [RUN ...]
+      [--steps 300] [--other-priors RUN ...]
 
 ``--other-priors``: more simulation priors of the same rate (e.g. explored with domain
 randomisation, ``explore --dr-*``) scored alone on the same held-out data, one row each.
@@ -55,11 +55,25 @@ def heldout_robot_data(prior_meta: dict, steps: int, seed: int, host: str) -> di
   return {f: out[f][valid] for f in buffer_lib.FIELDS}
 
 
+def _finetuned(run: str):
+  """(model state, robot transitions, finetune settings) of a fine-tuning run (without model/:
+  its last round's checkpoint)."""
+  ft_dir = pathlib.Path(run)
+  ft_meta = json.loads((ft_dir / rundir.CONFIG_FILE).read_text())
+  if (ft_dir / rundir.MODEL_DIR).exists():
+    _, model, _ = rundir.load_model(ft_dir)
+    return model, dict(np.load(ft_dir / "transitions.npz")), ft_meta.get("finetune")
+  _, model, robot, rounds = finetune.last_round(ft_dir)  # a run still going (or stopped)
+  print(f"{ft_dir} has no model/ yet: its checkpoint after round {rounds}")
+  return model, robot, ft_meta.get("finetune")
+
+
 def main() -> None:
   p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
   p.add_argument("--prior", required=True, help="the prior's exploration run directory")
-  p.add_argument("--finetuned", required=True,
-                 help="its `deploy finetune` run directory (without model/: its last checkpoint)")
+  p.add_argument("--finetuned", required=True, nargs="+",
+                 help="`deploy finetune` run directories (of this prior or another of its rate): "
+                      "each gives a fine-tuned row and a from-scratch row on its robot data")
   p.add_argument("--steps", type=int, default=300, help="held-out robot steps")
   p.add_argument("--other-priors", nargs="+", default=[],
                  help="more prior run directories, each scored alone on the same data")
@@ -67,39 +81,35 @@ def main() -> None:
   p.add_argument("--host", default="127.0.0.82")
   args = p.parse_args()
   ensemble, prior, meta = rundir.load_model(args.prior)
-  others = []
+  predict = jax.jit(ensemble.predict)
+  models = [("prior alone", predict, prior)]
   for run in args.other_priors:
     other_ensemble, other, other_meta = rundir.load_model(run)
     if other_meta["env_config"].env_dt != meta["env_config"].env_dt:
       p.error(f"--other-priors {run}: env_dt {other_meta['env_config'].env_dt} s, not the "
               f"prior's {meta['env_config'].env_dt} s")
-    others.append((f"prior alone: {run}", jax.jit(other_ensemble.predict), other))
-  ft_dir = pathlib.Path(args.finetuned)
-  ft_meta = json.loads((ft_dir / rundir.CONFIG_FILE).read_text())
-  if (ft_dir / rundir.MODEL_DIR).exists():
-    _, finetuned, _ = rundir.load_model(ft_dir)
-    robot = dict(np.load(ft_dir / "transitions.npz"))
-  else:  # a run still going (or stopped): its last round's checkpoint
-    _, finetuned, robot, rounds = finetune.last_round(ft_dir)
-    print(f"{ft_dir} has no model/ yet: its checkpoint after round {rounds}")
+    models.append((f"prior alone: {run}", jax.jit(other_ensemble.predict), other))
+  runs = [(run, *_finetuned(run)) for run in args.finetuned]
   data = heldout_robot_data(meta, args.steps, args.seed, args.host)
-  scratch, fit = ensemble.fit(ensemble.init(jax.random.PRNGKey(7)),
-                              dataset_from_transitions(*(robot[f] for f in buffer_lib.FIELDS),
-                                                       xp=np),
-                              jax.random.PRNGKey(8))
-  predict = jax.jit(ensemble.predict)
-  rows = [{"model": name, **score(fn, model, data)} for name, fn, model in
-          (("prior alone", predict, prior), *others, ("prior fine-tuned", predict, finetuned),
-           ("from scratch", predict, scratch))]
+  for i, (run, finetuned, robot, _) in enumerate(runs):
+    name = "" if len(runs) == 1 else f": {run}"
+    scratch, fit = ensemble.fit(ensemble.init(jax.random.PRNGKey(7)),
+                                dataset_from_transitions(*(robot[f] for f in buffer_lib.FIELDS),
+                                                         xp=np),
+                                jax.random.PRNGKey(8))
+    models += [(f"prior fine-tuned{name}", predict, finetuned),
+               (f"from scratch{name}", predict, scratch)]
+    print(f"{run}: fine-tuned on {len(robot['obs'])} robot transitions; scratch fit "
+          f"{fit['epochs']} epochs")
+  rows = [{"model": name, **score(fn, model, data)} for name, fn, model in models]
   print_table(rows, [("model", "model", "s"), ("mse_pos", "pos MSE m²", ".3e"),
                      ("mse_vel", "vel MSE (m/s)²", ".3e"), ("nll", "NLL", ".2f")])
-  print(f"held-out: {len(data['obs'])} robot transitions; fine-tuned on "
-        f"{len(robot['obs'])}; scratch fit {fit['epochs']} epochs")
+  print(f"held-out: {len(data['obs'])} robot transitions")
   print(json.dumps({"experiment": "transfer", **device_info(), "prior": args.prior,
-                    "other_priors": args.other_priors,
-                    "finetuned": args.finetuned, "heldout": len(data["obs"]),
-                    "robot_transitions": len(robot["obs"]),
-                    "finetune": ft_meta.get("finetune"), "rows": rows}))
+                    "other_priors": args.other_priors, "heldout": len(data["obs"]),
+                    "finetuned": [{"run": run, "robot_transitions": len(robot["obs"]),
+                                   "finetune": settings} for run, _, robot, settings in runs],
+                    "rows": rows}))
 
 
 if __name__ == "__main__":

@@ -169,8 +169,11 @@ def finetune(arm: FrankaArm, prior: pathlib.Path, config: FinetuneConfig, out: p
                                   for f in buffer_lib.FIELDS}, valid=out_round["valid"],
                                saturation=np.zeros(loop.steps, np.float32))
       state["buffer"] = append(state["buffer"], transitions)
+      # The prior's normaliser stays: refitted to the robot's data it would rescale every input
+      # and output under the prior's weights, and the warm start would begin far from the prior.
       state["model"], fit = ensemble.fit(state["model"], buffer_lib.to_dataset(state["buffer"]),
-                                         jax.random.fold_in(round_key, 1), capacity=config.steps)
+                                         jax.random.fold_in(round_key, 1), capacity=config.steps,
+                                         refit_normaliser=False)
       ms = stats["plan_ms"]
       plan_ms += [float(v) for v in ms]
       rows.append({"round": round_, "transitions": int(state["buffer"].size),

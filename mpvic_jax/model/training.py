@@ -6,7 +6,7 @@ minimised with the ensemble's optax transformation (``ProbabilisticEnsemble(opti
 default Adam at ``learning_rate``); each member draws minibatches from its own bootstrap resample;
 one epoch (shuffle + all minibatches) is one loop in one jit. A minibatch whose loss or gradient
 is not finite is skipped (parameters and optimiser state unchanged) and counted. ``fit`` splits
-off a holdout set, refits the normaliser, and runs epochs until no member's holdout MSE improved
+off a holdout set, refits the normaliser (unless told to keep it), and runs epochs until no member's holdout MSE improved
 by ``improvement_threshold`` (relative) for ``patience`` epochs, keeping each member's best
 parameters.
 """
@@ -185,7 +185,8 @@ class Trainer:
   def fit(self, state: EnsembleState, data: Dataset, key: jax.Array,
           progress: Callable[[int, dict], None] | None = None,
           max_epochs: int | None = None,
-          capacity: int | None = None) -> tuple[EnsembleState, dict]:
+          capacity: int | None = None,
+          refit_normaliser: bool = True) -> tuple[EnsembleState, dict]:
     """Trains to early stop on a holdout split of ``data`` (see module doc).
 
     Args:
@@ -199,6 +200,9 @@ class Trainer:
         (split + normaliser + bootstrap, and one epoch); the padding is never trained on or
         scored. The split, bootstrap and shuffles do not depend on the padding; only the float
         sums' order does. None: exactly this data's size.
+      refit_normaliser: fit the normaliser to this data's training split (the main job's rounds);
+        False keeps ``state``'s, so a warm start is the same function of the physical inputs
+        (fine-tuning a prior on data of other statistics).
     Returns:
       (state with each member's best parameters, summary dict: epochs, best holdout mse/nll per
       member, skipped minibatches, history of per-epoch means).
@@ -223,7 +227,8 @@ class Trainer:
     n_train, n_hold = jnp.int32(n_train), jnp.int32(n_hold)
     train, hold, normaliser, bootstrap = self._jit_prepare_fit(padded, jnp.int32(n), n_hold,
                                                                key_split, key_boot)
-    state = state.replace(normaliser=normaliser)
+    if refit_normaliser:
+      state = state.replace(normaliser=normaliser)
     inf = jnp.full(c.num_members, jnp.inf, jnp.float32)  # not weak-typed: one compile
     epoch_keys = jax.random.split(key_epochs, max_epochs)
     _, best, _ = self._jit_fit_epoch(state, (state.params, inf, inf), train, bootstrap,

@@ -47,6 +47,8 @@ def test_rounds_of_robot_steps_and_fits(finetuned, tiny_run):
   assert meta["finetune"]["steps"] == 20 and meta["robot"] == "127.0.0.91"
   assert int(model.steps) > int(prior.steps)  # trained on from the prior's weights and Adam
   assert int(model.epochs) > int(prior.epochs)
+  for field in ("input_mean", "input_std", "target_mean", "target_std"):  # the prior's scale kept
+    np.testing.assert_array_equal(getattr(model.normaliser, field), getattr(prior.normaliser, field))
 
 
 def test_each_step_records_the_force_the_stand_in_applied_during_it(finetuned):
