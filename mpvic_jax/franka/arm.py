@@ -214,21 +214,23 @@ class ImpedanceSession:
     applied = np.clip(np.clip(wanted, self.stiffness - step, self.stiffness + step),
                       c.stiffness_min, c.stiffness_max)
     target = np.clip(np.nan_to_num(np.asarray(target, float)), -c.workspace, c.workspace)
-    franky = self.arm._franky
-    self.tracker.set_gains(gains=self._gains(applied))
-    self.tracker.set_target(franky.Affine(self.arm.home + target, self.arm.orientation))
-    self.stiffness, self.target, self._time = applied, target, now
+    self._command(applied, target, now)
     return applied
+
+  def _command(self, stiffness: np.ndarray, target: np.ndarray, now: float) -> None:
+    """Sends stiffness (3,) N/m and target (3,) m relative to home (both within the limits)
+    to the tracker and keeps them as the last command, at robot time ``now``."""
+    self.tracker.set_gains(gains=self._gains(stiffness))
+    self.tracker.set_target(self.arm._franky.Affine(self.arm.home + target, self.arm.orientation))
+    self.stiffness, self.target, self._time = stiffness, target, now
 
   def hold(self, stiffness) -> None:
     """Between episodes: the target at home and stiffness (3,) N/m (clipped to the limits) set
     at once, not rate-limited (franky's tracker moves to it over its ``gains_time_constant``),
     so the arm stays near home whatever pushes it while nothing plans."""
     c = self.arm.config
-    self.stiffness = np.clip(np.asarray(stiffness, float), c.stiffness_min, c.stiffness_max)
-    self.target, self._time = np.zeros(3), self.arm.time()
-    self.tracker.set_gains(gains=self._gains(self.stiffness))
-    self.tracker.set_target(self.arm._franky.Affine(self.arm.home, self.arm.orientation))
+    self._command(np.clip(np.asarray(stiffness, float), c.stiffness_min, c.stiffness_max),
+                  np.zeros(3), self.arm.time())
 
   def check_force(self, reading: Reading) -> None:
     """Raises ``ForceLimitError`` after ``soften`` if ``reading``'s force is over the limit."""

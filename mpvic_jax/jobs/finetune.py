@@ -93,14 +93,19 @@ def last_round(out: pathlib.Path):
   settings = json.loads((out / rundir.CONFIG_FILE).read_text())
   config = FinetuneConfig(**settings["finetune"])
   ensemble, model, _ = rundir.load_model(pathlib.Path(settings["prior"]))
-  template = {"model": model, "buffer": buffer_lib.create(config.steps),
-              "key": jax.random.PRNGKey(config.seed)}
   ckpt = Checkpointer(out / "checkpoints", max_to_keep=2)
   try:
-    state, saved = ckpt.restore(template)
+    state, saved = ckpt.restore(_fresh_state(model, config))
   finally:
     ckpt.close()
   return ensemble, state["model"], buffer_lib.as_numpy(state["buffer"]), len(saved["rows"])
+
+
+def _fresh_state(model, config: FinetuneConfig) -> dict[str, Any]:
+  """The run's state before its first round (a checkpoint's template): the prior's model, an
+  empty buffer of ``steps`` transitions, the seed's key."""
+  return {"model": model, "buffer": buffer_lib.create(config.steps),
+          "key": jax.random.PRNGKey(config.seed)}
 
 
 def excitation(config: FinetuneConfig, round_: int) -> standin.Scenario:
@@ -140,8 +145,7 @@ def finetune(arm: FrankaArm, prior: pathlib.Path, config: FinetuneConfig, out: p
               "gains_time_constant": arm.config.gains_time_constant}
   if not resume:
     rundir.write_json(out / rundir.CONFIG_FILE, settings)
-  key = jax.random.PRNGKey(config.seed)
-  state: dict[str, Any] = {"model": model, "buffer": buffer_lib.create(config.steps), "key": key}
+  state = _fresh_state(model, config)
   rows, plan_ms = [], []
   ckpt = Checkpointer(out / "checkpoints", max_to_keep=2)
   if resume and ckpt.latest_step() is not None:

@@ -6,9 +6,9 @@ minimised with the ensemble's optax transformation (``ProbabilisticEnsemble(opti
 default Adam at ``learning_rate``); each member draws minibatches from its own bootstrap resample;
 one epoch (shuffle + all minibatches) is one loop in one jit. A minibatch whose loss or gradient
 is not finite is skipped (parameters and optimiser state unchanged) and counted. ``fit`` splits
-off a holdout set, refits the normaliser (unless told to keep it), and runs epochs until no member's holdout MSE improved
-by ``improvement_threshold`` (relative) for ``patience`` epochs, keeping each member's best
-parameters.
+off a holdout set, refits the normaliser (unless told to keep it), and runs epochs until no
+member's holdout MSE improved by ``improvement_threshold`` (relative) for ``patience`` epochs,
+keeping each member's best parameters.
 """
 
 from __future__ import annotations
