@@ -106,7 +106,8 @@ def run_loop(arm: FrankaArm, session: ImpedanceSession, choose: Choose,
   0, ``START_DELAY`` s ahead, so what it starts (an episode's schedule) is in place at step 0's
   reading. Returns (transitions: dict of
   (steps, ...) arrays with the ``Transition`` fields obs, stiffness, force, target, next_obs,
-  valid, and ``time`` s of each step's start, ``next_force`` (3,) N read at its end, ``measure``
+  valid, and ``time`` s of each step's start (its reading), ``due`` s when it was due (step 0's
+  is ``on_start``'s time; ``time - due`` is how late the reading came), ``next_force`` (3,) N read at its end, ``measure``
   (the reading's scene measure at its end); stats: deadline ``misses``, ``plan_ms`` (wall clock
   of every plan that finished, on time or not), ``nonfinite_plans`` (plans with a non-finite
   stiffness: the last one kept), ``late_steps``)."""
@@ -152,6 +153,7 @@ def run_loop(arm: FrankaArm, session: ImpedanceSession, choose: Choose,
   transitions = {"obs": states[:-1], "next_obs": states[1:], "stiffness": np.stack(stiffness),
                  "force": np.stack([r.force for r in readings[:-1]]),
                  "target": np.stack(targets), "time": times[:-1],
+                 "due": start + period * np.arange(config.steps),
                  "valid": np.asarray(valid) & (np.diff(times) < 1.5 * period),
                  "next_force": np.stack([r.force for r in readings[1:]]),
                  "measure": np.asarray([r.measure for r in readings[1:]])}

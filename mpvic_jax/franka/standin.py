@@ -22,7 +22,8 @@ control port the process prints) with a scenario whose clock starts at a given r
 drops at given times and offsets from the TCP, and optionally a recording of the scene's joint
 positions (for a video); the scene's objects are reset then. It runs in a process of its own (the
 robot is another machine: its 1 kHz loop must not share an interpreter with JAX compiles) and
-stops on SIGTERM / SIGINT.
+stops on SIGTERM / SIGINT or when the process that started it ends. In a motion it steps in
+lockstep with its client (``_Pace``); between motions at most at real time.
 """
 
 from __future__ import annotations
@@ -32,13 +33,16 @@ import contextlib
 import dataclasses
 import json
 import math
+import os
 import pathlib
+import select
 import signal
 import socket
 import struct
 import subprocess
 import sys
 import threading
+import time
 
 import numpy as np
 
@@ -52,6 +56,9 @@ RECORD_FPS = 10.0  # the recording's frames per s (the model's steps at 10 Hz)
 # (at a step boundary when its hold is the loop's period) is in place before the reading that
 # starts the step (a reading may be a tick older than the robot state the loop waited for).
 FORCE_LEAD = 0.002
+# s of wall clock the stand-in waits, in a motion, for the client's command to the state it sent
+# before it steps without one (a client gone or stalled that long).
+COMMAND_WAIT = 0.1
 
 
 @dataclasses.dataclass(frozen=True)
@@ -106,6 +113,32 @@ class Scenario:
     return np.zeros(3)
 
 
+class _Pace:
+  """The stand-in's pace. In a motion it steps in lockstep with its client: after each state it
+  waits (up to ``COMMAND_WAIT`` s) for the client's command to it, as a real Franka gets one from
+  a real-time client every tick, so a client starved of CPU on a loaded machine slows the
+  robot's clock instead of leaving its last torque on for the ticks it missed. Between motions
+  it runs at most at real time, so an idle robot leaves the CPU to its client's planner."""
+
+  def __init__(self, link):
+    from franky_sim.franka_robot_server import ControlMode  # pylint: disable=import-outside-toplevel
+    self._link, self._idle = link, ControlMode.IDLE
+    self._ticks, self._wall = 0, time.monotonic()
+
+  def after_tick(self) -> None:
+    link = self._link
+    # pylint: disable=protected-access  (franky-sim 1.0.4 exposes neither the mode nor the socket)
+    udp = link._FrankaServer__udp_socket
+    if udp is not None and link._FrankaRobotServer__control_mode != self._idle:
+      select.select([udp], [], [], COMMAND_WAIT)
+      self._ticks, self._wall = 0, time.monotonic()
+      return
+    self._ticks += 1
+    ahead = 1e-3 * self._ticks - (time.monotonic() - self._wall)
+    if ahead > 0.002:  # sleeps in a few ms at a time: a sleep per 1 ms tick would overshoot
+      time.sleep(ahead)
+
+
 class _Forces:
   """A scenario's force from robot time ``origin`` until ``until`` (zero outside), its random
   draw made once per hold period (not at every tick of the 1 kHz loop)."""
@@ -151,8 +184,9 @@ def serve(host: str, scenario: Scenario, report: tuple[str, int] | None = None,
       # The robot's clock (franky's ``state.time``): the state messages sent, one per 1 ms tick
       # from the first client's connection on (franky-sim 1.0.4 counts them in this field).
       link = server.robot_servers[0]
+      pace, parent = _Pace(link), os.getppid()
       ready(control.getsockname()[1])
-      while not stop:
+      while not stop and os.getppid() == parent:  # an orphan (its parent killed) stops too
         t = 1e-3 * link._FrankaServer__message_id  # pylint: disable=protected-access
         with contextlib.suppress(BlockingIOError):
           message = json.loads(control.recv(65536))
@@ -179,6 +213,8 @@ def serve(host: str, scenario: Scenario, report: tuple[str, int] | None = None,
             record = _save(record)
         if sock is not None:
           sock.sendto(READING.pack(t, *(force + contact), objects.measure(data)), report)
+        if not realtime:
+          pace.after_tick()
   _save(record)
   if sock is not None:
     sock.close()
@@ -236,7 +272,11 @@ def running(host: str, scenario: Scenario = Scenario(), report: tuple[str, int] 
     yield Standin(proc, (host, int(line.rsplit("control port", 1)[1].strip(" )\n"))))
   finally:
     proc.terminate()
-    proc.wait(timeout=30)
+    try:
+      proc.wait(timeout=30)
+    except subprocess.TimeoutExpired:
+      proc.kill()
+      proc.wait()
 
 
 class ForceReader:

@@ -52,7 +52,7 @@ def test_each_variant_writes_the_evaluations_files(ran):
 def read_forces(out, name):
   """(t s since the episode's start, force (3,) N) of every reading of a variant's trial."""
   data = np.load(out / f"{name}_transitions.npz")
-  return data["time"] - data["time"][0], data["force"]
+  return data["time"] - data["due"][0], data["force"]
 
 
 def test_task_a_force_is_the_stand_ins_sinusoid(ran):
