@@ -32,3 +32,13 @@ def tiny_run(tmp_path_factory):
   out = tmp_path_factory.mktemp("tiny") / "run"
   assert explore_cli.main(TINY_EXPLORE + ["--out", str(out)]) == 0
   return out
+
+
+def pytest_collection_modifyitems(config, items):
+  """Work units of the CI command's ``--dist loadgroup``: each test file one unit (its module
+  fixtures built once), except the robot tests (tests/franka/), one unit together, so no two
+  stand-in robots and their 1 kHz clients share the two cores at once."""
+  for item in items:
+    path = item.path.relative_to(config.rootpath)
+    group = "franka" if path.parts[:2] == ("tests", "franka") else path.as_posix()
+    item.add_marker(pytest.mark.xdist_group(group))
