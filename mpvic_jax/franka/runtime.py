@@ -107,8 +107,8 @@ def run_loop(arm: FrankaArm, session: ImpedanceSession, choose: Choose,
   reading. Returns (transitions: dict of
   (steps, ...) arrays with the ``Transition`` fields obs, stiffness, force, target, next_obs,
   valid, and ``time`` s of each step's start (its reading), ``due`` s when it was due (step 0's
-  is ``on_start``'s time; ``time - due`` is how late the reading came), ``next_force`` (3,) N read at its end, ``measure``
-  (the reading's scene measure at its end); stats: deadline ``misses``, ``plan_ms`` (wall clock
+  is ``on_start``'s time; ``time - due`` is how late the reading came), ``next_force`` (3,) N
+  read at its end, ``measure`` (the reading's scene measure at its end); stats: deadline ``misses``, ``plan_ms`` (wall clock
   of every plan that finished, on time or not), ``nonfinite_plans`` (plans with a non-finite
   stiffness: the last one kept), ``late_steps``)."""
   period = config.period

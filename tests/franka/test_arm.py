@@ -3,6 +3,7 @@ process on a loopback address) through the impedance session: the arm yields to 
 force by F / K, and bad settings or an unreachable robot are clear errors before any motion."""
 
 import dataclasses
+import time
 
 import numpy as np
 import pytest
@@ -116,6 +117,15 @@ def test_model_period_must_match_the_loop():
     runtime.check_model_period(0.1, 5.0)
   with pytest.raises(ValueError, match="rate"):
     runtime.LoopConfig(rate=0.0)
+
+
+def test_an_idle_robot_runs_at_most_at_real_time(robot):
+  # Between motions the stand-in paces its 1 kHz ticks on the wall clock (free-running, it ran
+  # its clock 2.3x ahead and took a core from the client).
+  t0, wall0 = robot.time(), time.monotonic()
+  time.sleep(1.0)
+  advanced, wall = robot.time() - t0, time.monotonic() - wall0
+  assert 0.2 < advanced <= wall + 0.01
 
 
 def test_joint_limits_are_the_robots_own(robot):
