@@ -1,22 +1,24 @@
 #!/usr/bin/env bash
 # The paper's robot experiment on the stand-in robot (franky-sim's FR3 over the libfranka
-# protocol): a prior explored in simulation at the robot's 5 Hz, fine-tuned on STEPS robot steps
-# (the paper: 10 000, 33 min of robot time), the transfer table (prior alone / fine-tuned / from
+# protocol): a prior explored in simulation at the robot's 5 Hz over the paper's 50 000 steps
+# (PRIOR_FLAGS: 200 robots x 250 steps), fine-tuned on STEPS robot steps (the paper: 10 000,
+# 33 min of robot time), the transfer table (prior alone / fine-tuned / from
 # scratch on the same robot steps, on held-out robot data), then tasks a, d, e on the robot with
 # the fine-tuned model. A second prior explored with domain randomisation of the arm (DR below)
 # is scored alone in the transfer table. Each step's output is appended to OUT/all.log. On 2 CPU
-# cores: each prior ~7 min, the fine-tuning ~1 h for 10 000 steps, the rest ~10 min.
+# cores: each prior ~10 min, the fine-tuning ~1 h for 10 000 steps, the rest ~10 min.
 #   bash experiments/robot_transfer.sh [OUT] [STEPS]
 set -euo pipefail
 OUT=${1:-runs/robot_transfer}
 STEPS=${2:-10000}
+PRIOR_FLAGS=${PRIOR_FLAGS:---num-envs 200 --initial-steps 50 --round-steps 50 --rounds 4}
 mkdir -p "$OUT"
 log() { echo "== $* ($(date -u))" | tee -a "$OUT/all.log"; }
-log "prior: python -m mpvic_jax.explore --env-dt 0.2"
-[ -d "$OUT/prior/model" ] || python -m mpvic_jax.explore --env-dt 0.2 --out "$OUT/prior" 2>&1 | tee -a "$OUT/all.log"
+log "prior: python -m mpvic_jax.explore --env-dt 0.2 $PRIOR_FLAGS"
+[ -d "$OUT/prior/model" ] || python -m mpvic_jax.explore --env-dt 0.2 $PRIOR_FLAGS --out "$OUT/prior" 2>&1 | tee -a "$OUT/all.log"
 DR="--dr-link-mass 0.3 --dr-damping 0 0.5 --dr-friction 0 1.5 --dr-delay 0.004 --dr-force-noise 1"
-log "prior with domain randomisation: python -m mpvic_jax.explore --env-dt 0.2 $DR"
-[ -d "$OUT/prior_dr/model" ] || python -m mpvic_jax.explore --env-dt 0.2 $DR --out "$OUT/prior_dr" 2>&1 | tee -a "$OUT/all.log"
+log "prior with domain randomisation: python -m mpvic_jax.explore --env-dt 0.2 $PRIOR_FLAGS $DR"
+[ -d "$OUT/prior_dr/model" ] || python -m mpvic_jax.explore --env-dt 0.2 $PRIOR_FLAGS $DR --out "$OUT/prior_dr" 2>&1 | tee -a "$OUT/all.log"
 log "fine-tuning: $STEPS stand-in steps"
 resume=""
 [ -f "$OUT/finetuned/config.json" ] && resume="--resume"

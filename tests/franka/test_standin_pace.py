@@ -1,0 +1,93 @@
+"""The stand-in robot's process: in a motion its clock waits for its client (lockstep, as a real
+Franka gets a command from a real-time client every tick), and it stops when its parent dies."""
+
+import os
+import pathlib
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+
+import pytest
+
+pytest.importorskip("franky")
+pytest.importorskip("franky_sim")
+
+from mpvic_jax.franka import standin  # noqa: E402
+
+HOST = "127.0.0.64"
+ORPHAN_HOST = "127.0.0.65"
+ROOT = pathlib.Path(__file__).resolve().parents[2]
+
+
+def python(code: str) -> subprocess.Popen:
+  """``code`` in a Python process of its own (its stdout a pipe of text lines)."""
+  return subprocess.Popen([sys.executable, "-c", textwrap.dedent(code)], cwd=ROOT, text=True,
+                          stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+
+
+def robot_clock_over(reader: standin.ForceReader, wall: float) -> float:
+  """Robot seconds the stand-in's clock advances over ``wall`` s of wall time."""
+  t0 = reader.latest()[0]
+  time.sleep(wall)
+  return reader.latest()[0] - t0
+
+
+def exited(pid: int) -> bool:
+  """The process is gone or a zombie (an orphan whose new parent has not reaped it yet)."""
+  try:
+    return pathlib.Path(f"/proc/{pid}/stat").read_text().split(") ")[1][0] in "ZX"
+  except FileNotFoundError:
+    return True
+
+
+def test_in_a_motion_the_robot_clock_waits_for_its_client():
+  """A client in franky's impedance tracker (its own process) keeps the clock near real time;
+  the client stopped (SIGSTOP: a client starved of CPU), the clock all but stops too (one tick
+  per ``COMMAND_WAIT`` s), where a free-running stand-in went on at 1 kHz or faster."""
+  reader = standin.ForceReader()
+  with standin.running(HOST, report=reader.address):
+    client = python(f"""
+        import time
+        from mpvic_jax.franka.arm import ArmConfig, FrankaArm
+        arm = FrankaArm(ArmConfig(address={HOST!r}))
+        with arm.impedance([1000.0] * 3):
+          print("moving", flush=True)
+          time.sleep(120)
+        """)
+    try:
+      line = client.stdout.readline()
+      assert "moving" in line, line + client.stdout.read()
+      live = robot_clock_over(reader, 1.0)
+      client.send_signal(signal.SIGSTOP)
+      time.sleep(0.3)  # the last commands in flight
+      stopped = robot_clock_over(reader, 1.0)
+    finally:
+      client.kill()
+      client.wait()
+  reader.close()
+  assert live > 0.3  # the stand-in keeps pace with a live client
+  assert stopped <= 2 * 1e-3 / standin.COMMAND_WAIT + 2e-3  # ~10 ticks in 1 s wall
+
+
+def test_the_standin_stops_when_its_parent_dies():
+  parent = python(f"""
+      import time
+      from mpvic_jax.franka import standin
+      with standin.running({ORPHAN_HOST!r}) as robot:
+        print(robot.proc.pid, flush=True)
+        time.sleep(120)
+      """)
+  line = parent.stdout.readline()
+  assert line.strip().isdigit(), line + parent.stdout.read()
+  pid = int(line)
+  assert not exited(pid)
+  os.kill(parent.pid, signal.SIGKILL)  # no cleanup runs in the parent
+  parent.wait()
+  deadline = time.monotonic() + 10.0
+  while not exited(pid) and time.monotonic() < deadline:
+    time.sleep(0.1)
+  if not exited(pid):
+    os.kill(pid, signal.SIGKILL)
+    pytest.fail("the stand-in robot outlived its parent by 10 s")
