@@ -42,7 +42,7 @@ def heldout_robot_data(prior_meta: dict, steps: int, seed: int, host: str) -> di
   loop = runtime.LoopConfig(rate=1.0 / env.env_dt, steps=steps)
   rng = np.random.default_rng(seed)
   reader = standin.ForceReader()
-  scenario = standin.Scenario("excitation", force=(20.0, 20.0, 20.0), hold=loop.period, seed=seed)
+  scenario = finetune.excitation(loop.rate, seed, env.force_range)
   with standin.running(host, standin.Scenario(), reader.address) as robot:
     arm = FrankaArm(ArmConfig(address=host, force_source="standin"), force_reader=reader)
     with arm.impedance(np.full(3, 1500.0)) as session:

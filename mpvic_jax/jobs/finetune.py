@@ -108,12 +108,15 @@ def _fresh_state(model, config: FinetuneConfig) -> dict[str, Any]:
           "key": jax.random.PRNGKey(config.seed)}
 
 
-def excitation(config: FinetuneConfig, round_: int) -> standin.Scenario:
-  """The stand-in's random excitation for round ``round_``: a uniform force in [-20, 20] N per
-  axis, a new one every step (the simulation's excitation), its own draws in each round."""
-  seed = int(np.random.default_rng([config.seed, round_]).integers(2 ** 31))
-  return standin.Scenario("excitation", force=(20.0, 20.0, 20.0), hold=1.0 / config.rate,
-                          seed=seed)
+def excitation(rate: float, seed: int, force_range: float) -> standin.Scenario:
+  """The stand-in's random excitation, the simulation's (``EnvConfig.force_range``): a uniform
+  force in [-force_range, force_range] N per axis, a new one every step at ``rate`` Hz."""
+  return standin.Scenario("excitation", force=(force_range,) * 3, hold=1.0 / rate, seed=seed)
+
+
+def round_seed(config: FinetuneConfig, round_: int) -> int:
+  """The seed of round ``round_``'s excitation: its own draws in each round."""
+  return int(np.random.default_rng([config.seed, round_]).integers(2 ** 31))
 
 
 def _chooser(config: FinetuneConfig, ensemble, env_config, model, key: jax.Array):
@@ -164,7 +167,7 @@ def finetune(arm: FrankaArm, prior: pathlib.Path, config: FinetuneConfig, out: p
       choose = _chooser(config, ensemble, env_config, state["model"].for_inference(), round_key)
       on_start = lambda t0: None  # noqa: E731  (a real arm: the person pushes)
       if robot is not None:
-        scenario = excitation(config, round_)
+        scenario = excitation(config.rate, round_seed(config, round_), env_config.force_range)
         on_start = lambda t0: robot.episode(scenario, t0, loop.steps * loop.period)  # noqa: E731
       out_round, stats = runtime.run_loop(arm, session, choose, lambda k: np.zeros(3), loop,
                                           on_start=on_start)

@@ -60,7 +60,7 @@ def test_each_step_records_the_force_the_stand_in_applied_during_it(finetuned):
   force = np.load(finetuned / "transitions.npz")["force"]
   first = 0
   for round_, row in enumerate(rows):
-    scenario = finetune.excitation(config, round_)
+    scenario = finetune.excitation(config.rate, finetune.round_seed(config, round_), 20.0)
     draws = np.stack([scenario.force_at((k + 0.5) * 0.1) for k in range(10)])
     recorded = force[first:row["transitions"]]
     first = row["transitions"]
