@@ -142,6 +142,11 @@ class EnvConfig:
     require_float("dr_force_noise", self.dr_force_noise, 0.0, unit=" N")
 
   @property
+  def randomized(self) -> bool:
+    """Whether ``reset`` draws each robot's arm (any of ``dr_*``)."""
+    return bool(self.dr_link_mass or self.randomizes_joints)
+
+  @property
   def randomizes_joints(self) -> bool:
     """Whether each robot has its own joint damping, friction or actuation delay."""
     return (self.dr_damping is not None or self.dr_friction is not None
@@ -318,12 +323,6 @@ class ImpedanceEnv:
         delay=jax.random.randint(k_delay, (), 0, max_delay + 1))
 
   # ----------------------------------------------------------------------------------------------
-  @property
-  def randomized(self) -> bool:
-    """Whether ``reset`` draws each robot's arm (``EnvConfig.dr_*``)."""
-    cfg = self.config
-    return bool(cfg.dr_link_mass or cfg.randomizes_joints)
-
   def clip_stiffness(self, stiffness: jax.Array) -> tuple[jax.Array, jax.Array]:
     """Clips K to the bounds; non-finite entries become K_min. Returns (K, any_nonfinite)."""
     cfg = self.config
@@ -366,7 +365,7 @@ class ImpedanceEnv:
       force, target = jnp.zeros(3), jnp.zeros(3)
     zero = jnp.zeros((), jnp.int32)
     # The reset key's own stream: without randomisation the other draws are what they were.
-    dynamics = (self.draw_dynamics(jax.random.fold_in(k_cmd, 13)) if self.randomized
+    dynamics = (self.draw_dynamics(jax.random.fold_in(k_cmd, 13)) if self.config.randomized
                 else self.nominal_dynamics)
     return EnvState(physics=phys, arm=arm, obs=self._observe(arm), force=force, target=target,
                     key=key, steps=zero, diverged=zero, nonfinite_stiffness=zero,

@@ -146,18 +146,18 @@ class MjxPhysics:
     return _position_velocity(self.model, data) if self.stages_current else data
 
   def _model(self, mass: jax.Array | None, joints: Joints | None = None) -> mjx.Model:
-    """The model with this robot's body masses and joints (a batched model under vmap)."""
+    """The model with this robot's body masses and joints (a batched model under vmap);
+    ``joints`` None: the model's own (what ``sense`` uses: kinematics need no joint damping)."""
     model = self.model
     if mass is not None and self.mass_bodies:
       model = model.replace(
           body_mass=model.body_mass.at[self._mass_ids].set(jnp.asarray(mass, jnp.float32)))
-    if self.joint_params:
+    if self.joint_params and joints is not None:
       n = robot.N_JOINTS
-      damping = self.mj_model.dof_damping[:n] if joints is None else joints.damping
-      friction = self.mj_model.dof_frictionloss[:n] if joints is None else joints.friction
       model = model.replace(
-          dof_damping=model.dof_damping.at[:n].set(jnp.asarray(damping, jnp.float32)),
-          dof_frictionloss=model.dof_frictionloss.at[:n].set(jnp.asarray(friction, jnp.float32)))
+          dof_damping=model.dof_damping.at[:n].set(jnp.asarray(joints.damping, jnp.float32)),
+          dof_frictionloss=model.dof_frictionloss.at[:n].set(
+              jnp.asarray(joints.friction, jnp.float32)))
     return model
 
   def sense(self, data: mjx.Data, mass: jax.Array | None = None) -> ArmState:
