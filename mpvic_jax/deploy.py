@@ -133,7 +133,8 @@ def _finetune(args) -> int:
     resume = rundir.check_out(out, {"finetune": dataclasses.asdict(config),
                                     "prior": str(pathlib.Path(args.prior)),
                                     "gains_time_constant": arm_config.gains_time_constant},
-                              args.resume, {"gains_time_constant": 0.1})  # runs saved before
+                              # runs saved before the setting was recorded ran franky's 0.1 s
+                              args.resume, {"gains_time_constant": 0.1})
   except (FileNotFoundError, ValueError, CheckpointError) as err:
     return flags.fail(err)
   try:  # on the stand-in each round is an episode of its excitation (finetune.excitation)
