@@ -42,6 +42,10 @@ def _add_robot(p) -> None:
                  help="N/m per axis, at most the robot's 3000")
   p.add_argument("--force-limit", type=float, default=ArmConfig.force_limit,
                  help="N: a larger wrist force stops the arm")
+  p.add_argument("--collision-force", type=float, default=ArmConfig.collision_force,
+                 help="N: the robot's own reflex threshold (at least --force-limit)")
+  p.add_argument("--collision-torque", type=float, default=ArmConfig.collision_torque,
+                 help="N m: the robot's own joint-torque reflex threshold")
   p.add_argument("--gains-time-constant", type=float, default=ArmConfig.gains_time_constant,
                  help="s: franky's tracker moves K to each new setting with this time constant")
   p.add_argument("--sim-host", default=SIM_HOST, help="loopback address of the stand-in robot")
@@ -100,7 +104,9 @@ def _arm_config(args) -> ArmConfig:
   """The ``ArmConfig`` of the flags (validated: ValueError names a field)."""
   sim = args.robot == "sim"
   return ArmConfig(address=args.sim_host if sim else args.robot, stiffness_max=args.stiffness_max,
-                   force_limit=args.force_limit, gains_time_constant=args.gains_time_constant,
+                   force_limit=args.force_limit, collision_force=args.collision_force,
+                   collision_torque=args.collision_torque,
+                   gains_time_constant=args.gains_time_constant,
                    force_source="standin" if sim else "robot")
 
 

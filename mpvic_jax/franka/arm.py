@@ -48,6 +48,10 @@ class ArmConfig:
     realtime: require a real-time kernel (franky's ``RealtimeConfig.Enforce``); off for
       franky-sim and machines without one.
     force_limit: N, a wrist force of larger norm stops the motion (``ForceLimitError``).
+    collision_force, collision_torque: the robot's own 1 kHz reflex (franky's collision
+      behaviour): a contact force above ``collision_force`` N or a joint torque above
+      ``collision_torque`` N m stops the arm. At least ``force_limit``, so the compliant stop
+      comes first (franky's 30 N default would stop a hand push before the 60 N limit).
     joint_limit_margin: rad, franky's tracker pushes a joint back once it is this close to its
       limit (``joint_limit_activation_distance``); 0: off.
     gains_time_constant: s, franky's tracker moves the stiffness to each new setting with this
@@ -62,6 +66,8 @@ class ArmConfig:
   force_source: str = "robot"
   realtime: bool = False
   force_limit: float = 60.0
+  collision_force: float = 100.0
+  collision_torque: float = 40.0
   joint_limit_margin: float = 0.1
   gains_time_constant: float = 0.1
 
@@ -76,6 +82,10 @@ class ArmConfig:
                   low_open=True, unit=" (N m/rad)")
     require_float("workspace", self.workspace, 0.0, 0.5, low_open=True, unit=" (m)")
     require_float("force_limit", self.force_limit, 0.0, 200.0, low_open=True, unit=" (N)")
+    require_float("collision_force", self.collision_force, self.force_limit, 1000.0,
+                  unit=" (N; from force_limit up)")
+    require_float("collision_torque", self.collision_torque, 0.0, 100.0, low_open=True,
+                  unit=" (N m)")
     require_float("joint_limit_margin", self.joint_limit_margin, 0.0, 0.5, unit=" (rad)")
     require_float("gains_time_constant", self.gains_time_constant, 0.0, 1.0, low_open=True,
                   unit=" (s)")
@@ -122,7 +132,9 @@ class FrankaArm:
     self.config, self._franky, self._force_reader = config, franky, force_reader
     realtime = franky.RealtimeConfig.Enforce if config.realtime else franky.RealtimeConfig.Ignore
     try:
-      self.robot = franky.Robot(config.address, realtime_config=realtime)
+      self.robot = franky.Robot(config.address, realtime_config=realtime,
+                                default_force_threshold=config.collision_force,
+                                default_torque_threshold=config.collision_torque)
       self.robot.recover_from_errors()
       pose = self.robot.current_pose.end_effector_pose
     except Exception as err:  # libfranka raises its own types for an unreachable robot

@@ -72,7 +72,9 @@ def test_stiffness_and_target_limits(robot):
 @pytest.mark.parametrize("field, value", [("stiffness_max", 5000.0), ("stiffness_min", -1.0),
                                           ("workspace", 0.0), ("force_source", "wrist"),
                                           ("address", ""), ("gains_time_constant", 0.0),
-                                          ("gains_time_constant", float("nan"))])
+                                          ("gains_time_constant", float("nan")),
+                                          ("collision_force", 30.0),  # below force_limit
+                                          ("collision_torque", 0.0)])
 def test_bad_settings_rejected_before_connecting(field, value):
   kwargs = {"address": "127.0.0.62", field: value}
   with pytest.raises(ValueError, match=field):
