@@ -29,6 +29,7 @@ from mpvic_jax.data.checkpoint import CheckpointError
 from mpvic_jax.franka import standin
 from mpvic_jax.franka.arm import ArmConfig, FrankaArm
 from mpvic_jax.jobs import finetune, robot_tasks
+from mpvic_jax.planning import cem
 
 SIM_HOST = "127.0.0.2"
 
@@ -76,6 +77,11 @@ def parse_args(argv):
                    help="episode length, s")
   run.add_argument("--cem-preset", default=run_defaults.cem_preset,
                    choices=("real_robot", "simulation"), help="the planner's CEM settings")
+  run.add_argument("--bound-handling", default=run_defaults.bound_handling,
+                   choices=list(cem.BOUND_HANDLING),
+                   help="the CEM sampler at the stiffness bounds")
+  run.add_argument("--start-stiffness", type=float, default=run_defaults.start_stiffness,
+                   help="N/m: each episode starts at it (and its first plan from it)")
   run.add_argument("--seed", type=int, default=run_defaults.seed, help="the one seed")
   args = p.parse_args(sys.argv[1:] if argv is None else argv)
   if args.out is None:
@@ -160,7 +166,9 @@ def _run(args) -> int:
   out, model_dir = pathlib.Path(args.out), pathlib.Path(args.model)
   try:  # everything that can be checked before the robot moves
     config = robot_tasks.RobotTaskConfig(trials=args.trials, duration=args.duration,
-                                         cem_preset=args.cem_preset, seed=args.seed)
+                                         cem_preset=args.cem_preset,
+                                         bound_handling=args.bound_handling,
+                                         start_stiffness=args.start_stiffness, seed=args.seed)
     _arm_config(args)
     loaded = rundir.load_model(model_dir)
     for task in args.task:

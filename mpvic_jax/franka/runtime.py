@@ -72,8 +72,9 @@ class PlanChooser:
   with the key ``fold_in(key, k)``, weighted by ``cost_params`` (traced: change the attribute
   between episodes without a compile); ``nonfinite_costs[k]`` counts step k's non-finite
   sampled costs (CEM drops them). The plan is compiled on construction (a first call,
-  which also runs the target's array ops once), before the arm moves; ``reset(key)`` starts a
-  new episode."""
+  which also runs the target's array ops once), before the arm moves; ``reset(key, stiffness)``
+  starts a new episode, its first plan from ``stiffness`` (3,) N/m (the one the session starts
+  with; None: the middle of the bounds)."""
 
   def __init__(self, planner: mpc.MPVICPlanner, model_state, cost_params,
                target: Callable[[int], np.ndarray], key: jax.Array):
@@ -85,8 +86,8 @@ class PlanChooser:
     self(0, Reading(0.0, zeros, zeros, zeros))  # compiles the plan (and the target's ops)
     self.reset(key)
 
-  def reset(self, key: jax.Array) -> None:
-    self._state, self._key = self.planner.init(), key
+  def reset(self, key: jax.Array, stiffness=None) -> None:
+    self._state, self._key = self.planner.init(stiffness), key
     self.nonfinite_costs: dict[int, int] = {}  # step -> the plan's non-finite sampled costs
 
   def __call__(self, k: int, reading: Reading) -> np.ndarray:

@@ -26,13 +26,13 @@ import jax
 import numpy as np
 
 from mpvic_jax import tasks
-from mpvic_jax._checks import require_nonnegative_int, require_positive_int
+from mpvic_jax._checks import require_float, require_nonnegative_int, require_positive_int
 from mpvic_jax.data import rundir
 from mpvic_jax.franka import runtime, scenes, standin
-from mpvic_jax.franka.arm import FrankaArm
+from mpvic_jax.franka.arm import ROBOT_STIFFNESS_LIMIT, FrankaArm
 from mpvic_jax.jobs import plots, report
-from mpvic_jax.planning import mpc
-from mpvic_jax.planning.presets import check_cem_preset, tracking_planner
+from mpvic_jax.planning import cem, mpc
+from mpvic_jax.planning.presets import TASK_BOUND_HANDLING, check_cem_preset, tracking_planner
 from mpvic_jax.sim import render
 
 class RobotTask(NamedTuple):
@@ -57,17 +57,28 @@ class RobotTaskConfig:
     trials: episodes per variant.
     duration: s per episode (``tasks.TaskConfig.duration``; a whole number of the model's steps).
     cem_preset: 'real_robot' (the paper's robot preset, 64 / 32 / 0.5 / 5 / 5) or 'simulation'.
+    bound_handling: the CEM sampler at the stiffness bounds (``cem.BOUND_HANDLING``; the task
+      planner's, as ``evaluate``).
+    start_stiffness: N/m, each episode starts at it, compliant at rest as in the paper ("a very
+      low initial stiffness"), and the first plan's CEM mean with it: the robot preset's five
+      iterations at momentum 0.5 come down from the middle of [K_min, K_max] over several
+      steps, not within the task's first second. Held axes start at their values.
     seed: the one seed (plans, the force noise, the drop spots).
   """
   trials: int = 1
   duration: float = 10.0
   cem_preset: str = "real_robot"
+  bound_handling: str = TASK_BOUND_HANDLING
+  start_stiffness: float = 300.0
   seed: int = 0
 
   def __post_init__(self):
     require_positive_int("trials", self.trials)
     tasks.TaskConfig(duration=self.duration)  # validates it
     check_cem_preset(self.cem_preset)
+    cem.check_bound_handling(self.bound_handling)
+    require_float("start_stiffness", self.start_stiffness, 0.0, ROBOT_STIFFNESS_LIMIT,
+                  unit=" (N/m)")
     require_nonnegative_int("seed", self.seed)
 
 
@@ -146,7 +157,7 @@ def run_task(arm: FrankaArm, robot: standin.Standin | None, model_dir: pathlib.P
   base = task_config(task, meta["env_config"], config, rate)
   model = model.for_inference()
   planner = tracking_planner(ensemble, base.env, config.cem_preset, particles=5,
-                             fixed=base.fixed_stiffness)
+                             fixed=base.fixed_stiffness, bound_handling=config.bound_handling)
   key = jax.random.PRNGKey(config.seed)
   clock = time.perf_counter()
   chooser = runtime.PlanChooser(planner, model, base.cost_params(),
@@ -154,7 +165,8 @@ def run_task(arm: FrankaArm, robot: standin.Standin | None, model_dir: pathlib.P
   log(f"task {task}: the {config.cem_preset} plan compiled in {time.perf_counter() - clock:.1f} s")
   out.mkdir(parents=True, exist_ok=True)
   loop = runtime.LoopConfig(rate=rate, steps=base.steps)
-  k_mid = 0.5 * (base.env.stiffness_min + base.env.stiffness_max)
+  k_start = np.asarray([config.start_stiffness if held is None else held
+                        for held in base.fixed_stiffness or (None,) * 3])
   summary, plan_ms, misses = {}, [], 0
   for v, (name, alpha_r) in enumerate(base.spec.variants):
     variant = dataclasses.replace(base, alpha_r=alpha_r)
@@ -165,14 +177,14 @@ def run_task(arm: FrankaArm, robot: standin.Standin | None, model_dir: pathlib.P
       rng = np.random.default_rng([config.seed, v, trial])
       arm.go_home()
       before_trial(name, trial)
-      chooser.reset(jax.random.fold_in(key, v * config.trials + trial))
+      chooser.reset(jax.random.fold_in(key, v * config.trials + trial), k_start)
       start = lambda t0: None  # noqa: E731  (a real arm: the person's or the scene's own)
       if robot is not None:
         scenario, drops = schedule(variant, rng, rate)
         record = video if trial == 0 else None
         start = lambda t0: robot.episode(scenario, t0, variant.duration, drops,  # noqa: E731
                                          record=record)
-      with arm.impedance(np.full(3, k_mid)) as session:
+      with arm.impedance(k_start) as session:
         transitions, stats = runtime.run_loop(arm, session, chooser, chooser.target, loop,
                                               on_start=start)
       records.append(episode_record(transitions, variant, chooser.cost_params,

@@ -181,13 +181,16 @@ def _fixed_mask(config: CEMConfig):
   return mask, values
 
 
-def init(config: CEMConfig) -> CEMState:
-  """Mean at the middle of the bounds (fixed axes at their value), initial std."""
+def init(config: CEMConfig, mean: jax.Array | None = None) -> CEMState:
+  """Mean at the middle of the bounds, or at ``mean`` (A,) clipped to them (the action acting
+  now, so the first plan starts from it), fixed axes at their value; initial std."""
   lower, upper = _bounds(config)
   std = (upper - lower) / 4.0 if config.initial_std is None else jnp.asarray(config.initial_std,
                                                                                jnp.float32)
   mask, values = _fixed_mask(config)
-  mean = jnp.where(mask, values, (lower + upper) / 2.0)
+  start = (lower + upper) / 2.0 if mean is None else jnp.clip(jnp.asarray(mean, jnp.float32),
+                                                                lower, upper)
+  mean = jnp.where(mask, values, start)
   shape = (config.horizon, config.action_dim)
   return CEMState(jnp.broadcast_to(mean, shape), jnp.broadcast_to(jnp.where(mask, 0.0, std), shape))
 

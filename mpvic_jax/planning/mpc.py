@@ -259,8 +259,10 @@ class MPVICPlanner:
     return jax.lax.with_sharding_constraint(
         array, sharding.axis_sharding(self.particle_devices, axis, array.ndim))
 
-  def init(self) -> PlanState:
-    return PlanState(cem.init(self.config.cem).mean)
+  def init(self, stiffness: jax.Array | None = None) -> PlanState:
+    """The state before a robot's first plan: the CEM mean at ``stiffness`` (3,) N/m (the one
+    acting now; clipped to the bounds) or, None, the middle of the bounds (PETS)."""
+    return PlanState(cem.init(self.config.cem, stiffness).mean)
 
   def flops_per_plan(self, forward_flops_all_members: int) -> int:
     """Model FLOPs of one plan, given the FLOPs of one input through all members."""

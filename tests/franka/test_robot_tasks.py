@@ -101,6 +101,8 @@ def test_the_force_limit_stops_the_arm_and_says_how_to_go_on(tiny_run, tmp_path,
     (["--trials", "0"], "trials=0"),
     (["--duration", "2.05"], "whole number of env_dt"),
     (["--force-limit", "-1"], "force_limit=-1.0"),
+    (["--start-stiffness", "5000"], "start_stiffness=5000.0"),
+    (["--collision-force", "20"], "collision_force=20.0"),
     (["--model", "/nonexistent/run"], "does not exist"),
 ])
 def test_bad_input_is_refused_before_the_robot_moves(tiny_run, tmp_path, capsys, flags, message):

@@ -286,3 +286,12 @@ def test_shift_warm_start():
 def test_bad_config_rejected(overrides, match):
   with pytest.raises(ValueError, match=match):
     cem.CEMConfig(**overrides)
+
+
+def test_init_at_a_given_action_clipped_with_held_axes_kept():
+  config = cem.CEMConfig(population=8, elites=2, iterations=1, horizon=4, lower=(0.0,) * 3,
+                         upper=(3000.0,) * 3, fixed=(None, None, 1000.0))
+  middle, given = cem.init(config), cem.init(config, jnp.array([300.0, 5000.0, 50.0]))
+  np.testing.assert_array_equal(middle.mean, np.broadcast_to([1500.0, 1500.0, 1000.0], (4, 3)))
+  np.testing.assert_array_equal(given.mean, np.broadcast_to([300.0, 3000.0, 1000.0], (4, 3)))
+  np.testing.assert_array_equal(given.std, middle.std)

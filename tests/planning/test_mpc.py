@@ -90,6 +90,23 @@ def test_capped_sampler_settles_closer_to_k_min_at_rest_and_still_reacts(closed_
   assert k[-3:, 0].mean() > 0.5 * (9e8 * 10.0 ** 2 / 0.1) ** 0.25, k[-3:, 0]  # K* = 970 N/m
 
 
+def test_first_plan_starts_from_the_stiffness_acting_now():
+  """``init(stiffness)``: the robot preset's first plan at rest (only α_R costs, optimum K_min)
+  moves from where the arm's stiffness is, not from the middle of the bounds: five iterations
+  at momentum 0.5 leave it between its start and the optimum."""
+  robot = mpc.MPVICPlanner(analytic.IdealImpedanceModel(num_members=5), mpc.tracking_cost,
+                           mpc.PlannerConfig(cem=cem.CEMConfig.real_robot(), propagation="mean"))
+  plan = jax.jit(robot.plan)
+  first = {}
+  for start in (None, 300.0, 3000.0):
+    state = robot.init(None if start is None else jnp.full(3, start))
+    k, _, _ = plan(None, state, jnp.zeros(6), jnp.zeros(3), jnp.zeros(3),
+                   mpc.TrackingCostParams(), jax.random.PRNGKey(0))
+    first[start] = np.asarray(k)
+  assert np.all(first[300.0] < 0.5 * K_MAX) and np.all(first[300.0] < first[None]), first
+  assert np.all(first[None] < first[3000.0]) and np.all(first[None] < 0.5 * K_MAX), first
+
+
 def test_stiffness_rises_with_force_and_matches_cost_optimum(closed_loops):
   k = {f: settled(closed_loops[(f, 0.1, 0.0)], "stiffness")[0] for f in (0.0, 2.0, 10.0)}
   assert k[0.0] < k[2.0] < k[10.0], k
