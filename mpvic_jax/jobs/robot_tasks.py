@@ -32,7 +32,7 @@ from mpvic_jax.franka import runtime, scenes, standin
 from mpvic_jax.franka.arm import ROBOT_STIFFNESS_LIMIT, FrankaArm
 from mpvic_jax.jobs import plots, report
 from mpvic_jax.planning import cem, mpc
-from mpvic_jax.planning.presets import TASK_BOUND_HANDLING, check_cem_preset, tracking_planner
+from mpvic_jax.planning.presets import check_cem_preset, tracking_planner
 from mpvic_jax.sim import render
 
 class RobotTask(NamedTuple):
@@ -57,8 +57,10 @@ class RobotTaskConfig:
     trials: episodes per variant.
     duration: s per episode (``tasks.TaskConfig.duration``; a whole number of the model's steps).
     cem_preset: 'real_robot' (the paper's robot preset, 64 / 32 / 0.5 / 5 / 5) or 'simulation'.
-    bound_handling: the CEM sampler at the stiffness bounds (``cem.BOUND_HANDLING``; the task
-      planner's, as ``evaluate``).
+    bound_handling: the CEM sampler at the stiffness bounds (``cem.BOUND_HANDLING``): PETS's
+      'cap' (``evaluate``'s simulation tasks: 'truncate'). With the robot preset's σ restarting
+      at a quarter of the range each plan, 'truncate' holds K near 650 N/m at rest even with
+      the ideal model, 'cap' near K_min (docs/robot.md, "Why it was stiff at rest").
     start_stiffness: N/m, each episode starts at it, compliant at rest as in the paper ("a very
       low initial stiffness"), and the first plan's CEM mean with it: the robot preset's five
       iterations at momentum 0.5 come down from the middle of [K_min, K_max] over several
@@ -68,7 +70,7 @@ class RobotTaskConfig:
   trials: int = 1
   duration: float = 10.0
   cem_preset: str = "real_robot"
-  bound_handling: str = TASK_BOUND_HANDLING
+  bound_handling: str = "cap"
   start_stiffness: float = 300.0
   seed: int = 0
 
