@@ -8,10 +8,15 @@ other forces. Errors in physical units (``jobs.heldout.score``: MSE of the ensem
 position m², velocity (m/s)², and the mixture's NLL).
 
   python experiments/transfer.py --prior PRIOR_RUN --finetuned FINETUNE_RUN [RUN ...]
-      [--steps 300] [--other-priors RUN ...]
+      [--steps 300] [--other-priors RUN ...] [--curve N [N ...]] [--curve-seeds 2]
 
 ``--other-priors``: more simulation priors of the same rate (e.g. explored with domain
 randomisation, ``explore --dr-*``) scored alone on the same held-out data, one row each.
+
+``--curve N [N ...]``: the data-efficiency curve on the first fine-tuning run's robot
+transitions: for each N, one fit from the prior (``finetune.warm_start``, as the fine-tuning's
+first round) and one from scratch on the first N of them, ``--curve-seeds`` seeds each,
+scored on the same held-out data (a second table).
 
 Prints a table, then one JSON line.
 """
@@ -79,6 +84,9 @@ def main() -> None:
                  help="more prior run directories, each scored alone on the same data")
   p.add_argument("--seed", type=int, default=12345, help="the held-out data's seed")
   p.add_argument("--host", default="127.0.0.82")
+  p.add_argument("--curve", type=int, nargs="+", default=[],
+                 help="robot transitions for the data-efficiency curve (each >= 500)")
+  p.add_argument("--curve-seeds", type=int, default=2, help="fits per point and model")
   args = p.parse_args()
   ensemble, prior, meta = rundir.load_model(args.prior)
   predict = jax.jit(ensemble.predict)
@@ -90,6 +98,11 @@ def main() -> None:
               f"prior's {meta['env_config'].env_dt} s")
     models.append((f"prior alone: {run}", jax.jit(other_ensemble.predict), other))
   runs = [(run, *_finetuned(run)) for run in args.finetuned]
+  c = ensemble.config
+  for n in args.curve:  # before the robot moves
+    if not c.batch_size <= n - c.holdout_size(n) or n > len(runs[0][2]["obs"]):
+      p.error(f"--curve {n} must leave a minibatch ({c.batch_size}) after the holdout and be at "
+              f"most the {len(runs[0][2]['obs'])} robot transitions of {runs[0][0]}")
   data = heldout_robot_data(meta, args.steps, args.seed, args.host)
   for i, (run, finetuned, robot, _) in enumerate(runs):
     name = "" if len(runs) == 1 else f": {run}"
@@ -105,11 +118,43 @@ def main() -> None:
   print_table(rows, [("model", "model", "s"), ("mse_pos", "pos MSE m²", ".3e"),
                      ("mse_vel", "vel MSE (m/s)²", ".3e"), ("nll", "NLL", ".2f")])
   print(f"held-out: {len(data['obs'])} robot transitions")
+  curve = learning_curve(ensemble, prior, runs[0][2], data, predict, args.curve,
+                         args.curve_seeds)
+  if curve:
+    print_table(curve, [("steps", "robot steps", "d"), ("seed", "seed", "d"),
+                        ("prior_mse_pos", "from prior: pos MSE m²", ".3e"),
+                        ("scratch_mse_pos", "from scratch: pos MSE m²", ".3e"),
+                        ("prior_mse_vel", "from prior: vel MSE", ".3e"),
+                        ("scratch_mse_vel", "from scratch: vel MSE", ".3e"),
+                        ("prior_epochs", "epochs", "d"), ("scratch_epochs", "epochs", "d")])
   print(json.dumps({"experiment": "transfer", **device_info(), "prior": args.prior,
                     "other_priors": args.other_priors, "heldout": len(data["obs"]),
                     "finetuned": [{"run": run, "robot_transitions": len(robot["obs"]),
                                    "finetune": settings} for run, _, robot, settings in runs],
-                    "rows": rows}))
+                    "rows": rows, "curve": curve}))
+
+
+def learning_curve(ensemble, prior, robot: dict, data: dict, predict, sizes: list[int],
+                   seeds: int) -> list[dict]:
+  """Per size N and seed: the held-out scores of a fit from the prior and of one from scratch
+  on the first N robot transitions (every fit padded to the largest N: one compile)."""
+  rows = []
+  for n in sizes:
+    subset = dataset_from_transitions(*(robot[f][:n] for f in buffer_lib.FIELDS), xp=np)
+    for seed in range(seeds):
+      warm, warm_fit = ensemble.fit(finetune.warm_start(ensemble, prior), subset,
+                                    jax.random.PRNGKey(100 + seed),
+                                    capacity=max(sizes), refit_normaliser=False)
+      cold, cold_fit = ensemble.fit(ensemble.init(jax.random.PRNGKey(200 + seed)), subset,
+                                    jax.random.PRNGKey(300 + seed), capacity=max(sizes))
+      row = {"steps": n, "seed": seed, "prior_epochs": warm_fit["epochs"],
+             "scratch_epochs": cold_fit["epochs"]}
+      for name, model in (("prior", warm), ("scratch", cold)):
+        row.update({f"{name}_{k}": v for k, v in score(predict, model, data).items()})
+      rows.append(row)
+      print(f"curve: {n} steps, seed {seed}: position MSE from the prior "
+            f"{row['prior_mse_pos']:.3e}, from scratch {row['scratch_mse_pos']:.3e}", flush=True)
+  return rows
 
 
 if __name__ == "__main__":

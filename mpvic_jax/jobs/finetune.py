@@ -1,7 +1,7 @@
 """Fine-tuning the simulation prior on a robot: the paper's Algorithm 1 on the arm.
 
 The prior (the final model of a ``jobs.explore`` run, ``rundir.load_model``) is the start: its
-weights, its optimiser state and its model settings. Rounds of ``round_steps`` robot steps at
+weights, normaliser and model settings, with a fresh optimiser state (``warm_start``). Rounds of ``round_steps`` robot steps at
 ``rate`` Hz (``franka.runtime.run_loop``: random stiffness, or curiosity, a CEM plan per step that
 maximises the ensemble's disagreement, real-robot preset) each end with a fit of the ensemble on
 every robot transition so far (warm start, early stopping on robot transitions held out, the
@@ -73,11 +73,20 @@ class FinetuneConfig:
     return self.steps // self.round_steps
 
 
+def warm_start(ensemble, prior):
+  """The fine-tuning's start from the prior's ``EnsembleState``: its weights and normaliser with
+  a fresh optimiser state. The prior's Adam moments are statistics of its simulation gradients;
+  carried onto robot data they made each early fit's steps worsen the holdout error until early
+  stopping returned the prior unchanged (docs/robot.md, "The optimiser state")."""
+  return prior.replace(opt_state=ensemble.optimizer.init(prior.params))
+
+
 def load_prior(prior: pathlib.Path, config: FinetuneConfig):
-  """(ensemble, model state, the prior's config.json dict) of ``prior``, checked against the
-  loop (before the robot moves): its transition period must be 1 / rate
+  """(ensemble, ``warm_start`` model state, the prior's config.json dict) of ``prior``, checked
+  against the loop (before the robot moves): its transition period must be 1 / rate
   (``runtime.check_model_period``) and a round must fill one training minibatch."""
   ensemble, model, meta = rundir.load_model(prior)
+  model = warm_start(ensemble, model)
   runtime.check_model_period(meta["env_config"].env_dt, config.rate)
   c = ensemble.config
   if config.round_steps - c.holdout_size(config.round_steps) < c.batch_size:

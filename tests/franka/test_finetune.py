@@ -9,6 +9,7 @@ import subprocess
 import sys
 import time
 
+import jax
 import numpy as np
 import pytest
 
@@ -45,10 +46,20 @@ def test_rounds_of_robot_steps_and_fits(finetuned, tiny_run):
   _, model, meta = rundir.load_model(finetuned)  # what evaluate reads
   _, prior, _ = rundir.load_model(tiny_run)
   assert meta["finetune"]["steps"] == 20 and meta["robot"] == "127.0.0.91"
-  assert int(model.steps) > int(prior.steps)  # trained on from the prior's weights and Adam
+  assert int(model.steps) > int(prior.steps)  # trained on from the prior's weights
   assert int(model.epochs) > int(prior.epochs)
   for field in ("input_mean", "input_std", "target_mean", "target_std"):  # the prior's scale kept
     np.testing.assert_array_equal(getattr(model.normaliser, field), getattr(prior.normaliser, field))
+
+
+def test_the_warm_start_is_the_priors_model_with_a_fresh_optimiser(tiny_run):
+  ensemble, prior, _ = rundir.load_model(tiny_run)
+  start = finetune.warm_start(ensemble, prior)
+  same = lambda a, b: all(np.array_equal(x, y) for x, y in zip(jax.tree.leaves(a),
+                                                               jax.tree.leaves(b)))
+  assert same(start.params, prior.params) and same(start.normaliser, prior.normaliser)
+  assert same(start.opt_state, ensemble.optimizer.init(prior.params))
+  assert not same(start.opt_state, prior.opt_state)  # the prior's Adam moments are not zero
 
 
 def test_each_step_records_the_force_the_stand_in_applied_during_it(finetuned):
