@@ -6,7 +6,8 @@
 # scratch on the same robot steps, on held-out robot data), then tasks a, d, e on the robot with
 # the fine-tuned model. A second prior explored with domain randomisation of the arm (DR below)
 # is scored alone in the transfer table. Each step's output is appended to OUT/all.log. On 2 CPU
-# cores: each prior ~10 min, the fine-tuning ~1 h for 10 000 steps, the rest ~10 min.
+# cores (2026-12-24, alone): each prior 3-4 min, the fine-tuning 14 min for 10 000 steps (the
+# stand-in in lockstep runs ~2.4x real time), the transfer with its curve 1-2 min, the tasks 2 min.
 #   bash experiments/robot_transfer.sh [OUT] [STEPS]
 set -euo pipefail
 OUT=${1:-runs/robot_transfer}
@@ -26,7 +27,7 @@ resume=""
   --steps "$STEPS" --round-steps 500 --out "$OUT/finetuned" $resume 2>&1 | tee -a "$OUT/all.log"
 log "transfer"
 python experiments/transfer.py --prior "$OUT/prior" --finetuned "$OUT/finetuned" --steps 300 \
-  --other-priors "$OUT/prior_dr" 2>&1 | tee -a "$OUT/all.log"
+  --other-priors "$OUT/prior_dr" --curve 500 1000 2000 5000 "$STEPS" 2>&1 | tee -a "$OUT/all.log"
 log "tasks a, d, e on the stand-in"
 python -m mpvic_jax.deploy run --robot sim --model "$OUT/finetuned" --task a d e --out "$OUT/tasks" \
   2>&1 | tee -a "$OUT/all.log"
