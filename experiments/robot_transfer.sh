@@ -26,8 +26,10 @@ resume=""
 [ -d "$OUT/finetuned/model" ] || python -m mpvic_jax.deploy finetune --robot sim --prior "$OUT/prior" \
   --steps "$STEPS" --round-steps 500 --out "$OUT/finetuned" $resume 2>&1 | tee -a "$OUT/all.log"
 log "transfer"
+# the data-efficiency curve at 5%, 10%, 20%, 50% and all of the robot steps (at least 500 each)
+CURVE=$(python3 -c "print(*sorted({max(500, int($STEPS * f)) for f in (0.05, 0.1, 0.2, 0.5, 1)}))")
 python experiments/transfer.py --prior "$OUT/prior" --finetuned "$OUT/finetuned" --steps 300 \
-  --other-priors "$OUT/prior_dr" --curve 500 1000 2000 5000 "$STEPS" 2>&1 | tee -a "$OUT/all.log"
+  --other-priors "$OUT/prior_dr" --curve $CURVE 2>&1 | tee -a "$OUT/all.log"
 log "tasks a, d, e on the stand-in"
 python -m mpvic_jax.deploy run --robot sim --model "$OUT/finetuned" --task a d e --out "$OUT/tasks" \
   2>&1 | tee -a "$OUT/all.log"
