@@ -56,17 +56,21 @@ def _add_robot(p) -> None:
 def parse_args(argv):
   p = flags.parser("python -m mpvic_jax.deploy", __doc__)
   commands = p.add_subparsers(dest="command", required=True)
-  ft = commands.add_parser("finetune", help="fine-tune a simulation prior on the robot")
+  ft = commands.add_parser("finetune", help="fine-tune a simulation prior on the robot",
+                           formatter_class=p.formatter_class)
   defaults = finetune.FinetuneConfig()
   _add_robot(ft)
   ft.add_argument("--prior", required=True, help="run directory of `python -m mpvic_jax.explore`")
   ft.add_argument("--steps", type=int, default=defaults.steps, help="robot transitions")
   ft.add_argument("--round-steps", type=int, default=defaults.round_steps,
                   help="robot steps between fits")
-  ft.add_argument("--exploration", default=defaults.exploration, choices=finetune.EXPLORATIONS)
+  ft.add_argument("--exploration", default=defaults.exploration, choices=finetune.EXPLORATIONS,
+                  help="the robot steps' stiffness: uniform random, or curiosity (CEM "
+                       "maximising the ensemble's disagreement)")
   ft.add_argument("--seed", type=int, default=defaults.seed, help="the one seed")
   ft.add_argument("--resume", action="store_true", help="continue the run in --out")
-  run = commands.add_parser("run", help="run deep MPVIC's tasks on the robot")
+  run = commands.add_parser("run", help="run deep MPVIC's tasks on the robot",
+                            formatter_class=p.formatter_class)
   run_defaults = robot_tasks.RobotTaskConfig()
   _add_robot(run)
   flags.add_model(run)

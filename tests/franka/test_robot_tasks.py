@@ -110,3 +110,15 @@ def test_bad_input_is_refused_before_the_robot_moves(tiny_run, tmp_path, capsys,
   assert deploy.main(replaced(args, flags)) == 2
   assert message in capsys.readouterr().err
   assert not (tmp_path / "x").exists()
+
+
+@pytest.mark.parametrize("command", ["finetune", "run"])
+def test_help_lists_each_flags_default(command, capsys):
+  with pytest.raises(SystemExit):
+    deploy.main([command, "--help"])
+  text = " ".join(capsys.readouterr().out.split())
+  expected = {"run": ["--start-stiffness START_STIFFNESS N/m", "(default: 300.0)",
+                      "(default: cap)", "(default: real_robot)"],
+              "finetune": ["(default: 10000)", "(default: random)"]}[command]
+  for needed in expected + ["(default: 100.0)", "(default: 60.0)", "(default: 5.0)"]:
+    assert needed in text, needed
