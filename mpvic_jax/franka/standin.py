@@ -320,19 +320,22 @@ class ForceReader:
 
 def main(argv=None) -> int:
   p = argparse.ArgumentParser(prog="python -m mpvic_jax.franka.standin",
-                              description=__doc__.split("\n")[0])
+                              description=" ".join(__doc__.split("\n\n")[0].split()),
+                              formatter_class=argparse.ArgumentDefaultsHelpFormatter)
   p.add_argument("--host", default="127.0.0.2", help="loopback address the robot serves on")
-  p.add_argument("--scenario", default="none", choices=SCENARIOS)
+  p.add_argument("--scenario", default="none", choices=SCENARIOS,
+                 help="the external force on the hand")
   p.add_argument("--force", type=float, nargs=3, default=(20.0, 20.0, 20.0),
                  help="N: constant force, or the excitation's bound per axis")
   p.add_argument("--hold", type=float, default=0.2, help="s each excitation force is held")
-  p.add_argument("--seed", type=int, default=0)
+  p.add_argument("--seed", type=int, default=0, help="the excitation's seed")
   p.add_argument("--scene", default="none", choices=scenes.SCENES,
                  help="objects beside the arm: task d's tray, task e's drawer")
   p.add_argument("--report", default=None,
                  help="HOST:PORT to send the wrist-force readings to (UDP)")
   p.add_argument("--realtime", action="store_true",
-                 help="pace the 1 kHz loop on the wall clock (default: as fast as it runs)")
+                 help="pace the 1 kHz loop on the wall clock (else: in a motion in lockstep with "
+                      "the client's commands, between motions at most real time)")
   args = p.parse_args(argv)
   try:
     scenario = Scenario(kind=args.scenario, force=tuple(args.force), hold=args.hold,
