@@ -43,13 +43,17 @@ def add_task_runs(p: argparse.ArgumentParser, defaults: EvaluateConfig, who: str
   p.add_argument("--seed", type=int, default=defaults.seed, help="the one seed")
   p.add_argument("--bound-handling", default=defaults.bound_handling,
                  help=f"{who} CEM sampler at the stiffness bounds, one of {cem.BOUND_HANDLING}")
+  p.add_argument("--start-stiffness", type=float, default=defaults.start_stiffness,
+                 help="N/m: each episode's first plan starts from it; None: the middle of the "
+                      "bounds")
 
 
 def evaluate_config(args: argparse.Namespace) -> EvaluateConfig:
   """The ``EvaluateConfig`` of ``add_task_runs``'s flags (validated: ValueError names a field)."""
   return EvaluateConfig(trials=args.trials, cem_preset=args.cem_preset, particles=args.particles,
                         seed=args.seed, duration=args.duration,
-                        bound_handling=args.bound_handling, propagation=args.propagation)
+                        bound_handling=args.bound_handling, propagation=args.propagation,
+                        start_stiffness=args.start_stiffness)
 
 
 def add_devices(p: argparse.ArgumentParser, what: str, count_flag: str) -> None:

@@ -171,10 +171,11 @@ def prepare_out(out_dir: pathlib.Path, settings: dict, resume: bool) -> dict:
     if not resume:
       raise ValueError(f"--out {out_dir} already holds a comparison; pass --resume to continue "
                        f"it or choose another directory")
-    # Comparisons saved before the task planner's sampler and propagation were settings ran
-    # with 'truncate' and TS-inf.
+    # Comparisons saved before the task planner's sampler, propagation and first plan were
+    # settings ran with 'truncate', TS-inf and the middle of the bounds.
     diff = changed_saved_settings(path, settings, {"config.evaluate.bound_handling": "truncate",
-                                                   "config.evaluate.propagation": "ts_inf"})
+                                                   "config.evaluate.propagation": "ts_inf",
+                                                   "config.evaluate.start_stiffness": None})
     if diff:
       raise ValueError(f"--resume with settings that differ from {path}: {diff}")
     progress = out_dir / "progress.json"

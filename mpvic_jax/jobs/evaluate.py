@@ -32,7 +32,7 @@ import numpy as np
 from tqdm import tqdm
 
 from mpvic_jax import platform, sharding, tasks
-from mpvic_jax._checks import require_nonnegative_int, require_positive_int
+from mpvic_jax._checks import require_float, require_nonnegative_int, require_positive_int
 from mpvic_jax.data import rundir
 from mpvic_jax.jobs import plots, report
 from mpvic_jax.planning import cem, mpc
@@ -60,6 +60,8 @@ class EvaluateConfig:
       ensemble's mean prediction, every member on every sequence) or 'ts_inf' (the paper's
       trajectory sampling with ``particles``). On the main job's model 'mean' with 'truncate'
       beat TS-inf with 'cap' on every task's return, with K at rest about half (docs/tasks.md).
+    start_stiffness: N/m, the first plan's CEM mean on every free axis (as ``deploy run``'s
+      compliant start); None (the default): the middle of the bounds.
   """
   trials: int = 20
   cem_preset: str = "simulation"
@@ -68,6 +70,7 @@ class EvaluateConfig:
   duration: float = tasks.TaskConfig.duration
   bound_handling: str = TASK_BOUND_HANDLING
   propagation: str = TASK_PROPAGATION
+  start_stiffness: float | None = None
 
   def __post_init__(self):
     require_positive_int("trials", self.trials)
@@ -77,6 +80,8 @@ class EvaluateConfig:
     require_nonnegative_int("seed", self.seed)
     cem.check_bound_handling(self.bound_handling)
     mpc.check_propagation(self.propagation)
+    if self.start_stiffness is not None:
+      require_float("start_stiffness", self.start_stiffness, 0.0, unit=" (N/m)")
 
   @classmethod
   def default_for(cls, platform: str) -> "EvaluateConfig":
@@ -121,7 +126,7 @@ def run_variant(ensemble, model_state, task_env: tasks.TaskEnv, config: Evaluate
   if task_env not in programs:
     planner = make_planner(ensemble, task_env, config)
     def start_trials(k, c):
-      carry = tasks.mpvic_start(task_env, planner, config.trials, k)
+      carry = tasks.mpvic_start(task_env, planner, config.trials, k, config.start_stiffness)
       return carry._replace(state=tasks.with_cost_params(carry.state, c))
     programs[task_env] = {"begin": jax.jit(start_trials), "advance": jax.jit(
         lambda m, p, c: tasks.mpvic_steps(task_env, planner, m, p, c, chunk))}

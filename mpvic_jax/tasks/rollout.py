@@ -75,12 +75,15 @@ class MPVICCarry(NamedTuple):
 
 
 def mpvic_start(task_env: TaskEnv, planner: mpc.MPVICPlanner, trials: int,
-                key: jax.Array) -> MPVICCarry:
-  """``trials`` episodes at their start: trial i resets from the i-th split of ``key``."""
+                key: jax.Array, start_stiffness: float | None = None) -> MPVICCarry:
+  """``trials`` episodes at their start: trial i resets from the i-th split of ``key``; the
+  first plan's CEM mean at ``start_stiffness`` N/m on every free axis (None: the middle of the
+  bounds; ``MPVICPlanner.init``)."""
   require_positive_int("trials", trials)
   k_reset, k_plan = jax.random.split(key)
   states = jax.vmap(task_env.reset)(jax.random.split(k_reset, trials))
-  plan_states = jax.tree.map(lambda a: jnp.broadcast_to(a, (trials, *a.shape)), planner.init())
+  first = planner.init(None if start_stiffness is None else jnp.full(3, start_stiffness))
+  plan_states = jax.tree.map(lambda a: jnp.broadcast_to(a, (trials, *a.shape)), first)
   return MPVICCarry(states, plan_states, jax.random.split(k_plan, trials))
 
 

@@ -88,7 +88,8 @@ def test_bad_flags_rejected(tiny_run, tmp_path, capsys, flags, field):
 
 
 @pytest.mark.parametrize("field, value", [("propagation", "sampled"), ("bound_handling", "clip"),
-                                          ("particles", 0)])
+                                          ("particles", 0), ("start_stiffness", -1.0),
+                                          ("start_stiffness", float("nan"))])
 def test_bad_evaluate_config_rejected(field, value):
   with pytest.raises(ValueError, match=field):
     evaluate.EvaluateConfig(**{field: value})

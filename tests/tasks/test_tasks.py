@@ -175,6 +175,23 @@ def test_mpvic_in_chunks_equals_one_call():
                                np.asarray(whole[name]), rtol=1e-4, atol=1e-6)
 
 
+def test_first_plan_starts_from_the_start_stiffness():
+  """``mpvic_start(..., start_stiffness)``: every trial's first plan is warm-started at it, so at
+  rest (only α_R costs) the robot preset's first K comes out lower from 0 than from 3 000 N/m."""
+  planner = mpc.MPVICPlanner(analytic.IdealImpedanceModel(num_members=5), mpc.tracking_cost,
+                             mpc.PlannerConfig(cem=cem.CEMConfig.real_robot(), propagation="mean"))
+  config = tasks.TaskConfig(duration=1.0, env=EnvConfig(backend="c"))
+  env, params, key = tasks.TaskEnv(config), config.cost_params(), jax.random.PRNGKey(5)
+  start = jax.jit(lambda k, s: tasks.mpvic_start(env, planner, 2, k, s))
+  step = jax.jit(lambda c: tasks.mpvic_steps(env, planner, None, params, c, 1)[1])
+  first = {}
+  for k0 in (0.0, 3000.0):
+    carry = start(key, k0)
+    np.testing.assert_array_equal(carry.plan_state.mean, np.full((2, 5, 3), k0))
+    first[k0] = _stack(step(carry), "stiffness")[0]
+  assert np.all(first[0.0] < first[3000.0]), first
+
+
 FIRST_MASSES = {"b": (0.1, 0.25), "d": (0.2, 0.4)}  # kg: the first two objects of each task
 
 
