@@ -42,9 +42,10 @@ REST_STEPS = 5  # task a's rest_s = 1 s at 5 Hz
 
 
 def ideal_closed_loop(cem_config: cem.CEMConfig, forces: np.ndarray, alpha_r: float = 0.1,
-                      start: float | None = None) -> np.ndarray:
-  """(T, 3) N/m: the stiffness deep MPVIC plans at each of T steps of the ideal plant under
-  ``forces`` (T, 3) N, target home, its first plan from ``start`` N/m (None: the middle)."""
+                      start: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+  """((T, 3) N/m, the stiffness deep MPVIC plans at each of T steps of the ideal plant under
+  ``forces`` (T, 3) N, target home, its first plan from ``start`` N/m (None: the middle);
+  (6,) the plant's state after the last step)."""
   planner = mpc.MPVICPlanner(analytic.IdealImpedanceModel(), mpc.tracking_cost,
                              mpc.PlannerConfig(cem=cem_config, propagation="mean"))
   plan = jax.jit(planner.plan)

@@ -1,11 +1,11 @@
 """Fine-tuning the simulation prior on a robot: the paper's Algorithm 1 on the arm.
 
 The prior (the final model of a ``jobs.explore`` run, ``rundir.load_model``) is the start: its
-weights, normaliser and model settings, with a fresh optimiser state (``warm_start``). Rounds of ``round_steps`` robot steps at
-``rate`` Hz (``franka.runtime.run_loop``: random stiffness, or curiosity, a CEM plan per step that
-maximises the ensemble's disagreement, real-robot preset) each end with a fit of the ensemble on
-every robot transition so far (warm start, early stopping on robot transitions held out, the
-prior's epoch budget). The force comes from the robot (a person pushes, as in the paper) or, on
+weights, normaliser and model settings, with a fresh optimiser state (``warm_start``). Rounds
+of ``round_steps`` robot steps at ``rate`` Hz (``franka.runtime.run_loop``: random stiffness, or
+curiosity, a CEM plan per step that maximises the ensemble's disagreement, real-robot preset)
+each end with a fit of the ensemble on every robot transition so far (warm start, early
+stopping on robot transitions held out, the prior's epoch budget). The force comes from the robot (a person pushes, as in the paper) or, on
 the stand-in, from its excitation scenario.
 
 Run directory (``rundir``): ``config.json`` (the prior's ``explore`` / ``env`` settings, so

@@ -58,7 +58,9 @@ def test_in_a_motion_the_robot_clock_waits_for_its_client():
         """)
     try:
       line = client.stdout.readline()
-      assert "moving" in line, line + client.stdout.read()
+      if "moving" not in line:
+        client.kill()  # its output to the end, without waiting out its sleep
+        pytest.fail(line + client.stdout.read())
       live = robot_clock_over(reader, 1.0)
       client.send_signal(signal.SIGSTOP)
       time.sleep(0.3)  # the last commands in flight
