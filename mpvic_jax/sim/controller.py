@@ -42,6 +42,9 @@ class ArmState(NamedTuple):
     tau_constraint: (7,) MuJoCo qfrc_constraint of the arm dofs, N m: what contacts, equality
       constraints and joint limits exert on the arm (the joint-torque view of an external force,
       as the Panda's own estimate; zeros where the backend was not asked to sense it).
+    push_jacobian: (3, 7) linear Jacobian of the point where an applied force acts (the hand
+      body's centre of mass, ``physics.make_physics(push_body=...)``); None where the force
+      acts at the TCP (``jacobian[:3]``).
   """
   q: jax.Array
   qd: jax.Array
@@ -51,6 +54,7 @@ class ArmState(NamedTuple):
   tcp_pos: jax.Array
   tcp_rot: jax.Array
   tau_constraint: jax.Array
+  push_jacobian: jax.Array | None = None
 
 
 def external_force_estimate(arm: ArmState, damping: float = 1e-3) -> jax.Array:

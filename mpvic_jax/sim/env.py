@@ -1,7 +1,8 @@
-"""Batched Panda impedance environment: one step = one 10 Hz model transition.
+"""Batched impedance environment of a Franka arm: one step = one model transition (10 Hz).
 
-One ``step`` applies a stiffness K (3,) for ``env_dt`` seconds: ``env_dt / control_dt`` VIC updates
-(100 Hz), each holding its torque for ``control_dt / physics_dt`` physics steps. The state the model
+One ``step`` applies a stiffness K (3,) for ``env_dt`` seconds: ``env_dt / control_dt`` controller
+updates (the paper's VIC at 100 Hz, or franky's tracker at 1 kHz: ``EnvConfig.controller``), each
+holding its torque for ``control_dt / physics_dt`` physics steps. The state the model
 sees is ``obs = [x, y, z, xd, yd, zd]`` of the TCP relative to its home position (m, m/s); the
 model's extra inputs are the external force on the TCP ``force`` (3,) N and the target ``target``
 (3,) m relative to home. In the model-learning scenario (``excitation=True``, the paper's) a new
@@ -15,168 +16,20 @@ its joint limits is reset, flagged in the transition and counted in ``EnvState.d
 
 from __future__ import annotations
 
-import dataclasses
 from typing import Any, NamedTuple
 
 import flax.struct
 import jax
 import jax.numpy as jnp
 
+from mpvic_jax.sim import franky_law
 from mpvic_jax.sim import physics as physics_lib
 from mpvic_jax.sim import robot
 from mpvic_jax import platform as platform_lib
-from mpvic_jax._checks import require_float, require_positive_int
+from mpvic_jax._checks import require_positive_int
 from mpvic_jax.sim.controller import ArmState, VICParams, external_force_estimate, vic_torque
-
-# A state counts as diverged beyond these margins (joint limits are soft constraints in MuJoCo).
-JOINT_LIMIT_MARGIN = 0.1  # rad
-VELOCITY_LIMIT_FACTOR = 3.0  # x the Panda's qd_max
-
-
-@dataclasses.dataclass(frozen=True)
-class EnvConfig:
-  """Static configuration of the impedance environment (validated on construction).
-
-  Attributes:
-    scene: a key of ``robot.SCENES``.
-    num_envs: number of parallel robots for ``reset_batch``.
-    physics_dt: MuJoCo timestep, s (<= 0.002 as the design asks).
-    control_dt: VIC update period, s (100 Hz); a multiple of physics_dt.
-    env_dt: model transition period, s (10 Hz); a multiple of control_dt.
-    stiffness_min, stiffness_max: per-axis translational stiffness bounds, N/m.
-    force_range: excitation force bound, N (force ~ U[-r, r]^3).
-    target_range: excitation target bound around home, m.
-    excitation: resample force and target after every step (model learning).
-    rest_start, rest_stay: quiet phases of the excitation: after an excited step the next one is
-      quiet (no force, target at home) with probability ``rest_start``; after a quiet step it
-      stays quiet with probability ``rest_stay`` (phases of 1 / (1 - rest_stay) steps on
-      average). The paper's excitation has none (0, 0): its data then hold almost no robot at
-      rest, where the tasks start.
-    backend: 'auto' (C engine on CPU, MJX elsewhere), 'mjx' or 'c'.
-    sense_contact_force: report, in ``Transition.force`` (mean over the step's VIC updates), the
-      applied force plus the force that contacts and equality constraints exert on the TCP,
-      estimated from the arm's constraint torques (``controller.external_force_estimate``, as the
-      Panda estimates its wrist force from joint torques). For the contact tasks. The VIC still
-      compensates only the applied force: fed back into the inertia-shaping law, the estimate
-      (one VIC update old) makes a rigid contact unstable whenever the arm's task inertia exceeds
-      twice the apparent mass (loop gain Λ/M - 1 > 1).
-    solver_iterations, ls_iterations: MuJoCo constraint-solver / line-search iterations. Free
-      space has only joint limits, for which 1 / 4 suffices (and is faster in MJX than 4 / 8);
-      raise them for contact-rich scenes.
-    mass_bodies: names of bodies (e.g. ``"scene/cube"``) whose mass each robot carries in
-      ``EnvState.body_mass`` (a task's object masses; the model's masses at ``reset``).
-    dr_link_mass, dr_damping, dr_friction, dr_delay, dr_force_noise: domain randomisation of the
-      arm, drawn per robot at ``reset`` (``EnvState.dynamics``, kept through divergence resets)
-      from the reset key's own stream: each link's mass x U[1 - r, 1 + r] (r = dr_link_mass in
-      [0, 0.9]); joint damping U[lo, hi] N m s/rad and dry friction U[lo, hi] N m per joint
-      ((lo, hi) pairs; None: the model's own); an actuation delay of whole physics steps in
-      [0, dr_delay] s (at most control_dt): each new VIC torque waits, the last one acting
-      meanwhile. The VIC keeps the nominal model (it senses the mass matrix and gravity with the
-      model's masses) while the physics uses the drawn one, as a real robot's controller does.
-      ``dr_force_noise``: N, the standard deviation of Gaussian noise, drawn per step and axis,
-      on the force reading a transition records (the VIC still compensates the applied force).
-    platform: whose program structure to build (``platform.PLATFORMS``; None: JAX's default
-      backend): 'auto' physics is the C engine on 'cpu' and MJX elsewhere, and on 'cpu' MJX
-      robots step one after another (``ImpedanceEnv.batch_by_map``).
-  """
-  scene: str = "free_space"
-  num_envs: int = 1
-  physics_dt: float = 0.002
-  control_dt: float = 0.01
-  env_dt: float = 0.1
-  stiffness_min: float = 0.0
-  stiffness_max: float = 3000.0
-  force_range: float = 20.0
-  target_range: float = 0.1
-  excitation: bool = True
-  rest_start: float = 0.0
-  rest_stay: float = 0.0
-  backend: str = "auto"
-  sense_contact_force: bool = False
-  solver_iterations: int = 1
-  ls_iterations: int = 4
-  mass_bodies: tuple[str, ...] = ()
-  dr_link_mass: float = 0.0
-  dr_damping: tuple[float, float] | None = None
-  dr_friction: tuple[float, float] | None = None
-  dr_delay: float = 0.0
-  dr_force_noise: float = 0.0
-  platform: str | None = None
-
-  def __post_init__(self):
-    robot.check_scene_name(self.scene)
-    require_positive_int("num_envs", self.num_envs)
-    for name in ("physics_dt", "control_dt", "env_dt"):
-      require_float(name, getattr(self, name), 0.0, low_open=True, unit=" (seconds)")
-    if self.physics_dt > 0.002 + 1e-12:
-      raise ValueError(f"physics_dt={self.physics_dt} must be <= 0.002 s")
-    _ratio("control_dt", self.control_dt, "physics_dt", self.physics_dt)
-    _ratio("env_dt", self.env_dt, "control_dt", self.control_dt)
-    for name in ("stiffness_min", "stiffness_max", "force_range", "target_range"):
-      require_float(name, getattr(self, name), 0.0)
-    require_float("rest_start", self.rest_start, 0.0, 1.0)
-    require_float("rest_stay", self.rest_stay, 0.0, 0.99)
-    if self.stiffness_min > self.stiffness_max:
-      raise ValueError(f"stiffness_min={self.stiffness_min} must be <= "
-                       f"stiffness_max={self.stiffness_max}")
-    if self.stiffness_max <= 0:
-      raise ValueError(f"stiffness_max={self.stiffness_max} must be > 0 N/m")
-    physics_lib.check_backend(self.backend)  # resolved when the env is built (JAX may not be up)
-    platform_lib.check_platform(self.platform)
-    require_positive_int("solver_iterations", self.solver_iterations)
-    require_positive_int("ls_iterations", self.ls_iterations)
-    if isinstance(self.mass_bodies, list):  # as read back from a run's config.json
-      object.__setattr__(self, "mass_bodies", tuple(self.mass_bodies))
-    if not isinstance(self.mass_bodies, tuple) or not all(
-        isinstance(b, str) for b in self.mass_bodies):
-      raise ValueError(f"mass_bodies={self.mass_bodies!r} must be a tuple of body names")
-    require_float("dr_link_mass", self.dr_link_mass, 0.0, 0.9, unit=" (a fraction of each mass)")
-    for name in ("dr_damping", "dr_friction"):
-      value = getattr(self, name)
-      if isinstance(value, list):  # as read back from a run's config.json
-        object.__setattr__(self, name, value := tuple(value))
-      if value is not None:
-        _range(name, value, " N m s/rad" if name == "dr_damping" else " N m")
-    require_float("dr_delay", self.dr_delay, 0.0, self.control_dt,
-                  unit=f" s (at most control_dt={self.control_dt})")
-    require_float("dr_force_noise", self.dr_force_noise, 0.0, unit=" N")
-
-  @property
-  def randomized(self) -> bool:
-    """Whether ``reset`` draws each robot's arm (any of ``dr_*``)."""
-    return bool(self.dr_link_mass or self.randomizes_joints)
-
-  @property
-  def randomizes_joints(self) -> bool:
-    """Whether each robot has its own joint damping, friction or actuation delay."""
-    return (self.dr_damping is not None or self.dr_friction is not None
-            or self.dr_delay > 0.0)
-
-  @property
-  def substeps(self) -> int:
-    """Physics steps per VIC update."""
-    return round(self.control_dt / self.physics_dt)
-
-  @property
-  def control_steps(self) -> int:
-    """VIC updates per env step."""
-    return round(self.env_dt / self.control_dt)
-
-
-def _range(name: str, value, unit: str) -> None:
-  ok = isinstance(value, tuple) and len(value) == 2
-  if ok:
-    for bound in value:
-      require_float(name, bound, 0.0, unit=unit)
-  if not ok or value[0] > value[1]:
-    raise ValueError(f"{name}={value!r} must be a pair (lo, hi) with 0 <= lo <= hi{unit}")
-
-
-def _ratio(name: str, value: float, base_name: str, base: float) -> None:
-  ratio = value / base
-  if round(ratio) < 1 or abs(ratio - round(ratio)) > 1e-6:
-    raise ValueError(f"{name}={value} must be a whole multiple (>= 1) of {base_name}={base}")
-
+from mpvic_jax.sim.env_config import (CONTROLLERS, JOINT_LIMIT_MARGIN, PUSH_POINTS,  # noqa: F401
+                                      VELOCITY_LIMIT_FACTOR, EnvConfig)
 
 @flax.struct.dataclass
 class EnvState:
@@ -196,6 +49,8 @@ class EnvState:
       divergence resets).
     dynamics: this robot's drawn arm (``Dynamics``; kept through divergence resets).
     torque: (7,) N m, the last VIC torque (it acts through the next update's actuation delay).
+    law: the controller's own state between steps (``franky_law.FrankyState`` for 'franky';
+      None for the VIC, which keeps none).
   """
   physics: Any
   arm: ArmState
@@ -209,6 +64,7 @@ class EnvState:
   body_mass: jax.Array
   dynamics: "Dynamics"
   torque: jax.Array
+  law: Any = None
 
 
 class Dynamics(NamedTuple):
@@ -243,14 +99,17 @@ class Transition(NamedTuple):
 
 
 class ImpedanceEnv:
-  """The VIC-controlled Panda as pure functions. Construct once per config (compiles nothing)."""
+  """The impedance-controlled arm as pure functions. Construct once per config (compiles
+  nothing)."""
 
   def __init__(self, config: EnvConfig = EnvConfig(), vic_params: VICParams | None = None):
     self.config = config
     self.backend = physics_lib.resolve_backend(config.backend, config.platform)
     self.mj_model = robot.load_model(config.scene, physics_dt=config.physics_dt,
                                      solver_iterations=config.solver_iterations,
-                                     ls_iterations=config.ls_iterations)
+                                     ls_iterations=config.ls_iterations, arm=config.arm,
+                                     home=config.home)
+    arm_spec = robot.ARMS[config.arm]
     mass_bodies = []
     for name in config.mass_bodies:
       try:
@@ -263,7 +122,9 @@ class ImpedanceEnv:
     self.physics = physics_lib.make_physics(self.mj_model, self.backend, config.substeps,
                                             sense_constraints=config.sense_contact_force,
                                             mass_bodies=tuple(mass_bodies + links),
-                                            joint_params=config.randomizes_joints)
+                                            joint_params=config.randomizes_joints,
+                                            push_body=(self.mj_model.body("ee/hand").id
+                                                       if config.push_at == "hand" else None))
     self.default_body_mass = jnp.asarray(self.mj_model.body_mass[mass_bodies], jnp.float32)
     n = robot.N_JOINTS
     self.nominal_dynamics = Dynamics(
@@ -283,9 +144,12 @@ class ImpedanceEnv:
     self.home_qpos = jnp.asarray(qpos0, jnp.float32)
     self.home_tcp_pos = jnp.asarray(home_pos, jnp.float32)
     self.home_tcp_rot = jnp.asarray(home_rot, jnp.float32)
-    self._q_lo = jnp.asarray(robot.Q_MIN - JOINT_LIMIT_MARGIN, jnp.float32)
-    self._q_hi = jnp.asarray(robot.Q_MAX + JOINT_LIMIT_MARGIN, jnp.float32)
-    self._qd_max = jnp.asarray(robot.QD_MAX * VELOCITY_LIMIT_FACTOR, jnp.float32)
+    self._q_lo = jnp.asarray(arm_spec.q_min - JOINT_LIMIT_MARGIN, jnp.float32)
+    self._q_hi = jnp.asarray(arm_spec.q_max + JOINT_LIMIT_MARGIN, jnp.float32)
+    self._qd_max = jnp.asarray(arm_spec.qd_max * VELOCITY_LIMIT_FACTOR, jnp.float32)
+    self.franky_params = franky_law.FrankyParams.default(
+        arm_spec.q_min, arm_spec.q_max, arm_spec.tau_max, config.rotational_stiffness,
+        config.gains_time_constant, config.joint_limit_margin)
     # The rest state at home is the same for every reset: simulate and sense it once (jitted:
     # run eagerly, MJX's forward pass compiles hundreds of one-op programs on a GPU).
     self._home_physics, self._home_arm = jax.jit(self._rest_at)(
@@ -295,6 +159,19 @@ class ImpedanceEnv:
   def _rest_at(self, qpos: jax.Array, qvel: jax.Array):
     physics = self.physics.init(qpos, qvel)
     return physics, self.physics.sense(physics)
+
+  def state_at(self, qpos: jax.Array, qvel: jax.Array, force: jax.Array, target: jax.Array,
+               law: Any = None, key: jax.Array | None = None) -> EnvState:
+    """One robot at joint positions ``qpos`` (nq,) rad and velocities ``qvel`` (nv,) rad/s, with
+    ``force`` (3,) N and ``target`` (3,) m (relative to home) for its next step and the
+    controller state ``law`` (None: a reset's); the rest as ``reset(key)`` leaves it."""
+    state = self.reset(jax.random.PRNGKey(0) if key is None else key)
+    phys = self.physics.init(jnp.asarray(qpos, jnp.float32), jnp.asarray(qvel, jnp.float32))
+    arm = self.sense(phys, state.body_mass)
+    return state.replace(physics=phys, arm=arm, obs=self._observe(arm),
+                         force=jnp.asarray(force, jnp.float32),
+                         target=jnp.asarray(target, jnp.float32), torque=arm.bias,
+                         law=state.law if law is None else law)
 
   def sense(self, physics: Any, body_mass: jax.Array) -> ArmState:
     """The arm as the VIC senses it: with the task objects' ``body_mass`` (k,) kg and the
@@ -367,10 +244,19 @@ class ImpedanceEnv:
     # The reset key's own stream: without randomisation the other draws are what they were.
     dynamics = (self.draw_dynamics(jax.random.fold_in(k_cmd, 13)) if self.config.randomized
                 else self.nominal_dynamics)
+    law = None
+    if self.config.controller == "franky":  # held at home at the middle of the bounds
+      law = franky_law.settled(jnp.full(3, self.mid_stiffness), self.home_tcp_pos,
+                               self.franky_params)
     return EnvState(physics=phys, arm=arm, obs=self._observe(arm), force=force, target=target,
                     key=key, steps=zero, diverged=zero, nonfinite_stiffness=zero,
                     body_mass=self.default_body_mass, dynamics=dynamics,
-                    torque=arm.bias)  # at rest the VIC's torque is gravity's
+                    torque=arm.bias, law=law)  # at rest the VIC's torque is gravity's
+
+  @property
+  def mid_stiffness(self) -> float:
+    """N/m, the middle of the stiffness bounds (what a reset tracker holds)."""
+    return 0.5 * (self.config.stiffness_min + self.config.stiffness_max)
 
   def step(self, state: EnvState, stiffness: jax.Array) -> tuple[EnvState, Transition]:
     """Applies stiffness (3,) N/m for env_dt with the state's force and target."""
@@ -380,21 +266,38 @@ class ImpedanceEnv:
     true_mass = jnp.concatenate([mass, dyn.link_mass])  # what the physics simulates
     nv = self.mj_model.nv
 
-    def control_update(carry, _):
-      phys, arm, last_tau = carry
+    franky = self.config.controller == "franky"
+    if franky:  # what the robot side sends the tracker, rate-limited, after the latency
+      law = state.law
+      if self.config.stiffness_rate is not None:
+        reach = self.config.stiffness_rate * self.config.env_dt
+        stiffness = jnp.clip(stiffness, law.set_stiffness - reach, law.set_stiffness + reach)
+      latency = round(self.config.stiffness_latency / self.config.control_dt)
+
+    def control_update(carry, i):
+      phys, arm, last_tau, law = carry
       sensed = self.sensed_force(arm, force)
-      tau, info = vic_torque(arm, stiffness, target_world, self.home_tcp_rot, force,
-                             self.vic_params)
+      if franky:
+        late = i < latency
+        tau, law, saturation = franky_law.tick(
+            arm, law, jnp.where(late, law.set_stiffness, stiffness),
+            jnp.where(late, law.set_target, target_world), self.home_tcp_rot,
+            self.franky_params, self.config.control_dt)
+      else:
+        tau, info = vic_torque(arm, stiffness, target_world, self.home_tcp_rot, force,
+                               self.vic_params)
+        saturation = info["saturation"]
+      push = arm.jacobian[:3] if arm.push_jacobian is None else arm.push_jacobian
       qfrc = jnp.zeros(nv).at[:robot.N_JOINTS].set(
-          jnp.matmul(arm.jacobian[:3].T, force, precision=jax.lax.Precision.HIGHEST))
+          jnp.matmul(push.T, force, precision=jax.lax.Precision.HIGHEST))
       joints = (physics_lib.Joints(dyn.damping, dyn.friction, dyn.delay, last_tau)
                 if self.config.randomizes_joints else None)
       phys = self.physics.advance(phys, tau, qfrc, true_mass, joints)
-      return (phys, self.sense(phys, mass), tau), (info["saturation"], sensed)
+      return (phys, self.sense(phys, mass), tau, law), (saturation, sensed)
 
-    (phys, arm, torque), (saturation, sensed) = jax.lax.scan(
-        control_update, (state.physics, state.arm, state.torque), None,
-        length=self.config.control_steps)
+    (phys, arm, torque, law), (saturation, sensed) = jax.lax.scan(
+        control_update, (state.physics, state.arm, state.torque, state.law),
+        jnp.arange(self.config.control_steps))
     if self.config.sense_contact_force:
       force = jnp.mean(sensed, axis=0)
     if self.config.dr_force_noise:
@@ -409,7 +312,7 @@ class ImpedanceEnv:
 
     key, k_cmd, k_reset = jax.random.split(state.key, 3)
     stepped = state.replace(physics=phys, arm=arm, obs=self._observe(arm), key=key,
-                            steps=state.steps + 1, torque=torque)
+                            steps=state.steps + 1, torque=torque, law=law)
     if self.config.excitation:
       quiet_now = jnp.all(state.force == 0.0) & jnp.all(state.target == 0.0)
       force_next, target_next = self._sample_command(k_cmd, quiet_now)

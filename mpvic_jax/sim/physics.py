@@ -64,10 +64,11 @@ class Joints(NamedTuple):
   prev_ctrl: jax.Array
 
 
-def _sensed_fields(n: int):
+def _sensed_fields(n: int, push: bool = False):
   """(name, shape) of the ArmState fields the C engine's sense callback returns."""
-  return (("q", (n,)), ("qd", (n,)), ("mass_matrix", (n, n)), ("jacobian", (6, n)),
-          ("bias", (n,)), ("tcp_pos", (3,)), ("tcp_rot", (3, 3)))
+  return ((("q", (n,)), ("qd", (n,)), ("mass_matrix", (n, n)), ("jacobian", (6, n)),
+           ("bias", (n,)), ("tcp_pos", (3,)), ("tcp_rot", (3, 3)))
+          + ((("push_jacobian", (3, n)),) if push else ()))
 
 
 def check_backend(name: str) -> None:
@@ -86,16 +87,18 @@ def resolve_backend(name: str, platform: str | None = None) -> str:
 
 def make_physics(model: mujoco.MjModel, backend: str, substeps: int,
                  sense_constraints: bool = False, mass_bodies: tuple[int, ...] = (),
-                 joint_params: bool = False):
+                 joint_params: bool = False, push_body: int | None = None):
   """The backend's physics. ``sense_constraints``: the C engine also reports the arm's
   constraint torques (``ArmState.tau_constraint``; MJX always does). ``mass_bodies``: ids of the
   bodies whose mass each robot sets (the ``mass`` argument of ``sense`` / ``advance``).
-  ``joint_params``: each robot sets its arm joints' damping, friction and delay (``Joints``)."""
+  ``joint_params``: each robot sets its arm joints' damping, friction and delay (``Joints``).
+  ``push_body``: ``sense`` also reports the Jacobian of this body's centre of mass
+  (``ArmState.push_jacobian``)."""
   backend = resolve_backend(backend)
   if backend == "mjx":
-    return MjxPhysics(model, substeps, mass_bodies, joint_params)
+    return MjxPhysics(model, substeps, mass_bodies, joint_params, push_body)
   return CPhysics(model, substeps, sense_constraints=sense_constraints, mass_bodies=mass_bodies,
-                  joint_params=joint_params)
+                  joint_params=joint_params, push_body=push_body)
 
 
 def _check_mass_bodies(model: mujoco.MjModel, mass_bodies: tuple[int, ...]) -> tuple[int, ...]:
@@ -124,9 +127,10 @@ class MjxPhysics:
   name = "mjx"
 
   def __init__(self, model: mujoco.MjModel, substeps: int, mass_bodies: tuple[int, ...] = (),
-               joint_params: bool = False):
+               joint_params: bool = False, push_body: int | None = None):
     self.mj_model = model
     self.joint_params = joint_params
+    self.push_body = push_body
     if joint_params:
       model = copy.copy(model)
       model.dof_frictionloss[:robot.N_JOINTS] = 1.0  # rows for every arm joint; set per call
@@ -166,6 +170,9 @@ class MjxPhysics:
       data = _position_velocity(model, data)
     n = robot.N_JOINTS
     jacp, jacr = mjx.jac(model, data, data.site_xpos[self._tcp_site], self._tcp_body)
+    push = None
+    if self.push_body is not None:
+      push = mjx.jac(model, data, data.xipos[self.push_body], self.push_body)[0].T[:, :n]
     return ArmState(
         q=data.qpos[:n], qd=data.qvel[:n],
         mass_matrix=mjx.full_m(model, data)[:n, :n],
@@ -173,7 +180,7 @@ class MjxPhysics:
         bias=data.qfrc_bias[:n],
         tcp_pos=data.site_xpos[self._tcp_site],
         tcp_rot=data.site_xmat[self._tcp_site].reshape(3, 3),
-        tau_constraint=data.qfrc_constraint[:n])
+        tau_constraint=data.qfrc_constraint[:n], push_jacobian=push)
 
   def advance(self, data: mjx.Data, ctrl: jax.Array, qfrc: jax.Array,
               mass: jax.Array | None = None, joints: Joints | None = None) -> mjx.Data:
@@ -239,8 +246,9 @@ class CPhysics:
 
   def __init__(self, model: mujoco.MjModel, substeps: int, num_threads: int | None = None,
                sense_constraints: bool = False, mass_bodies: tuple[int, ...] = (),
-               joint_params: bool = False):
+               joint_params: bool = False, push_body: int | None = None):
     self.mj_model = model
+    self.push_body = push_body
     self.substeps = substeps
     self.mass_bodies = _check_mass_bodies(model, mass_bodies)
     self.joint_params = joint_params
@@ -283,7 +291,8 @@ class CPhysics:
   def sense(self, phys: CState, mass: jax.Array | None = None) -> ArmState:
     n = robot.N_JOINTS
     batch = phys.state.shape[:-1]
-    out_shapes = {k: jax.ShapeDtypeStruct(batch + s, jnp.float32) for k, s in _sensed_fields(n)}
+    out_shapes = {k: jax.ShapeDtypeStruct(batch + s, jnp.float32)
+                  for k, s in _sensed_fields(n, self.push_body is not None)}
     sensed = jax.pure_callback(self._sense_host, out_shapes, phys.state,
                                self._mass_arg(phys, mass), vmap_method="broadcast_all")
     return ArmState(**sensed, tau_constraint=phys.tau_constraint)
@@ -326,7 +335,8 @@ class CPhysics:
     d, n = self._sense_data, robot.N_JOINTS
     count = flat.shape[0]
     models = self._models_for(np.asarray(masses, np.float64).reshape(count, -1))
-    out = {k: np.empty((count,) + s, np.float32) for k, s in _sensed_fields(n)}
+    push = self.push_body is not None
+    out = {k: np.empty((count,) + s, np.float32) for k, s in _sensed_fields(n, push)}
     full_m = np.empty((self.mj_model.nv, self.mj_model.nv))
     jac = np.empty((6, self.mj_model.nv))
     for i in range(count):
@@ -343,6 +353,9 @@ class CPhysics:
       out["bias"][i] = d.qfrc_bias[:n]
       out["tcp_pos"][i] = d.site_xpos[self._tcp_site]
       out["tcp_rot"][i] = d.site_xmat[self._tcp_site].reshape(3, 3)
+      if push:
+        mujoco.mj_jacBodyCom(m, d, jac[:3], None, self.push_body)
+        out["push_jacobian"][i] = jac[:3, :n]
     return {k: v.reshape(batch + v.shape[1:]) for k, v in out.items()}
 
   def _advance_host(self, states: np.ndarray, ctrl: np.ndarray, qfrc: np.ndarray,

@@ -1,7 +1,8 @@
-"""The Franka Emika Panda: public numbers, and MuJoCo models of it in each scene.
+"""The Franka arms (Panda, FR3): public numbers, and MuJoCo models of them in each scene.
 
-A scene is composed from three MJCF files in ``panda_mjcf/``: the arm (``panda.xml``), an end
-effector attached at the arm's flange (``ee_*.xml``) and the world around it (``scene_*.xml``).
+A scene is composed from three MJCF files in ``panda_mjcf/``: the arm (``ARMS``: ``panda.xml`` or
+``fr3.xml``, the same kinematics and names), an end effector attached at the arm's flange
+(``ee_*.xml``) and the world around it (``scene_*.xml``).
 Names of the end effector get the prefix ``ee/`` and those of the world ``scene/``; the arm keeps
 its own names (``joint1`` ... ``joint7``, ``ft_site``), so the TCP site is always ``ee/tcp``.
 The arm's seven joints are always the first seven qpos/qvel entries.
@@ -27,6 +28,56 @@ Q_MAX = np.array([2.8973, 1.7628, 2.8973, -0.0698, 2.8973, 3.7525, 2.8973])
 QD_MAX = np.array([2.175, 2.175, 2.175, 2.175, 2.61, 2.61, 2.61])
 TAU_MAX = np.array([87.0, 87.0, 87.0, 87.0, 12.0, 12.0, 12.0])
 Q_HOME = np.array([0.0, -np.pi / 4, 0.0, -3 * np.pi / 4, 0.0, np.pi / 2, np.pi / 4])
+
+# The Franka Research 3 (MuJoCo Menagerie's fr3.xml, as franky-sim ships it; FR3 datasheet
+# velocities). Its home is where franky-sim starts the arm, franky's own default joint pose.
+FR3_Q_MIN = np.array([-2.7437, -1.7837, -2.9007, -3.0421, -2.8065, 0.5445, -3.0159])
+FR3_Q_MAX = np.array([2.7437, 1.7837, 2.9007, -0.1518, 2.8065, 4.5169, 3.0159])
+FR3_QD_MAX = np.array([2.62, 2.62, 2.62, 2.62, 5.26, 4.18, 5.26])
+FR3_Q_HOME = np.array([0.0, 0.0, 0.0, -1.57, 0.0, 1.57, 0.785])
+
+
+@dataclasses.dataclass(frozen=True)
+class ArmSpec:
+  """One arm: its MJCF file in ``panda_mjcf/`` and its limits (rad, rad/s, N m; (7,) each).
+
+  ``integrator``: MuJoCo's (the Panda's models keep Euler; the FR3 runs implicitfast, as
+  franky-sim does)."""
+  file: str
+  q_min: np.ndarray
+  q_max: np.ndarray
+  qd_max: np.ndarray
+  tau_max: np.ndarray
+  home: np.ndarray
+  integrator: str = "euler"
+
+
+ARMS: dict[str, ArmSpec] = {
+    "panda": ArmSpec("panda.xml", Q_MIN, Q_MAX, QD_MAX, TAU_MAX, Q_HOME),
+    "fr3": ArmSpec("fr3.xml", FR3_Q_MIN, FR3_Q_MAX, FR3_QD_MAX, TAU_MAX, FR3_Q_HOME,
+                   "implicitfast"),
+}
+_INTEGRATORS = {"euler": mujoco.mjtIntegrator.mjINT_EULER,
+                "implicitfast": mujoco.mjtIntegrator.mjINT_IMPLICITFAST}
+
+
+def check_arm_name(arm: str) -> None:
+  if arm not in ARMS:
+    raise ValueError(f"arm={arm!r} is unknown; allowed: {sorted(ARMS)}")
+
+
+def check_home(arm: str, home) -> None:
+  """``home`` (7,) rad, or None, must lie inside the arm's joint limits."""
+  if home is None:
+    return
+  q = np.asarray(home, float)
+  spec = ARMS[arm]
+  if q.shape != (N_JOINTS,) or not np.all(np.isfinite(q)) or np.any(q < spec.q_min) or np.any(
+      q > spec.q_max):
+    raise ValueError(f"home={tuple(home)!r} must be {N_JOINTS} finite joint angles (rad) within "
+                     f"the {arm}'s limits [{np.round(spec.q_min, 4).tolist()}, "
+                     f"{np.round(spec.q_max, 4).tolist()}]")
+
 
 # Modified DH (Craig) parameters (a_{i-1}, d_i, alpha_{i-1}) of joints 1..7 and the flange.
 DH_TABLE = np.array([
@@ -80,16 +131,18 @@ def check_scene_name(scene: str) -> None:
 
 def build_spec(scene: str = "free_space", end_effector: str | None = None,
                physics_dt: float = 0.002, solver_iterations: int = 4,
-               ls_iterations: int = 8) -> mujoco.MjSpec:
+               ls_iterations: int = 8, arm: str = "panda") -> mujoco.MjSpec:
   """Composes arm + end effector + world into one MjSpec (not yet compiled).
 
   Args:
     scene: a key of ``SCENES``.
+    arm: a key of ``ARMS``.
     end_effector: overrides the scene's end effector (one of ``END_EFFECTORS``).
     physics_dt: MuJoCo timestep in seconds.
     solver_iterations, ls_iterations: MuJoCo's constraint-solver and line-search iterations.
   """
   check_scene_name(scene)
+  check_arm_name(arm)
   ee_name = end_effector or SCENES[scene].end_effector
   if ee_name not in END_EFFECTORS:
     raise ValueError(f"end_effector={ee_name!r} is unknown; allowed: {list(END_EFFECTORS)}")
@@ -98,35 +151,43 @@ def build_spec(scene: str = "free_space", end_effector: str | None = None,
   require_positive_int("solver_iterations", solver_iterations)
   require_positive_int("ls_iterations", ls_iterations)
 
-  arm = mujoco.MjSpec.from_file(str(MJCF_DIR / "panda.xml"))
+  arm_spec = ARMS[arm]
+  spec = mujoco.MjSpec.from_file(str(MJCF_DIR / arm_spec.file))
   ee = mujoco.MjSpec.from_file(str(MJCF_DIR / f"ee_{ee_name}.xml"))
-  arm.site("attachment_site").attach_body(ee.body(ee_name), prefix="ee/")
+  spec.site("attachment_site").attach_body(ee.body(ee_name), prefix="ee/")
   world = mujoco.MjSpec.from_file(str(MJCF_DIR / SCENES[scene].world_file))
-  arm.attach(world, frame=arm.worldbody.add_frame(), prefix="scene/")
+  spec.attach(world, frame=spec.worldbody.add_frame(), prefix="scene/")
 
-  arm.modelname = f"panda_{scene}"
-  arm.option.timestep = physics_dt
+  spec.modelname = f"{arm}_{scene}"
+  spec.option.timestep = physics_dt
+  spec.option.integrator = _INTEGRATORS[arm_spec.integrator]
   # Few solver iterations suffice: free space has only joint limits, the task scenes a handful of
   # contacts. Euler damping is off (cheap in MJX; joint damping is small). See DESIGN.md section 5.
   # The wrist F/T sensors stay in the model but are not computed: nothing reads sensordata (the
   # wrist force is estimated from qfrc_constraint), and MuJoCo/MJX would otherwise run an extra
   # post-constraint RNE pass in every physics step. Set the flag back to read them.
-  arm.option.iterations = solver_iterations
-  arm.option.ls_iterations = ls_iterations
-  arm.option.disableflags |= (mujoco.mjtDisableBit.mjDSBL_EULERDAMP
-                              | mujoco.mjtDisableBit.mjDSBL_SENSOR)
-  return arm
+  spec.option.iterations = solver_iterations
+  spec.option.ls_iterations = ls_iterations
+  spec.option.disableflags |= (mujoco.mjtDisableBit.mjDSBL_EULERDAMP
+                               | mujoco.mjtDisableBit.mjDSBL_SENSOR)
+  return spec
 
 
 @functools.lru_cache(maxsize=32)
 def load_model(scene: str = "free_space", end_effector: str | None = None,
                physics_dt: float = 0.002, solver_iterations: int = 4,
-               ls_iterations: int = 8) -> mujoco.MjModel:
+               ls_iterations: int = 8, arm: str = "panda",
+               home: tuple[float, ...] | None = None) -> mujoco.MjModel:
   """Compiled MjModel of a scene (cached; treat it as read-only), with a keyframe ``home``: the
-  scene's arm home posture, everything else at qpos0."""
-  spec = build_spec(scene, end_effector, physics_dt, solver_iterations, ls_iterations)
+  arm at ``home`` (7,) rad (None: the scene's home posture for the Panda, the arm's own home for
+  another arm), everything else at qpos0."""
+  check_arm_name(arm)
+  check_home(arm, home)
+  spec = build_spec(scene, end_effector, physics_dt, solver_iterations, ls_iterations, arm)
   qpos = spec.compile().qpos0.copy()
-  qpos[:N_JOINTS] = SCENES[scene].arm_home
+  if home is None:
+    home = SCENES[scene].arm_home if arm == "panda" else ARMS[arm].home
+  qpos[:N_JOINTS] = home
   spec.add_key(name="home", qpos=qpos.tolist())
   model = spec.compile()
   _check_arm_layout(model)

@@ -79,3 +79,37 @@ def test_unknown_scene_and_end_effector_are_rejected():
     robot.build_spec("free_space", end_effector="hammer")
   with pytest.raises(ValueError, match="physics_dt="):
     robot.build_spec("free_space", physics_dt=0.0)
+
+
+def test_fr3_model_is_franky_sims_arm():
+  """fr3.xml's inertials, joint ranges, armature, damping and friction are those of the FR3 that
+  franky-sim simulates (its own MJCF, compiled by MuJoCo), and its TCP at home is where franky
+  reports the stand-in's."""
+  franky_sim = pytest.importorskip("franky_sim")
+  import pathlib  # pylint: disable=import-outside-toplevel
+  assets = pathlib.Path(franky_sim.__file__).parent / "assets"
+  spec = mujoco.MjSpec.from_file(str(assets / "fr3.xml"))
+  spec.meshdir = str(assets / "meshes")
+  theirs = spec.compile()
+  ours = robot.load_model(arm="fr3", physics_dt=0.001)
+  for i in range(1, 8):
+    a, b = theirs.body(f"fr3_link{i}"), ours.body(f"link{i}")
+    np.testing.assert_allclose(b.mass, a.mass, rtol=1e-6)
+    np.testing.assert_allclose(b.inertia, a.inertia, rtol=1e-5)
+    np.testing.assert_allclose(b.ipos, a.ipos, atol=1e-7)
+    ja, jb = theirs.joint(f"fr3_joint{i}"), ours.joint(f"joint{i}")
+    np.testing.assert_allclose(jb.range, ja.range)
+    for field in ("dof_armature", "dof_damping", "dof_frictionloss"):
+      assert getattr(ours, field)[jb.dofadr[0]] == getattr(theirs, field)[ja.dofadr[0]], field
+  np.testing.assert_allclose(robot.FR3_Q_MIN, ours.jnt_range[:7, 0])
+  np.testing.assert_allclose(robot.FR3_Q_MAX, ours.jnt_range[:7, 1])
+  assert ours.opt.integrator == mujoco.mjtIntegrator.mjINT_IMPLICITFAST
+  tcp, _ = robot.tcp_pose(ours, robot.home_qpos(ours))
+  np.testing.assert_allclose(tcp, [0.55443, 0.0, 0.52140], atol=1e-4)  # the stand-in's O_T_EE
+
+
+def test_a_home_outside_the_arms_limits_is_refused():
+  with pytest.raises(ValueError, match="home=.*within the fr3's limits"):
+    robot.load_model(arm="fr3", home=(0.0, 0.0, 0.0, -0.1, 0.0, 1.57, 0.785))  # joint 4 > -0.1518
+  with pytest.raises(ValueError, match="arm='ur5' is unknown"):
+    robot.load_model(arm="ur5")

@@ -1,0 +1,215 @@
+"""The impedance environment's configuration (``EnvConfig``), validated on construction."""
+
+from __future__ import annotations
+
+import dataclasses
+
+from mpvic_jax import platform as platform_lib
+from mpvic_jax._checks import require_float, require_positive_int
+from mpvic_jax.sim import franky_law
+from mpvic_jax.sim import physics as physics_lib
+from mpvic_jax.sim import robot
+
+# A state counts as diverged beyond these margins (joint limits are soft constraints in MuJoCo).
+JOINT_LIMIT_MARGIN = 0.1  # rad
+VELOCITY_LIMIT_FACTOR = 3.0  # x the arm's qd_max
+CONTROLLERS = ("vic", "franky")
+PUSH_POINTS = ("tcp", "hand")
+
+
+@dataclasses.dataclass(frozen=True)
+class EnvConfig:
+  """Static configuration of the impedance environment (validated on construction).
+
+  Attributes:
+    scene: a key of ``robot.SCENES``.
+    num_envs: number of parallel robots for ``reset_batch``.
+    physics_dt: MuJoCo timestep, s (<= 0.002 as the design asks).
+    control_dt: VIC update period, s (100 Hz); a multiple of physics_dt.
+    env_dt: model transition period, s (10 Hz); a multiple of control_dt.
+    stiffness_min, stiffness_max: per-axis translational stiffness bounds, N/m.
+    force_range: excitation force bound, N (force ~ U[-r, r]^3).
+    target_range: excitation target bound around home, m.
+    excitation: resample force and target after every step (model learning).
+    rest_start, rest_stay: quiet phases of the excitation: after an excited step the next one is
+      quiet (no force, target at home) with probability ``rest_start``; after a quiet step it
+      stays quiet with probability ``rest_stay`` (phases of 1 / (1 - rest_stay) steps on
+      average). The paper's excitation has none (0, 0): its data then hold almost no robot at
+      rest, where the tasks start.
+    backend: 'auto' (C engine on CPU, MJX elsewhere), 'mjx' or 'c'.
+    sense_contact_force: report, in ``Transition.force`` (mean over the step's VIC updates), the
+      applied force plus the force that contacts and equality constraints exert on the TCP,
+      estimated from the arm's constraint torques (``controller.external_force_estimate``, as the
+      Panda estimates its wrist force from joint torques). For the contact tasks. The VIC still
+      compensates only the applied force: fed back into the inertia-shaping law, the estimate
+      (one VIC update old) makes a rigid contact unstable whenever the arm's task inertia exceeds
+      twice the apparent mass (loop gain Λ/M - 1 > 1).
+    solver_iterations, ls_iterations: MuJoCo constraint-solver / line-search iterations. Free
+      space has only joint limits, for which 1 / 4 suffices (and is faster in MJX than 4 / 8);
+      raise them for contact-rich scenes.
+    mass_bodies: names of bodies (e.g. ``"scene/cube"``) whose mass each robot carries in
+      ``EnvState.body_mass`` (a task's object masses; the model's masses at ``reset``).
+    dr_link_mass, dr_damping, dr_friction, dr_delay, dr_force_noise: domain randomisation of the
+      arm, drawn per robot at ``reset`` (``EnvState.dynamics``, kept through divergence resets)
+      from the reset key's own stream: each link's mass x U[1 - r, 1 + r] (r = dr_link_mass in
+      [0, 0.9]); joint damping U[lo, hi] N m s/rad and dry friction U[lo, hi] N m per joint
+      ((lo, hi) pairs; None: the model's own); an actuation delay of whole physics steps in
+      [0, dr_delay] s (at most control_dt): each new VIC torque waits, the last one acting
+      meanwhile. The VIC keeps the nominal model (it senses the mass matrix and gravity with the
+      model's masses) while the physics uses the drawn one, as a real robot's controller does.
+      ``dr_force_noise``: N, the standard deviation of Gaussian noise, drawn per step and axis,
+      on the force reading a transition records (the VIC still compensates the applied force).
+    platform: whose program structure to build (``platform.PLATFORMS``; None: JAX's default
+      backend): 'auto' physics is the C engine on 'cpu' and MJX elsewhere, and on 'cpu' MJX
+      robots step one after another (``ImpedanceEnv.batch_by_map``).
+    arm: ``robot.ARMS``: 'panda' (the paper's) or 'fr3' (the stand-in's arm).
+    home: (7,) rad, the arm's home joints (None: the scene's home for the Panda, the arm's own
+      home otherwise).
+    controller: 'vic' (the paper's VIC, ``controller.vic_torque``) or 'franky' (franky's
+      Cartesian impedance tracker, ``franky_law``, as the robot runs it: needs
+      control_dt = physics_dt = 0.001, franky's 1 kHz).
+    push_at: where the applied force acts: 'tcp' (the paper's) or 'hand' (the hand body's
+      centre of mass, where the stand-in pushes).
+    stiffness_latency: s into each step at which the new stiffness and target reach the
+      tracker (the robot loop's plan time; 'franky' only; a multiple of control_dt).
+    stiffness_rate: N/m per s, the fastest the set stiffness may change on an axis, as the
+      robot side limits it (``franka.arm.ArmConfig.stiffness_rate``; None: no limit; 'franky'
+      only).
+    rotational_stiffness, gains_time_constant, joint_limit_margin: franky's tracker settings
+      as the robot side sets them (``ArmConfig``'s fields of those names; 'franky' only).
+  """
+  scene: str = "free_space"
+  num_envs: int = 1
+  physics_dt: float = 0.002
+  control_dt: float = 0.01
+  env_dt: float = 0.1
+  stiffness_min: float = 0.0
+  stiffness_max: float = 3000.0
+  force_range: float = 20.0
+  target_range: float = 0.1
+  excitation: bool = True
+  rest_start: float = 0.0
+  rest_stay: float = 0.0
+  backend: str = "auto"
+  sense_contact_force: bool = False
+  solver_iterations: int = 1
+  ls_iterations: int = 4
+  mass_bodies: tuple[str, ...] = ()
+  dr_link_mass: float = 0.0
+  dr_damping: tuple[float, float] | None = None
+  dr_friction: tuple[float, float] | None = None
+  dr_delay: float = 0.0
+  dr_force_noise: float = 0.0
+  platform: str | None = None
+  arm: str = "panda"
+  home: tuple[float, ...] | None = None
+  controller: str = "vic"
+  push_at: str = "tcp"
+  stiffness_latency: float = 0.0
+  stiffness_rate: float | None = None
+  rotational_stiffness: float = franky_law.ROTATIONAL_STIFFNESS
+  gains_time_constant: float = franky_law.GAINS_TIME_CONSTANT
+  joint_limit_margin: float = franky_law.JOINT_LIMIT_MARGIN
+
+  def __post_init__(self):
+    robot.check_scene_name(self.scene)
+    robot.check_arm_name(self.arm)
+    if isinstance(self.home, list):  # as read back from a run's config.json
+      object.__setattr__(self, "home", tuple(self.home))
+    robot.check_home(self.arm, self.home)
+    for name, allowed in (("controller", CONTROLLERS), ("push_at", PUSH_POINTS)):
+      if getattr(self, name) not in allowed:
+        raise ValueError(f"{name}={getattr(self, name)!r} is unknown; allowed: {list(allowed)}")
+    require_positive_int("num_envs", self.num_envs)
+    for name in ("physics_dt", "control_dt", "env_dt"):
+      require_float(name, getattr(self, name), 0.0, low_open=True, unit=" (seconds)")
+    if self.physics_dt > 0.002 + 1e-12:
+      raise ValueError(f"physics_dt={self.physics_dt} must be <= 0.002 s")
+    _ratio("control_dt", self.control_dt, "physics_dt", self.physics_dt)
+    _ratio("env_dt", self.env_dt, "control_dt", self.control_dt)
+    for name in ("stiffness_min", "stiffness_max", "force_range", "target_range"):
+      require_float(name, getattr(self, name), 0.0)
+    require_float("rest_start", self.rest_start, 0.0, 1.0)
+    require_float("rest_stay", self.rest_stay, 0.0, 0.99)
+    if self.stiffness_min > self.stiffness_max:
+      raise ValueError(f"stiffness_min={self.stiffness_min} must be <= "
+                       f"stiffness_max={self.stiffness_max}")
+    if self.stiffness_max <= 0:
+      raise ValueError(f"stiffness_max={self.stiffness_max} must be > 0 N/m")
+    physics_lib.check_backend(self.backend)  # resolved when the env is built (JAX may not be up)
+    platform_lib.check_platform(self.platform)
+    require_positive_int("solver_iterations", self.solver_iterations)
+    require_positive_int("ls_iterations", self.ls_iterations)
+    if isinstance(self.mass_bodies, list):  # as read back from a run's config.json
+      object.__setattr__(self, "mass_bodies", tuple(self.mass_bodies))
+    if not isinstance(self.mass_bodies, tuple) or not all(
+        isinstance(b, str) for b in self.mass_bodies):
+      raise ValueError(f"mass_bodies={self.mass_bodies!r} must be a tuple of body names")
+    require_float("dr_link_mass", self.dr_link_mass, 0.0, 0.9, unit=" (a fraction of each mass)")
+    for name in ("dr_damping", "dr_friction"):
+      value = getattr(self, name)
+      if isinstance(value, list):  # as read back from a run's config.json
+        object.__setattr__(self, name, value := tuple(value))
+      if value is not None:
+        _range(name, value, " N m s/rad" if name == "dr_damping" else " N m")
+    require_float("dr_delay", self.dr_delay, 0.0, self.control_dt,
+                  unit=f" s (at most control_dt={self.control_dt})")
+    require_float("dr_force_noise", self.dr_force_noise, 0.0, unit=" N")
+    self._check_franky()
+
+  def _check_franky(self) -> None:
+    franky = self.controller == "franky"
+    if franky and (abs(self.control_dt - 0.001) > 1e-12 or abs(self.physics_dt - 0.001) > 1e-12):
+      raise ValueError(f"controller='franky' runs at franky's 1 kHz: control_dt="
+                       f"{self.control_dt} and physics_dt={self.physics_dt} must both be 0.001 s")
+    require_float("stiffness_latency", self.stiffness_latency, 0.0,
+                  self.env_dt - self.control_dt, unit=" s (less than env_dt)")
+    if self.stiffness_rate is not None:
+      require_float("stiffness_rate", self.stiffness_rate, 0.0, low_open=True,
+                    unit=" (N/m per s)")
+    require_float("rotational_stiffness", self.rotational_stiffness, 0.0, 300.0, low_open=True,
+                  unit=" (N m/rad)")
+    require_float("gains_time_constant", self.gains_time_constant, 0.0, 1.0, low_open=True,
+                  unit=" (s)")
+    require_float("joint_limit_margin", self.joint_limit_margin, 0.0, 0.5, unit=" (rad)")
+    if not franky and (self.stiffness_latency or self.stiffness_rate is not None):
+      raise ValueError("stiffness_latency and stiffness_rate model franky's tracker: they need "
+                       "controller='franky'")
+    if franky and self.stiffness_latency:
+      _ratio("stiffness_latency", self.stiffness_latency, "control_dt", self.control_dt)
+
+  @property
+  def randomized(self) -> bool:
+    """Whether ``reset`` draws each robot's arm (any of ``dr_*``)."""
+    return bool(self.dr_link_mass or self.randomizes_joints)
+
+  @property
+  def randomizes_joints(self) -> bool:
+    """Whether each robot has its own joint damping, friction or actuation delay."""
+    return (self.dr_damping is not None or self.dr_friction is not None
+            or self.dr_delay > 0.0)
+
+  @property
+  def substeps(self) -> int:
+    """Physics steps per VIC update."""
+    return round(self.control_dt / self.physics_dt)
+
+  @property
+  def control_steps(self) -> int:
+    """VIC updates per env step."""
+    return round(self.env_dt / self.control_dt)
+
+
+def _range(name: str, value, unit: str) -> None:
+  ok = isinstance(value, tuple) and len(value) == 2
+  if ok:
+    for bound in value:
+      require_float(name, bound, 0.0, unit=unit)
+  if not ok or value[0] > value[1]:
+    raise ValueError(f"{name}={value!r} must be a pair (lo, hi) with 0 <= lo <= hi{unit}")
+
+
+def _ratio(name: str, value: float, base_name: str, base: float) -> None:
+  ratio = value / base
+  if round(ratio) < 1 or abs(ratio - round(ratio)) > 1e-6:
+    raise ValueError(f"{name}={value} must be a whole multiple (>= 1) of {base_name}={base}")
