@@ -1,8 +1,10 @@
-"""Simulation throughput of the VIC-controlled Panda env, against MuJoCo's C engine.
+"""Simulation throughput of the impedance env, against MuJoCo's C engine.
 
-For each backend and env count N it times ``jit(env.rollout)`` over ``--steps`` env steps (each
-env step = 10 VIC updates x 5 physics steps of 2 ms) with random stiffness and the paper's random
-force/target excitation: compile time apart, a warm-up call, then the median of ``--repeats``
+For each backend, env count N and ``--envs`` setting (``default``: the Panda under the VIC, one
+env step = 10 VIC updates x 5 physics steps of 2 ms; ``vic-5hz``: the same at the robot's 5 Hz,
+today's ``--env-dt 0.2`` prior; ``robot-fr3``: ``env_config.robot_prior('fr3')``, the FR3 under
+franky's law, one 5 Hz env step = 200 ticks of 1 ms) it times ``jit(env.rollout)`` over
+``--steps`` env steps with random stiffness and the random force/target excitation: compile time apart, a warm-up call, then the median of ``--repeats``
 calls with ``block_until_ready`` inside the timed region. In the same run it times the peer,
 ``mujoco.rollout`` on all cores (open loop, constant control) on the same scene, and optionally
 plain ``vmap(mjx.step)`` without the VIC (the MJX floor).
@@ -10,6 +12,7 @@ plain ``vmap(mjx.step)`` without the VIC (the MJX floor).
 Prints a table, then one JSON line with every figure.
   python benchmarks/env_throughput.py --backend c --sizes 1 64 1024
   python benchmarks/env_throughput.py --backend mjx --sizes 1 64 1024 4096 16384 --open-loop
+  python benchmarks/env_throughput.py --backend c --sizes 64 200 --envs vic-5hz robot-fr3
 """
 
 from __future__ import annotations
@@ -33,12 +36,16 @@ from mujoco import mjx
 from mpvic_jax.sim import robot
 from mpvic_jax.jobs.benchmarking import time_calls
 from mpvic_jax.sim.env import EnvConfig, ImpedanceEnv
+from mpvic_jax.sim.env_config import robot_prior
 from mpvic_jax import platform as platform_lib
 
+ENVS = {"default": {}, "vic-5hz": {"env_dt": 0.2}, "robot-fr3": robot_prior("fr3")}
 
-def bench_env(backend, num_envs, steps, repeats, solver, seed=0):
-  env = ImpedanceEnv(EnvConfig(backend=backend, num_envs=num_envs, solver_iterations=solver[0],
-                               ls_iterations=solver[1]))
+
+def bench_env(backend, num_envs, steps, repeats, solver, seed=0, envs="default"):
+  env = ImpedanceEnv(EnvConfig(**{"backend": backend, "num_envs": num_envs,
+                                  "solver_iterations": solver[0], "ls_iterations": solver[1],
+                                  **ENVS[envs]}))
   key_reset, key_k = jax.random.split(jax.random.PRNGKey(seed))
   state = env.reset_batch(key_reset)
   stiffness = jax.random.uniform(key_k, (steps, num_envs, 3), minval=0.0, maxval=3000.0)
@@ -47,8 +54,8 @@ def bench_env(backend, num_envs, steps, repeats, solver, seed=0):
   compile_s = time.perf_counter() - start
   median = time_calls(compiled, (state, stiffness), repeats)["median_s"]
   physics_steps = num_envs * steps * env.config.control_steps * env.config.substeps
-  return dict(kind=f"env[{env.backend}] solver {solver[0]}/{solver[1]}", num_envs=num_envs,
-              compile_s=compile_s,
+  return dict(kind=f"env[{env.backend}] {envs} solver {solver[0]}/{solver[1]}",
+              num_envs=num_envs, compile_s=compile_s,
               median_s=median, physics_steps_per_s=physics_steps / median,
               env_steps_per_s=num_envs * steps / median)
 
@@ -99,6 +106,8 @@ def main():
   parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
   parser.add_argument("--backend", nargs="+", default=["auto"], choices=["auto", "mjx", "c"])
   parser.add_argument("--sizes", nargs="+", type=int, default=[1, 64, 1024])
+  parser.add_argument("--envs", nargs="+", default=["default"], choices=list(ENVS),
+                      help="env settings timed side by side (see the module doc)")
   parser.add_argument("--mjx-max-envs-on-cpu", type=int, default=16,
                       help="skip larger MJX sizes on a CPU-only JAX (MJX is pathologically slow "
                            "there; see docs/speed.md)")
@@ -129,8 +138,10 @@ def main():
       if resolved == "mjx" and on_cpu and n > args.mjx_max_envs_on_cpu:
         continue
       steps = 1 if (resolved == "mjx" and on_cpu) else args.steps
-      rows.append(bench_env(resolved, n, steps, args.repeats if steps > 1 else 2, solver))
-      print(rows[-1], flush=True)
+      for envs in args.envs:
+        rows.append(bench_env(resolved, n, steps, args.repeats if steps > 1 else 2, solver,
+                              envs=envs))
+        print(rows[-1], flush=True)
     if args.open_loop and not (on_cpu and n > args.mjx_max_envs_on_cpu):
       rows.append(bench_mjx_open_loop(n, 50, args.repeats, solver))
       print(rows[-1], flush=True)
@@ -141,11 +152,11 @@ def main():
   device = jax.devices()[0]
   print(f"\nDevice: {device.device_kind} ({platform_lib.backend()}), {threads} CPU threads, "
         f"jax {jax.__version__}, mujoco {mujoco.__version__}, XLA_FLAGS={os.environ.get('XLA_FLAGS')}")
-  header = f"{'what':52s} {'N':>6s} {'compile s':>10s} {'physics steps/s':>16s} {'env steps/s':>12s}"
+  header = f"{'what':62s} {'N':>6s} {'compile s':>10s} {'physics steps/s':>16s} {'env steps/s':>12s}"
   print(header)
   print("-" * len(header))
   for r in rows:
-    print(f"{r['kind']:52s} {r['num_envs']:6d} {r['compile_s']:10.1f} "
+    print(f"{r['kind']:62s} {r['num_envs']:6d} {r['compile_s']:10.1f} "
           f"{r['physics_steps_per_s']:16,.0f} {r['env_steps_per_s']:12,.0f}")
   print(json.dumps({"benchmark": "env_throughput", "device": device.device_kind,
                     "platform": platform_lib.backend(), "cpu_threads": threads,

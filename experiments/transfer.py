@@ -2,10 +2,14 @@
 (i) the Panda-simulation prior alone, (ii) the prior fine-tuned on the robot, (iii) the same
 model trained from scratch on the fine-tuning's robot transitions.
 
-The held-out data: ``--steps`` robot steps at the prior's rate under uniformly random stiffness
-and the stand-in's random excitation with another seed (``--seed``) than the fine-tuning's, so
-other forces. Errors in physical units (``jobs.heldout.score``: MSE of the ensemble-mean Δs,
-position m², velocity (m/s)², and the mixture's NLL).
+Two held-out sets of ``--steps`` robot steps at the prior's rate each: ``excitation``, drawn
+as the fine-tuning's data (uniformly random stiffness every step, the stand-in's random
+excitation) with another seed (``--seed``); and ``task-like``, of another kind: task a's force
+profile (a 10 N sine at 0.2 Hz plus uniform noise in +-5 N per step) under a uniformly random
+stiffness held for ``HOLD_STEPS`` steps at a time. ``--standin-gap default`` collects them on the
+stand-in with its reality gap (``standin.DEFAULT_GAP``; the fine-tuning runs should have been
+collected with the same). Errors in physical units (``jobs.heldout.score``: MSE of the
+ensemble-mean Δs, position m², velocity (m/s)², and the mixture's NLL).
 
   python experiments/transfer.py --prior PRIOR_RUN --finetuned FINETUNE_RUN [RUN ...]
       [--steps 300] [--other-priors RUN ...] [--curve N [N ...]] [--curve-seeds 2]
@@ -16,7 +20,7 @@ randomisation, ``explore --dr-*``) scored alone on the same held-out data, one r
 ``--curve N [N ...]``: the data-efficiency curve on the first fine-tuning run's robot
 transitions: for each N, one fit from the prior (``finetune.warm_start``, as the fine-tuning's
 first round) and one from scratch on the first N of them, ``--curve-seeds`` seeds each,
-scored on the same held-out data (a second table).
+scored on the same held-out sets (a second table).
 
 Prints a table, then one JSON line.
 """
@@ -42,22 +46,32 @@ from mpvic_jax.jobs.heldout import score
 from mpvic_jax.model.dataset import dataset_from_transitions
 
 
-def heldout_robot_data(prior_meta: dict, steps: int, seed: int, host: str) -> dict:
+HOLD_STEPS = 5  # the task-like set holds each stiffness this many steps
+
+
+def heldout_robot_data(prior_meta: dict, steps: int, seed: int, host: str,
+                       gap: standin.Gap) -> dict[str, dict]:
+  """The two held-out sets (see the module doc), each a dict of the buffer's fields."""
   env = prior_meta["env_config"]
   loop = runtime.LoopConfig(rate=1.0 / env.env_dt, steps=steps)
   rng = np.random.default_rng(seed)
+  held = {}
   reader = standin.ForceReader()
-  scenario = finetune.excitation(loop.rate, seed, env.force_range)
-  with standin.running(host, standin.Scenario(), reader.address) as robot:
+  sets = {"excitation": (finetune.excitation(loop.rate, seed, env.force_range), 1),
+          "task-like": (standin.Scenario("sinusoid", hold=loop.period, start=0.0, seed=seed + 1),
+                        HOLD_STEPS)}
+  with standin.running(host, standin.Scenario(), reader.address, gap=gap) as robot:
     arm = FrankaArm(ArmConfig(address=host, force_source="standin"), force_reader=reader)
     with arm.impedance(np.full(3, 1500.0)) as session:
-      out, _ = runtime.run_loop(arm, session,
-                                lambda k, r: rng.uniform(env.stiffness_min, env.stiffness_max, 3),
-                                lambda k: np.zeros(3), loop,
-                                on_start=lambda t0: robot.episode(scenario, t0, steps * loop.period))
+      for name, (scenario, hold) in sets.items():
+        draws = rng.uniform(env.stiffness_min, env.stiffness_max, (steps // hold + 1, 3))
+        out, _ = runtime.run_loop(arm, session, lambda k, r: draws[k // hold],
+                                  lambda k: np.zeros(3), loop,
+                                  on_start=lambda t0: robot.episode(scenario, t0,
+                                                                    steps * loop.period))
+        held[name] = {f: out[f][out["valid"]] for f in buffer_lib.FIELDS}
   reader.close()
-  valid = out["valid"]
-  return {f: out[f][valid] for f in buffer_lib.FIELDS}
+  return held
 
 
 def _finetuned(run: str):
@@ -87,6 +101,8 @@ def main() -> None:
   p.add_argument("--curve", type=int, nargs="+", default=[],
                  help="robot transitions for the data-efficiency curve (each >= 500)")
   p.add_argument("--curve-seeds", type=int, default=2, help="fits per point and model")
+  p.add_argument("--standin-gap", default="none", choices=list(standin.GAPS),
+                 help="the stand-in's reality gap while the held-out data are collected")
   args = p.parse_args()
   ensemble, prior, meta = rundir.load_model(args.prior)
   predict = jax.jit(ensemble.predict)
@@ -103,7 +119,8 @@ def main() -> None:
     if not c.batch_size <= n - c.holdout_size(n) or n > len(runs[0][2]["obs"]):
       p.error(f"--curve {n} must leave a minibatch ({c.batch_size}) after the holdout and be at "
               f"most the {len(runs[0][2]['obs'])} robot transitions of {runs[0][0]}")
-  data = heldout_robot_data(meta, args.steps, args.seed, args.host)
+  held = heldout_robot_data(meta, args.steps, args.seed, args.host,
+                            standin.GAPS[args.standin_gap])
   for i, (run, finetuned, robot, _) in enumerate(runs):
     name = "" if len(runs) == 1 else f": {run}"
     scratch, fit = ensemble.fit(ensemble.init(jax.random.PRNGKey(7)),
@@ -114,11 +131,15 @@ def main() -> None:
                (f"from scratch{name}", predict, scratch)]
     print(f"{run}: fine-tuned on {len(robot['obs'])} robot transitions; scratch fit "
           f"{fit['epochs']} epochs")
-  rows = [{"model": name, **score(fn, model, data)} for name, fn, model in models]
-  print_table(rows, [("model", "model", "s"), ("mse_pos", "pos MSE m²", ".3e"),
-                     ("mse_vel", "vel MSE (m/s)²", ".3e"), ("nll", "NLL", ".2f")])
-  print(f"held-out: {len(data['obs'])} robot transitions")
-  curve = learning_curve(ensemble, prior, runs[0][2], data, predict, args.curve,
+  rows = []
+  for set_name, data in held.items():
+    table = [{"heldout": set_name, "model": name, **score(fn, model, data)}
+             for name, fn, model in models]
+    print(f"held-out set {set_name!r}: {len(data['obs'])} robot transitions")
+    print_table(table, [("model", "model", "s"), ("mse_pos", "pos MSE m²", ".3e"),
+                        ("mse_vel", "vel MSE (m/s)²", ".3e"), ("nll", "NLL", ".2f")])
+    rows += table
+  curve = learning_curve(ensemble, prior, runs[0][2], held, predict, args.curve,
                          args.curve_seeds)
   if curve:
     print_table(curve, [("steps", "robot steps", "d"), ("seed", "seed", "d"),
@@ -128,16 +149,19 @@ def main() -> None:
                         ("scratch_mse_vel", "from scratch: vel MSE", ".3e"),
                         ("prior_epochs", "epochs", "d"), ("scratch_epochs", "epochs", "d")])
   print(json.dumps({"experiment": "transfer", **device_info(), "prior": args.prior,
-                    "other_priors": args.other_priors, "heldout": len(data["obs"]),
+                    "other_priors": args.other_priors, "standin_gap": args.standin_gap,
+                    "heldout": {k: len(v["obs"]) for k, v in held.items()},
                     "finetuned": [{"run": run, "robot_transitions": len(robot["obs"]),
                                    "finetune": settings} for run, _, robot, settings in runs],
                     "rows": rows, "curve": curve}))
 
 
-def learning_curve(ensemble, prior, robot: dict, data: dict, predict, sizes: list[int],
+def learning_curve(ensemble, prior, robot: dict, held: dict, predict, sizes: list[int],
                    seeds: int) -> list[dict]:
-  """Per size N and seed: the held-out scores of a fit from the prior and of one from scratch
-  on the first N robot transitions (every fit padded to the largest N: one compile)."""
+  """Per size N and seed: the scores on each held-out set of a fit from the prior and of one
+  from scratch on the first N robot transitions (every fit padded to the largest N: one
+  compile); keys ``prior_mse_pos`` etc. for the excitation set, ``prior_task-like_mse_pos`` etc.
+  for the other."""
   rows = []
   for n in sizes:
     subset = dataset_from_transitions(*(robot[f][:n] for f in buffer_lib.FIELDS), xp=np)
@@ -150,10 +174,14 @@ def learning_curve(ensemble, prior, robot: dict, data: dict, predict, sizes: lis
       row = {"steps": n, "seed": seed, "prior_epochs": warm_fit["epochs"],
              "scratch_epochs": cold_fit["epochs"]}
       for name, model in (("prior", warm), ("scratch", cold)):
-        row.update({f"{name}_{k}": v for k, v in score(predict, model, data).items()})
+        for set_name, data in held.items():
+          tag = name if set_name == "excitation" else f"{name}_{set_name}"
+          row.update({f"{tag}_{k}": v for k, v in score(predict, model, data).items()})
       rows.append(row)
       print(f"curve: {n} steps, seed {seed}: position MSE from the prior "
-            f"{row['prior_mse_pos']:.3e}, from scratch {row['scratch_mse_pos']:.3e}", flush=True)
+            f"{row['prior_mse_pos']:.3e}, from scratch {row['scratch_mse_pos']:.3e} "
+            f"(task-like: {row['prior_task-like_mse_pos']:.3e} / "
+            f"{row['scratch_task-like_mse_pos']:.3e})", flush=True)
   return rows
 
 

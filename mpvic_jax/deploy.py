@@ -50,6 +50,9 @@ def _add_robot(p) -> None:
   p.add_argument("--gains-time-constant", type=float, default=ArmConfig.gains_time_constant,
                  help="s: franky's tracker moves K to each new setting with this time constant")
   p.add_argument("--sim-host", default=SIM_HOST, help="loopback address of the stand-in robot")
+  p.add_argument("--standin-gap", default="none", choices=list(standin.GAPS),
+                 help="with --robot sim: the stand-in's reality gap (standin.DEFAULT_GAP: a "
+                      "payload, stickier joints, a biased and noisy force sensor)")
   p.add_argument("--out", help="run directory")
 
 
@@ -106,7 +109,8 @@ def _connected(args, scenario: standin.Scenario, scene: str = "none"):
       reader = standin.ForceReader()
       stack.callback(reader.close)
       robot = stack.enter_context(standin.running(arm_config.address, scenario, reader.address,
-                                                  scene=scene))
+                                                  scene=scene,
+                                                  gap=standin.GAPS[args.standin_gap]))
     yield FrankaArm(arm_config, force_reader=reader), robot
 
 

@@ -3,7 +3,10 @@
 The command line of ``jobs.explore``: flags -> ``ExploreConfig`` and ``EnvConfig`` -> ``run``.
 ``--exploration both`` runs curiosity and random on the same budget and seed into
 ``OUT/curiosity`` and ``OUT/random`` and plots both curves in ``OUT/comparison.png``.
-``--resume`` continues a killed run from its last complete stage. ``--help`` lists every flag.
+``--resume`` continues a killed run from its last complete stage. ``--robot-prior fr3`` explores
+a prior for ``mpvic_jax.deploy``: the FR3 under franky's tracker, as the robot side runs it
+(``env_config.robot_prior``; its settings are the defaults of the flags they set, which still
+override them). ``--help`` lists every flag.
 """
 
 from __future__ import annotations
@@ -23,12 +26,16 @@ from mpvic_jax.model.ensemble import ProbabilisticEnsemble
 from mpvic_jax.model.layers import PRECISIONS
 from mpvic_jax.planning import mpc
 from mpvic_jax.planning.presets import CEM_PRESETS
+from mpvic_jax.sim import env_config as env_config_lib, robot
 from mpvic_jax.sim.env import EnvConfig
 
 def parse_args(argv):
   defaults = ExploreConfig.default_for(platform.backend())
   env_defaults = EnvConfig()
   p = flags.parser("python -m mpvic_jax.explore", __doc__)
+  p.add_argument("--robot-prior", default=None, choices=list(env_config_lib.ROBOT_PRIORS),
+                 help="explore a prior for that robot: the arm, controller, rate, push point, "
+                      "targets, latency and rate limit of the robot side (flags still override)")
   p.add_argument("--num-envs", type=int, default=defaults.num_envs, help="parallel robots")
   p.add_argument("--initial-steps", type=int, default=defaults.initial_steps,
                  help="env steps of random-stiffness trials before the first fit")
@@ -64,14 +71,35 @@ def parse_args(argv):
                  help="physics: auto = MuJoCo's C engine on a CPU-only JAX, MJX otherwise")
   p.add_argument("--stiffness-max", type=float, default=env_defaults.stiffness_max, help="N/m")
   p.add_argument("--env-dt", type=float, default=env_defaults.env_dt,
-                 help="s, the model's transition period (a multiple of the VIC's 0.01 s): 0.1 "
-                      "is the paper's simulation rate, 0.2 its robot's 5 Hz (a prior for "
-                      "mpvic_jax.franka)")
+                 help="s, the model's transition period (a multiple of the controller's "
+                      "period): 0.1 is the paper's simulation rate, 0.2 its robot's 5 Hz (a "
+                      "prior for mpvic_jax.franka)")
   p.add_argument("--rest-start", type=float, default=env_defaults.rest_start,
                  help="probability that an excited step is followed by a quiet one (no force, "
                       "target at home; see EnvConfig)")
   p.add_argument("--rest-stay", type=float, default=env_defaults.rest_stay,
                  help="probability that a quiet step is followed by another")
+  arm = p.add_argument_group("the simulated arm and its controller (EnvConfig)")
+  arm.add_argument("--arm", default=env_defaults.arm, choices=list(robot.ARMS),
+                   help="panda: the paper's; fr3: the stand-in's (and franky-sim's) arm")
+  arm.add_argument("--home", type=float, nargs=7, default=None, metavar="Q",
+                   help="rad, the arm's home joints (default: the arm's own)")
+  arm.add_argument("--controller", default=env_defaults.controller,
+                   choices=list(env_config_lib.CONTROLLERS),
+                   help="vic: the paper's VIC at 100 Hz; franky: franky's Cartesian impedance "
+                        "tracker at 1 kHz, as the robot runs it")
+  arm.add_argument("--push-at", default=env_defaults.push_at,
+                   choices=list(env_config_lib.PUSH_POINTS),
+                   help="where the excitation's force acts: the TCP, or the hand's centre of "
+                        "mass (where the stand-in pushes)")
+  arm.add_argument("--target-range", type=float, default=env_defaults.target_range,
+                   help="m, the excitation's target bound around home (0: targets at home)")
+  arm.add_argument("--stiffness-latency", type=float, default=env_defaults.stiffness_latency,
+                   help="s into each step at which the new stiffness and target act "
+                        "(--controller franky)")
+  arm.add_argument("--stiffness-rate", type=float, default=env_defaults.stiffness_rate,
+                   help="N/m per s, the fastest the stiffness may change (--controller franky; "
+                        "default: no limit)")
   dr = p.add_argument_group("domain randomisation of the arm, drawn per robot (EnvConfig.dr_*)")
   dr.add_argument("--dr-link-mass", type=float, default=env_defaults.dr_link_mass,
                   help="r: each link's mass x U[1-r, 1+r] (the VIC keeps the nominal masses)")
@@ -90,6 +118,10 @@ def parse_args(argv):
   p.add_argument("--out", default="runs/explore", help="run directory")
   p.add_argument("--resume", action="store_true",
                  help="continue the run in --out from its last complete stage")
+  preset, _ = p.parse_known_args(argv)
+  if preset.robot_prior:  # its settings become the defaults of the flags they set
+    p.set_defaults(**{k: v for k, v in env_config_lib.robot_prior(preset.robot_prior).items()
+                      if k not in ("physics_dt", "control_dt")})
   return p.parse_args(argv)
 
 
@@ -101,8 +133,15 @@ def build_configs(args, exploration):
                          apply=args.apply, position_bound=args.position_bound,
                          planning_precision=args.planning_precision, heldout_envs=args.heldout_envs, heldout_steps=args.heldout_steps,
                          chunk_steps=args.chunk_steps, seed=args.seed)
+  tick = env_config_lib.TICK if args.controller == "franky" else None  # franky: 1 kHz
   env_config = EnvConfig(num_envs=args.num_envs, backend=args.backend,
                          stiffness_max=args.stiffness_max, env_dt=args.env_dt,
+                         arm=args.arm, home=args.home and tuple(args.home),
+                         controller=args.controller, push_at=args.push_at,
+                         target_range=args.target_range,
+                         stiffness_latency=args.stiffness_latency,
+                         stiffness_rate=args.stiffness_rate,
+                         **({"physics_dt": tick, "control_dt": tick} if tick else {}),
                          rest_start=args.rest_start, rest_stay=args.rest_stay,
                          dr_link_mass=args.dr_link_mass,
                          dr_damping=args.dr_damping and tuple(args.dr_damping),

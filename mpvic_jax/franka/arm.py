@@ -26,6 +26,7 @@ from typing import NamedTuple
 import numpy as np
 
 from mpvic_jax._checks import require_float
+from mpvic_jax.sim import franky_law
 
 FORCE_SOURCES = ("robot", "standin")
 # N/m: the highest translational stiffness libfranka's Cartesian impedance accepts.
@@ -60,16 +61,16 @@ class ArmConfig:
   address: str
   stiffness_min: float = 0.0
   stiffness_max: float = 3000.0
-  stiffness_rate: float = 10_000.0
-  rotational_stiffness: float = 30.0
+  stiffness_rate: float = franky_law.STIFFNESS_RATE
+  rotational_stiffness: float = franky_law.ROTATIONAL_STIFFNESS
   workspace: float = 0.15
   force_source: str = "robot"
   realtime: bool = False
   force_limit: float = 60.0
   collision_force: float = 100.0
   collision_torque: float = 40.0
-  joint_limit_margin: float = 0.1
-  gains_time_constant: float = 0.1
+  joint_limit_margin: float = franky_law.JOINT_LIMIT_MARGIN
+  gains_time_constant: float = franky_law.GAINS_TIME_CONSTANT
 
   def __post_init__(self):
     if not isinstance(self.address, str) or not self.address:

@@ -113,6 +113,57 @@ class Scenario:
     return np.zeros(3)
 
 
+@dataclasses.dataclass(frozen=True)
+class Gap:
+  """The stand-in's reality gap: how its robot differs from franky-sim's FR3, which the robot
+  prior simulates (validated on construction; ``Gap()`` is none).
+
+  Attributes:
+    payload: kg carried at the hand's centre of mass, unknown to franky-sim's gravity
+      compensation (its URDF), as an unannounced tool.
+    friction_scale, damping_scale: the arm joints' dry friction and viscous damping times these.
+    force_bias: (3,) N added to every wrist-force reading (an uncalibrated sensor).
+    force_noise: N, standard deviation of Gaussian noise on each reading, per axis.
+    torque_noise: N m, standard deviation of Gaussian noise on each joint's torque, every tick.
+    seed: the noises' seed.
+  """
+  payload: float = 0.0
+  friction_scale: float = 1.0
+  damping_scale: float = 1.0
+  force_bias: tuple[float, float, float] = (0.0, 0.0, 0.0)
+  force_noise: float = 0.0
+  torque_noise: float = 0.0
+  seed: int = 0
+
+  def __post_init__(self):
+    bounds = {"payload": (0.0, 3.0), "friction_scale": (0.0, 5.0),
+              "damping_scale": (0.0, 10.0), "force_noise": (0.0, 10.0),
+              "torque_noise": (0.0, 2.0)}
+    for name, (low, high) in bounds.items():
+      value = getattr(self, name)
+      if not (isinstance(value, (int, float)) and math.isfinite(value) and low <= value <= high):
+        raise ValueError(f"{name}={value!r} must be a finite number in [{low}, {high}]")
+    if len(self.force_bias) != 3 or not all(math.isfinite(f) and abs(f) <= 20.0
+                                            for f in self.force_bias):
+      raise ValueError(f"force_bias={self.force_bias} must be three finite numbers in "
+                       f"[-20, 20] N")
+
+  def apply(self, model) -> None:
+    """Puts the payload, friction and damping into franky-sim's model (before it runs)."""
+    model.body_mass[model.body(scenes.HAND_BODY).id] += self.payload
+    arm = [model.joint(f"robot0_fr3_joint{i}").dofadr[0] for i in range(1, 8)]
+    model.dof_frictionloss[arm] *= self.friction_scale
+    model.dof_damping[arm] *= self.damping_scale
+
+
+# The documented gap of ``experiments/robot_transfer.sh``: a 0.3 kg tool, joints 30% stickier
+# and 50% more damped than the model's, a wrist sensor off by about 1 N with 0.3 N of noise,
+# torque noise of 0.05 N m per tick.
+DEFAULT_GAP = Gap(payload=0.3, friction_scale=1.3, damping_scale=1.5,
+                  force_bias=(0.6, -0.4, 0.8), force_noise=0.3, torque_noise=0.05)
+GAPS = {"none": Gap(), "default": DEFAULT_GAP}  # by name, for the command lines
+
+
 class _Pace:
   """The stand-in's pace. In a motion it steps in lockstep with its client: after each state it
   waits (up to ``COMMAND_WAIT`` s) for the client's command to it, as a real Franka gets one from
@@ -158,9 +209,11 @@ class _Forces:
 
 
 def serve(host: str, scenario: Scenario, report: tuple[str, int] | None = None,
-          realtime: bool | float = False, scene: str = "none", ready=lambda port: None) -> None:
-  """Runs the stand-in robot at ``host`` until SIGTERM / SIGINT (see the module doc);
-  ``ready(control_port)`` is called once clients can connect."""
+          realtime: bool | float = False, scene: str = "none", ready=lambda port: None,
+          gap: Gap = Gap()) -> None:
+  """Runs the stand-in robot at ``host`` until SIGTERM / SIGINT (see the module doc), with the
+  reality ``gap``; ``ready(control_port)`` is called once clients can connect."""
+  import mujoco  # pylint: disable=import-outside-toplevel
   import franky_sim  # pylint: disable=import-outside-toplevel
   from franky_sim.mujoco_simulator import MujocoSimulator  # pylint: disable=import-outside-toplevel
 
@@ -177,6 +230,14 @@ def serve(host: str, scenario: Scenario, report: tuple[str, int] | None = None,
     scenes.add(sim, scene)
     with franky_sim.SimulationServer(sim, hostname_candidates=[host]) as server:
       model, data = sim.model, sim.data
+      gap.apply(model)
+      noise = np.random.default_rng(gap.seed)
+      arm_dofs = [model.joint(f"robot0_fr3_joint{i}").dofadr[0] for i in range(1, 8)]
+      if gap.torque_noise:  # on the joints' passive force: franky-sim sets qfrc_applied itself
+        def torque_noise(m, d):
+          d.qfrc_passive[arm_dofs] += noise.normal(0.0, gap.torque_noise, 7)
+        mujoco.set_mjcb_passive(torque_noise)
+      bias = np.asarray(gap.force_bias, float)
       objects = scenes.SceneObjects(model, scene)
       objects.reset(data)
       hand = model.body(scenes.HAND_BODY).id
@@ -212,10 +273,14 @@ def serve(host: str, scenario: Scenario, report: tuple[str, int] | None = None,
           if t >= record["until"]:
             record = _save(record)
         if sock is not None:
-          sock.sendto(READING.pack(t, *(force + contact), objects.measure(data)), report)
+          sensed = force + contact + bias
+          if gap.force_noise:
+            sensed = sensed + noise.normal(0.0, gap.force_noise, 3)
+          sock.sendto(READING.pack(t, *sensed, objects.measure(data)), report)
         if not realtime:
           pace.after_tick()
   _save(record)
+  mujoco.set_mjcb_passive(None)
   if sock is not None:
     sock.close()
   control.close()
@@ -252,15 +317,15 @@ class Standin:
 
 @contextlib.contextmanager
 def running(host: str, scenario: Scenario = Scenario(), report: tuple[str, int] | None = None,
-            scene: str = "none"):
+            scene: str = "none", gap: Gap = Gap()):
   """The stand-in robot at ``host`` in a process of its own while the block runs (yields its
   ``Standin``); ``report``: where its wrist-force readings go (``ForceReader.address``);
-  ``scene``: ``scenes.SCENES``. Raises ``RuntimeError`` with the process's output if it does not
-  start."""
+  ``scene``: ``scenes.SCENES``; ``gap``: its reality gap. Raises ``RuntimeError`` with the
+  process's output if it does not start."""
   scenes.check_scene(scene)
   args = [sys.executable, "-m", "mpvic_jax.franka.standin", "--host", host, "--scenario",
           scenario.kind, "--force", *map(str, scenario.force), "--hold", str(scenario.hold),
-          "--seed", str(scenario.seed), "--scene", scene]
+          "--seed", str(scenario.seed), "--scene", scene, *gap_args(gap)]
   if report is not None:
     args += ["--report", f"{report[0]}:{report[1]}"]
   proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
@@ -318,6 +383,14 @@ class ForceReader:
     self._sock.close()
 
 
+def gap_args(gap: Gap) -> list[str]:
+  """The command-line flags of ``gap`` (``main``'s)."""
+  return ["--payload", str(gap.payload), "--friction-scale", str(gap.friction_scale),
+          "--damping-scale", str(gap.damping_scale), "--force-bias", *map(str, gap.force_bias),
+          "--force-noise", str(gap.force_noise), "--torque-noise", str(gap.torque_noise),
+          "--gap-seed", str(gap.seed)]
+
+
 def main(argv=None) -> int:
   p = argparse.ArgumentParser(prog="python -m mpvic_jax.franka.standin",
                               description=" ".join(__doc__.split("\n\n")[0].split()),
@@ -333,6 +406,20 @@ def main(argv=None) -> int:
                  help="objects beside the arm: task d's tray, task e's drawer")
   p.add_argument("--report", default=None,
                  help="HOST:PORT to send the wrist-force readings to (UDP)")
+  none = Gap()
+  g = p.add_argument_group("the reality gap (standin.Gap; defaults: none)")
+  g.add_argument("--payload", type=float, default=none.payload, help="kg at the hand")
+  g.add_argument("--friction-scale", type=float, default=none.friction_scale,
+                 help="x the joints' dry friction")
+  g.add_argument("--damping-scale", type=float, default=none.damping_scale,
+                 help="x the joints' viscous damping")
+  g.add_argument("--force-bias", type=float, nargs=3, default=none.force_bias,
+                 help="N added to each wrist-force reading")
+  g.add_argument("--force-noise", type=float, default=none.force_noise,
+                 help="N, the readings' noise per axis")
+  g.add_argument("--torque-noise", type=float, default=none.torque_noise,
+                 help="N m, noise on each joint's torque every tick")
+  g.add_argument("--gap-seed", type=int, default=none.seed, help="the noises' seed")
   p.add_argument("--realtime", action="store_true",
                  help="pace the 1 kHz loop on the wall clock (else: in a motion in lockstep with "
                       "the client's commands, between motions at most real time)")
@@ -340,6 +427,9 @@ def main(argv=None) -> int:
   try:
     scenario = Scenario(kind=args.scenario, force=tuple(args.force), hold=args.hold,
                         seed=args.seed)
+    gap = Gap(payload=args.payload, friction_scale=args.friction_scale,
+              damping_scale=args.damping_scale, force_bias=tuple(args.force_bias),
+              force_noise=args.force_noise, torque_noise=args.torque_noise, seed=args.gap_seed)
     report = None
     if args.report:
       host, port = args.report.rsplit(":", 1)
@@ -349,7 +439,7 @@ def main(argv=None) -> int:
     return 2
   serve(args.host, scenario, report, realtime=args.realtime, scene=args.scene,
         ready=lambda port: print(f"stand-in robot ready at {args.host} (control port {port})",
-                                 flush=True))
+                                 flush=True), gap=gap)
   return 0
 
 

@@ -29,8 +29,7 @@ from mpvic_jax.franka.arm import FrankaArm, ImpedanceSession
 from mpvic_jax.jobs import finetune
 from mpvic_jax.sim import franky_law, robot
 from mpvic_jax.sim.env import EnvConfig, ImpedanceEnv
-
-TICK = 0.001  # s, the robot's control period
+from mpvic_jax.sim.env_config import TICK, robot_prior
 # s: the stand-in changes an episode's force ``standin.FORCE_LEAD`` before each step (so a loop's
 # UDP force reading, a tick older than the robot state, records the new one); here the readings
 # are the robot state itself, so the episode is moved by that and a tick, and each step's force
@@ -98,11 +97,11 @@ def tracker_states(record: dict, params: franky_law.FrankyParams) -> dict[str, n
 
 
 def robot_config(env_dt: float, latency: float = 0.0, **overrides) -> EnvConfig:
-  """The simulation of the stand-in's arm under franky's tracker: FR3, 1 kHz, the push at the
-  hand, no excitation of its own (the caller sets each step's force and target)."""
-  settings = dict(arm="fr3", controller="franky", physics_dt=TICK, control_dt=TICK,
-                  env_dt=env_dt, push_at="hand", excitation=False, target_range=0.0,
-                  stiffness_latency=latency)
+  """The robot prior's simulation (``env_config.robot_prior('fr3')``) at ``env_dt`` s with the
+  stiffness reaching the tracker ``latency`` s into a step, and no excitation of its own (the
+  caller sets each step's force and target); ``overrides``: more ``EnvConfig`` fields."""
+  settings = {**robot_prior("fr3"), "env_dt": env_dt, "excitation": False,
+              "stiffness_latency": latency}
   return EnvConfig(**{**settings, **overrides})
 
 

@@ -49,7 +49,7 @@ from mpvic_jax.data import buffer as buffer_lib
 from mpvic_jax.data import rundir
 from mpvic_jax.data.checkpoint import Checkpointer
 from mpvic_jax.jobs import plots
-from mpvic_jax.jobs.heldout import HELDOUT_SETS, heldout_sets, score_sets
+from mpvic_jax.jobs.heldout import HELDOUT_SETS, heldout_sets, score_sets, set_names
 from mpvic_jax.model import fused_mlp
 from mpvic_jax.model.ensemble import EnsembleConfig, ProbabilisticEnsemble
 from mpvic_jax.model.layers import check_precision
@@ -230,7 +230,11 @@ class Explorer:
 # Settings added since older runs were saved, with the value those runs had (a resume accepts them).
 LEGACY_SETTINGS = {"explore.planning_precision": "highest", "env.platform": None,
                    "env.dr_link_mass": 0.0, "env.dr_damping": None, "env.dr_friction": None,
-                   "env.dr_delay": 0.0, "env.dr_force_noise": 0.0}
+                   "env.dr_delay": 0.0, "env.dr_force_noise": 0.0, "env.arm": "panda",
+                   "env.home": None, "env.controller": "vic", "env.push_at": "tcp",
+                   "env.stiffness_latency": 0.0, "env.stiffness_rate": None,
+                   "env.rotational_stiffness": 30.0, "env.gains_time_constant": 0.1,
+                   "env.joint_limit_margin": 0.1}
 
 
 def check_out(out: pathlib.Path, config: ExploreConfig, env_config: EnvConfig,
@@ -360,7 +364,7 @@ def run(config: ExploreConfig, env_config: EnvConfig, out: pathlib.Path, resume:
 
   heldout_path = out / "heldout.npz"
   if heldout_path.exists():
-    heldout = rundir.load_npz_sets(heldout_path, HELDOUT_SETS)
+    heldout = rundir.load_npz_sets(heldout_path, set_names(env_config))
   else:
     heldout = heldout_sets(env_config, config)
     if primary:

@@ -28,6 +28,12 @@ if TYPE_CHECKING:
 HELDOUT_SETS = ("free_space", "task_a", "task_c")
 
 
+def set_names(env_config: EnvConfig) -> tuple[str, ...]:
+  """The held-out sets of a run: task c's scene is laid out around the Panda's home, so a prior
+  of another arm (a robot prior) has the free-space and task-a sets only."""
+  return HELDOUT_SETS if env_config.arm == "panda" else HELDOUT_SETS[:2]
+
+
 def heldout_sets(env_config: EnvConfig, config: ExploreConfig) -> dict[str, dict[str, np.ndarray]]:
   """The held-out transitions (valid only), seeded apart from exploration, under uniformly random
   stiffness: ``free_space`` (the excitation of model learning), ``task_a`` (task a's schedule,
@@ -51,11 +57,12 @@ def heldout_sets(env_config: EnvConfig, config: ExploreConfig) -> dict[str, dict
   out["task_a"] = _task_transitions(
       tasks.TaskConfig(task="a", duration=duration, rest_s=0.0, random_phase=True, env=robot),
       k_task, stiffness(k_ktask))
-  k_push, k_kpush = jax.random.split(jax.random.fold_in(key, 3))
-  out["task_c"] = _task_transitions(
-      tasks.TaskConfig(task="c", duration=duration, rest_s=0.0,
-                       target_ramp_s=min(1.0, duration), env=robot),
-      k_push, stiffness(k_kpush))
+  if "task_c" in set_names(env_config):
+    k_push, k_kpush = jax.random.split(jax.random.fold_in(key, 3))
+    out["task_c"] = _task_transitions(
+        tasks.TaskConfig(task="c", duration=duration, rest_s=0.0,
+                         target_ramp_s=min(1.0, duration), env=robot),
+        k_push, stiffness(k_kpush))
   result = {}
   for name, arrays in out.items():
     valid = np.asarray(arrays["valid"]).reshape(-1)

@@ -26,6 +26,8 @@ def plot_learning_curves(runs: dict[str, list[dict]], path: pathlib.Path) -> Non
     fits = [r for r in rows if isinstance(r.get("transitions"), (int, float))]  # stage 0: none
     x = [r["transitions"] for r in fits]
     for name, style in zip(HELDOUT_SETS, ("-o", "--s", ":^")):
+      if not fits or f"{name}_mse_pos" not in fits[0]:
+        continue  # a set this run has not (a robot prior: no task c)
       for ax, metric in zip(axes, ("mse_pos", "mse_vel", "nll")):
         ax.plot(x, [r[f"{name}_{metric}"] for r in fits], style, label=f"{label} / {name}")
   for ax, title in zip(axes, ("held-out MSE, position (m²)", "held-out MSE, velocity ((m/s)²)",

@@ -12,6 +12,7 @@ import numpy as np
 from mpvic_jax import tasks
 
 AXES = "xyz"
+REST_FORCE = 0.5  # N: a step whose applied force is below this (norm) is at rest
 
 
 def series(out: dict[str, np.ndarray], name: str) -> np.ndarray:
@@ -29,6 +30,7 @@ def summarise(out: dict[str, np.ndarray], task_config: tasks.TaskConfig) -> dict
   # with the force it acted against (the previous row's).
   applied_force = np.concatenate([np.zeros_like(force[:1]), force[:-1]])
   resting = np.arange(len(dpos)) * dt < task_config.quiet_s - 1e-6
+  still = np.linalg.norm(applied_force, axis=-1) < REST_FORCE  # (steps, trials)
   summary = {
       "trials": int(returns.size), "steps": int(len(dpos)),
       "return_mean": float(returns.mean()), "return_std": float(returns.std()),
@@ -38,6 +40,9 @@ def summarise(out: dict[str, np.ndarray], task_config: tasks.TaskConfig) -> dict
       "stiffness_at_rest_mean": (float(stiffness[resting][..., free].mean()) if resting.any()
                                  else None),
       "stiffness_under_force_mean": float(stiffness[~resting][..., free].mean()),
+      # Over every rest window (before, between and after pushes), not only the opening one.
+      "stiffness_at_rest_all_mean": (float(stiffness[still][..., free].mean()) if still.any()
+                                     else None),
       "corr_stiffness_abs_force": _corr(stiffness[~resting][..., free],
                                         np.abs(applied_force[~resting][..., free])),
       "corr_stiffness_abs_deviation": _corr(stiffness[1:, :, free], np.abs(dpos[:-1, :, free])),

@@ -37,6 +37,7 @@ from mpvic_jax import platform as platform_lib
 from mpvic_jax._checks import require_positive_int
 
 BOUND_HANDLING = ("truncate", "cap")
+SHIFT_FILLS = ("middle", "last")
 
 
 def check_bound_handling(bound_handling: str) -> None:
@@ -97,6 +98,9 @@ class CEMConfig:
     fixed: per-axis value to hold instead of optimising (None = optimised); within the bounds.
     initial_std: per-axis initial standard deviation; None = (upper - lower) / 4 (PETS).
     bound_handling: 'truncate' (default) or 'cap'; see the module doc.
+    shift_fill: what ``shift`` puts in the warm start's new last step: 'middle' of the bounds
+      (PETS's), or 'last', the plan's own last step again (so a plan that settled at rest on a
+      compliant K keeps it as the horizon moves on).
     unroll: unroll the iteration loop (and the planner's horizon loop) into straight-line code;
       None = unroll on accelerators, not on CPU. On a GPU this removes a device-to-host round
       trip per loop iteration (XLA checks a while loop's condition on the host); on the CPU it
@@ -112,6 +116,7 @@ class CEMConfig:
   fixed: tuple[float | None, ...] | None = None
   initial_std: tuple[float, ...] | None = None
   bound_handling: str = "truncate"
+  shift_fill: str = "middle"
   unroll: bool | None = None
 
   def __post_init__(self):
@@ -141,6 +146,8 @@ class CEMConfig:
           math.isfinite(s) and s > 0 for s in self.initial_std):
         raise ValueError(f"initial_std={self.initial_std} must be {len(lower)} finite numbers > 0")
     check_bound_handling(self.bound_handling)
+    if self.shift_fill not in SHIFT_FILLS:
+      raise ValueError(f"shift_fill={self.shift_fill!r} must be one of {SHIFT_FILLS}")
 
   @property
   def unroll_loops(self) -> bool:
@@ -196,9 +203,11 @@ def init(config: CEMConfig, mean: jax.Array | None = None) -> CEMState:
 
 
 def shift(config: CEMConfig, state: CEMState) -> CEMState:
-  """Warm start for the next step: mean shifted by one step (last = middle), std reset."""
+  """Warm start for the next step: mean shifted by one step (its new last step by
+  ``config.shift_fill``: the middle of the bounds, or the last step again), std reset."""
   fresh = init(config)
-  return CEMState(jnp.concatenate([state.mean[1:], fresh.mean[-1:]], axis=0), fresh.std)
+  fill = state.mean[-1:] if config.shift_fill == "last" else fresh.mean[-1:]
+  return CEMState(jnp.concatenate([state.mean[1:], fill], axis=0), fresh.std)
 
 
 def sample(config: CEMConfig, state: CEMState, key: jax.Array) -> jax.Array:

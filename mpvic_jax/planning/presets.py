@@ -21,6 +21,10 @@ CEM_PRESETS = {"simulation": cem.CEMConfig.simulation, "real_robot": cem.CEMConf
 # the cost over high K; PETS's 'cap' slows K's rise from near K_min.
 TASK_PROPAGATION = "mean"
 TASK_BOUND_HANDLING = "truncate"
+# The task planner's warm start repeats its last step (docs/tasks.md, "Compliant in every rest"):
+# filled with the middle of the bounds, a compliant plan at rest came back up to 600 N/m after
+# one horizon; exploration keeps PETS's middle.
+TASK_SHIFT_FILL = "last"
 
 
 def check_cem_preset(preset: str) -> None:
@@ -30,11 +34,11 @@ def check_cem_preset(preset: str) -> None:
 
 def cem_config_for(preset: str, env_config: EnvConfig,
                    fixed: tuple[float | None, ...] | None = None,
-                   bound_handling: str = "truncate") -> cem.CEMConfig:
+                   bound_handling: str = "truncate", shift_fill: str = "middle") -> cem.CEMConfig:
   """The CEM preset (a key of ``CEM_PRESETS``) over the env's stiffness bounds on every axis,
   holding the ``fixed`` axes (N/m, None = optimised), with the sampler ``bound_handling``
-  (``cem.BOUND_HANDLING``), for plans batched over robots inside a jitted episode or chunk
-  (exploration, task evaluation, PETS).
+  (``cem.BOUND_HANDLING``) and the warm start's ``shift_fill`` (``cem.SHIFT_FILLS``), for plans
+  batched over robots inside a jitted episode or chunk (exploration, task evaluation, PETS).
 
   Its loops stay rolled on every backend: a batched plan's iteration is large, so unrolling
   (``CEMConfig``'s choice on accelerators, which pays off for one robot's plan latency) only
@@ -42,16 +46,18 @@ def cem_config_for(preset: str, env_config: EnvConfig,
   check_cem_preset(preset)
   return CEM_PRESETS[preset](lower=(env_config.stiffness_min,) * 3,
                              upper=(env_config.stiffness_max,) * 3, fixed=fixed,
-                             bound_handling=bound_handling, unroll=False)
+                             bound_handling=bound_handling, shift_fill=shift_fill,
+                             unroll=False)
 
 
 def tracking_planner(ensemble, env_config, cem_preset: str, particles: int,
                      fixed: tuple[float | None, ...] | None = None,
                      bound_handling: str = TASK_BOUND_HANDLING,
-                     propagation: str = TASK_PROPAGATION) -> mpc.MPVICPlanner:
+                     propagation: str = TASK_PROPAGATION,
+                     shift_fill: str = TASK_SHIFT_FILL) -> mpc.MPVICPlanner:
   """The task planner: eq. (7) cost, ``propagation`` ('ts_inf' with ``particles``), the CEM
-  preset over the env's stiffness bounds with the task's ``fixed`` axes and the sampler
-  ``bound_handling`` (deep MPVIC's and PETS's)."""
+  preset over the env's stiffness bounds with the task's ``fixed`` axes, the sampler
+  ``bound_handling`` and the warm start's ``shift_fill`` (deep MPVIC's and PETS's)."""
   return mpc.MPVICPlanner(ensemble, mpc.tracking_cost, mpc.PlannerConfig(
-      cem=cem_config_for(cem_preset, env_config, fixed, bound_handling),
+      cem=cem_config_for(cem_preset, env_config, fixed, bound_handling, shift_fill),
       particles=particles, propagation=propagation))

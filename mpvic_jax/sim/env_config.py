@@ -14,6 +14,11 @@ from mpvic_jax.sim import robot
 JOINT_LIMIT_MARGIN = 0.1  # rad
 VELOCITY_LIMIT_FACTOR = 3.0  # x the arm's qd_max
 CONTROLLERS = ("vic", "franky")
+TICK = 0.001  # s, franky's control period (and franky-sim's physics step)
+# The model's period on the paper's robot (5 Hz), and the robot loop's plan time at it (deploy
+# run's median latency with the real-robot preset, docs/robot.md).
+ROBOT_ENV_DT = 0.2
+ROBOT_PLAN_LATENCY = 0.006
 PUSH_POINTS = ("tcp", "hand")
 
 
@@ -213,3 +218,19 @@ def _ratio(name: str, value: float, base_name: str, base: float) -> None:
   ratio = value / base
   if round(ratio) < 1 or abs(ratio - round(ratio)) > 1e-6:
     raise ValueError(f"{name}={value} must be a whole multiple (>= 1) of {base_name}={base}")
+
+
+ROBOT_PRIORS = ("fr3",)
+
+
+def robot_prior(name: str) -> dict:
+  """The ``EnvConfig`` fields of a prior for a robot driven by ``mpvic_jax.franka``: ``'fr3'``,
+  the FR3 under franky's tracker at 1 kHz as the robot side runs it (5 Hz steps, the push at the
+  hand, the new stiffness after the plan's latency and rate-limited as ``ArmConfig`` limits it,
+  the excitation's targets at home as the fine-tuning's)."""
+  if name not in ROBOT_PRIORS:
+    raise ValueError(f"robot_prior={name!r} is unknown; allowed: {list(ROBOT_PRIORS)}")
+  return dict(arm="fr3", controller="franky", physics_dt=TICK, control_dt=TICK,
+              env_dt=ROBOT_ENV_DT, push_at="hand", target_range=0.0,
+              stiffness_latency=ROBOT_PLAN_LATENCY, stiffness_rate=franky_law.STIFFNESS_RATE)
+

@@ -17,6 +17,7 @@ from mpvic_jax.data import rundir
 from mpvic_jax.jobs import heldout
 from mpvic_jax.jobs import plots
 from mpvic_jax.sim.env import EnvConfig
+from mpvic_jax.sim.env_config import robot_prior
 
 from conftest import TINY_EXPLORE as TINY
 
@@ -141,6 +142,9 @@ def test_killed_run_resumes_with_nothing_lost_or_duplicated(tmp_path, reference,
     (["--planning-precision", "fp8"], "planning_precision='fp8' must be one of"),
     (["--dr-damping", "0.5", "0.1"], "dr_damping=(0.5, 0.1) must be a pair (lo, hi)"),
     (["--dr-delay", "0.05"], "dr_delay=0.05 must be a finite number in [0.0, 0.01]"),
+    (["--robot-prior", "fr3", "--stiffness-latency", "0.0005"], "stiffness_latency=0.0005"),
+    (["--arm", "fr3", "--home", "0", "0", "0", "0", "0", "0", "0"], "home=(0.0, 0.0, 0.0, 0.0"),
+    (["--controller", "vic", "--stiffness-rate", "100"], "need controller='franky'"),
 ])
 def test_bad_flags_are_rejected_before_anything_runs(tmp_path, capsys, flags, message):
   out = tmp_path / "never"
@@ -195,6 +199,22 @@ def test_learning_curves_plot_from_metrics_csv(reference, tmp_path):
   assert rows[0]["transitions"] == "" and isinstance(rows[1]["transitions"], int)
   plots.plot_learning_curves({"a": rows, "b": rows}, tmp_path / "cmp.png")
   assert (tmp_path / "cmp.png").stat().st_size > 10_000
+
+
+def test_robot_prior_sets_the_robot_sides_simulation():
+  """--robot-prior fr3 is env_config.robot_prior('fr3') (franky's law at 1 kHz on the FR3, 5 Hz);
+  a flag given beside it still wins."""
+  _, env_config = explore_cli.build_configs(explore_cli.parse_args(TINY + ["--robot-prior",
+                                                                          "fr3"]), "curiosity")
+  expected = EnvConfig(**{**robot_prior("fr3"), "num_envs": env_config.num_envs,
+                          "backend": env_config.backend})
+  assert env_config == expected
+  assert (env_config.arm, env_config.controller, env_config.control_steps) == ("fr3", "franky",
+                                                                              200)
+  _, faster = explore_cli.build_configs(explore_cli.parse_args(
+      TINY + ["--robot-prior", "fr3", "--env-dt", "0.1", "--stiffness-latency", "0"]),
+      "curiosity")
+  assert (faster.env_dt, faster.stiffness_latency, faster.arm) == (0.1, 0.0, "fr3")
 
 
 def test_model_period_is_a_setting_of_the_exploration(capsys):

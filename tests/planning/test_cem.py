@@ -1,5 +1,6 @@
 """CEM optimiser: known minimisers of quadratics, bounds, non-finite costs, determinism, configs."""
 
+import dataclasses
 import math
 
 import jax
@@ -271,6 +272,11 @@ def test_shift_warm_start():
   np.testing.assert_array_equal(shifted.mean[:2], state.mean[1:])
   np.testing.assert_array_equal(shifted.mean[2], 1500.0)
   np.testing.assert_array_equal(shifted.std, 750.0)
+  # 'last': the new last step is the plan's own last step again (a compliant plan stays so).
+  last = cem.shift(dataclasses.replace(config, shift_fill="last"), state)
+  np.testing.assert_array_equal(last.mean[:2], state.mean[1:])
+  np.testing.assert_array_equal(last.mean[2], state.mean[2])
+  np.testing.assert_array_equal(last.std, 750.0)
 
 
 @pytest.mark.parametrize("overrides, match", [
@@ -278,6 +284,7 @@ def test_shift_warm_start():
     (dict(horizon=0), "horizon"), (dict(iterations=-1), "iterations"),
     (dict(lower=(0.0, 10.0, 0.0), upper=(1.0, 5.0, 1.0)), r"lower\[1\]=10.0 must be <= upper\[1\]"),
     (dict(upper=(float("inf"), 1.0, 1.0)), "must be finite"),
+    (dict(shift_fill="first"), "shift_fill='first' must be one of"),
     (dict(lower=(float("nan"), 0.0, 0.0)), "must be finite"),
     (dict(alpha=1.0), "alpha"), (dict(fixed=(None, 5000.0, None)), r"fixed\[1\]"),
     (dict(fixed=(None,)), "one entry"), (dict(bound_handling="clip"), "bound_handling"),

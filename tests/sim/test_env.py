@@ -5,6 +5,8 @@ Each batched rollout below runs several robots with different stiffness, force a
 D = 2 sqrt(K): static deflection force / K, and the critically damped step response.
 """
 
+import re
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -168,11 +170,29 @@ def test_mjx_and_c_engine_agree():
     ("num_envs", 0), ("num_envs", -4), ("scene", "moon"), ("physics_dt", 0.0),
     ("physics_dt", 0.005), ("control_dt", -0.01), ("env_dt", 0.105), ("force_range", -1.0),
     ("backend", "gpu-please"), ("solver_iterations", 0), ("ls_iterations", 2.5),
-    ("rest_start", 1.5), ("rest_stay", 1.0), ("rest_stay", -0.1),
+    ("rest_start", 1.5), ("rest_stay", 1.0), ("rest_stay", -0.1), ("arm", "ur5"),
+    ("controller", "pid"), ("push_at", "elbow"), ("home", (0.0,) * 6),
+    ("home", (0.0, 0.0, 0.0, 0.0, 0.0, 1.57, 0.0)),  # joint 4 above the Panda's -0.0698
+    ("stiffness_latency", 0.01), ("stiffness_rate", 100.0),  # the VIC has no tracker
 ])
 def test_bad_config_names_the_field(field, value):
   with pytest.raises(ValueError, match=field):
     EnvConfig(**{field: value})
+
+
+@pytest.mark.parametrize("fields, message", [
+    ({"control_dt": 0.01, "physics_dt": 0.002}, "controller='franky' runs at franky's 1 kHz"),
+    ({"stiffness_latency": 0.2}, "stiffness_latency=0.2 must be a finite number in"),
+    ({"stiffness_latency": 0.0005}, "stiffness_latency=0.0005 must be a whole multiple"),
+    ({"stiffness_rate": 0.0}, "stiffness_rate=0.0 must be a finite number > 0"),
+    ({"gains_time_constant": 0.0}, "gains_time_constant=0.0"),
+    ({"rotational_stiffness": 1000.0}, "rotational_stiffness=1000.0"),
+    ({"joint_limit_margin": -0.1}, "joint_limit_margin=-0.1"),
+])
+def test_bad_franky_settings_name_the_field(fields, message):
+  base = {"controller": "franky", "physics_dt": 0.001, "control_dt": 0.001, "env_dt": 0.2}
+  with pytest.raises(ValueError, match=re.escape(message)):
+    EnvConfig(**{**base, **fields})
 
 
 def test_min_above_max_and_empty_horizon_rejected(env):

@@ -1,0 +1,97 @@
+"""Compliant in every rest, not only the first: deep MPVIC's stiffness in each rest window of an
+episode (before, between and after pushes), with the task planner's warm start filled with the
+middle of the bounds (PETS's ``cem.shift``, the planner before 2026-12-24) and with its own last
+step (``presets.TASK_SHIFT_FILL``, now).
+
+The episode (a task ``press`` registered here, as the README's "Writing a task" shows): 10 s at
+home, 10 N pushes of 1 s along +z (from 1 s), +x (from 4 s) and -y (from 7 s), rest between and
+after. Task a's own first second is in the same table.
+
+  python experiments/rest_windows.py --model RUN [--trials 4] [--cem-preset simulation]
+      [--start-stiffness 300]
+
+Prints a table (K over the first second, over every step with no force, and under force, N/m),
+then one JSON line.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+import mpvic_jax  # noqa: F401  (XLA flags first)
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from mpvic_jax import tasks
+from mpvic_jax.data import rundir
+from mpvic_jax.jobs import report
+from mpvic_jax.jobs.benchmarking import device_info, print_table
+from mpvic_jax.planning import cem
+from mpvic_jax.planning.presets import tracking_planner
+
+PUSHES = ((1.0, (0.0, 0.0, 10.0)), (4.0, (10.0, 0.0, 0.0)), (7.0, (0.0, -10.0, 0.0)))  # s, N
+
+
+@tasks.register
+class PressTask(tasks.TaskEnv):
+  """Hold home; 1 s pushes of ``PUSHES`` with rests between."""
+  spec = tasks.TaskSpec("press", "free_space", sense_contacts=False)
+
+  def force(self, info):
+    t = info["t"] * self.robot.config.env_dt
+    total = jnp.zeros(3)
+    for start, push in PUSHES:
+      on = (t >= start - 1e-6) & (t < start + 1.0 - 1e-6)
+      total = total + jnp.where(on, jnp.asarray(push), 0.0)
+    return total
+
+
+def main(argv=None) -> int:
+  p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                              formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+  p.add_argument("--model", required=True, help="a `python -m mpvic_jax.explore` run")
+  p.add_argument("--trials", type=int, default=4)
+  p.add_argument("--cem-preset", default="simulation", choices=["simulation", "real_robot"])
+  p.add_argument("--start-stiffness", type=float, default=None,
+                 help="N/m, the first plan's mean (None: the middle)")
+  p.add_argument("--alpha-r", type=float, default=0.1, help="the tracking cost's alpha_R")
+  p.add_argument("--seed", type=int, default=0)
+  args = p.parse_args(argv)
+  ensemble, model, meta = rundir.load_model(args.model)
+  env = meta["env_config"]
+  rows = []
+  for name, config in (("a", tasks.TaskConfig(task="a", alpha_r=args.alpha_r, env=env)),
+                       ("press", tasks.TaskConfig(task="press", duration=10.0, alpha_r=args.alpha_r,
+                                                  env=env))):
+    task = tasks.TaskEnv(config)
+    for fill in cem.SHIFT_FILLS:
+      planner = tracking_planner(ensemble, config.env, args.cem_preset, 5,
+                                 config.fixed_stiffness, shift_fill=fill)
+      run = jax.jit(lambda key, planner=planner, task=task: tasks.mpvic_steps(
+          task, planner, model, task.config.cost_params(),
+          tasks.mpvic_start(task, planner, args.trials, key, args.start_stiffness),
+          task.config.steps)[1])
+      out = jax.device_get(run(jax.random.PRNGKey(args.seed)))
+      summary = report.summarise({k: np.asarray(v) for k, v in out.items()}, config)
+      rows.append({"task": name, "shift_fill": fill,
+                   "first_s": summary["stiffness_at_rest_mean"],
+                   "all_rest": summary["stiffness_at_rest_all_mean"],
+                   "under_force": summary["stiffness_under_force_mean"],
+                   "return": summary["return_mean"],
+                   "deviation_mm": 1e3 * summary["deviation_mean_m"]})
+      print(rows[-1], flush=True)
+  print_table(rows, [("task", "task", "s"), ("shift_fill", "warm start fill", "s"),
+                     ("first_s", "K first 1 s", ".0f"), ("all_rest", "K every rest", ".0f"),
+                     ("under_force", "K under force", ".0f"), ("return", "return", ".3f"),
+                     ("deviation_mm", "deviation mm", ".2f")])
+  print(json.dumps({"experiment": "rest_windows", "model": args.model, "trials": args.trials,
+                    "cem_preset": args.cem_preset, "start_stiffness": args.start_stiffness,
+                    "alpha_r": args.alpha_r, "rows": rows, **device_info()}))
+  return 0
+
+
+if __name__ == "__main__":
+  raise SystemExit(main())
