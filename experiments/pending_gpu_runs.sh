@@ -16,6 +16,11 @@
 #   9-10. the main job at the GPU's paper scale without and with domain randomisation of the arm
 #      (explore --dr-*: per-robot masses, damping, friction and delay make MJX recompute every
 #      stage each call); wall time and held-out errors of each, for docs/robot.md.
+#   11-12. issue 58: the robot prior (franky's law at 1 kHz on the FR3, MJX) beside the VIC at
+#      5 Hz: env throughput at 4 096 robots, and the main job's wall time at the GPU default
+#      with --robot-prior fr3 against --env-dt 0.2 (the CPU measured 1.54x, docs/robot.md).
+# Measured 2026-12-24 on an H200 (../shared/gpu-results/2026-12-24_h200.md): steps 1, 2 and the
+# main job at the GPU default (9 without DR): still to run are 3-8, 10, 11, 12.
 # ~9 min on one H100. MODEL: a run directory of the GPU-sized model (5 x 3 x 256), e.g. from
 # `python -m mpvic_jax.explore --hidden 256 256 256 --out MODEL` on a CPU (~3 min on 2 cores).
 # The device image lacks mujoco, mujoco-mjx and brax: carry their wheels and install them first
@@ -57,4 +62,12 @@ step "10 main job, paper scale, domain randomisation"
 ( time python -m mpvic_jax.explore --dr-link-mass 0.3 --dr-damping 0 0.5 --dr-friction 0 1.5 \
     --dr-delay 0.004 --dr-force-noise 1 --out "$out/explore_dr" ) 2>&1 | quiet | tail -n 5 \
   | tee -a "$log"
+step "11 env throughput: VIC at 10 Hz and 5 Hz, the robot prior (issue 58)"
+python benchmarks/env_throughput.py --backend mjx --sizes 4096 --envs default vic-5hz robot-fr3 \
+  --no-peer --repeats 3 --steps 2 2>&1 | quiet | tee -a "$log"
+step "12 main job, GPU default, the robot prior against the VIC at 5 Hz (issue 58)"
+( time python -m mpvic_jax.explore --env-dt 0.2 --out "$out/explore_vic5" ) 2>&1 | quiet \
+  | tail -n 5 | tee -a "$log"
+( time python -m mpvic_jax.explore --robot-prior fr3 --out "$out/explore_fr3" ) 2>&1 | quiet \
+  | tail -n 5 | tee -a "$log"
 step "done"

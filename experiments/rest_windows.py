@@ -8,7 +8,7 @@ home, 10 N pushes of 1 s along +z (from 1 s), +x (from 4 s) and -y (from 7 s), r
 after. Task a's own first second is in the same table.
 
   python experiments/rest_windows.py --model RUN [--trials 4] [--cem-preset simulation]
-      [--start-stiffness 300]
+      [--start-stiffness 300] [--bound-handling cap]
 
 Prints a table (K over the first second, over every step with no force, and under force, N/m),
 then one JSON line.
@@ -58,6 +58,8 @@ def main(argv=None) -> int:
   p.add_argument("--start-stiffness", type=float, default=None,
                  help="N/m, the first plan's mean (None: the middle)")
   p.add_argument("--alpha-r", type=float, default=0.1, help="the tracking cost's alpha_R")
+  p.add_argument("--bound-handling", default="truncate", choices=list(cem.BOUND_HANDLING),
+                 help="the CEM sampler at the bounds (the robot tasks': 'cap')")
   p.add_argument("--seed", type=int, default=0)
   args = p.parse_args(argv)
   ensemble, model, meta = rundir.load_model(args.model)
@@ -69,7 +71,7 @@ def main(argv=None) -> int:
     task = tasks.TaskEnv(config)
     for fill in cem.SHIFT_FILLS:
       planner = tracking_planner(ensemble, config.env, args.cem_preset, 5,
-                                 config.fixed_stiffness, shift_fill=fill)
+                                 config.fixed_stiffness, args.bound_handling, shift_fill=fill)
       run = jax.jit(lambda key, planner=planner, task=task: tasks.mpvic_steps(
           task, planner, model, task.config.cost_params(),
           tasks.mpvic_start(task, planner, args.trials, key, args.start_stiffness),
@@ -89,6 +91,7 @@ def main(argv=None) -> int:
                      ("deviation_mm", "deviation mm", ".2f")])
   print(json.dumps({"experiment": "rest_windows", "model": args.model, "trials": args.trials,
                     "cem_preset": args.cem_preset, "start_stiffness": args.start_stiffness,
+                    "bound_handling": args.bound_handling,
                     "alpha_r": args.alpha_r, "rows": rows, **device_info()}))
   return 0
 

@@ -8,6 +8,7 @@ import pytest
 
 from mpvic_jax.sim import franky_law, physics, robot
 from mpvic_jax.sim.env import EnvConfig, ImpedanceEnv
+from mpvic_jax.sim.env_config import robot_prior
 
 DT = 0.001
 
@@ -101,3 +102,19 @@ def test_fr3_under_frankys_law_settles_at_force_over_stiffness():
   assert final[0, 0] == pytest.approx(8.0 / 800.0, rel=0.03)
   assert final[1, 2] == pytest.approx(-8.0 / 1600.0, rel=0.03)
   assert bool(tr.valid.all())
+
+
+def test_mjx_honours_the_fr3s_joint_friction():
+  """One 5 Hz step of the robot prior's simulation (franky's law, FR3 friction, implicitfast) by
+  MJX and by MuJoCo's C engine agree far closer than the friction moves the arm."""
+  def one_step(backend, **overrides):
+    env = ImpedanceEnv(EnvConfig(**{**robot_prior("fr3"), "backend": backend,
+                                    "excitation": False, **overrides}))
+    state = env.reset_batch(jax.random.PRNGKey(0), 2)
+    state = state.replace(force=jnp.array([[8.0, -5.0, 3.0], [-12.0, 4.0, 9.0]]))
+    _, tr = jax.jit(env.step_batch)(state, jnp.array([[300.0, 900.0, 1500.0],
+                                                      [2500.0, 100.0, 700.0]]))
+    return np.asarray(tr.next_obs[:, :3])
+  c, m, frictionless = one_step("c"), one_step("mjx"), one_step("c", dr_friction=(0.0, 0.0))
+  assert np.abs(frictionless - c).max() > 2e-3  # the friction matters: mm
+  np.testing.assert_allclose(m, c, atol=2e-4)
