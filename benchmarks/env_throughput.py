@@ -152,7 +152,8 @@ def main():
   device = jax.devices()[0]
   print(f"\nDevice: {device.device_kind} ({platform_lib.backend()}), {threads} CPU threads, "
         f"jax {jax.__version__}, mujoco {mujoco.__version__}, XLA_FLAGS={os.environ.get('XLA_FLAGS')}")
-  header = f"{'what':62s} {'N':>6s} {'compile s':>10s} {'physics steps/s':>16s} {'env steps/s':>12s}"
+  header = (f"{'what':62s} {'N':>6s} {'compile s':>10s} {'physics steps/s':>16s} "
+            f"{'env steps/s':>12s}")
   print(header)
   print("-" * len(header))
   for r in rows:

@@ -1,7 +1,7 @@
 """Compliant in every rest, not only the first: deep MPVIC's stiffness in each rest window of an
 episode (before, between and after pushes), with the task planner's warm start filled with the
-middle of the bounds (PETS's ``cem.shift``, the planner before 2026-12-24) and with its own last
-step (``presets.TASK_SHIFT_FILL``, now).
+middle of the bounds (PETS's ``cem.shift``, the task planner's ``presets.TASK_SHIFT_FILL``) and
+with its own last step (``CEMConfig.shift_fill='last'``).
 
 The episode (a task ``press`` registered here, as the README's "Writing a task" shows): 10 s at
 home, 10 N pushes of 1 s along +z (from 1 s), +x (from 4 s) and -y (from 7 s), rest between and
@@ -82,12 +82,14 @@ def main(argv=None) -> int:
                    "first_s": summary["stiffness_at_rest_mean"],
                    "all_rest": summary["stiffness_at_rest_all_mean"],
                    "under_force": summary["stiffness_under_force_mean"],
+                   "corr": summary["corr_stiffness_abs_force"],
                    "return": summary["return_mean"],
                    "deviation_mm": 1e3 * summary["deviation_mean_m"]})
       print(rows[-1], flush=True)
   print_table(rows, [("task", "task", "s"), ("shift_fill", "warm start fill", "s"),
                      ("first_s", "K first 1 s", ".0f"), ("all_rest", "K every rest", ".0f"),
-                     ("under_force", "K under force", ".0f"), ("return", "return", ".3f"),
+                     ("under_force", "K under force", ".0f"), ("corr", "corr(K, |f|)", ".2f"),
+                     ("return", "return", ".3f"),
                      ("deviation_mm", "deviation mm", ".2f")])
   print(json.dumps({"experiment": "rest_windows", "model": args.model, "trials": args.trials,
                     "cem_preset": args.cem_preset, "start_stiffness": args.start_stiffness,

@@ -68,7 +68,8 @@ def main(argv=None) -> int:
   rows, results = [], {}
   for name, config in configs.items():
     env = ImpedanceEnv(config)
-    score = agreement.agreement(agreement.simulate(env, record), agreement.robot_deltas(env, record))
+    score = agreement.agreement(agreement.simulate(env, record),
+                                agreement.robot_deltas(env, record))
     results[name.strip()] = score
     rows.append({"name": name, **score})
   scale = results[next(iter(results))]

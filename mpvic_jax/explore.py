@@ -111,6 +111,13 @@ def parse_args(argv):
                   help="s, the largest actuation delay (whole 2 ms physics steps, <= 0.01)")
   dr.add_argument("--dr-force-noise", type=float, default=env_defaults.dr_force_noise,
                   help="N, standard deviation of the noise on the recorded force")
+  dr.add_argument("--dr-joint-scale", type=float, nargs=2, metavar=("LO", "HI"),
+                  help="each joint's own damping and friction x U[LO, HI] (not with "
+                       "--dr-damping / --dr-friction; default: none)")
+  dr.add_argument("--dr-payload", type=float, default=env_defaults.dr_payload,
+                  help="kg, an unknown payload at the hand, U[0, this]")
+  dr.add_argument("--dr-force-bias", type=float, default=env_defaults.dr_force_bias,
+                  help="N, a constant bias U[-b, b] per axis on the recorded force")
   flags.add_devices(p, "robots", "--num-envs")
   p.add_argument("--data-parallel-fit", action="store_true",
                  help="with --devices > 1: split each training minibatch over the devices "
@@ -146,7 +153,9 @@ def build_configs(args, exploration):
                          dr_link_mass=args.dr_link_mass,
                          dr_damping=args.dr_damping and tuple(args.dr_damping),
                          dr_friction=args.dr_friction and tuple(args.dr_friction),
-                         dr_delay=args.dr_delay, dr_force_noise=args.dr_force_noise)
+                         dr_delay=args.dr_delay, dr_force_noise=args.dr_force_noise,
+                         dr_joint_scale=args.dr_joint_scale and tuple(args.dr_joint_scale),
+                         dr_payload=args.dr_payload, dr_force_bias=args.dr_force_bias)
   return config, env_config
 
 

@@ -234,7 +234,8 @@ LEGACY_SETTINGS = {"explore.planning_precision": "highest", "env.platform": None
                    "env.home": None, "env.controller": "vic", "env.push_at": "tcp",
                    "env.stiffness_latency": 0.0, "env.stiffness_rate": None,
                    "env.rotational_stiffness": 30.0, "env.gains_time_constant": 0.1,
-                   "env.joint_limit_margin": 0.1}
+                   "env.joint_limit_margin": 0.1, "env.dr_joint_scale": None,
+                   "env.dr_payload": 0.0, "env.dr_force_bias": 0.0}
 
 
 def check_out(out: pathlib.Path, config: ExploreConfig, env_config: EnvConfig,

@@ -21,10 +21,10 @@ CEM_PRESETS = {"simulation": cem.CEMConfig.simulation, "real_robot": cem.CEMConf
 # the cost over high K; PETS's 'cap' slows K's rise from near K_min.
 TASK_PROPAGATION = "mean"
 TASK_BOUND_HANDLING = "truncate"
-# The task planner's warm start repeats its last step (docs/tasks.md, "Compliant in every rest"):
-# filled with the middle of the bounds, a compliant plan at rest came back up to 600 N/m after
-# one horizon; exploration keeps PETS's middle.
-TASK_SHIFT_FILL = "last"
+# The task planner's warm start keeps PETS's middle of the bounds for its new last step: 'last'
+# kept simulated rests 5-12% more compliant at the same returns, but on the stand-in robot (the
+# real-robot preset, 'cap') it held K low under force too (docs/tasks.md, "Every rest window").
+TASK_SHIFT_FILL = "middle"
 
 
 def check_cem_preset(preset: str) -> None:

@@ -72,15 +72,18 @@ class Dynamics(NamedTuple):
   values otherwise).
 
   Attributes:
-    link_mass: (L,) kg of ``robot.LINK_BODIES`` (L = 7 with ``dr_link_mass``, else 0).
+    link_mass: (L,) kg of ``robot.LINK_BODIES`` (with ``dr_link_mass``) and then of the hand
+      (with ``dr_payload``), the bodies the physics draws; L = 0 without either.
     damping: (7,) joint damping, N m s/rad.
     friction: (7,) dry joint friction, N m.
     delay: () int32, physics steps each VIC torque waits.
+    force_bias: (3,) N on every recorded force (with ``dr_force_bias``; else None).
   """
   link_mass: jax.Array
   damping: jax.Array
   friction: jax.Array
   delay: jax.Array
+  force_bias: jax.Array | None = None
 
 
 class Transition(NamedTuple):
@@ -119,6 +122,7 @@ class ImpedanceEnv:
     # Randomised link masses are the physics' mass bodies after the task's objects.
     links = ([self.mj_model.body(name).id for name in robot.LINK_BODIES]
              if config.dr_link_mass else [])
+    links += [self.mj_model.body("ee/hand").id] if config.dr_payload else []
     self.physics = physics_lib.make_physics(self.mj_model, self.backend, config.substeps,
                                             sense_constraints=config.sense_contact_force,
                                             mass_bodies=tuple(mass_bodies + links),
@@ -192,12 +196,26 @@ class ImpedanceEnv:
 
     r = cfg.dr_link_mass
     max_delay = round(cfg.dr_delay / cfg.physics_dt + 1e-9)
-    return Dynamics(
-        link_mass=nominal.link_mass * jax.random.uniform(k_mass, nominal.link_mass.shape,
-                                                         minval=1.0 - r, maxval=1.0 + r),
-        damping=uniform(k_damp, cfg.dr_damping, nominal.damping),
-        friction=uniform(k_fric, cfg.dr_friction, nominal.friction),
-        delay=jax.random.randint(k_delay, (), 0, max_delay + 1))
+    link_mass = nominal.link_mass
+    if cfg.dr_link_mass:
+      links = len(robot.LINK_BODIES)
+      link_mass = link_mass.at[:links].multiply(jax.random.uniform(
+          k_mass, (links,), minval=1.0 - r, maxval=1.0 + r))
+    if cfg.dr_payload:  # the hand is the last drawn body
+      link_mass = link_mass.at[-1].add(jax.random.uniform(jax.random.fold_in(k_mass, 1), (),
+                                                          maxval=cfg.dr_payload))
+    damping = uniform(k_damp, cfg.dr_damping, nominal.damping)
+    friction = uniform(k_fric, cfg.dr_friction, nominal.friction)
+    if cfg.dr_joint_scale is not None:
+      damping = nominal.damping * uniform(jax.random.fold_in(k_damp, 1), cfg.dr_joint_scale, 1.0)
+      friction = nominal.friction * uniform(jax.random.fold_in(k_fric, 1), cfg.dr_joint_scale,
+                                            1.0)
+    bias = None
+    if cfg.dr_force_bias:
+      bias = jax.random.uniform(jax.random.fold_in(key, 5), (3,), minval=-cfg.dr_force_bias,
+                                maxval=cfg.dr_force_bias)
+    return Dynamics(link_mass=link_mass, damping=damping, friction=friction,
+                    delay=jax.random.randint(k_delay, (), 0, max_delay + 1), force_bias=bias)
 
   # ----------------------------------------------------------------------------------------------
   def clip_stiffness(self, stiffness: jax.Array) -> tuple[jax.Array, jax.Array]:
@@ -300,6 +318,8 @@ class ImpedanceEnv:
         jnp.arange(self.config.control_steps))
     if self.config.sense_contact_force:
       force = jnp.mean(sensed, axis=0)
+    if dyn.force_bias is not None:
+      force = force + dyn.force_bias
     if self.config.dr_force_noise:
       force = force + self.config.dr_force_noise * jax.random.normal(
           jax.random.fold_in(state.key, 11), (3,))

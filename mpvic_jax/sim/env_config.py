@@ -64,6 +64,11 @@ class EnvConfig:
       model's masses) while the physics uses the drawn one, as a real robot's controller does.
       ``dr_force_noise``: N, the standard deviation of Gaussian noise, drawn per step and axis,
       on the force reading a transition records (the VIC still compensates the applied force).
+    dr_joint_scale, dr_payload, dr_force_bias: domain randomisation relative to the arm's own
+      model (for a robot prior, whose arm has per-joint friction): each joint's damping and
+      friction x U[lo, hi] (drawn apart; not with ``dr_damping`` / ``dr_friction``); a payload of
+      U[0, dr_payload] kg at the hand that the controller does not know; a constant bias of
+      U[-b, b] N per axis (b = dr_force_bias) on the force each transition records.
     platform: whose program structure to build (``platform.PLATFORMS``; None: JAX's default
       backend): 'auto' physics is the C engine on 'cpu' and MJX elsewhere, and on 'cpu' MJX
       robots step one after another (``ImpedanceEnv.batch_by_map``).
@@ -106,6 +111,9 @@ class EnvConfig:
   dr_delay: float = 0.0
   dr_force_noise: float = 0.0
   platform: str | None = None
+  dr_joint_scale: tuple[float, float] | None = None
+  dr_payload: float = 0.0
+  dr_force_bias: float = 0.0
   arm: str = "panda"
   home: tuple[float, ...] | None = None
   controller: str = "vic"
@@ -151,12 +159,19 @@ class EnvConfig:
         isinstance(b, str) for b in self.mass_bodies):
       raise ValueError(f"mass_bodies={self.mass_bodies!r} must be a tuple of body names")
     require_float("dr_link_mass", self.dr_link_mass, 0.0, 0.9, unit=" (a fraction of each mass)")
-    for name in ("dr_damping", "dr_friction"):
+    for name, unit in (("dr_damping", " N m s/rad"), ("dr_friction", " N m"),
+                       ("dr_joint_scale", " (a factor)")):
       value = getattr(self, name)
       if isinstance(value, list):  # as read back from a run's config.json
         object.__setattr__(self, name, value := tuple(value))
       if value is not None:
-        _range(name, value, " N m s/rad" if name == "dr_damping" else " N m")
+        _range(name, value, unit)
+    if self.dr_joint_scale is not None and (self.dr_damping is not None
+                                            or self.dr_friction is not None):
+      raise ValueError("dr_joint_scale scales the model's own joints: give it without "
+                       "dr_damping and dr_friction")
+    require_float("dr_payload", self.dr_payload, 0.0, 3.0, unit=" (kg)")
+    require_float("dr_force_bias", self.dr_force_bias, 0.0, 20.0, unit=" (N)")
     require_float("dr_delay", self.dr_delay, 0.0, self.control_dt,
                   unit=f" s (at most control_dt={self.control_dt})")
     require_float("dr_force_noise", self.dr_force_noise, 0.0, unit=" N")
@@ -186,13 +201,14 @@ class EnvConfig:
   @property
   def randomized(self) -> bool:
     """Whether ``reset`` draws each robot's arm (any of ``dr_*``)."""
-    return bool(self.dr_link_mass or self.randomizes_joints)
+    return bool(self.dr_link_mass or self.dr_payload or self.dr_force_bias
+                or self.randomizes_joints)
 
   @property
   def randomizes_joints(self) -> bool:
     """Whether each robot has its own joint damping, friction or actuation delay."""
     return (self.dr_damping is not None or self.dr_friction is not None
-            or self.dr_delay > 0.0)
+            or self.dr_joint_scale is not None or self.dr_delay > 0.0)
 
   @property
   def substeps(self) -> int:

@@ -138,11 +138,56 @@ def test_force_noise_touches_only_the_recorded_force():
   assert abs(error.mean()) < 0.3 and 1.7 < error.std() < 2.3  # 480 draws of N(0, 2 N)
 
 
+def test_relative_draws_payload_and_force_bias():
+  """dr_joint_scale scales the arm's own per-joint damping and friction (the FR3's differ by
+  joint), dr_payload adds a mass at the hand that the controller does not know (under franky's
+  law, without friction: the hand sags by the extra m g / K_z), dr_force_bias offsets only the
+  recorded force, by one constant per robot."""
+  base = dict(arm="fr3", controller="franky", physics_dt=0.001, control_dt=0.001, env_dt=0.5,
+              excitation=False, backend="c", num_envs=8)
+  env = ImpedanceEnv(EnvConfig(**base, dr_joint_scale=(0.5, 2.0), dr_payload=0.8,
+                               dr_force_bias=2.0))
+  state = env.reset_batch(jax.random.PRNGKey(2))
+  dyn = jax.tree.map(np.asarray, state.dynamics)
+  model = env.mj_model
+  for field, nominal in (("damping", model.dof_damping[:7]),
+                         ("friction", model.dof_frictionloss[:7])):
+    ratio = getattr(dyn, field) / nominal
+    assert 0.5 <= ratio.min() < 0.7 and 1.8 < ratio.max() <= 2.0, field
+  hand = model.body_mass[model.body("ee/hand").id]
+  extra = dyn.link_mass[:, -1] - hand
+  assert extra.min() >= 0.0 and extra.max() <= 0.8 and extra.std() > 0.1
+  assert np.abs(dyn.force_bias).max() <= 2.0 and dyn.force_bias.std() > 0.5
+
+  # Frictionless, no bias: the payload alone against the spring.
+  sag_env = ImpedanceEnv(EnvConfig(**{**base, "num_envs": 2}, dr_joint_scale=(0.0, 0.0),
+                                   dr_payload=0.8))
+  state = sag_env.reset_batch(jax.random.PRNGKey(2))
+  k = 1000.0
+  _, tr = jax.jit(sag_env.rollout)(state, jnp.full((4, 2, 3), k))
+  payload = np.asarray(state.dynamics.link_mass[:, -1]) - hand
+  np.testing.assert_allclose(np.asarray(tr.next_obs[-1, :, 2]), -payload * 9.81 / k, rtol=0.05,
+                             atol=2e-4)
+
+  # The bias: the recorded force is the applied one plus the robot's constant.
+  biased = ImpedanceEnv(EnvConfig(**{**base, "excitation": True}, dr_force_bias=2.0))
+  state = biased.reset_batch(jax.random.PRNGKey(4))
+  applied = np.asarray(state.force)
+  _, tr = jax.jit(biased.step_batch)(state, jnp.full((8, 3), 800.0))
+  np.testing.assert_allclose(np.asarray(tr.force),
+                             applied + np.asarray(state.dynamics.force_bias), rtol=1e-6, atol=1e-5)
+
+
 @pytest.mark.parametrize("field, value", [
     ("dr_link_mass", 1.0), ("dr_link_mass", -0.1), ("dr_damping", (0.5, 0.1)),
     ("dr_damping", (-1.0, 0.0)), ("dr_friction", (0.0, float("nan"))), ("dr_friction", 1.0),
     ("dr_delay", 0.02), ("dr_delay", -0.001), ("dr_force_noise", float("inf")),
+    ("dr_joint_scale", (2.0, 1.0)), ("dr_payload", -0.5), ("dr_payload", 10.0),
+    ("dr_force_bias", float("nan")),
 ])
 def test_bad_randomisation_names_the_field(field, value):
   with pytest.raises(ValueError, match=field):
     EnvConfig(**{field: value})
+  if field == "dr_link_mass":
+    with pytest.raises(ValueError, match="dr_joint_scale scales the model's own joints"):
+      EnvConfig(dr_joint_scale=(0.5, 1.5), dr_friction=(0.0, 1.0))
