@@ -3,9 +3,9 @@ episode (before, between and after pushes), with the task planner's warm start f
 middle of the bounds (PETS's ``cem.shift``, the task planner's ``presets.TASK_SHIFT_FILL``) and
 with its own last step (``CEMConfig.shift_fill='last'``).
 
-The episode (a task ``press`` registered here, as the README's "Writing a task" shows): 10 s at
-home, 10 N pushes of 1 s along +z (from 1 s), +x (from 4 s) and -y (from 7 s), rest between and
-after. Task a's own first second is in the same table.
+The episode (a task ``press_release`` registered here, as the README's "Writing a task"
+shows): 10 s at home, 10 N pushes of 1 s along +z (from 1 s), +x (from 4 s) and -y (from 7 s),
+rest between and after. Task a's own first second is in the same table.
 
   python experiments/rest_windows.py --model RUN [--trials 4] [--cem-preset simulation]
       [--start-stiffness 300] [--bound-handling cap]
@@ -38,7 +38,7 @@ PUSHES = ((1.0, (0.0, 0.0, 10.0)), (4.0, (10.0, 0.0, 0.0)), (7.0, (0.0, -10.0, 0
 @tasks.register
 class PressTask(tasks.TaskEnv):
   """Hold home; 1 s pushes of ``PUSHES`` with rests between."""
-  spec = tasks.TaskSpec("press", "free_space", sense_contacts=False)
+  spec = tasks.TaskSpec("press_release", "free_space", sense_contacts=False)
 
   def force(self, info):
     t = info["t"] * self.robot.config.env_dt
@@ -66,8 +66,8 @@ def main(argv=None) -> int:
   env = meta["env_config"]
   rows = []
   for name, config in (("a", tasks.TaskConfig(task="a", alpha_r=args.alpha_r, env=env)),
-                       ("press", tasks.TaskConfig(task="press", duration=10.0, alpha_r=args.alpha_r,
-                                                  env=env))):
+                       ("press_release", tasks.TaskConfig(task="press_release", duration=10.0,
+                                                          alpha_r=args.alpha_r, env=env))):
     task = tasks.TaskEnv(config)
     for fill in cem.SHIFT_FILLS:
       planner = tracking_planner(ensemble, config.env, args.cem_preset, 5,

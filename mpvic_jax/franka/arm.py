@@ -3,7 +3,7 @@ stiffness and target applied through franky's own Cartesian impedance controller
 
 ``FrankaArm(ArmConfig(address="172.16.0.2"))`` connects (``franky.Robot``); ``reading()`` is the
 model's view of the arm: the robot's clock (s), the TCP position relative to where the arm was
-at connection (m) and its velocity (m/s), and the wrist force (N: the robot's own estimate
+at connection (m) and its measured velocity J(q) dq (m/s), and the wrist force (N: the robot's own estimate
 ``O_F_ext_hat_K``, or the stand-in's reading). ``impedance(stiffness)`` starts
 ``franky.CartesianImpedanceTracker`` (its 1 kHz loop is C++; Python only sets its gains and
 target) and ``ImpedanceSession.apply(stiffness, target)`` changes both with the safety limits
@@ -155,10 +155,14 @@ class FrankaArm:
     return float(self.robot.state.time.to_sec())
 
   def reading(self) -> Reading:
+    """The arm now, from one robot state: the TCP's position (``O_T_EE``) and its measured
+    velocity J(q) dq (the robot model's end-effector Jacobian; franky's Cartesian velocity is
+    libfranka's commanded ``O_dP_EE_c``, not the motion under torque control)."""
     state = self.robot.state
     pose = np.asarray(state.O_T_EE.translation, float).reshape(3)
-    velocity = np.asarray(self.robot.current_cartesian_state.velocity.end_effector_twist.linear,
-                          float).reshape(3)
+    jacobian = np.asarray(self.robot.model.zero_jacobian(self._franky.Frame.EndEffector, state),
+                          float).reshape(6, 7)
+    velocity = jacobian[:3] @ np.asarray(state.dq, float).reshape(7)
     measure = float("nan")
     if self.config.force_source == "standin":
       _, force, measure = self._force_reader.latest()

@@ -47,6 +47,26 @@ def test_arm_yields_by_force_over_stiffness(robot):
   assert stiff.time > 0 and soft.time > stiff.time + 2.9  # the robot's clock
 
 
+def test_velocity_is_the_measured_motion(robot):
+  """The reading's velocity (J(q) dq of the robot's model) is the rate of change of the measured
+  TCP position: a central difference over 10 ms of robot time while the arm moves off home
+  under the push."""
+  arm = robot
+  with arm.impedance([200.0, 200.0, 200.0]) as session:
+    session.hold([1500.0, 1500.0, 1500.0])
+    arm.wait_until(arm.time() + 1.0)  # settled stiff against the push
+    session.hold([100.0, 100.0, 100.0])  # now it gives way: about 0.1 m/s down
+    arm.wait_until(arm.time() + 0.15)
+    readings = []
+    for _ in range(3):
+      readings.append(arm.reading())
+      arm.wait_until(readings[-1].time + 0.005)
+  before, middle, after = readings
+  difference = (after.position - before.position) / (after.time - before.time)
+  assert np.linalg.norm(middle.velocity) > 0.02  # moving
+  np.testing.assert_allclose(middle.velocity, difference, atol=0.1 * np.linalg.norm(difference))
+
+
 def test_stiffness_and_target_limits(robot):
   arm, default = robot, robot.config
   arm.config = dataclasses.replace(default, stiffness_max=2000.0, stiffness_rate=1000.0,
