@@ -17,8 +17,6 @@ comparison sees the motion, not two kinematics.
 
 from __future__ import annotations
 
-import dataclasses
-
 import jax
 import jax.numpy as jnp
 import mujoco
@@ -30,6 +28,7 @@ from mpvic_jax.jobs import finetune
 from mpvic_jax.sim import franky_law, robot
 from mpvic_jax.sim.env import EnvConfig, ImpedanceEnv
 from mpvic_jax.sim.env_config import TICK, robot_prior
+
 # s: the stand-in changes an episode's force ``standin.FORCE_LEAD`` before each step (so a loop's
 # UDP force reading, a tick older than the robot state, records the new one); here the readings
 # are the robot state itself, so the episode is moved by that and a tick, and each step's force
@@ -132,7 +131,7 @@ def simulate(env: ImpedanceEnv, record: dict) -> dict[str, np.ndarray]:
 
   def one(qpos, qvel, force, law, stiffness):
     state = env.state_at(qpos, qvel, force, target, law)
-    new_state, tr = env.step(state, stiffness)
+    _, tr = env.step(state, stiffness)
     return tr.next_obs - tr.obs, tr.valid
 
   delta, valid = jax.jit(jax.vmap(one))(
@@ -170,10 +169,3 @@ def agreement(sim: dict, real: dict) -> dict[str, float]:
           "position_ms": float(np.mean(real["position"][ok] ** 2)),
           "velocity_ms": float(np.mean(real["velocity"][ok] ** 2)),
           "steps": int(np.sum(ok)), "invalid": int(np.sum(~ok))}
-
-
-@dataclasses.dataclass(frozen=True)
-class Variant:
-  """A simulation to score: its name and ``robot_config`` overrides."""
-  name: str
-  overrides: dict = dataclasses.field(default_factory=dict)
