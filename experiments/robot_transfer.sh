@@ -2,15 +2,17 @@
 # The paper's robot experiment on the stand-in robot (franky-sim's FR3 over the libfranka
 # protocol): a robot prior (`explore --robot-prior fr3`: the FR3 under franky's tracker law at
 # 1 kHz, 5 Hz steps) explored over the paper's 50 000 steps (PRIOR_FLAGS: 200 robots x 250
-# steps), and today's Panda-VIC prior at 5 Hz beside it; then, for each stand-in gap of GAPS
+# steps), the same with domain randomisation that covers the stand-in's gap (DR), and the
+# Panda-VIC prior at 5 Hz; then, for each stand-in gap of GAPS
 # (`none`: franky-sim's FR3 as the prior simulates it; `default`: standin.DEFAULT_GAP, a payload,
 # stickier and more damped joints, a biased and noisy force sensor, torque noise), the prior
 # fine-tuned on STEPS robot steps (the paper: 10 000), the transfer table (prior alone /
 # fine-tuned / from scratch, on held-out robot data of the fine-tuning's kind and of another:
 # task-like forces, stiffness held over several steps) with its data-efficiency curve, and tasks
 # a, d, e on the stand-in with the fine-tuned model. Each step's output is appended to
-# OUT/all.log. On 2 CPU cores (2026-12-24): the robot prior 4-5 min, the VIC prior 3 min, each
-# fine-tuning ~14 min for 10 000 steps, each transfer with its curve ~10 min, the tasks ~3 min.
+# OUT/all.log. On 2 CPU cores (2026-12-24): the robot priors 5 min each, the VIC prior 3 min,
+# each fine-tuning ~15-25 min for 10 000 steps, each transfer with its curve ~3 min, the tasks
+# ~3 min: ~1 h 15 min in all.
 #   bash experiments/robot_transfer.sh [OUT] [STEPS]
 set -euo pipefail
 OUT=${1:-runs/robot_transfer}
@@ -22,6 +24,10 @@ log() { echo "== $* ($(date -u))" | tee -a "$OUT/all.log"; }
 log "robot prior: python -m mpvic_jax.explore --robot-prior fr3 $PRIOR_FLAGS"
 [ -d "$OUT/prior/model" ] || python -m mpvic_jax.explore --robot-prior fr3 $PRIOR_FLAGS \
   --out "$OUT/prior" 2>&1 | tee -a "$OUT/all.log"
+DR="--dr-joint-scale 0.7 1.8 --dr-payload 0.5 --dr-force-bias 1.5 --dr-force-noise 0.5"
+log "domain-randomised robot prior: python -m mpvic_jax.explore --robot-prior fr3 $PRIOR_FLAGS $DR"
+[ -d "$OUT/prior_dr/model" ] || python -m mpvic_jax.explore --robot-prior fr3 $PRIOR_FLAGS $DR \
+  --out "$OUT/prior_dr" 2>&1 | tee -a "$OUT/all.log"
 log "the Panda-VIC prior: python -m mpvic_jax.explore --env-dt 0.2 $PRIOR_FLAGS"
 [ -d "$OUT/prior_vic/model" ] || python -m mpvic_jax.explore --env-dt 0.2 $PRIOR_FLAGS \
   --out "$OUT/prior_vic" 2>&1 | tee -a "$OUT/all.log"
@@ -36,7 +42,8 @@ for GAP in $GAPS; do
     --out "$OUT/$GAP/finetuned" $resume 2>&1 | tee -a "$OUT/all.log"
   log "gap $GAP: transfer"
   python experiments/transfer.py --prior "$OUT/prior" --finetuned "$OUT/$GAP/finetuned" \
-    --steps 300 --standin-gap "$GAP" --other-priors "$OUT/prior_vic" --curve $CURVE 2>&1 \
+    --steps 300 --standin-gap "$GAP" --other-priors "$OUT/prior_vic" "$OUT/prior_dr" \
+    --curve $CURVE 2>&1 \
     | tee -a "$OUT/all.log"
   log "gap $GAP: tasks a, d, e on the stand-in"
   python -m mpvic_jax.deploy run --robot sim --standin-gap "$GAP" --model "$OUT/$GAP/finetuned" \

@@ -22,8 +22,8 @@ CEM_PRESETS = {"simulation": cem.CEMConfig.simulation, "real_robot": cem.CEMConf
 TASK_PROPAGATION = "mean"
 TASK_BOUND_HANDLING = "truncate"
 # The task planner's warm start keeps PETS's middle of the bounds for its new last step: 'last'
-# kept simulated rests 5-12% more compliant at the same returns, but on the stand-in robot (the
-# real-robot preset, 'cap') it held K low under force too (docs/tasks.md, "Every rest window").
+# kept simulated rests more compliant, but on the stand-in robot (the real-robot preset, 'cap')
+# it held K low under force too (docs/tasks.md, "Every rest window").
 TASK_SHIFT_FILL = "middle"
 
 
