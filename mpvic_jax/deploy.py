@@ -27,7 +27,7 @@ from mpvic_jax.compilation_cache import enable_compilation_cache
 from mpvic_jax.data import rundir
 from mpvic_jax.data.checkpoint import CheckpointError
 from mpvic_jax.franka import standin
-from mpvic_jax.franka.arm import ArmConfig, FrankaArm
+from mpvic_jax.franka.arm import ArmConfig, FrankaArm, prior_home
 from mpvic_jax.jobs import finetune, robot_tasks
 from mpvic_jax.planning import cem
 
@@ -99,10 +99,13 @@ def parse_args(argv):
 
 
 @contextlib.contextmanager
-def _connected(args, scenario: standin.Scenario, scene: str = "none"):
-  """The arm of ``--robot`` (with ``sim``, the stand-in started for it) and the stand-in's
-  handle (None on a real arm). Raises ``ConnectionError`` for an unreachable robot."""
-  sim, arm_config = args.robot == "sim", _arm_config(args)
+def _connected(args, scenario: standin.Scenario, scene: str = "none", home=None):
+  """The arm of ``--robot`` (with ``sim``, the stand-in started for it), its home joints
+  ``home`` (None: where it is at connection), and the stand-in's handle (None on a real arm).
+  Raises ``ConnectionError`` for an unreachable robot, ``ValueError`` for a home outside its
+  joint limits."""
+  sim = args.robot == "sim"
+  arm_config = dataclasses.replace(_arm_config(args), home_joints=home)
   with contextlib.ExitStack() as stack:
     reader, robot = None, None
     if sim:
@@ -114,14 +117,16 @@ def _connected(args, scenario: standin.Scenario, scene: str = "none"):
     yield FrankaArm(arm_config, force_reader=reader), robot
 
 
-def _arm_config(args) -> ArmConfig:
-  """The ``ArmConfig`` of the flags (validated: ValueError names a field)."""
+def _arm_config(args, env_config=None) -> ArmConfig:
+  """The ``ArmConfig`` of the flags (validated: ValueError names a field), its home the prior's
+  (``arm.prior_home`` of the model's ``env_config``)."""
   sim = args.robot == "sim"
   return ArmConfig(address=args.sim_host if sim else args.robot, stiffness_max=args.stiffness_max,
                    force_limit=args.force_limit, collision_force=args.collision_force,
                    collision_torque=args.collision_torque,
                    gains_time_constant=args.gains_time_constant,
-                   force_source="standin" if sim else "robot")
+                   force_source="standin" if sim else "robot",
+                   home_joints=None if env_config is None else prior_home(env_config))
 
 
 def _ready(name: str, trial: int) -> None:
@@ -148,8 +153,8 @@ def _finetune(args) -> int:
   try:  # everything that can be checked before the robot moves
     config = finetune.FinetuneConfig(steps=args.steps, round_steps=args.round_steps,
                                      rate=args.rate, exploration=args.exploration, seed=args.seed)
-    arm_config = _arm_config(args)
     prior = finetune.load_prior(pathlib.Path(args.prior), config)
+    arm_config = _arm_config(args, prior[2]["env_config"])
     resume = rundir.check_out(out, {"finetune": dataclasses.asdict(config),
                                     "prior": str(pathlib.Path(args.prior)),
                                     "gains_time_constant": arm_config.gains_time_constant},
@@ -158,13 +163,16 @@ def _finetune(args) -> int:
   except (FileNotFoundError, ValueError, CheckpointError) as err:
     return flags.fail(err)
   try:  # on the stand-in each round is an episode of its excitation (finetune.excitation)
-    with _connected(args, standin.Scenario()) as (arm, robot):
+    with _connected(args, standin.Scenario(), home=arm_config.home_joints) as (arm, robot):
+      if robot is None and sys.stdin.isatty():
+        input(f"the arm moves to its home joints {[round(float(q), 3) for q in arm.home_joints]} "
+              f"at 10% speed; clear its way, then Enter ")
       try:
         summary = finetune.finetune(arm, pathlib.Path(args.prior), config, out, resume,
                                     loaded=prior, robot=robot)
       except Exception as err:  # a robot fault: franky's controller has stopped the arm
         return _stopped(err, out, "continue with the same command and --resume")
-  except ConnectionError as err:
+  except (ConnectionError, ValueError) as err:  # unreachable, or its home outside its limits
     return flags.fail(err)
   print(json.dumps(summary))
   return 0
@@ -177,8 +185,8 @@ def _run(args) -> int:
                                          cem_preset=args.cem_preset,
                                          bound_handling=args.bound_handling,
                                          start_stiffness=args.start_stiffness, seed=args.seed)
-    _arm_config(args)
     loaded = rundir.load_model(model_dir)
+    home = _arm_config(args, loaded[2]["env_config"]).home_joints
     for task in args.task:
       robot_tasks.task_config(task, loaded[2]["env_config"], config, args.rate)
   except (FileNotFoundError, ValueError, CheckpointError) as err:
@@ -187,7 +195,8 @@ def _run(args) -> int:
              "config": dataclasses.asdict(config), "tasks": {}}
   for task in args.task:
     try:
-      with _connected(args, standin.Scenario(), robot_tasks.check_task(task).scene) as (arm, robot):
+      with _connected(args, standin.Scenario(), robot_tasks.check_task(task).scene,
+                      home) as (arm, robot):
         try:
           summary["tasks"][task] = robot_tasks.run_task(
               arm, robot, model_dir, task, config, args.rate, out, loaded=loaded,
@@ -197,7 +206,7 @@ def _run(args) -> int:
           rundir.write_json(out / "summary.json", summary)
           rest = args.task[args.task.index(task):]
           return _stopped(err, out, f"run the tasks left with --task {' '.join(rest)}")
-    except ConnectionError as err:
+    except (ConnectionError, ValueError) as err:  # unreachable, or its home outside its limits
       return flags.fail(err)
     rundir.write_json(out / "summary.json", summary)
   print(json.dumps({task: {name: {k: v for k, v in result.items() if k.startswith("check")

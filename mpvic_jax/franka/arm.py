@@ -26,7 +26,7 @@ from typing import NamedTuple
 import numpy as np
 
 from mpvic_jax._checks import require_float
-from mpvic_jax.sim import franky_law
+from mpvic_jax.sim import franky_law, robot
 
 FORCE_SOURCES = ("robot", "standin")
 # N/m: the highest translational stiffness libfranka's Cartesian impedance accepts.
@@ -57,6 +57,9 @@ class ArmConfig:
       limit (``joint_limit_activation_distance``); 0: off.
     gains_time_constant: s, franky's tracker moves the stiffness to each new setting with this
       first-order time constant (franky's default 0.1 s: half of a 5 Hz step).
+    home_joints: (7,) rad, where ``go_home`` moves the arm and the home the readings and targets
+      are relative to after it (``prior_home``: a robot prior's home); None: where the arm was
+      at connection.
   """
   address: str
   stiffness_min: float = 0.0
@@ -71,8 +74,14 @@ class ArmConfig:
   collision_torque: float = 40.0
   joint_limit_margin: float = franky_law.JOINT_LIMIT_MARGIN
   gains_time_constant: float = franky_law.GAINS_TIME_CONSTANT
+  home_joints: tuple[float, ...] | None = None
 
   def __post_init__(self):
+    if self.home_joints is not None:
+      home = tuple(float(q) for q in self.home_joints)
+      if len(home) != 7 or not all(np.isfinite(home)):
+        raise ValueError(f"home_joints={self.home_joints!r} must be 7 finite joint angles (rad)")
+      object.__setattr__(self, "home_joints", home)
     if not isinstance(self.address, str) or not self.address:
       raise ValueError(f"address={self.address!r} must be the robot's host name or IP address")
     require_float("stiffness_max", self.stiffness_max, 0.0, ROBOT_STIFFNESS_LIMIT,
@@ -92,6 +101,16 @@ class ArmConfig:
                   unit=" (s)")
     if self.force_source not in FORCE_SOURCES:
       raise ValueError(f"force_source={self.force_source!r} must be one of {FORCE_SOURCES}")
+
+
+def prior_home(env_config) -> tuple[float, ...] | None:
+  """The home joints (rad) the robot side moves to for a prior explored with ``env_config``
+  (``sim.env.EnvConfig``): a robot prior's (an arm other than the paper's Panda) home, its
+  ``home`` or the arm's own; None for a Panda prior, whose home is the Panda simulation's (the
+  robot then keeps where it was at connection)."""
+  if env_config.arm == "panda":
+    return None
+  return tuple(env_config.home if env_config.home is not None else robot.ARMS[env_config.arm].home)
 
 
 class Reading(NamedTuple):
@@ -144,11 +163,17 @@ class FrankaArm:
                             f"robot (or `python -m mpvic_jax.franka.standin`) is up") from err
     self.home = np.asarray(pose.translation, float).reshape(3)
     self.orientation = np.asarray(pose.quaternion, float).reshape(4)
-    self.home_joints = np.asarray(self.robot.current_joint_positions, float).reshape(7)
+    self.home_joints = (np.asarray(config.home_joints, float) if config.home_joints is not None
+                        else np.asarray(self.robot.current_joint_positions, float).reshape(7))
     self.joint_limits = joint_limits(self.robot.model_urdf)
     if self.joint_limits is None and config.joint_limit_margin > 0:
       raise ConnectionError(f"the robot at {config.address!r} reports no joint limits in its "
                             f"URDF; set joint_limit_margin=0 to run without franky's soft limits")
+    if self.joint_limits is not None and (np.any(self.home_joints < self.joint_limits[0]) or
+                                          np.any(self.home_joints > self.joint_limits[1])):
+      raise ValueError(f"home_joints={tuple(np.round(self.home_joints, 4))} lie outside the "
+                       f"robot's joint limits [{np.round(self.joint_limits[0], 4).tolist()}, "
+                       f"{np.round(self.joint_limits[1], 4).tolist()}]")
 
   def time(self) -> float:
     """The robot's clock, s."""
@@ -172,10 +197,14 @@ class FrankaArm:
                    measure)
 
   def go_home(self, speed: float = 0.1) -> None:
-    """Moves the joints back to where they were at connection (franky's ``JointMotion`` at
-    ``speed`` of the robot's dynamics limits); no impedance session may be open."""
+    """Moves the joints to ``home_joints`` (franky's ``JointMotion`` at ``speed`` of the robot's
+    dynamics limits; no impedance session may be open); the TCP there is then the home the
+    readings and targets are relative to."""
     self.robot.relative_dynamics_factor = speed
     self.robot.move(self._franky.JointMotion(self.home_joints))
+    pose = self.robot.current_pose.end_effector_pose
+    self.home = np.asarray(pose.translation, float).reshape(3)
+    self.orientation = np.asarray(pose.quaternion, float).reshape(4)
 
   def wait_until(self, t: float, timeout: float = 60.0) -> float:
     """Blocks until the robot's clock reaches ``t`` s; returns the clock then. Raises

@@ -1,7 +1,8 @@
 """Fine-tuning the simulation prior on a robot: the paper's Algorithm 1 on the arm.
 
 The prior (the final model of a ``jobs.explore`` run, ``rundir.load_model``) is the start: its
-weights, normaliser and model settings, with a fresh optimiser state (``warm_start``). Rounds
+weights, normaliser and model settings, with a fresh optimiser state (``warm_start``). The arm
+first goes home (``FrankaArm.go_home``: a robot prior's home joints, ``arm.prior_home``). Rounds
 of ``round_steps`` robot steps at ``rate`` Hz (``franka.runtime.run_loop``: random stiffness, or
 curiosity, a CEM plan per step that maximises the ensemble's disagreement, real-robot preset)
 each end with a fit of the ensemble on every robot transition so far (warm start, early
@@ -170,6 +171,7 @@ def finetune(arm: FrankaArm, prior: pathlib.Path, config: FinetuneConfig, out: p
   # mid stiffness: at a round's last random K (down to K_min) the excitation that goes on (the
   # stand-in's; on a real arm, the person's) would push it far (and into the floor).
   k_mid = 0.5 * (env_config.stiffness_min + env_config.stiffness_max)
+  arm.go_home()  # the home the prior learned about (ArmConfig.home_joints), or where it was
   with arm.impedance(np.full(3, k_mid)) as session:
     for round_ in range(len(rows), config.rounds):
       round_key = jax.random.fold_in(state["key"], round_)

@@ -152,7 +152,7 @@ class ImpedanceEnv:
     self._q_hi = jnp.asarray(arm_spec.q_max + JOINT_LIMIT_MARGIN, jnp.float32)
     self._qd_max = jnp.asarray(arm_spec.qd_max * VELOCITY_LIMIT_FACTOR, jnp.float32)
     self.franky_params = franky_law.FrankyParams.default(
-        arm_spec.q_min, arm_spec.q_max, arm_spec.tau_max, config.rotational_stiffness,
+        *arm_spec.repulsion_limits, arm_spec.tau_max, config.rotational_stiffness,
         config.gains_time_constant, config.joint_limit_margin)
     # The rest state at home is the same for every reset: simulate and sense it once (jitted:
     # run eagerly, MJX's forward pass compiles hundreds of one-op programs on a GPU).

@@ -35,14 +35,19 @@ FR3_Q_MIN = np.array([-2.7437, -1.7837, -2.9007, -3.0421, -2.8065, 0.5445, -3.01
 FR3_Q_MAX = np.array([2.7437, 1.7837, 2.9007, -0.1518, 2.8065, 4.5169, 3.0159])
 FR3_QD_MAX = np.array([2.62, 2.62, 2.62, 2.62, 5.26, 4.18, 5.26])
 FR3_Q_HOME = np.array([0.0, 0.0, 0.0, -1.57, 0.0, 1.57, 0.785])
+# The FR3's limits as the robot reports them (its URDF: the datasheet's), which franky's soft
+# joint-limit repulsion pushes from; the MJCF's ranges above are a little inside them.
+FR3_URDF_Q_MIN = np.array([-2.9007, -1.8361, -2.9007, -3.0770, -2.8763, 0.4398, -3.0508])
+FR3_URDF_Q_MAX = np.array([2.9007, 1.8361, 2.9007, -0.1169, 2.8763, 4.6216, 3.0508])
 
 
 @dataclasses.dataclass(frozen=True)
 class ArmSpec:
   """One arm: its MJCF file in ``panda_mjcf/`` and its limits (rad, rad/s, N m; (7,) each).
 
-  ``integrator``: MuJoCo's (the Panda's models keep Euler; the FR3 runs implicitfast, as
-  franky-sim does)."""
+  ``reported_limits``: (lower, upper) the robot reports (franky's joint-limit repulsion pushes
+  from them; None: ``q_min``, ``q_max``). ``integrator``: MuJoCo's (the Panda's models keep
+  Euler; the FR3 runs implicitfast, as franky-sim does)."""
   file: str
   q_min: np.ndarray
   q_max: np.ndarray
@@ -50,12 +55,17 @@ class ArmSpec:
   tau_max: np.ndarray
   home: np.ndarray
   integrator: str = "euler"
+  reported_limits: tuple[np.ndarray, np.ndarray] | None = None
+
+  @property
+  def repulsion_limits(self) -> tuple[np.ndarray, np.ndarray]:
+    return self.reported_limits or (self.q_min, self.q_max)
 
 
 ARMS: dict[str, ArmSpec] = {
     "panda": ArmSpec("panda.xml", Q_MIN, Q_MAX, QD_MAX, TAU_MAX, Q_HOME),
     "fr3": ArmSpec("fr3.xml", FR3_Q_MIN, FR3_Q_MAX, FR3_QD_MAX, TAU_MAX, FR3_Q_HOME,
-                   "implicitfast"),
+                   "implicitfast", (FR3_URDF_Q_MIN, FR3_URDF_Q_MAX)),
 }
 _INTEGRATORS = {"euler": mujoco.mjtIntegrator.mjINT_EULER,
                 "implicitfast": mujoco.mjtIntegrator.mjINT_IMPLICITFAST}

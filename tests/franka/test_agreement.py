@@ -38,10 +38,20 @@ def test_the_tracker_state_is_rebuilt_from_the_schedule(record):
   tracker = agreement.tracker_states(record, ImpedanceEnv(agreement.robot_config(0.2)).franky_params)
   np.testing.assert_allclose(tracker["stiffness"][0, :3], record["start_stiffness"], rtol=1e-6)
   k = tracker["stiffness"][:, :3]
-  applied = record["stiffness"][:-1]
-  # Over a 0.2 s step the gap to the setting shrinks by exp(-0.2 / 0.1) (a tick or so either way).
-  ratio = (k[1:] - applied) / (k[:-1] - applied)
-  np.testing.assert_allclose(ratio, np.exp(-2.0), atol=0.004)
+  goals = np.concatenate([record["start_stiffness"][None], record["stiffness"]])
+  # Closed form of the 1 ms filter (tau 0.1 s: the gap times q = exp(-0.01) per tick): from step
+  # i's start, m ticks toward the last setting until step i's arrives (the recorded latency),
+  # then n ticks toward it until step i + 1 starts; both counts from the robot's clock.
+  ticks = np.rint(np.asarray(record["time"]) / agreement.TICK)[:, None]
+  set_at = np.rint(np.asarray(record["applied_at"]) / agreement.TICK)[:, None]
+  m, n = set_at[:-1] - ticks[:-2], ticks[1:-1] - set_at[:-1]
+  q = np.exp(-0.01)
+  before, after = goals[:-2], goals[1:-1]
+  middle = before + (k[:-1] - before) * q ** m
+  expected = after + (middle - after) * q ** n
+  wide = np.abs(k[1:] - after) > 1.0  # the filter's 1e-6 snap does not touch these
+  assert wide.sum() > 30
+  np.testing.assert_allclose(k[1:][wide], expected[wide], rtol=1e-6)
 
 
 def test_the_robot_simulation_agrees_with_the_standin(record):

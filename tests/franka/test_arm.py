@@ -12,7 +12,9 @@ pytest.importorskip("franky")
 pytest.importorskip("franky_sim")
 
 from mpvic_jax.franka import runtime, standin  # noqa: E402
-from mpvic_jax.franka.arm import ArmConfig, FrankaArm, ForceLimitError  # noqa: E402
+from mpvic_jax.franka.arm import ArmConfig, FrankaArm, ForceLimitError, prior_home  # noqa: E402
+from mpvic_jax.sim import robot as sim_robot  # noqa: E402
+from mpvic_jax.sim.env import EnvConfig  # noqa: E402
 
 HOST = "127.0.0.61"
 FORCE = (0.0, 0.0, -10.0)  # N on the hand, downward
@@ -155,7 +157,32 @@ def test_joint_limits_are_the_robots_own(robot):
   lower, upper = robot.joint_limits
   np.testing.assert_allclose(lower, [-2.9007, -1.8361, -2.9007, -3.0770, -2.8763, 0.4398, -3.0508])
   np.testing.assert_allclose(upper, [2.9007, 1.8361, 2.9007, -0.1169, 2.8763, 4.6216, 3.0508])
+  # the simulation's franky law pushes from the same limits
+  np.testing.assert_allclose(sim_robot.ARMS["fr3"].repulsion_limits, (lower, upper))
   np.testing.assert_allclose(robot.home_joints, [0.0, 0.0, 0.0, -1.57, 0.0, 1.57, 0.785], atol=0.02)
+
+
+def test_the_arm_goes_to_the_priors_home(robot):
+  """A robot prior's home (``prior_home``: the FR3's own, or the prior's ``home``) is where
+  ``go_home`` takes the arm, and readings and targets are relative to it after; a Panda prior
+  keeps the pose at connection; a home that is not 7 angles is refused before connecting."""
+  assert prior_home(EnvConfig()) is None
+  assert prior_home(EnvConfig(arm="fr3")) == tuple(sim_robot.FR3_Q_HOME)
+  arm = robot
+  start, start_home = arm.home_joints.copy(), arm.home.copy()
+  moved = start + np.array([0.15, 0.0, 0.0, 0.1, 0.0, 0.0, 0.0])
+  try:
+    arm.home_joints = moved
+    arm.go_home()
+    np.testing.assert_allclose(np.asarray(arm.robot.current_joint_positions), moved, atol=0.01)
+    assert np.linalg.norm(arm.home - start_home) > 0.03  # the TCP moved with the joints
+    np.testing.assert_allclose(arm.reading().position, 0.0, atol=2e-3)
+  finally:
+    arm.home_joints = start
+    arm.go_home()
+  np.testing.assert_allclose(arm.home, start_home, atol=2e-3)
+  with pytest.raises(ValueError, match="home_joints=.*7 finite"):
+    ArmConfig(address=HOST, home_joints=(0.0,) * 6)
 
 
 def test_a_force_over_the_limit_stops_the_arm_compliantly(robot):
