@@ -17,15 +17,17 @@ Here the simulation's MuJoCo bias force (Coriolis and gravity) is added after th
 the clip, so the Coriolis term is neither rate-limited nor clipped (franky-sim adds gravity from
 its URDF, franky Coriolis from the same model; both are small at the arm's speeds here).
 
-References (franky 2.0.0, tag v2.0.0): ``src/motion/cartesian_impedance_base.cpp``
-(``CartesianImpedanceBase::computeCommand``: the filter, the error and its clips, the wrench,
-``tau_d = tau_task + tau_nullspace + tau_limit + coriolis``, ``saturateTorqueRate`` against
-``robot_state.tau_J_d``), ``include/franky/motion/cartesian_impedance_base.hpp``
-(``defaultCartesianImpedanceDamping``: 2 sqrt(K) of a diagonal K; the clips' defaults
-0.10 m / 0.25 rad), ``include/franky/motion/torque_control_utils.hpp`` (``interpolateGain`` with
-its 1e-6 snap, ``saturateTorqueRate``, ``computeJointLimitTorque``, ``TorqueSafetyParams``:
-max_delta_tau 1 N m, activation distance 0.1 rad, 4 N m, 1 N m s/rad, 5 N m); franky-sim 1.0.4
-``base_simulator.BaseRobot.torque_control`` (clip to +-87 / 12 N m, then gravity added).
+References (franky 2.0.0, tag v2.0.0): ``src/motion/cartesian_impedance_base.cpp`` lines
+216-330 (``CartesianImpedanceBase::computeCommand``: the filter 221-227, the error and its clips
+253-267, the wrench 273, ``tau_d = tau_task + tau_nullspace + tau_limit + coriolis`` 322, the
+rate limit against ``robot_state.tau_J_d`` 324); ``include/franky/motion/
+cartesian_impedance_base.hpp`` lines 69-77 (``defaultCartesianImpedanceDamping``: 2 sqrt(K) of
+a diagonal K) and 287 / 295 (the clips' defaults, 0.10 m / 0.25 rad);
+``include/franky/motion/torque_control_utils.hpp`` lines 14-17 (``interpolateGain``, its 1e-6
+snap), 110-130 (``TorqueSafetyParams``: max_delta_tau 1 N m, activation distance 0.1 rad,
+4 N m, 1 N m s/rad, 5 N m), 207-215 (``saturateTorqueRate``), 217-244
+(``computeJointLimitTorque``); franky-sim 1.0.4 ``base_simulator.BaseRobot.torque_control``
+(clip to +-87 / 12 N m, then gravity added).
 """
 
 from __future__ import annotations
