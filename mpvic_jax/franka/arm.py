@@ -9,8 +9,9 @@ at connection (m) and its measured velocity J(q) dq (m/s), and the wrist force (
 target) and ``ImpedanceSession.apply(stiffness, target)`` changes both with the safety limits
 of ``ArmConfig``: stiffness clipped to [stiffness_min, stiffness_max] and rate-limited, the target
 clipped to a box around home, the joints kept off their limits by franky's own soft joint-limit
-torques (the limits the robot reports in its URDF); ``check_force`` stops the arm compliantly and
-raises ``ForceLimitError`` when the wrist force exceeds ``force_limit``. Pace a model-rate loop
+torques (the limits the robot reports in its URDF); ``check_limits`` stops the arm compliantly
+and raises ``ForceLimitError`` when the wrist force exceeds ``force_limit``, ``WorkspaceError``
+when the measured TCP leaves the target box by more than ``workspace_margin``. Pace a model-rate loop
 with ``wait_until`` on the robot's clock: the stand-in's runs at its own pace, not the wall
 clock's.
 """
@@ -44,6 +45,8 @@ class ArmConfig:
     stiffness_rate: N/m per s, the fastest the stiffness may change on an axis.
     rotational_stiffness: N m/rad, held constant.
     workspace: m, the target stays within this box (per axis) around home.
+    workspace_margin: m, a measured TCP this far outside the target box (on any axis) stops the
+      motion (``WorkspaceError``): a push or a fault that carries the arm off.
     force_source: the wrist force: 'robot' (``O_F_ext_hat_K``, a real Franka) or 'standin'
       (the stand-in's readings, ``standin.ForceReader``).
     realtime: require a real-time kernel (franky's ``RealtimeConfig.Enforce``); off for
@@ -67,6 +70,7 @@ class ArmConfig:
   stiffness_rate: float = franky_law.STIFFNESS_RATE
   rotational_stiffness: float = franky_law.ROTATIONAL_STIFFNESS
   workspace: float = 0.15
+  workspace_margin: float = 0.05
   force_source: str = "robot"
   realtime: bool = False
   force_limit: float = 60.0
@@ -91,6 +95,8 @@ class ArmConfig:
     require_float("rotational_stiffness", self.rotational_stiffness, 0.0, 300.0,
                   low_open=True, unit=" (N m/rad)")
     require_float("workspace", self.workspace, 0.0, 0.5, low_open=True, unit=" (m)")
+    require_float("workspace_margin", self.workspace_margin, 0.0, 0.3, low_open=True,
+                  unit=" (m)")
     require_float("force_limit", self.force_limit, 0.0, 200.0, low_open=True, unit=" (N)")
     require_float("collision_force", self.collision_force, self.force_limit, 1000.0,
                   unit=" (N; from force_limit up)")
@@ -126,6 +132,11 @@ class Reading(NamedTuple):
 
 class ForceLimitError(RuntimeError):
   """The wrist force exceeded ``ArmConfig.force_limit``; the arm was stopped compliantly."""
+
+
+class WorkspaceError(RuntimeError):
+  """The measured TCP left the workspace box by more than ``ArmConfig.workspace_margin``; the
+  arm was stopped compliantly."""
 
 
 def joint_limits(urdf: str) -> tuple[np.ndarray, np.ndarray] | None:
@@ -277,6 +288,19 @@ class ImpedanceSession:
     c = self.arm.config
     self._command(np.clip(np.asarray(stiffness, float), c.stiffness_min, c.stiffness_max),
                   np.zeros(3), self.arm.time())
+
+  def check_limits(self, reading: Reading) -> None:
+    """``check_force``, then raises ``WorkspaceError`` after ``soften`` if ``reading``'s TCP is
+    more than ``workspace_margin`` outside the workspace box (or not finite)."""
+    self.check_force(reading)
+    c = self.arm.config
+    reach = float(np.max(np.abs(reading.position)))
+    if not np.isfinite(reach) or reach > c.workspace + c.workspace_margin:
+      self.soften(reading)
+      raise WorkspaceError(f"the TCP reached {reach:.3f} m from home on an axis at robot time "
+                           f"{reading.time:.2f} s, past the {c.workspace:g} m workspace plus its "
+                           f"{c.workspace_margin:g} m margin; the arm was stopped compliantly "
+                           f"(stiffness {c.stiffness_min:g} N/m at the pose it was carried to)")
 
   def check_force(self, reading: Reading) -> None:
     """Raises ``ForceLimitError`` after ``soften`` if ``reading``'s force is over the limit."""

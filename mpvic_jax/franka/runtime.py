@@ -12,7 +12,8 @@ schedule whatever the planner does, and the transitions ``(s, K, f, s_r) -> s'``
 are of the model's period; they come in the simulation's ``Transition`` layout, so the data
 layer's buffer, datasets and checkpoints take them as they take simulated ones. A step read
 more than half a period late (a stalled host) is marked invalid. A wrist force over the arm's
-``force_limit`` stops the arm compliantly and raises ``arm.ForceLimitError``.
+``force_limit`` stops the arm compliantly and raises ``arm.ForceLimitError``, a TCP carried
+past the workspace box and its margin ``arm.WorkspaceError``.
 """
 
 from __future__ import annotations
@@ -129,7 +130,7 @@ def run_loop(arm: FrankaArm, session: ImpedanceSession, choose: Choose,
       due = start + k * period
       arm.wait_until(due)
       reading = arm.reading()
-      session.check_force(reading)
+      session.check_limits(reading)
       wanted = session.stiffness
       if pending is None or pending.done():
         pending = planner.submit(timed, k, reading)

@@ -12,7 +12,8 @@ pytest.importorskip("franky")
 pytest.importorskip("franky_sim")
 
 from mpvic_jax.franka import runtime, standin  # noqa: E402
-from mpvic_jax.franka.arm import ArmConfig, FrankaArm, ForceLimitError, prior_home  # noqa: E402
+from mpvic_jax.franka.arm import (ArmConfig, FrankaArm, ForceLimitError, WorkspaceError,  # noqa: E402
+                                  prior_home)
 from mpvic_jax.sim import robot as sim_robot  # noqa: E402
 from mpvic_jax.sim.env import EnvConfig  # noqa: E402
 
@@ -114,6 +115,7 @@ def test_loop_logs_transitions_of_the_robot_period(robot):
   of robot time) is a counted miss, as is the next step (the planner is busy): both keep the
   last stiffness, and the readings stay on schedule."""
   arm = robot
+  arm.go_home()  # between sessions the stand-in's arm floats under the push (a real one holds)
   schedule = [800.0] * 5 + [2000.0] * 5
 
   def choose(k, reading):
@@ -200,6 +202,32 @@ def test_a_force_over_the_limit_stops_the_arm_compliantly(robot):
   finally:
     arm.config = default
   np.testing.assert_allclose(arm.reading().position, 0.0, atol=0.02)
+
+
+def test_a_tcp_carried_out_of_the_workspace_stops_the_arm(robot):
+  """The 10 N push against 100 N/m carries the hand 10 cm down; past a 2 cm box and its 1 cm
+  margin the loop stops at that reading, the tracker is stopped, and the error says where the
+  TCP was. Within the margin nothing stops."""
+  arm, default = robot, robot.config
+  arm.config = dataclasses.replace(default, workspace=0.02, workspace_margin=0.01,
+                                   stiffness_rate=1e5)
+  arm.go_home()
+  try:
+    with arm.impedance([1000.0] * 3) as session:
+      out, _ = runtime.run_loop(arm, session, lambda k, r: np.full(3, 1000.0),
+                                lambda k: np.zeros(3), runtime.LoopConfig(rate=5.0, steps=3))
+      assert np.abs(out["next_obs"][:, :3]).max() < 0.03  # 1 cm at 1 000 N/m: no stop
+      with pytest.raises(WorkspaceError, match=r"TCP reached 0\.0[3-9]\d* m .* 0.02 m workspace "
+                                               r"plus its 0.01 m margin"):
+        runtime.run_loop(arm, session, lambda k, r: np.full(3, 100.0), lambda k: np.zeros(3),
+                         runtime.LoopConfig(rate=5.0, steps=20))
+      assert not arm.robot.is_in_control
+    arm.go_home()
+  finally:
+    arm.config = default
+  np.testing.assert_allclose(arm.reading().position, 0.0, atol=0.02)
+  with pytest.raises(ValueError, match="workspace_margin"):
+    ArmConfig(address=HOST, workspace_margin=0.0)
 
 
 def test_scenarios_are_deterministic_and_hold_their_draws():
