@@ -99,16 +99,13 @@ def parse_args(argv):
 
 
 @contextlib.contextmanager
-def _connected(args, scenario: standin.Scenario, scene: str = "none", home=None):
-  """The arm of ``--robot`` (with ``sim``, the stand-in started for it), its home joints
-  ``home`` (None: where it is at connection), and the stand-in's handle (None on a real arm).
-  Raises ``ConnectionError`` for an unreachable robot, ``ValueError`` for a home outside its
-  joint limits."""
-  sim = args.robot == "sim"
-  arm_config = dataclasses.replace(_arm_config(args), home_joints=home)
+def _connected(args, arm_config: ArmConfig, scenario: standin.Scenario, scene: str = "none"):
+  """The arm of ``arm_config`` (``_arm_config``; with ``--robot sim``, the stand-in started for
+  it) and the stand-in's handle (None on a real arm). Raises ``ConnectionError`` for an
+  unreachable robot, ``ValueError`` for home joints outside its limits."""
   with contextlib.ExitStack() as stack:
     reader, robot = None, None
-    if sim:
+    if args.robot == "sim":
       reader = standin.ForceReader()
       stack.callback(reader.close)
       robot = stack.enter_context(standin.running(arm_config.address, scenario, reader.address,
@@ -163,7 +160,7 @@ def _finetune(args) -> int:
   except (FileNotFoundError, ValueError, CheckpointError) as err:
     return flags.fail(err)
   try:  # on the stand-in each round is an episode of its excitation (finetune.excitation)
-    with _connected(args, standin.Scenario(), home=arm_config.home_joints) as (arm, robot):
+    with _connected(args, arm_config, standin.Scenario()) as (arm, robot):
       if robot is None and sys.stdin.isatty():
         input(f"the arm moves to its home joints {[round(float(q), 3) for q in arm.home_joints]} "
               f"at 10% speed; clear its way, then Enter ")
@@ -186,7 +183,7 @@ def _run(args) -> int:
                                          bound_handling=args.bound_handling,
                                          start_stiffness=args.start_stiffness, seed=args.seed)
     loaded = rundir.load_model(model_dir)
-    home = _arm_config(args, loaded[2]["env_config"]).home_joints
+    arm_config = _arm_config(args, loaded[2]["env_config"])
     for task in args.task:
       robot_tasks.task_config(task, loaded[2]["env_config"], config, args.rate)
   except (FileNotFoundError, ValueError, CheckpointError) as err:
@@ -195,8 +192,8 @@ def _run(args) -> int:
              "config": dataclasses.asdict(config), "tasks": {}}
   for task in args.task:
     try:
-      with _connected(args, standin.Scenario(), robot_tasks.check_task(task).scene,
-                      home) as (arm, robot):
+      with _connected(args, arm_config, standin.Scenario(),
+                      robot_tasks.check_task(task).scene) as (arm, robot):
         try:
           summary["tasks"][task] = robot_tasks.run_task(
               arm, robot, model_dir, task, config, args.rate, out, loaded=loaded,

@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
-import mujoco
 import numpy as np
 
 from mpvic_jax.franka import standin
@@ -144,19 +143,13 @@ def simulate(env: ImpedanceEnv, record: dict) -> dict[str, np.ndarray]:
 
 def robot_deltas(env: ImpedanceEnv, record: dict) -> dict[str, np.ndarray]:
   """(steps, 3) the robot's position and velocity changes over each step (its TCP; velocities
-  J(q) dq with the simulation's arm model)."""
-  model = env.mj_model
-  data = mujoco.MjData(model)
-  jac = np.zeros((3, model.nv))
-  site = model.site(robot.TCP_SITE).id
-  vel = []
-  for q, dq in zip(record["q"], record["dq"]):
-    data.qpos[:robot.N_JOINTS] = q
-    mujoco.mj_kinematics(model, data)
-    mujoco.mj_comPos(model, data)
-    mujoco.mj_jacSite(model, data, jac, None, site)
-    vel.append(jac[:, :robot.N_JOINTS] @ dq)
-  vel = np.stack(vel)
+  J(q) dq as the simulation observes them, ``ImpedanceEnv.state_at``)."""
+  qpos = np.zeros((len(record["q"]), env.mj_model.nq))
+  qpos[:, :robot.N_JOINTS] = record["q"]
+  zeros = jnp.zeros(3)
+  observe = jax.jit(jax.vmap(lambda q, v: env.state_at(q, v, zeros, zeros).obs[3:]))
+  vel = np.asarray(observe(jnp.asarray(qpos, jnp.float32),
+                           jnp.asarray(record["dq"], jnp.float32)), np.float64)
   return {"position": np.diff(record["tcp"], axis=0), "velocity": np.diff(vel, axis=0)}
 
 
