@@ -64,10 +64,10 @@ def main() -> None:
                                lambda k: zeros, jax.random.PRNGKey(1))
   compile_s = time.perf_counter() - clock
 
-  reader = standin.ForceReader()
+  reader = standin.SceneReader()
   rows = []
   with standin.running(args.host, standin.Scenario("sinusoid"), reader.address):
-    arm = FrankaArm(ArmConfig(address=args.host, force_source="standin"), force_reader=reader)
+    arm = FrankaArm(ArmConfig(address=args.host), scene_reader=reader)
     for loop in loops:
       choose.reset(jax.random.PRNGKey(1))
       wall, robot_start = time.perf_counter(), arm.time()

@@ -47,10 +47,10 @@ def main(argv=None) -> int:
   p.add_argument("--host", default="127.0.0.71", help="the stand-in's loopback address")
   args = p.parse_args(argv)
 
-  reader = standin.ForceReader()
+  reader = standin.SceneReader()
   clock = time.perf_counter()
   with standin.running(args.host, standin.Scenario(), reader.address) as stand_in:
-    arm = FrankaArm(ArmConfig(address=args.host, force_source="standin"), force_reader=reader)
+    arm = FrankaArm(ArmConfig(address=args.host), scene_reader=reader)
     with arm.impedance(np.full(3, 1500.0)) as session:
       arm.wait_until(arm.time() + 1.0)  # settled at the start stiffness
       record = agreement.collect(arm, session, stand_in, args.steps, args.rate, args.seed,

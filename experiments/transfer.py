@@ -56,12 +56,12 @@ def heldout_robot_data(prior_meta: dict, steps: int, seed: int, host: str,
   loop = runtime.LoopConfig(rate=1.0 / env.env_dt, steps=steps)
   rng = np.random.default_rng(seed)
   held = {}
-  reader = standin.ForceReader()
+  reader = standin.SceneReader()
   sets = {"excitation": (finetune.excitation(loop.rate, seed, env.force_range), 1),
           "task-like": (standin.Scenario("sinusoid", hold=loop.period, start=0.0, seed=seed + 1),
                         HOLD_STEPS)}
   with standin.running(host, standin.Scenario(), reader.address, gap=gap) as robot:
-    arm = FrankaArm(ArmConfig(address=host, force_source="standin"), force_reader=reader)
+    arm = FrankaArm(ArmConfig(address=host), scene_reader=reader)
     with arm.impedance(np.full(3, 1500.0)) as session:
       for name, (scenario, hold) in sets.items():
         draws = rng.uniform(env.stiffness_min, env.stiffness_max, (steps // hold + 1, 3))

@@ -1,15 +1,18 @@
 """``python -m mpvic_jax.deploy``: deep MPVIC on a Franka, or on the stand-in robot.
 
+  python -m mpvic_jax.deploy check --robot 172.16.0.2
   python -m mpvic_jax.deploy finetune --robot sim --prior runs/explore --steps 10000 --out runs/ft
   python -m mpvic_jax.deploy run --robot sim --model runs/ft --task a d e
 
+``check`` checks the force sensor's sign and frame by a guided push (``jobs.robot_check``);
 ``finetune`` fine-tunes a simulation prior on the robot (``jobs.finetune``); ``run`` runs the
 tasks on it with a model, never retrained (``jobs.robot_tasks``: Fig. 6-style PNG, CSV, MP4 and
 a JSON summary per variant). ``--robot sim`` starts the stand-in robot (franky-sim behind the
 libfranka protocol, with the task's force, tray or drawer); ``--robot HOST`` drives the Franka at
-HOST through franky, the force its own wrist estimate. Bad input is an error before the robot
-moves (exit 2); a robot fault or the force limit stops the arm compliantly, keeps what was saved
-and says how to go on (exit 3).
+HOST through franky. Either way the force is the robot state's estimate ``O_F_ext_hat_K``. Bad
+input is an error before the robot moves (exit 2); a robot fault, the force limit, the
+workspace, a stalled state, planner or loop stop the arm compliantly, keep what was done and say
+how to go on (exit 3; Ctrl-C the same, exit 130).
 """
 
 from __future__ import annotations
@@ -28,7 +31,8 @@ from mpvic_jax.data import rundir
 from mpvic_jax.data.checkpoint import CheckpointError
 from mpvic_jax.franka import standin
 from mpvic_jax.franka.arm import ArmConfig, FrankaArm, prior_home
-from mpvic_jax.jobs import finetune, robot_tasks
+from mpvic_jax.franka.stops import ArmStop
+from mpvic_jax.jobs import finetune, robot_check, robot_tasks
 from mpvic_jax.planning import cem
 
 SIM_HOST = "127.0.0.2"
@@ -39,8 +43,18 @@ def _add_robot(p) -> None:
                  help="'sim' (start the stand-in robot) or the robot's address")
   p.add_argument("--rate", type=float, default=finetune.FinetuneConfig.rate,
                  help="Hz of the robot's clock (the model's transition rate)")
+  p.add_argument("--stiffness-min", type=float, default=ArmConfig.stiffness_min,
+                 help="N/m per axis, the floor (at least 10: franky's damping is 2 sqrt(K))")
   p.add_argument("--stiffness-max", type=float, default=ArmConfig.stiffness_max,
                  help="N/m per axis, at most the robot's 3000")
+  p.add_argument("--payload", type=float, default=ArmConfig.payload_mass,
+                 help="kg the hand carries (a tool, a tray), told to the robot")
+  p.add_argument("--payload-com", type=float, nargs=3, default=ArmConfig.payload_com,
+                 help="m, the payload's centre of mass in the flange frame")
+  p.add_argument("--force-sign", type=float, default=ArmConfig.force_sign, choices=(1.0, -1.0),
+                 help="the force on the hand is this times O_F_ext_hat_K (`deploy check` says)")
+  p.add_argument("--realtime", action="store_true",
+                 help="require a real-time kernel (franky's RealtimeConfig.Enforce; a real arm)")
   p.add_argument("--force-limit", type=float, default=ArmConfig.force_limit,
                  help="N: a larger wrist force stops the arm")
   p.add_argument("--collision-force", type=float, default=ArmConfig.collision_force,
@@ -59,6 +73,11 @@ def _add_robot(p) -> None:
 def parse_args(argv):
   p = flags.parser("python -m mpvic_jax.deploy", __doc__)
   commands = p.add_subparsers(dest="command", required=True)
+  check = commands.add_parser("check", help="check the force sensor's sign by a guided push",
+                              formatter_class=p.formatter_class)
+  _add_robot(check)
+  check.add_argument("--home", type=float, nargs=7, default=None,
+                     help="rad, the home joints to check at (default: where the arm is)")
   ft = commands.add_parser("finetune", help="fine-tune a simulation prior on the robot",
                            formatter_class=p.formatter_class)
   defaults = finetune.FinetuneConfig()
@@ -90,11 +109,14 @@ def parse_args(argv):
   run.add_argument("--start-stiffness", type=float, default=run_defaults.start_stiffness,
                    help="N/m: each episode starts at it (and its first plan from it)")
   run.add_argument("--seed", type=int, default=run_defaults.seed, help="the one seed")
+  run.add_argument("--resume", action="store_true",
+                   help="run only the tasks --out's summary.json lacks (same settings)")
   args = p.parse_args(sys.argv[1:] if argv is None else argv)
   if args.out is None:
     if args.command == "finetune":
       p.error("finetune needs --out")
-    args.out = str(pathlib.Path(args.model) / "robot")
+    if args.command == "run":
+      args.out = str(pathlib.Path(args.model) / "robot")
   return args
 
 
@@ -106,24 +128,27 @@ def _connected(args, arm_config: ArmConfig, scenario: standin.Scenario, scene: s
   with contextlib.ExitStack() as stack:
     reader, robot = None, None
     if args.robot == "sim":
-      reader = standin.ForceReader()
+      reader = standin.SceneReader()
       stack.callback(reader.close)
       robot = stack.enter_context(standin.running(arm_config.address, scenario, reader.address,
                                                   scene=scene,
                                                   gap=standin.GAPS[args.standin_gap]))
-    yield FrankaArm(arm_config, force_reader=reader), robot
+    yield FrankaArm(arm_config, scene_reader=reader), robot
 
 
 def _arm_config(args, env_config=None) -> ArmConfig:
   """The ``ArmConfig`` of the flags (validated: ValueError names a field), its home the prior's
   (``arm.prior_home`` of the model's ``env_config``)."""
   sim = args.robot == "sim"
-  return ArmConfig(address=args.sim_host if sim else args.robot, stiffness_max=args.stiffness_max,
+  home = None if env_config is None else prior_home(env_config)
+  return ArmConfig(address=args.sim_host if sim else args.robot,
+                   stiffness_min=args.stiffness_min, stiffness_max=args.stiffness_max,
+                   payload_mass=args.payload, payload_com=tuple(args.payload_com),
+                   force_sign=args.force_sign, realtime=args.realtime,
                    force_limit=args.force_limit, collision_force=args.collision_force,
                    collision_torque=args.collision_torque,
                    gains_time_constant=args.gains_time_constant,
-                   force_source="standin" if sim else "robot",
-                   home_joints=None if env_config is None else prior_home(env_config))
+                   home_joints=getattr(args, "home", None) or home)
 
 
 def _ready(name: str, trial: int) -> None:
@@ -132,20 +157,57 @@ def _ready(name: str, trial: int) -> None:
   input(f"{name} trial {trial + 1}: set the scene up (tray empty, drawer closed), then Enter ")
 
 
-def _stopped(err: Exception, out: pathlib.Path, how: str) -> int:
-  print(f"error: the robot stopped ({type(err).__name__}: {err}); what was finished is saved "
-        f"in {out}; after `robot.recover_from_errors()` (or the robot's unlock) {how}",
-        file=sys.stderr)
-  return 3
+def _stopped(err: BaseException, out: pathlib.Path, how: str) -> int:
+  """Says why the arm stopped, what is saved and the command that goes on; the exit code (3, or
+  130 for Ctrl-C)."""
+  cause = ("interrupted (Ctrl-C): the arm was stopped compliantly"
+           if isinstance(err, KeyboardInterrupt) else f"{type(err).__name__}: {err}")
+  print(f"error: the robot stopped ({cause}); what was done is saved in {out}; the next start "
+        f"recovers the robot from its errors (after a reflex, unlock it if its lights say so); "
+        f"to go on: {how}", file=sys.stderr)
+  return 130 if isinstance(err, KeyboardInterrupt) else 3
+
+
+def _command(argv, *extra: str) -> str:
+  """The command line that runs again with ``extra`` flags (the resume command)."""
+  args = list(sys.argv[1:] if argv is None else argv)
+  return " ".join(["python -m mpvic_jax.deploy", *args, *[e for e in extra if e not in args]])
 
 
 def main(argv=None) -> int:
   args = parse_args(argv)
   enable_compilation_cache()
-  return _finetune(args) if args.command == "finetune" else _run(args)
+  if args.command == "check":
+    return _check(args)
+  return _finetune(args, argv) if args.command == "finetune" else _run(args, argv)
 
 
-def _finetune(args) -> int:
+def _check(args) -> int:
+  try:
+    arm_config = _arm_config(args)
+  except ValueError as err:
+    return flags.fail(err)
+  push = standin.Scenario("constant", force=(2 * robot_check.MIN_FORCE, 0.0, 0.0))
+  try:
+    with _connected(args, arm_config, standin.Scenario()) as (arm, robot):
+      if robot is None:
+        input("the arm goes home and holds; then push its hand along the base frame's +x (away "
+              "from the robot's base) for 2 s when asked. Enter to start ")
+        start = lambda t0: print("push along +x now", flush=True)  # noqa: E731
+      else:
+        start = lambda t0: robot.episode(push, t0, 5.0)  # noqa: E731
+      try:
+        result = robot_check.check_force_sign(arm, start)
+      except (ArmStop, KeyboardInterrupt) as err:
+        print(f"error: the check stopped ({type(err).__name__}: {err})", file=sys.stderr)
+        return 3
+  except (ConnectionError, ValueError) as err:
+    return flags.fail(err)
+  print(json.dumps(result))
+  return 0 if result["passed"] else 1
+
+
+def _finetune(args, argv) -> int:
   out = pathlib.Path(args.out)
   try:  # everything that can be checked before the robot moves
     config = finetune.FinetuneConfig(steps=args.steps, round_steps=args.round_steps,
@@ -167,15 +229,15 @@ def _finetune(args) -> int:
       try:
         summary = finetune.finetune(arm, pathlib.Path(args.prior), config, out, resume,
                                     loaded=prior, robot=robot)
-      except Exception as err:  # a robot fault: franky's controller has stopped the arm
-        return _stopped(err, out, "continue with the same command and --resume")
+      except (Exception, KeyboardInterrupt) as err:  # stops.ArmStop, or franky raised
+        return _stopped(err, out, _command(argv, "--resume"))
   except (ConnectionError, ValueError) as err:  # unreachable, or its home outside its limits
     return flags.fail(err)
   print(json.dumps(summary))
   return 0
 
 
-def _run(args) -> int:
+def _run(args, argv) -> int:
   out, model_dir = pathlib.Path(args.out), pathlib.Path(args.model)
   try:  # everything that can be checked before the robot moves
     config = robot_tasks.RobotTaskConfig(trials=args.trials, duration=args.duration,
@@ -186,26 +248,34 @@ def _run(args) -> int:
     arm_config = _arm_config(args, loaded[2]["env_config"])
     for task in args.task:
       robot_tasks.task_config(task, loaded[2]["env_config"], config, args.rate)
+    summary = {"model": str(model_dir), "robot": args.robot, "rate": args.rate,
+               "config": dataclasses.asdict(config), "tasks": {}}
+    if args.resume:
+      summary = robot_tasks.resumed_summary(out / "summary.json", summary)
   except (FileNotFoundError, ValueError, CheckpointError) as err:
     return flags.fail(err)
-  summary = {"model": str(model_dir), "robot": args.robot, "rate": args.rate,
-             "config": dataclasses.asdict(config), "tasks": {}}
-  for task in args.task:
-    try:
-      with _connected(args, arm_config, standin.Scenario(),
-                      robot_tasks.check_task(task).scene) as (arm, robot):
-        try:
-          summary["tasks"][task] = robot_tasks.run_task(
-              arm, robot, model_dir, task, config, args.rate, out, loaded=loaded,
-              before_trial=_ready if robot is None and sys.stdin.isatty() else
-              lambda name, trial: None)
-        except Exception as err:  # a robot fault or the force limit: the arm has stopped
-          rundir.write_json(out / "summary.json", summary)
-          rest = args.task[args.task.index(task):]
-          return _stopped(err, out, f"run the tasks left with --task {' '.join(rest)}")
-    except (ConnectionError, ValueError) as err:  # unreachable, or its home outside its limits
-      return flags.fail(err)
-    rundir.write_json(out / "summary.json", summary)
+  left = [task for task in args.task if task not in summary["tasks"]]
+  ready = _ready if args.robot != "sim" and sys.stdin.isatty() else lambda name, trial: None
+  try:
+    with contextlib.ExitStack() as stack:
+      # One connection for all tasks on a real arm; the stand-in is started with each task's
+      # scene (its objects are part of its MuJoCo model).
+      shared = None if args.robot == "sim" else stack.enter_context(
+          _connected(args, arm_config, standin.Scenario()))
+      for task in left:
+        with contextlib.ExitStack() as per_task:
+          arm, robot = shared or per_task.enter_context(_connected(
+              args, arm_config, standin.Scenario(), robot_tasks.check_task(task).scene))
+          try:
+            summary["tasks"][task] = robot_tasks.run_task(
+                arm, robot, model_dir, task, config, args.rate, out, loaded=loaded,
+                before_trial=ready)
+          except (Exception, KeyboardInterrupt) as err:  # stops.ArmStop, or franky raised
+            rundir.write_json(out / "summary.json", summary)
+            return _stopped(err, out, _command(argv, "--resume"))
+        rundir.write_json(out / "summary.json", summary)
+  except (ConnectionError, ValueError) as err:  # unreachable, or its home outside its limits
+    return flags.fail(err)
   print(json.dumps({task: {name: {k: v for k, v in result.items() if k.startswith("check")
                                   or k in ("return_mean", "misses")}
                            for name, result in variants.items() if isinstance(result, dict)}

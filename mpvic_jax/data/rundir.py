@@ -64,6 +64,14 @@ def write_json(path: pathlib.Path, value) -> None:
   os.replace(tmp, path)
 
 
+def read_json(path: pathlib.Path):
+  """The JSON at ``path`` (``write_json``'s); ``FileNotFoundError`` names the path."""
+  path = pathlib.Path(path)
+  if not path.is_file():
+    raise FileNotFoundError(f"{path} does not exist")
+  return json.loads(path.read_text())
+
+
 def save_npz(path: pathlib.Path, arrays: dict[str, np.ndarray]) -> None:
   """``arrays`` compressed at ``path`` (atomically)."""
   path = pathlib.Path(path)

@@ -1,123 +1,41 @@
 """A Franka (or the stand-in robot) driven through franky-control: the state the model uses, and
 stiffness and target applied through franky's own Cartesian impedance controller.
 
-``FrankaArm(ArmConfig(address="172.16.0.2"))`` connects (``franky.Robot``); ``reading()`` is the
-model's view of the arm: the robot's clock (s), the TCP position relative to where the arm was
-at connection (m) and its measured velocity J(q) dq (m/s), and the wrist force (N: the robot's own estimate
-``O_F_ext_hat_K``, or the stand-in's reading). ``impedance(stiffness)`` starts
-``franky.CartesianImpedanceTracker`` (its 1 kHz loop is C++; Python only sets its gains and
-target) and ``ImpedanceSession.apply(stiffness, target)`` changes both with the safety limits
-of ``ArmConfig``: stiffness clipped to [stiffness_min, stiffness_max] and rate-limited, the target
-clipped to a box around home, the joints kept off their limits by franky's own soft joint-limit
-torques (the limits the robot reports in its URDF); ``check_limits`` stops the arm compliantly
-and raises ``ForceLimitError`` when the wrist force exceeds ``force_limit``, ``WorkspaceError``
-when the measured TCP leaves the target box by more than ``workspace_margin``. Pace a model-rate loop
-with ``wait_until`` on the robot's clock: the stand-in's runs at its own pace, not the wall
-clock's.
+``FrankaArm(ArmConfig(address="172.16.0.2"))`` connects (``franky.Robot``; errors recovered, the
+payload told to the robot); ``reading()`` is the model's view of the arm from one robot state: the
+robot's clock (s), the TCP position relative to home (m, ``O_T_EE``), its measured velocity
+J(q) dq (m/s) and the force on the hand (N: the robot's estimate ``O_F_ext_hat_K`` in the sign of
+``ArmConfig.force_sign``, less the offset ``calibrate_force`` measured at rest).
+``impedance(stiffness)`` starts ``franky.CartesianImpedanceTracker`` (its 1 kHz loop is C++;
+Python only sets its gains and target) with a 1 kHz reaction that stops it (franky's
+``TorqueStopMotion``: a damping-only ramp) when the force estimate exceeds ``force_limit``.
+``ImpedanceSession.apply(stiffness, target)`` changes both within ``ArmConfig``'s limits:
+stiffness clipped to [stiffness_min, stiffness_max] and rate-limited, the target clipped to a
+box around home, the joints kept off their limits by franky's soft joint-limit torques (the
+limits the robot reports in its URDF; a Panda's libfranka serves none: its datasheet's).
+``check_limits`` (every loop step) stops the arm compliantly and raises a ``stops.ArmStop``: the
+robot out of control or in error (``RobotFaultError``, with the robot's errors and stored
+exception), the force over the limit (``ForceLimitError``), the measured TCP past the workspace
+box by more than ``workspace_margin`` (``WorkspaceError``). Pace a model-rate loop with
+``wait_until`` on the robot's clock (the stand-in's runs at its own pace, not the wall clock's);
+a clock that stops for ``stale_limit`` s raises ``StaleStateError``.
 """
 
 from __future__ import annotations
 
 import contextlib
-import dataclasses
 import re
+import threading
 import time
 from typing import NamedTuple
 
 import numpy as np
 
-from mpvic_jax._checks import require_float
-from mpvic_jax.sim import franky_law, robot
-
-FORCE_SOURCES = ("robot", "standin")
-# N/m: the highest translational stiffness libfranka's Cartesian impedance accepts.
-ROBOT_STIFFNESS_LIMIT = 3000.0
-
-
-@dataclasses.dataclass(frozen=True)
-class ArmConfig:
-  """How the arm is reached and what it may do (validated on construction, before any motion).
-
-  Attributes:
-    address: the robot's (FCI) address; the stand-in's loopback address for franky-sim.
-    stiffness_min, stiffness_max: N/m per axis; ``apply`` clips to them (max at most
-      ``ROBOT_STIFFNESS_LIMIT``).
-    stiffness_rate: N/m per s, the fastest the stiffness may change on an axis.
-    rotational_stiffness: N m/rad, held constant.
-    workspace: m, the target stays within this box (per axis) around home.
-    workspace_margin: m, a measured TCP this far outside the target box (on any axis) stops the
-      motion (``WorkspaceError``): a push or a fault that carries the arm off.
-    force_source: the wrist force: 'robot' (``O_F_ext_hat_K``, a real Franka) or 'standin'
-      (the stand-in's readings, ``standin.ForceReader``).
-    realtime: require a real-time kernel (franky's ``RealtimeConfig.Enforce``); off for
-      franky-sim and machines without one.
-    force_limit: N, a wrist force of larger norm stops the motion (``ForceLimitError``).
-    collision_force, collision_torque: the robot's own 1 kHz reflex (franky's collision
-      behaviour): a contact force above ``collision_force`` N or a joint torque above
-      ``collision_torque`` N m stops the arm. At least ``force_limit``, so the compliant stop
-      comes first (franky's 30 N default would stop a hand push before the 60 N limit).
-    joint_limit_margin: rad, franky's tracker pushes a joint back once it is this close to its
-      limit (``joint_limit_activation_distance``); 0: off.
-    gains_time_constant: s, franky's tracker moves the stiffness to each new setting with this
-      first-order time constant (franky's default 0.1 s: half of a 5 Hz step).
-    home_joints: (7,) rad, where ``go_home`` moves the arm and the home the readings and targets
-      are relative to after it (``prior_home``: a robot prior's home); None: where the arm was
-      at connection.
-  """
-  address: str
-  stiffness_min: float = 0.0
-  stiffness_max: float = 3000.0
-  stiffness_rate: float = franky_law.STIFFNESS_RATE
-  rotational_stiffness: float = franky_law.ROTATIONAL_STIFFNESS
-  workspace: float = 0.15
-  workspace_margin: float = 0.05
-  force_source: str = "robot"
-  realtime: bool = False
-  force_limit: float = 60.0
-  collision_force: float = 100.0
-  collision_torque: float = 40.0
-  joint_limit_margin: float = franky_law.JOINT_LIMIT_MARGIN
-  gains_time_constant: float = franky_law.GAINS_TIME_CONSTANT
-  home_joints: tuple[float, ...] | None = None
-
-  def __post_init__(self):
-    if self.home_joints is not None:
-      home = tuple(float(q) for q in self.home_joints)
-      if len(home) != 7 or not all(np.isfinite(home)):
-        raise ValueError(f"home_joints={self.home_joints!r} must be 7 finite joint angles (rad)")
-      object.__setattr__(self, "home_joints", home)
-    if not isinstance(self.address, str) or not self.address:
-      raise ValueError(f"address={self.address!r} must be the robot's host name or IP address")
-    require_float("stiffness_max", self.stiffness_max, 0.0, ROBOT_STIFFNESS_LIMIT,
-                  low_open=True, unit=" (N/m; the robot's limit)")
-    require_float("stiffness_min", self.stiffness_min, 0.0, self.stiffness_max, unit=" (N/m)")
-    require_float("stiffness_rate", self.stiffness_rate, 0.0, low_open=True, unit=" (N/m per s)")
-    require_float("rotational_stiffness", self.rotational_stiffness, 0.0, 300.0,
-                  low_open=True, unit=" (N m/rad)")
-    require_float("workspace", self.workspace, 0.0, 0.5, low_open=True, unit=" (m)")
-    require_float("workspace_margin", self.workspace_margin, 0.0, 0.3, low_open=True,
-                  unit=" (m)")
-    require_float("force_limit", self.force_limit, 0.0, 200.0, low_open=True, unit=" (N)")
-    require_float("collision_force", self.collision_force, self.force_limit, 1000.0,
-                  unit=" (N; from force_limit up)")
-    require_float("collision_torque", self.collision_torque, 0.0, 100.0, low_open=True,
-                  unit=" (N m)")
-    require_float("joint_limit_margin", self.joint_limit_margin, 0.0, 0.5, unit=" (rad)")
-    require_float("gains_time_constant", self.gains_time_constant, 0.0, 1.0, low_open=True,
-                  unit=" (s)")
-    if self.force_source not in FORCE_SOURCES:
-      raise ValueError(f"force_source={self.force_source!r} must be one of {FORCE_SOURCES}")
-
-
-def prior_home(env_config) -> tuple[float, ...] | None:
-  """The home joints (rad) the robot side moves to for a prior explored with ``env_config``
-  (``sim.env.EnvConfig``): a robot prior's (an arm other than the paper's Panda) home, its
-  ``home`` or the arm's own; None for a Panda prior, whose home is the Panda simulation's (the
-  robot then keeps where it was at connection)."""
-  if env_config.arm == "panda":
-    return None
-  return tuple(env_config.home if env_config.home is not None else robot.ARMS[env_config.arm].home)
-
+from mpvic_jax.franka.arm_config import (  # noqa: F401  (re-exported: the arm's settings)
+    PAYLOAD_LIMIT, ROBOT_STIFFNESS_LIMIT, STIFFNESS_FLOOR, ArmConfig, prior_home)
+from mpvic_jax.franka.stops import (  # noqa: F401  (re-exported: the causes of a stop)
+    ArmStop, ForceLimitError, RobotFaultError, StaleStateError, WorkspaceError)
+from mpvic_jax.sim import robot
 
 class Reading(NamedTuple):
   """The arm as the model sees it: ``time`` s (the robot's clock), ``position`` (3,) m of the TCP
@@ -128,15 +46,6 @@ class Reading(NamedTuple):
   velocity: np.ndarray
   force: np.ndarray
   measure: float = float("nan")
-
-
-class ForceLimitError(RuntimeError):
-  """The wrist force exceeded ``ArmConfig.force_limit``; the arm was stopped compliantly."""
-
-
-class WorkspaceError(RuntimeError):
-  """The measured TCP left the workspace box by more than ``ArmConfig.workspace_margin``; the
-  arm was stopped compliantly."""
 
 
 def joint_limits(urdf: str) -> tuple[np.ndarray, np.ndarray] | None:
@@ -152,21 +61,38 @@ def joint_limits(urdf: str) -> tuple[np.ndarray, np.ndarray] | None:
   return tuple(np.asarray([found[i][j] for i in range(1, 8)]) for j in (0, 1))
 
 
-class FrankaArm:
-  """The connected arm (see the module doc). ``force_reader``: the stand-in's readings
-  (``standin.ForceReader``), required with ``force_source='standin'``."""
+def errors_text(errors) -> str:
+  """The flags set in a franky ``Errors`` (libfranka's error flags), comma-separated."""
+  names = [n for n in dir(errors) if not n.startswith("_") and getattr(errors, n) is True]
+  return ", ".join(names) or "none"
 
-  def __init__(self, config: ArmConfig, force_reader=None):
+
+def _force_recorder(fired: list):
+  """A franky reaction callback appending the force norm (N) of the state it fired at to
+  ``fired``. It holds nothing else: franky keeps it with the motion, and a callback holding the
+  arm would keep the robot's connection alive in a cycle through C++."""
+  def record(state, *_):
+    fired.append(float(np.linalg.norm(np.asarray(state.O_F_ext_hat_K, float).reshape(6)[:3])))
+  return record
+
+
+class FrankaArm:
+  """The connected arm (see the module doc). ``scene_reader``: the stand-in's side channel
+  (``standin.SceneReader``: the scene's measure, e.g. the drawer's opening), None on a real arm."""
+
+  def __init__(self, config: ArmConfig, scene_reader=None):
     import franky  # pylint: disable=import-outside-toplevel
-    if config.force_source == "standin" and force_reader is None:
-      raise ValueError("force_source='standin' needs the stand-in's force_reader")
-    self.config, self._franky, self._force_reader = config, franky, force_reader
+    self.config, self._franky, self._scene = config, franky, scene_reader
+    self.force_offset = np.zeros(3)
+    self.control_error = ""  # what franky's control thread stored in the last motion
     realtime = franky.RealtimeConfig.Enforce if config.realtime else franky.RealtimeConfig.Ignore
     try:
       self.robot = franky.Robot(config.address, realtime_config=realtime,
                                 default_force_threshold=config.collision_force,
                                 default_torque_threshold=config.collision_torque)
-      self.robot.recover_from_errors()
+      self.robot.recover_from_errors()  # a reflex of the last run: the resume starts here
+      if config.payload_mass > 0:
+        self.robot.set_load(config.payload_mass, list(config.payload_com), [0.0] * 9)
       pose = self.robot.current_pose.end_effector_pose
     except Exception as err:  # libfranka raises its own types for an unreachable robot
       raise ConnectionError(f"cannot reach the robot at address={config.address!r} "
@@ -176,7 +102,10 @@ class FrankaArm:
     self.orientation = np.asarray(pose.quaternion, float).reshape(4)
     self.home_joints = (np.asarray(config.home_joints, float) if config.home_joints is not None
                         else np.asarray(self.robot.current_joint_positions, float).reshape(7))
-    self.joint_limits = joint_limits(self.robot.model_urdf)
+    try:  # franky serves the URDF with libfranka >= 0.15 (FR3 firmware) only
+      self.joint_limits = joint_limits(self.robot.model_urdf)
+    except AttributeError:  # a Panda's older libfranka: its datasheet's limits
+      self.joint_limits = robot.ARMS["panda"].repulsion_limits
     if self.joint_limits is None and config.joint_limit_margin > 0:
       raise ConnectionError(f"the robot at {config.address!r} reports no joint limits in its "
                             f"URDF; set joint_limit_margin=0 to run without franky's soft limits")
@@ -186,56 +115,125 @@ class FrankaArm:
                        f"robot's joint limits [{np.round(self.joint_limits[0], 4).tolist()}, "
                        f"{np.round(self.joint_limits[1], 4).tolist()}]")
 
+  def close(self) -> None:
+    """Drops the connection (libfranka serves one client at a time)."""
+    self.robot = None
+
   def time(self) -> float:
     """The robot's clock, s."""
     return float(self.robot.state.time.to_sec())
 
+  def raw_force(self, state=None) -> np.ndarray:
+    """(3,) N on the hand from the robot's estimate (``force_sign * O_F_ext_hat_K[:3]``), no
+    offset removed."""
+    state = self.robot.state if state is None else state
+    return self.config.force_sign * np.asarray(state.O_F_ext_hat_K, float).reshape(6)[:3]
+
   def reading(self) -> Reading:
-    """The arm now, from one robot state: the TCP's position (``O_T_EE``) and its measured
+    """The arm now, from one robot state: the TCP's position (``O_T_EE``), its measured
     velocity J(q) dq (the robot model's end-effector Jacobian; franky's Cartesian velocity is
-    libfranka's commanded ``O_dP_EE_c``, not the motion under torque control)."""
+    libfranka's commanded ``O_dP_EE_c``, not the motion under torque control) and the force."""
     state = self.robot.state
     pose = np.asarray(state.O_T_EE.translation, float).reshape(3)
     jacobian = np.asarray(self.robot.model.zero_jacobian(self._franky.Frame.EndEffector, state),
                           float).reshape(6, 7)
     velocity = jacobian[:3] @ np.asarray(state.dq, float).reshape(7)
-    measure = float("nan")
-    if self.config.force_source == "standin":
-      _, force, measure = self._force_reader.latest()
-    else:  # the robot's estimate of the force the environment exerts on it
-      force = np.asarray(state.O_F_ext_hat_K, float).reshape(6)[:3]
-    return Reading(float(state.time.to_sec()), pose - self.home, velocity, np.asarray(force),
-                   measure)
+    measure = self._scene.latest()[2] if self._scene is not None else float("nan")
+    return Reading(float(state.time.to_sec()), pose - self.home, velocity,
+                   self.raw_force(state) - self.force_offset, measure)
+
+  def calibrate_force(self, seconds: float | None = None) -> np.ndarray:
+    """Measures the force offset: the mean raw force over ``seconds`` (default
+    ``force_offset_time``) of robot time, read every 2 ms, with nothing pushing the hand (on a
+    real arm: hands off). Later readings subtract it; returns it, (3,) N. A mean over 20 N
+    is refused (``ValueError``: something pushes or the payload is wrong)."""
+    seconds = self.config.force_offset_time if seconds is None else seconds
+    if seconds <= 0:
+      return self.force_offset
+    samples, end = [], self.time() + seconds
+    while (now := self.time()) < end:
+      samples.append(self.raw_force())
+      self.wait_until(now + 0.002)
+    offset = np.mean(samples, axis=0)
+    if not np.all(np.isfinite(offset)) or np.linalg.norm(offset) > 20.0:
+      raise ValueError(f"the force at rest reads {np.round(offset, 2).tolist()} N: more than "
+                       f"20 N; something pushes the hand, or the payload (payload_mass="
+                       f"{self.config.payload_mass} kg) is not the one carried")
+    self.force_offset = offset
+    return offset
 
   def go_home(self, speed: float = 0.1) -> None:
     """Moves the joints to ``home_joints`` (franky's ``JointMotion`` at ``speed`` of the robot's
-    dynamics limits; no impedance session may be open); the TCP there is then the home the
-    readings and targets are relative to."""
+    dynamics limits, stopped by a reaction when the force exceeds ``force_limit``; no impedance
+    session may be open); the TCP there is then the home the readings and targets are relative
+    to."""
+    franky = self._franky
     self.robot.relative_dynamics_factor = speed
-    self.robot.move(self._franky.JointMotion(self.home_joints))
+    motion, fired = franky.JointMotion(self.home_joints), []
+    reaction = franky.JointPositionReaction(self._force_over_limit(), franky.JointStopMotion())
+    reaction.register_callback(_force_recorder(fired))
+    motion.add_reaction(reaction)
+    self.control_error = ""
+    self.robot.move(motion)
+    if fired:
+      raise ForceLimitError(f"the wrist force reached {fired[0]:.1f} N, over "
+                            f"force_limit={self.config.force_limit:g} N, while the arm moved "
+                            f"home; it stopped there")
     pose = self.robot.current_pose.end_effector_pose
     self.home = np.asarray(pose.translation, float).reshape(3)
     self.orientation = np.asarray(pose.quaternion, float).reshape(4)
 
+  def _force_over_limit(self):
+    """franky's condition: the norm of the robot's raw force estimate over ``force_limit``."""
+    m = self._franky.Measure
+    return (m.FORCE_X ** 2 + m.FORCE_Y ** 2 + m.FORCE_Z ** 2) ** 0.5 > self.config.force_limit
+
   def wait_until(self, t: float, timeout: float = 60.0) -> float:
     """Blocks until the robot's clock reaches ``t`` s; returns the clock then. Raises
-    ``TimeoutError`` when it has not after ``timeout`` s of wall clock (a stalled robot)."""
-    deadline = time.monotonic() + timeout
+    ``StaleStateError`` when the clock stays put for ``stale_limit`` s of wall clock (a frozen
+    robot state) and ``TimeoutError`` when it has not reached ``t`` after ``timeout`` s."""
+    deadline, last = time.monotonic() + timeout, self.time()
+    changed = time.monotonic()
     while (now := self.time()) < t:
-      if time.monotonic() > deadline:
-        raise TimeoutError(f"the robot's clock stayed at {now:.3f} s, short of {t:.3f} s")
+      wall = time.monotonic()
+      if now != last:
+        last, changed = now, wall
+      elif wall - changed > self.config.stale_limit:
+        raise StaleStateError(f"the robot's state stayed at robot time {now:.3f} s for "
+                              f"{wall - changed:.2f} s (stale_limit={self.config.stale_limit:g} "
+                              f"s): its connection or its controller stalled")
+      if wall > deadline:
+        raise TimeoutError(f"the robot's clock stayed short of {t:.3f} s (at {now:.3f} s)")
       time.sleep(0.0005)
     return now
+
+  def fault(self) -> str | None:
+    """What stopped the robot's motion, or None while it is in control without errors: its
+    mode, its error flags and the exception franky's control thread stored."""
+    robot = self.robot
+    if robot.is_in_control and not robot.has_errors:
+      return None
+    state = robot.state
+    try:
+      robot.poll_motion()  # rethrows what the control thread stored (once: kept here)
+    except Exception as err:  # pylint: disable=broad-except  (libfranka's own types)
+      self.control_error = f"; franky: {type(err).__name__}: {str(err).splitlines()[0]}"
+    return (f"robot mode {state.robot_mode.name}, errors: {errors_text(state.current_errors)}, "
+            f"last motion's errors: {errors_text(state.last_motion_errors)}"
+            f"{self.control_error}")
 
   @contextlib.contextmanager
   def impedance(self, stiffness):
     """An ``ImpedanceSession`` holding home with ``stiffness`` (3,) N/m (clipped to the limits);
-    on leaving, the tracker stops."""
+    on leaving, the tracker stops (what its control thread stored is raised, as a
+    ``RobotFaultError``, unless the block raised already)."""
     session = ImpedanceSession(self, stiffness)
     try:
       yield session
-    finally:
-      session.close()
+    except BaseException:
+      session.close(quiet=True)
+      raise
+    session.close()
 
 
 class ImpedanceSession:
@@ -243,22 +241,37 @@ class ImpedanceSession:
   every change."""
 
   def __init__(self, arm: FrankaArm, stiffness):
-    self.arm, c = arm, arm.config
+    self.arm, c, franky = arm, arm.config, arm._franky
     self.stiffness = np.clip(np.asarray(stiffness, float), c.stiffness_min, c.stiffness_max)
     self.target = np.zeros(3)
-    self._time = arm.time()
+    self._time, self._closed, self._lock = arm.time(), False, threading.Lock()
+    arm.control_error = ""
+    self._fired: list[float] = []  # the force reaction's force norm, N, once it fired
     limits = {}
     if c.joint_limit_margin > 0:
       limits = {"lower_joint_limits": arm.joint_limits[0],
                 "upper_joint_limits": arm.joint_limits[1],
                 "joint_limit_activation_distance": c.joint_limit_margin}
-    self.tracker = arm._franky.CartesianImpedanceTracker(
+    self.tracker = franky.CartesianImpedanceTracker(
         arm.robot, gains=self._gains(self.stiffness), gains_time_constant=c.gains_time_constant,
         **limits)
+    reaction = franky.TorqueReaction(arm._force_over_limit(), franky.TorqueStopMotion())
+    reaction.register_callback(_force_recorder(self._fired))
+    self.tracker.motion.add_reaction(reaction)
+
+  @property
+  def reaction_force(self) -> float | None:
+    """N, the force norm at which the 1 kHz force reaction fired; None while it has not."""
+    return self._fired[0] if self._fired else None
 
   def _gains(self, stiffness: np.ndarray):
     rot = self.arm.config.rotational_stiffness
     return self.arm._franky.CartesianImpedanceGains.diagonal([*stiffness, rot, rot, rot])
+
+  @property
+  def last_command(self) -> float:
+    """Robot time (s) of the last stiffness and target sent."""
+    return self._time
 
   def apply(self, stiffness, target) -> np.ndarray:
     """Sets stiffness (3,) N/m and target (3,) m relative to home, within the limits; returns
@@ -277,8 +290,12 @@ class ImpedanceSession:
   def _command(self, stiffness: np.ndarray, target: np.ndarray, now: float) -> None:
     """Sends stiffness (3,) N/m and target (3,) m relative to home (both within the limits)
     to the tracker and keeps them as the last command, at robot time ``now``."""
-    self.tracker.set_gains(gains=self._gains(stiffness))
-    self.tracker.set_target(self.arm._franky.Affine(self.arm.home + target, self.arm.orientation))
+    with self._lock:
+      if self._closed:  # stopped (a watchdog, a fault): a late command moves nothing
+        return
+      self.tracker.set_gains(gains=self._gains(stiffness))
+      self.tracker.set_target(self.arm._franky.Affine(self.arm.home + target,
+                                                      self.arm.orientation))
     self.stiffness, self.target, self._time = stiffness, target, now
 
   def hold(self, stiffness) -> None:
@@ -290,8 +307,10 @@ class ImpedanceSession:
                   np.zeros(3), self.arm.time())
 
   def check_limits(self, reading: Reading) -> None:
-    """``check_force``, then raises ``WorkspaceError`` after ``soften`` if ``reading``'s TCP is
-    more than ``workspace_margin`` outside the workspace box (or not finite)."""
+    """Every loop step: ``check_health``, ``check_force``, then raises ``WorkspaceError`` after
+    ``soften`` if ``reading``'s TCP is more than ``workspace_margin`` outside the workspace box
+    (or not finite)."""
+    self.check_health(reading)
     self.check_force(reading)
     c = self.arm.config
     reach = float(np.max(np.abs(reading.position)))
@@ -301,6 +320,29 @@ class ImpedanceSession:
                            f"{reading.time:.2f} s, past the {c.workspace:g} m workspace plus its "
                            f"{c.workspace_margin:g} m margin; the arm was stopped compliantly "
                            f"(stiffness {c.stiffness_min:g} N/m at the pose it was carried to)")
+
+  def check_health(self, reading: Reading) -> None:
+    """Raises ``ForceLimitError`` if the robot's force reaction stopped the tracker,
+    ``RobotFaultError`` if the robot is out of control or in error for another reason (after
+    ``soften``: the tracker stopped)."""
+    fault = None if self.reaction_force is not None else self.arm.fault()
+    if self.reaction_force is None and fault is None:
+      return
+    limit = self.arm.config.force_limit
+    deadline = time.monotonic() + 0.1  # the reaction's callback runs on a thread of franky's
+    while self.reaction_force is None and time.monotonic() < deadline:
+      time.sleep(0.002)
+    self.soften(reading)
+    if self.reaction_force is not None:
+      raise ForceLimitError(f"the wrist force reached {self.reaction_force:.1f} N, over "
+                            f"force_limit={limit:g} N (the robot's 1 kHz reaction, by robot time "
+                            f"{reading.time:.2f} s); the tracker's stop motion brought the arm "
+                            f"to rest compliantly (damping only)")
+    raise RobotFaultError(f"the robot stopped the motion by robot time {reading.time:.2f} s "
+                          f"({fault}); a reflex trips at a contact force over collision_force="
+                          f"{self.arm.config.collision_force:g} N or a joint torque over "
+                          f"collision_torque={self.arm.config.collision_torque:g} N m; the next "
+                          f"start recovers from the errors (robot.recover_from_errors)")
 
   def check_force(self, reading: Reading) -> None:
     """Raises ``ForceLimitError`` after ``soften`` if ``reading``'s force is over the limit."""
@@ -312,17 +354,36 @@ class ImpedanceSession:
                             f"stopped compliantly (stiffness {self.arm.config.stiffness_min:g} "
                             f"N/m at the pose it was pushed to)")
 
-  def soften(self, reading: Reading) -> None:
-    """Stops the motion compliantly: the target where the arm is, the stiffness at its minimum
-    (no rate limit on the way down), then the tracker stops."""
+  def soften(self, reading: Reading | None = None) -> None:
+    """Stops the motion compliantly: the target where the arm is (``reading``'s TCP; None: read
+    it now), the stiffness at its minimum (no rate limit on the way down), then the tracker
+    stops (franky's ``TorqueStopMotion``: damping only). Quiet: a robot that stopped already
+    has nothing to soften."""
     c, franky = self.arm.config, self.arm._franky
-    with contextlib.suppress(Exception):  # stopped by a reflex already: nothing to soften
-      self.tracker.set_target(franky.Affine(self.arm.home + reading.position,
-                                            self.arm.orientation))
-      self.tracker.set_gains(gains=self._gains(np.full(3, c.stiffness_min)))
-      self.arm.wait_until(reading.time + 3 * c.gains_time_constant, timeout=2.0)  # K settles
-    self.close()
+    with contextlib.suppress(Exception):
+      if reading is None:
+        reading = self.arm.reading()
+      with self._lock:
+        if not self._closed and self.arm.robot.is_in_control:
+          self.tracker.set_target(franky.Affine(self.arm.home + reading.position,
+                                                self.arm.orientation))
+          self.tracker.set_gains(gains=self._gains(np.full(3, c.stiffness_min)))
+      if self.arm.robot.is_in_control:
+        self.arm.wait_until(reading.time + 3 * c.gains_time_constant, timeout=2.0)  # K settles
+    self.close(quiet=True)
 
-  def close(self) -> None:
-    with contextlib.suppress(Exception):  # already stopped by a reflex: nothing to stop
+  def close(self, quiet: bool = False) -> None:
+    """Stops the tracker (once). What franky's control thread stored (a reflex, a controller
+    error) is raised as ``RobotFaultError``, unless ``quiet``."""
+    with self._lock:
+      if self._closed:
+        return
+      self._closed = True
+    try:
       self.tracker.stop()
+    except Exception as err:  # pylint: disable=broad-except  (libfranka's own types)
+      if not quiet:
+        raise RobotFaultError(f"the robot's controller stopped with {type(err).__name__}: "
+                              f"{str(err).splitlines()[0]}; "
+                              f"the next start recovers from the errors "
+                              f"(robot.recover_from_errors)") from err

@@ -11,15 +11,21 @@ runs, later steps plan nothing and count as misses too. So the readings stay on 
 schedule whatever the planner does, and the transitions ``(s, K, f, s_r) -> s'`` between them
 are of the model's period; they come in the simulation's ``Transition`` layout, so the data
 layer's buffer, datasets and checkpoints take them as they take simulated ones. A step read
-more than half a period late (a stalled host) is marked invalid. A wrist force over the arm's
-``force_limit`` stops the arm compliantly and raises ``arm.ForceLimitError``, a TCP carried
-past the workspace box and its margin ``arm.WorkspaceError``.
+more than half a period late (a stalled host) is marked invalid.
+
+Every step checks the arm (``ImpedanceSession.check_limits``: the robot in control and without
+errors, the force, the workspace); ``max_missed_plans`` missed plans in a row stop it too, and a
+watchdog thread softens and stops the arm when the loop sends no command for
+``watchdog_periods`` periods of the robot's clock (a hung loop). Each stop is compliant and
+raises its ``stops.ArmStop`` (Ctrl-C: ``KeyboardInterrupt``, after the same stop) with the steps
+before it attached (``.transitions``, ``.stats``; the step the stop fell in marked invalid).
 """
 
 from __future__ import annotations
 
 import concurrent.futures
 import dataclasses
+import threading
 import time
 from typing import Callable
 
@@ -29,6 +35,7 @@ import jax
 
 from mpvic_jax._checks import require_float, require_positive_int
 from mpvic_jax.franka.arm import FrankaArm, ImpedanceSession, Reading
+from mpvic_jax.franka.stops import ArmStop, PlannerStallError, WatchdogError
 from mpvic_jax.planning import mpc
 
 Choose = Callable[[int, Reading], np.ndarray]  # (step, reading) -> stiffness (3,) N/m
@@ -44,13 +51,22 @@ class LoopConfig:
   Attributes:
     rate: Hz of the robot's clock (the paper's robot: 5).
     steps: transitions to collect.
+    max_missed_plans: this many plans in a row past their deadline stop the arm
+      (``PlannerStallError``).
+    watchdog_periods: the loop sending no command for this many periods of the robot's clock
+      softens and stops the arm (``WatchdogError``).
   """
   rate: float = 5.0
   steps: int = 50
+  max_missed_plans: int = 10
+  watchdog_periods: float = 3.0
 
   def __post_init__(self):
     require_float("rate", self.rate, 0.0, 1000.0, low_open=True, unit=" (Hz)")
     require_positive_int("steps", self.steps)
+    require_positive_int("max_missed_plans", self.max_missed_plans)
+    require_float("watchdog_periods", self.watchdog_periods, 1.5, 100.0,
+                  unit=" (periods; above the 1 period between commands)")
 
   @property
   def period(self) -> float:
@@ -101,6 +117,30 @@ class PlanChooser:
     return np.asarray(stiffness)  # waits for the plan
 
 
+class _Watchdog:
+  """Softens and stops the session's arm when its last command is more than ``limit`` s of the
+  robot's clock old (checked every quarter of it, on a thread of its own); ``fired``: the
+  robot time it did."""
+
+  def __init__(self, arm: FrankaArm, session: ImpedanceSession, limit: float):
+    self.fired: float | None = None
+    self._stop = threading.Event()
+
+    def watch():
+      while not self._stop.wait(limit / 4):
+        now = arm.time()
+        if now - session.last_command > limit:
+          self.fired = now
+          session.soften()
+          return
+    self._thread = threading.Thread(target=watch, daemon=True)
+    self._thread.start()
+
+  def close(self) -> None:
+    self._stop.set()
+    self._thread.join()
+
+
 def run_loop(arm: FrankaArm, session: ImpedanceSession, choose: Choose,
              target: Callable[[int], np.ndarray], config: LoopConfig,
              on_start: Callable[[float], None] = lambda t0: None):
@@ -110,55 +150,106 @@ def run_loop(arm: FrankaArm, session: ImpedanceSession, choose: Choose,
   (steps, ...) arrays with the ``Transition`` fields obs, stiffness, force, target, next_obs,
   valid, and ``time`` s of each step's start (its reading), ``due`` s when it was due (step 0's
   is ``on_start``'s time; ``time - due`` is how late the reading came), ``next_force`` (3,) N
-  read at its end, ``measure`` (the reading's scene measure at its end); stats: deadline ``misses``, ``plan_ms`` (wall clock
-  of every plan that finished, on time or not), ``nonfinite_plans`` (plans with a non-finite
-  stiffness: the last one kept), ``late_steps``)."""
+  read at its end, ``measure`` (the reading's scene measure at its end); stats: deadline
+  ``misses``, ``plan_ms`` (wall clock of every plan that finished, on time or not),
+  ``nonfinite_plans`` (plans with a non-finite stiffness: the last one kept), ``late_steps``).
+  A stop raises (see the module doc) with what came before attached."""
   period = config.period
-  readings, stiffness, targets, valid, plan_ms = [], [], [], [], []
-  misses = nonfinite = 0
+  log = {"readings": [], "stiffness": [], "targets": [], "valid": [], "plan_ms": [],
+         "misses": 0, "nonfinite": 0}
 
   def timed(k, reading):
     clock = time.perf_counter()
     result = np.asarray(choose(k, reading), float)
-    plan_ms.append(1e3 * (time.perf_counter() - clock))
+    log["plan_ms"].append(1e3 * (time.perf_counter() - clock))
     return result
 
-  with concurrent.futures.ThreadPoolExecutor(max_workers=1) as planner:
-    pending, start = None, arm.time() + START_DELAY
-    on_start(start)
-    for k in range(config.steps):
-      due = start + k * period
-      arm.wait_until(due)
-      reading = arm.reading()
-      session.check_limits(reading)
-      wanted = session.stiffness
-      if pending is None or pending.done():
-        pending = planner.submit(timed, k, reading)
-        while not pending.done() and arm.time() < due + period:
-          time.sleep(0.0002)
-        if pending.done():
-          wanted, pending = pending.result(), None
-          nonfinite += int(not np.all(np.isfinite(wanted)))
-        else:
-          misses += 1  # late: discarded when it finishes
-      else:
-        misses += 1  # the planner still runs a late plan
-      goal = np.asarray(target(k), float)
-      stiffness.append(session.apply(wanted, goal))
-      targets.append(session.target)
-      readings.append(reading)
-      valid.append(reading.time - due < 0.5 * period)
+  start = arm.time() + START_DELAY
+  watchdog = _Watchdog(arm, session, config.watchdog_periods * period)
+  try:
+    with concurrent.futures.ThreadPoolExecutor(max_workers=1) as planner:
+      _steps(arm, session, planner, timed, target, config, start, on_start, log, watchdog)
     arm.wait_until(start + config.steps * period)
-    readings.append(arm.reading())
+    log["readings"].append(arm.reading())
+  except (ArmStop, KeyboardInterrupt) as err:
+    watchdog.close()
+    session.soften()  # a no-op after a stop that softened already
+    readings = log["readings"]
+    if len(readings) == len(log["stiffness"]) and readings:  # no reading ended the last step
+      if _readable(arm):
+        readings.append(arm.reading())
+      else:  # a stalled robot: the last step has no end
+        for field in ("stiffness", "targets", "valid"):  # its start ends the step before
+          log[field].pop()
+    if log["stiffness"]:
+      log["valid"][-1] = False  # the step the stop fell in
+      err.transitions, err.stats = _logged(log, readings, start, period)
+    raise
+  watchdog.close()
+  return _logged(log, log["readings"], start, period)
+
+
+def _readable(arm: FrankaArm) -> bool:
+  """Whether the robot still answers a state (not after a stalled connection)."""
+  try:
+    arm.wait_until(arm.time() + 0.002)  # a tick: StaleStateError when none comes
+    return True
+  except Exception:  # pylint: disable=broad-except
+    return False
+
+
+def _steps(arm, session, planner, timed, target, config, start, on_start, log, watchdog):
+  """The loop's steps (``run_loop``), appending to ``log``."""
+  period, pending, missed = config.period, None, 0
+  on_start(start)
+  for k in range(config.steps):
+    due = start + k * period
+    arm.wait_until(due)
+    reading = arm.reading()
+    log["readings"].append(reading)
+    if watchdog.fired is not None:
+      raise WatchdogError(f"the loop sent no command from robot time {session.last_command:.2f} "
+                          f"s to {watchdog.fired:.2f} s, over watchdog_periods="
+                          f"{config.watchdog_periods:g} periods of {period:g} s; the watchdog "
+                          f"stopped the arm compliantly")
+    session.check_limits(reading)
+    wanted = session.stiffness
+    if pending is None or pending.done():
+      pending = planner.submit(timed, k, reading)
+      while not pending.done() and arm.time() < due + period:
+        time.sleep(0.0002)
+      if pending.done():
+        wanted, pending, missed = pending.result(), None, 0
+        log["nonfinite"] += int(not np.all(np.isfinite(wanted)))
+      else:
+        log["misses"], missed = log["misses"] + 1, missed + 1  # late: discarded when it ends
+    else:
+      log["misses"], missed = log["misses"] + 1, missed + 1  # the planner still runs a late plan
+    if missed >= config.max_missed_plans:
+      session.soften(reading)
+      raise PlannerStallError(f"{missed} plans in a row missed their {period:g} s deadline "
+                              f"(max_missed_plans={config.max_missed_plans}) by robot time "
+                              f"{reading.time:.2f} s; the arm was stopped compliantly")
+    goal = np.asarray(target(k), float)
+    log["stiffness"].append(session.apply(wanted, goal))
+    log["targets"].append(session.target)
+    log["valid"].append(reading.time - due < 0.5 * period)
+
+
+def _logged(log: dict, readings: list, start: float, period: float):
+  """``run_loop``'s (transitions, stats) of the steps in ``log`` (``readings``: one more than the
+  steps, the last ending the last step)."""
+  steps = len(log["stiffness"])
   states = np.stack([np.concatenate([r.position, r.velocity]) for r in readings])
   times = np.asarray([r.time for r in readings])
-  transitions = {"obs": states[:-1], "next_obs": states[1:], "stiffness": np.stack(stiffness),
+  valid = np.asarray(log["valid"], bool)
+  transitions = {"obs": states[:-1], "next_obs": states[1:],
+                 "stiffness": np.stack(log["stiffness"]),
                  "force": np.stack([r.force for r in readings[:-1]]),
-                 "target": np.stack(targets), "time": times[:-1],
-                 "due": start + period * np.arange(config.steps),
-                 "valid": np.asarray(valid) & (np.diff(times) < 1.5 * period),
+                 "target": np.stack(log["targets"]), "time": times[:-1],
+                 "due": start + period * np.arange(steps),
+                 "valid": valid & (np.diff(times) < 1.5 * period),
                  "next_force": np.stack([r.force for r in readings[1:]]),
                  "measure": np.asarray([r.measure for r in readings[1:]])}
-  return transitions, {"misses": misses, "plan_ms": np.asarray(plan_ms),
-                       "nonfinite_plans": nonfinite,
-                       "late_steps": int(np.sum(~np.asarray(valid)))}
+  return transitions, {"misses": log["misses"], "plan_ms": np.asarray(log["plan_ms"]),
+                       "nonfinite_plans": log["nonfinite"], "late_steps": int(np.sum(~valid))}

@@ -2,15 +2,18 @@
 force of a scenario on its hand, the objects of a task's scene, and a wrist-force reading.
 
 franky-sim serves its arm over the robot's own network protocol at 1 kHz, so franky (and any
-libfranka client) drives it as it drives a real Franka; its state's ``O_F_ext_hat_K`` is always
-zero, where a real Franka reports its sensed wrist force. This process therefore applies the
-scenario's force to the hand (``data.xfrc_applied`` of ``robot0_hand``, world frame, N: what a
-person pushing does on the real arm), adds the scene's objects (``scenes``: task d's tray and
-boxes, task e's drawer) and sends back, with the robot's time, the wrist-force reading (the
-applied force plus the objects' contact force on the hand, the latter low-passed with a 20 ms
-time constant as a force sensor's filter would) and the scene's measure (the drawer's opening,
-m): one UDP datagram per 1 ms tick to ``report`` on the loopback address (``ForceReader``).
-Times are the robot's clock (``state.time`` of franky).
+libfranka client) drives it as it drives a real Franka. This process applies the scenario's force
+to the hand (``data.xfrc_applied`` of ``robot0_hand``, world frame, N: what a person pushing does
+on the real arm) and adds the scene's objects (``scenes``: task d's tray and boxes, task e's
+drawer). Its robot state reports the wrist force where a real Franka does
+(``standin_state.ReportedState``: ``O_F_ext_hat_K``, libfranka's frame and sign): the applied
+force plus the objects' contact force on the hand (low-passed with a 20 ms time constant, as a
+force sensor's filter would), with the gap's bias and noise. What a real arm does not report goes
+to ``report`` on the loopback address, one UDP datagram per 1 ms tick (``SceneReader``): the
+robot's time, the force actually on the hand (the stand-in's ground truth, for tests and
+experiments) and the scene's measure (the drawer's opening, m). Times are the robot's clock
+(``state.time`` of franky). A client can also inject a fault (``Standin.fault``): a reflex, or the
+state stream stalled for a while.
 
   python -m mpvic_jax.franka.standin --host 127.0.0.2 --scenario excitation --seed 0
 
@@ -46,10 +49,11 @@ import time
 
 import numpy as np
 
-from mpvic_jax.franka import scenes
+from mpvic_jax.franka import scenes, standin_state
 
 SCENARIOS = ("none", "constant", "excitation", "sinusoid")
-READING = struct.Struct("<5d")  # robot time s, fx, fy, fz N, the scene's measure
+READING = struct.Struct("<5d")  # robot time s, the force on the hand fx, fy, fz N, the measure
+FAULTS = ("reflex", "stall")
 CONTACT_FILTER_S = 0.02  # s, the contact force's low-pass time constant
 RECORD_FPS = 10.0  # the recording's frames per s (the model's steps at 10 Hz)
 # s: an episode's schedule runs this far ahead of the loop's steps, so each change of the force
@@ -246,11 +250,18 @@ def serve(host: str, scenario: Scenario, report: tuple[str, int] | None = None,
       # from the first client's connection on (franky-sim 1.0.4 counts them in this field).
       link = server.robot_servers[0]
       pace, parent = _Pace(link), os.getppid()
+      reported = standin_state.ReportedState(link)
       ready(control.getsockname()[1])
       while not stop and os.getppid() == parent:  # an orphan (its parent killed) stops too
         t = 1e-3 * link._FrankaServer__message_id  # pylint: disable=protected-access
         with contextlib.suppress(BlockingIOError):
           message = json.loads(control.recv(65536))
+          if "fault" in message:
+            if message["fault"] == "reflex":
+              reported.trip_reflex()
+            else:  # the state stream stalls: nothing stepped, nothing sent
+              time.sleep(message["seconds"])
+            continue
           _save(record)
           objects.reset(data)
           given = message["scenario"]
@@ -272,11 +283,12 @@ def serve(host: str, scenario: Scenario, report: tuple[str, int] | None = None,
           record["next"] += 1.0 / RECORD_FPS
           if t >= record["until"]:
             record = _save(record)
+        sensed = force + contact + bias
+        if gap.force_noise:
+          sensed = sensed + noise.normal(0.0, gap.force_noise, 3)
+        reported.force = sensed  # the next state's O_F_ext_hat_K
         if sock is not None:
-          sensed = force + contact + bias
-          if gap.force_noise:
-            sensed = sensed + noise.normal(0.0, gap.force_noise, 3)
-          sock.sendto(READING.pack(t, *sensed, objects.measure(data)), report)
+          sock.sendto(READING.pack(t, *(force + contact), objects.measure(data)), report)
         if not realtime:
           pace.after_tick()
   _save(record)
@@ -300,6 +312,18 @@ class Standin:
   proc: subprocess.Popen
   control: tuple[str, int]
 
+  def fault(self, kind: str, seconds: float = 0.0) -> None:
+    """Injects a fault of ``FAULTS`` at the stand-in's next tick: 'reflex' (the move aborted by a
+    Cartesian reflex, ``standin_state.ReportedState.trip_reflex``) or 'stall' (no tick, no state
+    for ``seconds`` of wall clock: a frozen robot state)."""
+    if kind not in FAULTS:
+      raise ValueError(f"fault={kind!r} must be one of {FAULTS}")
+    self._send({"fault": kind, "seconds": float(seconds)})
+
+  def _send(self, message: dict) -> None:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+      sock.sendto(json.dumps(message).encode(), self.control)
+
   def episode(self, scenario: Scenario, origin: float, duration: float, drops=(),
               record=None) -> None:
     """An episode of ``duration`` s from robot time ``origin`` s (a loop's first step): the
@@ -311,15 +335,14 @@ class Standin:
                "duration": float(duration) + FORCE_LEAD,
                "drops": [[float(at), [float(v) for v in offset]] for at, offset in drops],
                "record": str(record) if record else None}
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
-      sock.sendto(json.dumps(message).encode(), self.control)
+    self._send(message)
 
 
 @contextlib.contextmanager
 def running(host: str, scenario: Scenario = Scenario(), report: tuple[str, int] | None = None,
             scene: str = "none", gap: Gap = Gap()):
   """The stand-in robot at ``host`` in a process of its own while the block runs (yields its
-  ``Standin``); ``report``: where its wrist-force readings go (``ForceReader.address``);
+  ``Standin``); ``report``: where its side channel goes (``SceneReader.address``);
   ``scene``: ``scenes.SCENES``; ``gap``: its reality gap. Raises ``RuntimeError`` with the
   process's output if it does not start."""
   scenes.check_scene(scene)
@@ -344,11 +367,12 @@ def running(host: str, scenario: Scenario = Scenario(), report: tuple[str, int] 
       proc.wait()
 
 
-class ForceReader:
-  """The stand-in's wrist-force readings, received on ``(host, port)`` (port 0: any free one,
-  ``address`` tells which) by a thread of its own, so none is lost to a full socket buffer
-  while the caller waits. ``latest()`` is the newest reading (one datagram's time, force and
-  scene measure, replaced as one)."""
+class SceneReader:
+  """The stand-in's side channel (what a real Franka does not report), received on ``(host,
+  port)`` (port 0: any free one, ``address`` tells which) by a thread of its own, so none is lost
+  to a full socket buffer while the caller waits. ``latest()`` is the newest datagram: the
+  robot's time, the force on the hand (the ground truth, without the gap's bias and noise) and
+  the scene's measure, replaced as one."""
 
   def __init__(self, host: str = "127.0.0.1", port: int = 0):
     self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)

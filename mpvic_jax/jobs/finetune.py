@@ -11,7 +11,8 @@ the stand-in, from its excitation scenario.
 
 Run directory (``rundir``): ``config.json`` (the prior's ``explore`` / ``env`` settings, so
 ``load_model`` and ``python -m mpvic_jax.evaluate`` read the result like any run, and this job's
-``finetune`` settings), ``checkpoints/`` (model, buffer and key after every round), ``model/``
+``finetune`` settings), ``checkpoints/`` (model, buffer and key after every round, and after a
+stop mid-round; numbered by the robot steps done), ``model/``
 (the final model), ``metrics.csv`` (per round: transitions, holdout MSE, epochs, deadline misses,
 plan latency median / p99), ``transitions.npz``, ``plan_ms.npy`` (every plan's latency) with its histogram
 ``latency.png``, and ``summary.json``. A resume continues after the last complete round with the same settings.
@@ -34,6 +35,7 @@ from mpvic_jax.data import rundir
 from mpvic_jax.data.checkpoint import Checkpointer
 from mpvic_jax.franka import runtime, standin
 from mpvic_jax.franka.arm import FrankaArm
+from mpvic_jax.franka.stops import ArmStop
 from mpvic_jax.jobs import plots
 from mpvic_jax.planning import mpc
 from mpvic_jax.planning.presets import cem_config_for
@@ -118,6 +120,42 @@ def _fresh_state(model, config: FinetuneConfig) -> dict[str, Any]:
           "key": jax.random.PRNGKey(config.seed)}
 
 
+def _save(ckpt: Checkpointer, state, meta: dict) -> None:
+  """A checkpoint after the last one (a round done, or a stop in one)."""
+  latest = ckpt.latest_step()
+  ckpt.save(0 if latest is None else latest + 1, state, meta)
+
+
+def _as_transitions(logged: dict) -> Transition:
+  """``run_loop``'s transitions as the buffer's ``Transition``."""
+  return Transition(**{f: np.asarray(logged[f], np.float32) for f in buffer_lib.FIELDS},
+                    valid=logged["valid"], saturation=np.zeros(len(logged["valid"]), np.float32))
+
+
+class _Coach:
+  """On a real arm: tells the person what to push (the prior's excitation: changing directions,
+  up to ``force_range`` N per axis) and, after each round, the progress over ``steps`` and the
+  force range covered so far per axis, warning when a round saw too little force to learn from."""
+
+  def __init__(self, force_range: float, steps: int, log):
+    self.force_range, self.steps, self.log = force_range, steps, log
+    self.low, self.high = np.zeros(3), np.zeros(3)
+    log(f"push the hand in changing directions (x, y, z, both ways), changing every second or "
+        f"so, up to about {force_range:g} N per axis (the range the prior explored); let go "
+        f"while a round's model fits")
+
+  def round_done(self, round_: int, round_steps: int, force: np.ndarray) -> None:
+    self.low, self.high = np.minimum(self.low, force.min(0)), np.maximum(self.high, force.max(0))
+    done = (round_ + 1) * round_steps
+    bar = "#" * int(30 * done / self.steps)
+    cover = ", ".join(f"{a} [{lo:+.0f}, {hi:+.0f}] N" for a, lo, hi in
+                      zip("xyz", self.low, self.high))
+    self.log(f"[{bar:<30}] {done}/{self.steps} steps; forces so far: {cover}")
+    if np.percentile(np.linalg.norm(force, axis=1), 90) < 0.2 * self.force_range:
+      self.log(f"warning: this round's pushes stayed under {0.2 * self.force_range:g} N (90% of "
+               f"its steps): too little force to learn from; push harder in the next round")
+
+
 def excitation(rate: float, seed: int, force_range: float) -> standin.Scenario:
   """The stand-in's random excitation, the simulation's (``EnvConfig.force_range``): a uniform
   force in [-force_range, force_range] N per axis, a new one every step at ``rate`` Hz."""
@@ -148,8 +186,10 @@ def finetune(arm: FrankaArm, prior: pathlib.Path, config: FinetuneConfig, out: p
   summary. ``loaded``: ``load_prior(prior, config)``'s result where the caller has it already
   (else it is loaded here). ``robot``: the stand-in, which then applies ``excitation`` over each
   round, its force changes on the loop's step boundaries (None: a real arm, where a person
-  pushes). A control exception of the robot stops the round (franky's controller stops the
-  arm); what was checkpointed stays, and the error propagates."""
+  pushes, told what to do and how the rounds cover the force range). A stop of the arm
+  (``stops.ArmStop``, Ctrl-C) mid-round keeps that round's steps before it: they are appended and
+  checkpointed with the round's progress, the error propagates, and a resume runs the round's
+  remaining steps."""
   ensemble, model, meta = load_prior(prior, config) if loaded is None else loaded
   env_config = meta["env_config"]
   settings = {"explore": meta["explore"], "env": meta["env"],
@@ -159,56 +199,92 @@ def finetune(arm: FrankaArm, prior: pathlib.Path, config: FinetuneConfig, out: p
   if not resume:
     rundir.write_json(out / rundir.CONFIG_FILE, settings)
   state = _fresh_state(model, config)
-  rows, plan_ms = [], []
+  rows, plan_ms, partial = [], [], None
   ckpt = Checkpointer(out / "checkpoints", max_to_keep=2)
   if resume and ckpt.latest_step() is not None:
     state, saved = ckpt.restore(state)
-    rows, plan_ms = saved["rows"], saved["plan_ms"]
-    log(f"resuming {out} after round {len(rows)} ({int(state['buffer'].size)} transitions)")
+    rows, plan_ms, partial = saved["rows"], saved["plan_ms"], saved.get("partial")
+    log(f"resuming {out} after round {len(rows)}"
+        + (f" and {partial['steps']} steps of the next" if partial else "")
+        + f" ({int(state['buffer'].size)} transitions)")
   append = jax.jit(buffer_lib.append)
-  loop = runtime.LoopConfig(rate=config.rate, steps=config.round_steps)
   # One impedance session for all rounds. While the model fits, the arm is held at home at the
   # mid stiffness: at a round's last random K (down to K_min) the excitation that goes on (the
   # stand-in's; on a real arm, the person's) would push it far (and into the floor).
   k_mid = 0.5 * (env_config.stiffness_min + env_config.stiffness_max)
   arm.go_home()  # the home the prior learned about (ArmConfig.home_joints), or where it was
+  coach = _Coach(env_config.force_range, config.steps, log) if robot is None else None
   with arm.impedance(np.full(3, k_mid)) as session:
+    if coach is not None:
+      log("hands off the arm: its force offset is measured at rest")
+    arm.calibrate_force()
     for round_ in range(len(rows), config.rounds):
+      done = partial["steps"] if partial and partial["round"] == round_ else 0
       round_key = jax.random.fold_in(state["key"], round_)
-      choose = _chooser(config, ensemble, env_config, state["model"].for_inference(), round_key)
+      # A resumed round's rest draws its own stiffness and forces (the part's key and seed).
+      part_key = round_key if not done else jax.random.fold_in(round_key, 1_000_000 + done)
+      choose = _chooser(config, ensemble, env_config, state["model"].for_inference(), part_key)
+      loop = runtime.LoopConfig(rate=config.rate, steps=max(config.round_steps - done, 1))
       on_start = lambda t0: None  # noqa: E731  (a real arm: the person pushes)
       if robot is not None:
-        scenario = excitation(config.rate, round_seed(config, round_), env_config.force_range)
+        seed = round_seed(config, round_) if not done else round_seed(config, round_) + done
+        scenario = excitation(config.rate, seed, env_config.force_range)
         on_start = lambda t0: robot.episode(scenario, t0, loop.steps * loop.period)  # noqa: E731
-      out_round, stats = runtime.run_loop(arm, session, choose, lambda k: np.zeros(3), loop,
-                                          on_start=on_start)
-      session.hold(np.full(3, k_mid))
-      transitions = Transition(**{f: np.asarray(out_round[f], np.float32)
-                                  for f in buffer_lib.FIELDS}, valid=out_round["valid"],
-                               saturation=np.zeros(loop.steps, np.float32))
-      state["buffer"] = append(state["buffer"], transitions)
-      # The prior's normaliser stays: refitted to the robot's data it would rescale every input
-      # and output under the prior's weights, and the warm start would begin far from the prior.
-      state["model"], fit = ensemble.fit(state["model"], buffer_lib.to_dataset(state["buffer"]),
-                                         jax.random.fold_in(round_key, 1), capacity=config.steps,
-                                         refit_normaliser=False)
+      before = partial if partial and partial["round"] == round_ else {}
+      out_round, stats = None, None
+      try:
+        if done < config.round_steps:
+          out_round, stats = runtime.run_loop(arm, session, choose, lambda k: np.zeros(3), loop,
+                                              on_start=on_start)
+          session.hold(np.full(3, k_mid))
+          state["buffer"] = append(state["buffer"], _as_transitions(out_round))
+        # The prior's normaliser stays: refitted to the robot's data it would rescale every
+        # input and output under the prior's weights, and the warm start would begin far from
+        # the prior.
+        state["model"], fit = ensemble.fit(state["model"],
+                                           buffer_lib.to_dataset(state["buffer"]),
+                                           jax.random.fold_in(round_key, 1),
+                                           capacity=config.steps, refit_normaliser=False)
+      except (ArmStop, KeyboardInterrupt) as err:
+        logged = out_round if out_round is not None else getattr(err, "transitions", None)
+        if out_round is None and logged is not None:  # the round's steps before the stop
+          state["buffer"] = append(state["buffer"], _as_transitions(logged))
+        if logged is not None:
+          ms = (stats or err.stats)["plan_ms"]
+          plan_ms += [float(v) for v in ms]
+          partial = {"round": round_, "steps": done + len(logged["obs"]),
+                     "invalid": before.get("invalid", 0) + int(np.sum(~logged["valid"])),
+                     "misses": before.get("misses", 0) + (stats or err.stats)["misses"],
+                     "robot_time_s": float(logged["time"][-1])}
+          _save(ckpt, state, {"rows": rows, "plan_ms": plan_ms, "partial": partial})
+        raise
+      if out_round is None:  # resumed after its steps, before its fit
+        out_round = {"valid": np.ones(0, bool), "force": np.zeros((0, 3)),
+                     "time": np.asarray([before["robot_time_s"]])}
+        stats = {"plan_ms": np.zeros(0), "misses": 0}
       ms = stats["plan_ms"]
       plan_ms += [float(v) for v in ms]
       rows.append({"round": round_, "transitions": int(state["buffer"].size),
-                   "invalid": int(np.sum(~out_round["valid"])), "epochs": fit["epochs"],
+                   "invalid": before.get("invalid", 0) + int(np.sum(~out_round["valid"])),
+                   "epochs": fit["epochs"],
                    "holdout_mse_norm": float(np.mean(fit["holdout_mse"])),
-                   "misses": stats["misses"],
+                   "misses": before.get("misses", 0) + stats["misses"],
                    "plan_median_ms": float(np.median(ms)) if len(ms) else None,
                    "plan_p99_ms": float(np.percentile(ms, 99)) if len(ms) else None,
                    "robot_time_s": float(out_round["time"][-1])})
-      ckpt.save(round_, state, {"rows": rows, "plan_ms": plan_ms})
+      partial = None
+      _save(ckpt, state, {"rows": rows, "plan_ms": plan_ms})
       log(f"round {round_ + 1}/{config.rounds}: {rows[-1]['transitions']} transitions, holdout "
-          f"MSE {rows[-1]['holdout_mse_norm']:.3g} (normalised), {stats['misses']} missed plans")
+          f"MSE {rows[-1]['holdout_mse_norm']:.3g} (normalised), {rows[-1]['misses']} missed "
+          f"plans")
+      if coach is not None and len(out_round["force"]):
+        coach.round_done(round_, config.round_steps, out_round["force"])
   ckpt.close()
   rundir.write_csv(out / "metrics.csv", rows)
   rundir.save_npz(out / "transitions.npz", buffer_lib.as_numpy(state["buffer"]))
   np.save(out / "plan_ms.npy", np.asarray(plan_ms))
-  plots.plot_latency(plan_ms, loop.period, sum(r["misses"] for r in rows), out / "latency.png")
+  plots.plot_latency(plan_ms, 1.0 / config.rate, sum(r["misses"] for r in rows),
+                     out / "latency.png")
   rundir.save_model(out, config.rounds - 1, state["model"],
                     {"explore": meta["explore"], "env": meta["env"]})
   summary = {"prior": str(prior), "transitions": int(state["buffer"].size),

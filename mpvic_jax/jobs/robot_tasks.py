@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import json
 import pathlib
 import time
 from typing import NamedTuple
@@ -30,6 +31,7 @@ from mpvic_jax._checks import require_float, require_nonnegative_int, require_po
 from mpvic_jax.data import rundir
 from mpvic_jax.franka import runtime, scenes, standin
 from mpvic_jax.franka.arm import ROBOT_STIFFNESS_LIMIT, FrankaArm
+from mpvic_jax.franka.stops import ArmStop
 from mpvic_jax.jobs import plots, report
 from mpvic_jax.planning import cem, mpc
 from mpvic_jax.planning.presets import check_cem_preset, tracking_planner
@@ -82,6 +84,18 @@ class RobotTaskConfig:
     require_float("start_stiffness", self.start_stiffness, 0.0, ROBOT_STIFFNESS_LIMIT,
                   unit=" (N/m)")
     require_nonnegative_int("seed", self.seed)
+
+
+def resumed_summary(path: pathlib.Path, summary: dict) -> dict:
+  """The summary of the run being resumed (its ``summary.json`` at ``path``: the tasks done),
+  checked against this run's ``summary`` (model, robot, rate and config). Raises
+  ``FileNotFoundError`` for none, ``ValueError`` naming what differs."""
+  saved = rundir.read_json(path)
+  for key in ("model", "robot", "rate", "config"):
+    if saved.get(key) != json.loads(json.dumps(summary[key], default=str)):
+      raise ValueError(f"cannot resume {path.parent}: its {key} was {saved.get(key)!r}, this run's "
+                       f"is {summary[key]!r}")
+  return saved
 
 
 def check_task(task: str) -> RobotTask:
@@ -154,7 +168,8 @@ def run_task(arm: FrankaArm, robot: standin.Standin | None, model_dir: pathlib.P
   ``rundir.load_model(model_dir)`` where the caller has it; ``before_trial(variant, trial)``
   runs after the arm is home, before each trial (on a real arm: a person resets the scene). A
   control exception (a reflex, the force limit) stops the arm and propagates; the variants
-  finished are saved."""
+  finished are saved, and the stopped variant's trials so far as
+  ``V_stopped_transitions.npz``."""
   ensemble, model, meta = rundir.load_model(model_dir) if loaded is None else loaded
   base = task_config(task, meta["env_config"], config, rate)
   model = model.for_inference()
@@ -187,8 +202,16 @@ def run_task(arm: FrankaArm, robot: standin.Standin | None, model_dir: pathlib.P
         start = lambda t0: robot.episode(scenario, t0, variant.duration, drops,  # noqa: E731
                                          record=record)
       with arm.impedance(k_start) as session:
-        transitions, stats = runtime.run_loop(arm, session, chooser, chooser.target, loop,
-                                              on_start=start)
+        arm.calibrate_force()  # at rest, before the episode's force begins
+        try:
+          transitions, stats = runtime.run_loop(arm, session, chooser, chooser.target, loop,
+                                                on_start=start)
+        except (ArmStop, KeyboardInterrupt) as err:  # the trials so far and the stopped one
+          done = raw + [err.transitions] if getattr(err, "transitions", None) else raw
+          if done:
+            rundir.save_npz(out / f"{name}_stopped_transitions.npz",
+                            {k: np.concatenate([r[k] for r in done]) for k in done[0]})
+          raise
       records.append(episode_record(transitions, variant, chooser.cost_params,
                                     chooser.nonfinite_costs))
       raw.append(transitions)

@@ -23,9 +23,9 @@ PRIOR_GAP = 3.2e-4
 
 @pytest.fixture(scope="module")
 def record():
-  reader = standin.ForceReader()
+  reader = standin.SceneReader()
   with standin.running(HOST, standin.Scenario(), reader.address) as stand_in:
-    arm = FrankaArm(ArmConfig(address=HOST, force_source="standin"), force_reader=reader)
+    arm = FrankaArm(ArmConfig(address=HOST), scene_reader=reader)
     with arm.impedance(np.full(3, 1500.0)) as session:
       arm.wait_until(arm.time() + 0.5)
       rec = agreement.collect(arm, session, stand_in, STEPS, 5.0, 3, 20.0, (0.0, 3000.0))

@@ -25,9 +25,9 @@ FORCE = (0.0, 0.0, -10.0)  # N on the hand, downward
 def robot():
   """The stand-in robot under a constant force, connected (its wrist-force reports read). One
   client for the robot, as on a real Franka (libfranka serves one at a time)."""
-  reader = standin.ForceReader()
+  reader = standin.SceneReader()
   with standin.running(HOST, standin.Scenario("constant", force=FORCE), reader.address):
-    yield FrankaArm(ArmConfig(address=HOST, force_source="standin"), force_reader=reader)
+    yield FrankaArm(ArmConfig(address=HOST), scene_reader=reader)
   reader.close()
 
 
@@ -93,7 +93,11 @@ def test_stiffness_and_target_limits(robot):
 
 
 @pytest.mark.parametrize("field, value", [("stiffness_max", 5000.0), ("stiffness_min", -1.0),
-                                          ("workspace", 0.0), ("force_source", "wrist"),
+                                          ("stiffness_min", 0.0),  # a floating arm
+                                          ("workspace", 0.0), ("force_sign", 0.5),
+                                          ("payload_mass", 5.0), ("payload_mass", -0.1),
+                                          ("payload_com", (0.0, 0.0, 1.0)),
+                                          ("stale_limit", 0.0),
                                           ("address", ""), ("gains_time_constant", 0.0),
                                           ("gains_time_constant", float("nan")),
                                           ("collision_force", 30.0),  # below force_limit
@@ -188,19 +192,22 @@ def test_the_arm_goes_to_the_priors_home(robot):
 
 
 def test_a_force_over_the_limit_stops_the_arm_compliantly(robot):
-  """The 10 N on the hand is over a 5 N limit: the loop stops at its first reading, the
-  tracker is stopped with the stiffness at its minimum, and the error says what happened."""
+  """The 10 N on the hand is over a 5 N limit: the robot's 1 kHz reaction stops the tracker
+  (franky's damping-only stop motion) as it starts, the loop stops at its first reading, and the
+  error says what happened. Moving home under the same limit stops too."""
   arm, default = robot, robot.config
   arm.config = dataclasses.replace(default, force_limit=5.0, stiffness_min=50.0)
   try:
     with arm.impedance([800.0] * 3) as session:
-      with pytest.raises(ForceLimitError, match=r"10.0 N .* over force_limit=5 N"):
+      with pytest.raises(ForceLimitError, match=r"10\.0 N.* over force_limit=5 N .*1 kHz"):
         runtime.run_loop(arm, session, lambda k, r: np.full(3, 800.0), lambda k: np.zeros(3),
                          runtime.LoopConfig(rate=5.0, steps=5))
       assert not arm.robot.is_in_control
-    arm.go_home()  # the arm takes new motions after the stop
+    with pytest.raises(ForceLimitError, match=r"while the arm moved home"):
+      arm.go_home()
   finally:
     arm.config = default
+  arm.go_home()  # the arm takes new motions after the stop
   np.testing.assert_allclose(arm.reading().position, 0.0, atol=0.02)
 
 

@@ -1,8 +1,9 @@
 """Fine-tuning a prior on the stand-in robot (``python -m mpvic_jax.deploy finetune --robot sim``):
 rounds of robot steps and fits into a run directory the evaluation reads, a resume after the
-process is killed that loses and repeats nothing, a robot fault that stops, keeps what was saved
-and says how to resume, and bad input refused before the robot moves."""
+process is killed that loses and repeats nothing, a reflex mid-round and Ctrl-C that stop, keep
+what was done and say how to resume, and bad input refused before the robot moves."""
 
+import contextlib
 import os
 import signal
 import subprocess
@@ -19,7 +20,7 @@ pytest.importorskip("franky_sim")
 from flag_args import replaced  # noqa: E402
 from mpvic_jax import deploy  # noqa: E402
 from mpvic_jax.data import rundir  # noqa: E402
-from mpvic_jax.franka import runtime  # noqa: E402
+from mpvic_jax.franka import runtime, standin  # noqa: E402
 from mpvic_jax.jobs import finetune  # noqa: E402
 
 # The tiny prior (conftest's tiny_run) is a 10 Hz model; a round of 10 steps fills its minibatch.
@@ -116,24 +117,67 @@ def test_resume_after_a_kill_loses_and_repeats_nothing(tiny_run, tmp_path):
   assert len(np.unique(data["obs"], axis=0)) == len(data["obs"])
 
 
-def test_a_robot_fault_stops_keeps_the_saved_rounds_and_says_how_to_resume(
+def test_a_reflex_mid_round_stops_keeps_its_steps_and_the_resume_goes_on(
     tiny_run, tmp_path, monkeypatch, capsys):
-  calls = []
-  real = runtime.run_loop
+  """The stand-in's reflex in round 1's fourth step: exit 3 naming the robot's error and the
+  resume command; round 0 and round 1's steps before the reflex are checkpointed (the last
+  invalid); the resume runs round 1's remaining steps: every step once, none twice."""
+  robots, calls = [], []
+  running, loop = standin.running, runtime.run_loop
 
-  def faulty(*args, **kwargs):
+  @contextlib.contextmanager
+  def captured(*args, **kwargs):
+    with running(*args, **kwargs) as robot:
+      robots.append(robot)
+      yield robot
+
+  def reflexive(arm, session, choose, target, config, on_start):
     calls.append(1)
-    if len(calls) == 2:
-      raise RuntimeError("planted control exception (a reflex)")
-    return real(*args, **kwargs)
 
-  monkeypatch.setattr(runtime, "run_loop", faulty)
+    def faulty(k, reading):
+      if len(calls) == 2 and k == 3:
+        robots[-1].fault("reflex")
+        time.sleep(0.05)
+      return choose(k, reading)
+    return loop(arm, session, faulty, target, config, on_start=on_start)
+
+  monkeypatch.setattr(standin, "running", captured)
+  monkeypatch.setattr(runtime, "run_loop", reflexive)
   out = tmp_path / "run"
-  code = deploy.main(RUN + ["--prior", str(tiny_run), "--steps", "20", "--sim-host", "127.0.0.94",
-                            "--out", str(out)])
+  args = RUN + ["--prior", str(tiny_run), "--steps", "20", "--sim-host", "127.0.0.94", "--out",
+                str(out)]
+  assert deploy.main(args) == 3
   err = capsys.readouterr().err
-  assert code == 3 and "planted control exception" in err and "--resume" in err
-  assert (out / "checkpoints" / "0").exists() and not (out / "checkpoints" / "1").exists()
+  assert "RobotFaultError" in err and "cartesian_reflex" in err
+  assert f"python -m mpvic_jax.deploy {' '.join(args)} --resume" in err
+  _, _, kept, rounds = finetune.last_round(out)
+  assert rounds == 1 and 10 <= len(kept["obs"]) <= 14  # round 0, and round 1 up to the reflex
+  assert deploy.main(args + ["--resume"]) == 0
+  rows = rundir.read_csv(out / "metrics.csv")
+  assert [r["round"] for r in rows] == [0, 1] and rows[1]["invalid"] >= 1
+  data = np.load(out / "transitions.npz")
+  assert len(data["obs"]) == rows[-1]["transitions"] == 20 - rows[0]["invalid"] - rows[1]["invalid"]
+  assert len(np.unique(data["obs"], axis=0)) == len(data["obs"])
+
+
+def test_ctrl_c_mid_round_stops_and_says_how_to_resume(tiny_run, tmp_path):
+  out = tmp_path / "run"
+  args = [sys.executable, "-m", "mpvic_jax.deploy", *RUN, "--prior", str(tiny_run), "--steps",
+          "30", "--sim-host", "127.0.0.96", "--out", str(out)]
+  proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+  deadline = time.monotonic() + 240
+  while not (out / "checkpoints" / "0").exists() and time.monotonic() < deadline:
+    time.sleep(0.2)
+  time.sleep(0.5)  # into round 1
+  proc.send_signal(signal.SIGINT)
+  _, err = proc.communicate(timeout=120)
+  assert proc.returncode == 130, err
+  assert "interrupted (Ctrl-C): the arm was stopped compliantly" in err and "--resume" in err
+  assert deploy.main(RUN + ["--prior", str(tiny_run), "--steps", "30", "--sim-host", "127.0.0.97",
+                            "--out", str(out), "--resume"]) == 0
+  data = np.load(out / "transitions.npz")
+  assert len(np.unique(data["obs"], axis=0)) == len(data["obs"])
+  assert len(data["obs"]) == rundir.read_csv(out / "metrics.csv")[-1]["transitions"]
 
 
 @pytest.mark.parametrize("flags, message", [

@@ -1,6 +1,7 @@
 """The stand-in's reality gap (``standin.Gap``) against its physics: an unannounced payload sags
-the hand by m g / K, the wrist-force readings carry the bias and noise asked for, and bad gap
-settings are refused before the stand-in starts."""
+the hand by m g / K (and none once told to the robot), the robot state's force carries the bias
+and noise asked for (removed by the offset measured at rest), and bad gap settings are refused
+before the stand-in starts."""
 
 import time
 
@@ -18,29 +19,47 @@ GAP = standin.Gap(payload=0.5, friction_scale=0.0, force_bias=(1.0, -2.0, 0.5), 
 K = 1000.0  # N/m
 
 
-def test_payload_sags_the_hand_and_the_sensor_reads_bias_and_noise():
-  reader = standin.ForceReader()
+def settled(arm, seconds=2.0, count=200):
+  """The arm held at K for ``seconds``, then (sag m, raw forces (count, 3) N of distinct robot
+  states, the offset ``calibrate_force`` measures)."""
+  with arm.impedance(np.full(3, K)):
+    arm.wait_until(arm.time() + seconds)  # settled under the payload
+    samples, last = [], None
+    deadline = time.monotonic() + 5.0
+    while len(samples) < count and time.monotonic() < deadline:
+      state = arm.robot.state
+      if state.time.to_sec() != last:
+        samples.append(arm.raw_force(state))
+        last = state.time.to_sec()
+      time.sleep(0.001)
+    sag = arm.reading().position[2]
+    offset = arm.calibrate_force(0.3)
+    calibrated = arm.reading().force
+  return sag, np.stack(samples), offset, calibrated
+
+
+def test_payload_sags_the_hand_and_the_robot_state_reads_bias_and_noise():
+  """The force in the robot's own state (O_F_ext_hat_K, libfranka's sign) carries the bias and
+  noise asked for; the offset measured at rest removes the bias; the payload told to the robot
+  (set_load) takes the sag away."""
+  reader = standin.SceneReader()
   with standin.running(HOST, standin.Scenario(), reader.address, gap=GAP):
-    arm = FrankaArm(ArmConfig(address=HOST, force_source="standin"), force_reader=reader)
-    with arm.impedance(np.full(3, K)):
-      arm.wait_until(arm.time() + 2.0)  # settled under the payload
-      samples, last = [], None
-      deadline = time.monotonic() + 5.0
-      while len(samples) < 200 and time.monotonic() < deadline:
-        t, force, _ = reader.latest()
-        if t != last:
-          samples.append(force)
-          last = t
-        time.sleep(0.001)
-      sag = arm.reading().position[2]
+    arm = FrankaArm(ArmConfig(address=HOST), scene_reader=reader)
+    sag, forces, offset, calibrated = settled(arm)
+    arm.close()  # one client at a time
+    told = FrankaArm(ArmConfig(address=HOST, payload_mass=GAP.payload), scene_reader=reader)
+    assert told.robot.state.m_load == pytest.approx(GAP.payload)
+    told_sag = settled(told, count=1)[0]
   reader.close()
-  forces = np.stack(samples)
   assert len(forces) >= 100
   np.testing.assert_allclose(forces.mean(axis=0), GAP.force_bias, atol=0.1)
   np.testing.assert_allclose(forces.std(axis=0), GAP.force_noise, rtol=0.3)
+  np.testing.assert_allclose(offset, GAP.force_bias, atol=0.15)  # a 0.3 s mean of the noise
+  assert np.abs(calibrated).max() < 4 * GAP.force_noise
   # Frictionless joints: the spring alone holds the 0.5 kg, 4.9 mm below home (the FR3's URDF
   # gravity model differs from its MJCF by a fraction of a newton at the hand).
   assert sag == pytest.approx(-0.5 * 9.81 / K, rel=0.2)
+  assert abs(told_sag) < 0.3 * abs(sag)  # gravity compensation carries the payload
 
 
 @pytest.mark.parametrize("field, value", [("payload", -1.0), ("friction_scale", float("nan")),

@@ -1,7 +1,7 @@
 """Deep MPVIC's tasks on the stand-in robot (``python -m mpvic_jax.deploy run --robot sim``):
 task a under the stand-in's sinusoidal force, d with boxes set onto the tray, e pulling the
-drawer; the evaluation's files per variant; the force limit stopping the arm; bad input refused
-before the robot moves."""
+drawer; the evaluation's files per variant; the force limit stopping the arm; a resume; the
+force sensor's check; bad input refused before the robot moves."""
 
 import csv
 import json
@@ -92,7 +92,36 @@ def test_the_force_limit_stops_the_arm_and_says_how_to_go_on(tiny_run, tmp_path,
                             "--sim-host", "127.0.0.97", "--out", str(out)])
   err = capsys.readouterr().err
   assert code == 3 and "over force_limit=3 N" in err and "--task a d" in err
+  assert "--resume" in err
   assert json.loads((out / "summary.json").read_text())["tasks"] == {}
+  assert (out / "a_high_stopped_transitions.npz").exists()  # the steps before the stop
+
+
+def test_a_resume_runs_only_the_tasks_left(ran, tiny_run, capsys):
+  """Every task of ``ran`` is done: the resume connects to nothing and changes nothing; other
+  settings are refused."""
+  out, summary = ran
+  before = (out / "summary.json").stat().st_mtime_ns
+  args = RUN + ["--model", str(tiny_run), "--task", "a", "d", "e", "--sim-host", "127.0.0.98",
+                "--out", str(out), "--resume"]
+  assert deploy.main(args) == 0
+  assert (out / "summary.json").stat().st_mtime_ns == before
+  assert deploy.main(args + ["--trials", "2"]) == 2
+  assert "cannot resume" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("sign, code", [("-1", 0), ("1", 1)])
+def test_the_force_check_confirms_libfrankas_sign(sign, code, capsys):
+  """The stand-in pushes the hand along +x: with libfranka's sign (-1) the check passes; with
+  the other it fails and names the sign to use."""
+  assert deploy.main(["check", "--robot", "sim", "--sim-host", f"127.0.0.{80 + int(sign)}",
+                      "--force-sign", sign]) == code
+  text = capsys.readouterr().out
+  result = json.loads(text.strip().splitlines()[-1])
+  assert result["force"][0] == pytest.approx(10.0 * (1 if code == 0 else -1), abs=1.0)
+  assert result["force_sign"] == -1.0
+  if code:
+    assert "run with --force-sign -1" in text
 
 
 @pytest.mark.parametrize("flags, message", [
@@ -103,6 +132,8 @@ def test_the_force_limit_stops_the_arm_and_says_how_to_go_on(tiny_run, tmp_path,
     (["--force-limit", "-1"], "force_limit=-1.0"),
     (["--start-stiffness", "5000"], "start_stiffness=5000.0"),
     (["--collision-force", "20"], "collision_force=20.0"),
+    (["--stiffness-min", "0"], "stiffness_min=0.0"),
+    (["--payload", "4"], "payload_mass=4.0"),
     (["--model", "/nonexistent/run"], "does not exist"),
 ])
 def test_bad_input_is_refused_before_the_robot_moves(tiny_run, tmp_path, capsys, flags, message):

@@ -27,7 +27,7 @@ def python(code: str) -> subprocess.Popen:
                           stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
 
 
-def robot_clock_over(reader: standin.ForceReader, wall: float) -> float:
+def robot_clock_over(reader: standin.SceneReader, wall: float) -> float:
   """Robot seconds the stand-in's clock advances over ``wall`` s of wall time."""
   t0 = reader.latest()[0]
   time.sleep(wall)
@@ -46,7 +46,7 @@ def test_in_a_motion_the_robot_clock_waits_for_its_client():
   """A client in franky's impedance tracker (its own process) keeps the clock near real time;
   the client stopped (SIGSTOP: a client starved of CPU), the clock all but stops too (one tick
   per ``COMMAND_WAIT`` s), where a free-running stand-in went on at 1 kHz or faster."""
-  reader = standin.ForceReader()
+  reader = standin.SceneReader()
   with standin.running(HOST, report=reader.address):
     client = python(f"""
         import time
