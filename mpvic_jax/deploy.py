@@ -157,6 +157,12 @@ def _ready(name: str, trial: int) -> None:
   input(f"{name} trial {trial + 1}: set the scene up (tray empty, drawer closed), then Enter ")
 
 
+def _clear_the_way(arm: FrankaArm) -> None:
+  """On a real arm: a prompt before the first move home."""
+  input(f"the arm moves to its home joints {[round(float(q), 3) for q in arm.home_joints]} at "
+        f"10% speed; clear its way, then Enter ")
+
+
 def _stopped(err: BaseException, out: pathlib.Path, how: str) -> int:
   """Says why the arm stopped, what is saved and the command that goes on; the exit code (3, or
   130 for Ctrl-C)."""
@@ -224,8 +230,7 @@ def _finetune(args, argv) -> int:
   try:  # on the stand-in each round is an episode of its excitation (finetune.excitation)
     with _connected(args, arm_config, standin.Scenario()) as (arm, robot):
       if robot is None and sys.stdin.isatty():
-        input(f"the arm moves to its home joints {[round(float(q), 3) for q in arm.home_joints]} "
-              f"at 10% speed; clear its way, then Enter ")
+        _clear_the_way(arm)
       try:
         summary = finetune.finetune(arm, pathlib.Path(args.prior), config, out, resume,
                                     loaded=prior, robot=robot)
@@ -262,6 +267,8 @@ def _run(args, argv) -> int:
       # scene (its objects are part of its MuJoCo model).
       shared = None if args.robot == "sim" else stack.enter_context(
           _connected(args, arm_config, standin.Scenario()))
+      if shared is not None and left and sys.stdin.isatty():
+        _clear_the_way(shared[0])
       for task in left:
         with contextlib.ExitStack() as per_task:
           arm, robot = shared or per_task.enter_context(_connected(

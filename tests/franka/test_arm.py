@@ -253,3 +253,26 @@ def test_scenarios_are_deterministic_and_hold_their_draws():
   e = standin.Scenario("excitation", force=(20.0, 5.0, 1.0), hold=0.5)
   draws = np.stack([e.force_at(v) for v in np.arange(0, 50, 0.5)])
   assert (np.abs(draws) <= [20.0, 5.0, 1.0]).all() and np.abs(draws[:, 0]).max() > 15.0
+
+
+def test_a_panda_without_a_served_urdf_gets_its_datasheets_limits(monkeypatch):
+  """franky built against libfranka < 0.15 (a Panda's) has no ``Robot.model_urdf``: the soft
+  joint limits are the Panda's documented ones. (A stand-in object for that older franky: the
+  installed one is built for libfranka 0.15.)"""
+  import types
+
+  import franky
+
+  class OlderFranky:
+    def __init__(self, address, **_):
+      pose = types.SimpleNamespace(translation=np.zeros(3), quaternion=np.array([0, 0, 0, 1.0]))
+      self.current_pose = types.SimpleNamespace(end_effector_pose=pose)
+      self.current_joint_positions = sim_robot.Q_HOME
+
+    def recover_from_errors(self):
+      return True
+
+  monkeypatch.setattr(franky, "Robot", OlderFranky)
+  arm = FrankaArm(ArmConfig(address="172.16.0.2"))
+  np.testing.assert_array_equal(arm.joint_limits[0], sim_robot.Q_MIN)
+  np.testing.assert_array_equal(arm.joint_limits[1], sim_robot.Q_MAX)

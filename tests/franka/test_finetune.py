@@ -199,3 +199,15 @@ def test_an_unreachable_robot_is_a_clear_error(tiny_run, tmp_path, capsys):
           str(tiny_run), "--steps", "20", "--out", str(tmp_path / "x")]
   assert deploy.main(args) == 2
   assert "cannot reach the robot at address='127.0.0.95'" in capsys.readouterr().err
+
+
+def test_the_person_is_told_what_to_push_and_warned_of_too_little_force():
+  lines = []
+  coach = finetune._Coach(20.0, 1000, lines.append)
+  assert "up to about 20 N per axis" in lines[0]
+  rng = np.random.default_rng(0)
+  coach.round_done(0, 500, rng.uniform(-20, 20, (500, 3)))
+  assert "[###############               ] 500/1000 steps" in lines[1]
+  assert "x [-20, +20] N" in lines[1] and len(lines) == 2  # enough force: no warning
+  coach.round_done(1, 500, rng.uniform(-2, 2, (500, 3)))
+  assert "1000/1000 steps" in lines[2] and "too little force" in lines[3]
