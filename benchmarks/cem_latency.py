@@ -34,20 +34,29 @@ import json
 
 import mpvic_jax  # noqa: F401  (XLA flags first)
 
+# isort: split
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mpvic_jax import sharding
-from mpvic_jax.model import analytic
-from mpvic_jax.planning import cem, mpc
+from mpvic_jax import platform, sharding
 from mpvic_jax._checks import require_writable_dir
-from mpvic_jax.jobs.benchmarking import (compile_timed, device_info, device_profile, matmul_rate,
-                                    print_table, remeasure_floor, time_calls, time_pipelined)
+from mpvic_jax.jobs.benchmarking import (
+  compile_timed,
+  device_info,
+  device_profile,
+  matmul_rate,
+  print_table,
+  remeasure_floor,
+  time_calls,
+  time_pipelined,
+)
+from mpvic_jax.model import analytic
 from mpvic_jax.model.dataset import dataset_from_transitions
 from mpvic_jax.model.ensemble import EnsembleConfig, ProbabilisticEnsemble
 from mpvic_jax.model.layers import PRECISIONS
-from mpvic_jax import platform
+from mpvic_jax.planning import cem, mpc
 
 PRESETS = {
     "simulation P=20": mpc.PlannerConfig(cem=cem.CEMConfig.simulation(), particles=20),
@@ -179,7 +188,8 @@ def main():
   parser.add_argument("--batch-sizes", nargs="+", type=int,
                       help="robots of the exploration rows (default: CPU 1 64, else 1 64 1024 "
                            "4096)")
-  parser.add_argument("--presets", nargs="+", default=list(PRESET_FLAGS), choices=list(PRESET_FLAGS),
+  parser.add_argument("--presets", nargs="+", default=list(PRESET_FLAGS),
+                      choices=list(PRESET_FLAGS),
                       help="single-plan latency rows to time (default: all)")
   parser.add_argument("--plan-devices", type=plan_devices, default="auto",
                       help="devices each plan's particles are split over "

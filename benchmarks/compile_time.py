@@ -24,18 +24,18 @@ import time
 
 import mpvic_jax  # noqa: F401  (XLA flags first)
 
+# isort: split
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mpvic_jax.data import buffer as buffer_lib
-from mpvic_jax.jobs import explore
-from mpvic_jax.planning import cem, mpc
-from mpvic_jax.jobs.benchmarking import compile_timed, device_info, print_table, time_calls
-from mpvic_jax.sim.env import EnvConfig
-from mpvic_jax.jobs import heldout
-from mpvic_jax.planning import presets
 from mpvic_jax import platform
+from mpvic_jax.data import buffer as buffer_lib
+from mpvic_jax.jobs import explore, heldout
+from mpvic_jax.jobs.benchmarking import compile_timed, device_info, print_table, time_calls
+from mpvic_jax.planning import cem, mpc, presets
+from mpvic_jax.sim.env import EnvConfig
 
 UNROLL = {"auto": None, "true": True, "false": False}
 

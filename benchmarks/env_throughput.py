@@ -4,10 +4,11 @@ For each backend, env count N and ``--envs`` setting (``default``: the Panda und
 env step = 10 VIC updates x 5 physics steps of 2 ms; ``vic-5hz``: the same at the robot's 5 Hz,
 today's ``--env-dt 0.2`` prior; ``robot-fr3``: ``env_config.robot_prior('fr3')``, the FR3 under
 franky's law, one 5 Hz env step = 200 ticks of 1 ms) it times ``jit(env.rollout)`` over
-``--steps`` env steps with random stiffness and the random force/target excitation: compile time apart, a warm-up call, then the median of ``--repeats``
-calls with ``block_until_ready`` inside the timed region. In the same run it times the peer,
-``mujoco.rollout`` on all cores (open loop, constant control) on the same scene, and optionally
-plain ``vmap(mjx.step)`` without the VIC (the MJX floor).
+``--steps`` env steps with random stiffness and the random force/target excitation: compile time
+apart, a warm-up call, then the median of ``--repeats`` calls with ``block_until_ready`` inside the
+timed region. In the same run it times the peer, ``mujoco.rollout`` on all cores (open loop,
+constant control) on the same scene, and optionally plain ``vmap(mjx.step)`` without the VIC (the
+MJX floor).
 
 Prints a table, then one JSON line with every figure.
   python benchmarks/env_throughput.py --backend c --sizes 1 64 1024
@@ -26,6 +27,8 @@ import time
 
 import mpvic_jax  # noqa: F401  (XLA flags first)
 
+# isort: split
+
 import jax
 import jax.numpy as jnp
 import mujoco
@@ -33,11 +36,11 @@ import mujoco.rollout
 import numpy as np
 from mujoco import mjx
 
-from mpvic_jax.sim import robot
+from mpvic_jax import platform as platform_lib
 from mpvic_jax.jobs.benchmarking import time_calls
+from mpvic_jax.sim import robot
 from mpvic_jax.sim.env import EnvConfig, ImpedanceEnv
 from mpvic_jax.sim.env_config import robot_prior
-from mpvic_jax import platform as platform_lib
 
 ENVS = {"default": {}, "vic-5hz": {"env_dt": 0.2}, "robot-fr3": robot_prior("fr3")}
 
@@ -151,7 +154,8 @@ def main():
 
   device = jax.devices()[0]
   print(f"\nDevice: {device.device_kind} ({platform_lib.backend()}), {threads} CPU threads, "
-        f"jax {jax.__version__}, mujoco {mujoco.__version__}, XLA_FLAGS={os.environ.get('XLA_FLAGS')}")
+        f"jax {jax.__version__}, mujoco {mujoco.__version__}, "
+        f"XLA_FLAGS={os.environ.get('XLA_FLAGS')}")
   header = (f"{'what':62s} {'N':>6s} {'compile s':>10s} {'physics steps/s':>16s} "
             f"{'env steps/s':>12s}")
   print(header)

@@ -16,18 +16,19 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import pathlib
 import tempfile
 import time
-import pathlib
 
 import mpvic_jax  # noqa: F401  (XLA flags first)
 
+# isort: split
 
-from mpvic_jax import sharding
+
+from mpvic_jax import platform, sharding
 from mpvic_jax.jobs import explore
 from mpvic_jax.jobs.benchmarking import device_info, print_table
 from mpvic_jax.sim.env import EnvConfig
-from mpvic_jax import platform
 
 
 def main():

@@ -22,11 +22,18 @@ import json
 
 import mpvic_jax  # noqa: F401  (XLA flags first)
 
+# isort: split
+
 import jax
 import jax.numpy as jnp
 
-from mpvic_jax.jobs.benchmarking import (compile_timed, device_info, print_table, time_calls,
-                                    time_pipelined)
+from mpvic_jax.jobs.benchmarking import (
+  compile_timed,
+  device_info,
+  print_table,
+  time_calls,
+  time_pipelined,
+)
 
 
 def chain(k, loop=False):

@@ -13,8 +13,8 @@ the single-plan shapes (sim, real and sim-p1: 40 rows a member), as a chain of 1
 rollouts (one per CEM iteration), reported per model step, against XLA's bf16 step-by-step
 rollout (``mpc.MPVICPlanner.rollout_ts_inf``); with ``--sweep`` over block rows, warps and stages.
 ``--sweep`` also times a grid of kernel settings (block rows, chunk, warps, stages) per shape;
-the defaults of ``mpvic_jax.model.fused_mlp`` came from it. Each row's error is the largest |Δ mean| of
-its first pass against XLA's bf16 (normalised units). Needs a GPU for the kernel (elsewhere the
+the defaults of ``mpvic_jax.model.fused_mlp`` came from it. Each row's error is the largest |Δ mean|
+of its first pass against XLA's bf16 (normalised units). Needs a GPU for the kernel (elsewhere the
 interpreter would be timed, so the script refuses).
 
 Prints a table, then one JSON line.
@@ -31,14 +31,16 @@ import json
 
 import mpvic_jax  # noqa: F401  (XLA flags first)
 
+# isort: split
+
 import jax
 import jax.numpy as jnp
 
-from mpvic_jax.model import fused_mlp
-from mpvic_jax.planning import mpc
 from mpvic_jax.jobs.benchmarking import compile_timed, device_info, print_table, time_calls
+from mpvic_jax.model import fused_mlp
 from mpvic_jax.model.dataset import Normaliser
 from mpvic_jax.model.ensemble import EnsembleConfig, ProbabilisticEnsemble
+from mpvic_jax.planning import mpc
 
 SHAPES = {"sim": (5, 800, 15), "real": (5, 256, 15), "batched": (1, 204_800, 15)}
 ROLLOUT_SHAPES = {"sim": (5, 800), "real": (5, 256), "sim-p1": (5, 40)}  # (members, rows each)

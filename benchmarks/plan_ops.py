@@ -28,14 +28,16 @@ import re
 
 import mpvic_jax  # noqa: F401  (XLA flags first)
 
+# isort: split
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mpvic_jax.model import fused_mlp
-from mpvic_jax.planning import cem, mpc
 from mpvic_jax.jobs.benchmarking import device_info, print_table
+from mpvic_jax.model import fused_mlp
 from mpvic_jax.model.ensemble import EnsembleConfig, ProbabilisticEnsemble
+from mpvic_jax.planning import cem, mpc
 
 PRESETS = {"simulation P=20": cem.CEMConfig.simulation, "real-robot P=20": cem.CEMConfig.real_robot}
 

@@ -23,6 +23,8 @@ import time
 
 import mpvic_jax  # noqa: F401  (XLA flags first)
 
+# isort: split
+
 import jax
 import numpy as np
 
@@ -75,7 +77,8 @@ def main() -> None:
         out, stats = runtime.run_loop(arm, session, choose, lambda k: zeros, loop)
       ms = stats["plan_ms"]
       rows.append({"rate_hz": loop.rate, "steps": loop.steps, "period_ms": 1e3 * loop.period,
-                   "plan_median_ms": float(np.median(ms)), "plan_p99_ms": float(np.percentile(ms, 99)),
+                   "plan_median_ms": float(np.median(ms)),
+                   "plan_p99_ms": float(np.percentile(ms, 99)),
                    "misses": stats["misses"], "late_steps": stats["late_steps"],
                    "valid": int(out["valid"].sum()),
                    "sim_rate": (arm.time() - robot_start) / (time.perf_counter() - wall)})
@@ -86,7 +89,8 @@ def main() -> None:
                      ("valid", "valid", "d"), ("sim_rate", "robot s / wall s", ".2f")])
   print(f"compile {compile_s:.1f} s (apart)")
   print(json.dumps({"benchmark": "robot_loop", **device_info(), "compile_s": compile_s,
-                    "propagation": args.propagation, "particles": args.particles, "model": args.model, "rows": rows}))
+                    "propagation": args.propagation, "particles": args.particles,
+                    "model": args.model, "rows": rows}))
 
 
 if __name__ == "__main__":

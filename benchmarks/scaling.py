@@ -5,8 +5,9 @@ by every D) are sharded over D devices (``ExploreState.sharded``) and one jitted
 (``--chunk-steps`` env steps, each a batched exploration plan and an env step) is timed, median of
 ``--repeats`` calls after a warm-up call that compiles (compile time reported apart); so is the
 batched exploration planner alone (``MPVICPlanner.plan_batch``, one plan per robot). Scaling
-efficiency = rate(D) / (D x rate(1)), of the chunk's transitions/s. The model is a freshly initialised ensemble of the default
-size for the backend (planning cost does not depend on its weights).
+efficiency = rate(D) / (D x rate(1)), of the chunk's transitions/s. The model is a freshly
+initialised ensemble of the default size for the backend (planning cost does not depend on its
+weights).
 
 Prints a table, then one JSON line.
   python benchmarks/scaling.py --num-envs 4096 --devices 1 2 4 8          # a multi-GPU host
@@ -22,14 +23,15 @@ import json
 
 import mpvic_jax  # noqa: F401  (XLA flags first)
 
+# isort: split
+
 import jax
 
-from mpvic_jax import sharding
+from mpvic_jax import platform, sharding
 from mpvic_jax.jobs import explore
-from mpvic_jax.planning import mpc
 from mpvic_jax.jobs.benchmarking import compile_timed, device_info, print_table, time_calls
+from mpvic_jax.planning import mpc
 from mpvic_jax.sim.env import EnvConfig
-from mpvic_jax import platform
 
 
 def main():
@@ -83,7 +85,8 @@ def main():
   for row in rows:
     row["efficiency"] = row["transitions_per_s"] / (row["devices"] * single)
   info = device_info()
-  print(f"\nDevice: {info['device']} ({info['platform']}) x {len(jax.devices())}, jax {info['jax']}; "
+  print(f"\nDevice: {info['device']} ({info['platform']}) x {len(jax.devices())}, "
+        f"jax {info['jax']}; "
         f"model {config.num_members} x {config.hidden_sizes}, CEM {config.cem_preset}, planning "
         f"{explorer.planning_precision}")
   print_table(rows, [("devices", "devices", "d"), ("num_envs", "robots", "d"),

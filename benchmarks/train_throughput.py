@@ -29,13 +29,22 @@ import time
 
 import mpvic_jax  # noqa: F401  (XLA flags first)
 
+# isort: split
+
 import jax
 
 from mpvic_jax import sharding
-from mpvic_jax.model import analytic
 from mpvic_jax._checks import require_writable_dir
-from mpvic_jax.jobs.benchmarking import (compile_timed, device_info, device_profile, matmul_rate,
-                                    print_table, remeasure_floor, time_calls)
+from mpvic_jax.jobs.benchmarking import (
+  compile_timed,
+  device_info,
+  device_profile,
+  matmul_rate,
+  print_table,
+  remeasure_floor,
+  time_calls,
+)
+from mpvic_jax.model import analytic
 from mpvic_jax.model.dataset import Normaliser, dataset_from_transitions
 from mpvic_jax.model.ensemble import EnsembleConfig, ProbabilisticEnsemble
 
@@ -61,7 +70,8 @@ def epoch_inputs(ensemble, n):
 
 def too_few_rows(n, batch_size):
   """None, or why ``n`` transitions are too few for one minibatch of ``batch_size``:
-  ``epoch_inputs`` trains on what ``split_holdout`` leaves, n less ``EnsembleConfig.holdout_size(n)``."""
+  ``epoch_inputs`` trains on what ``split_holdout`` leaves, n less
+  ``EnsembleConfig.holdout_size(n)``."""
   rows = n - EnsembleConfig(batch_size=batch_size).holdout_size(n)
   if rows < batch_size:
     return f"{n} transitions leave {rows} training rows, fewer than batch_size={batch_size}"
@@ -81,7 +91,8 @@ def bench_epoch(config, n, repeats, rate, devices, profile_dir=None):
   # rate the one-device matmul already measures (with every thread).
   parallel = 1 if devices[0].platform == "cpu" else len(devices)
   floor_s = flops / (rate * parallel)
-  row = {"n": n, "devices": len(devices), "train_rows": len(train.inputs), "steps": steps, "compile_s": compile_s,
+  row = {"n": n, "devices": len(devices), "train_rows": len(train.inputs), "steps": steps,
+         "compile_s": compile_s,
          "epoch_s": timing["median_s"], "epoch_p90_s": timing["p90_s"],
          "samples_per_s": rows_per_epoch / timing["median_s"],
          "gflop_per_epoch": flops / 1e9, "floor_s": floor_s,

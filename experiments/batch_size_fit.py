@@ -19,16 +19,17 @@ import time
 
 import mpvic_jax  # noqa: F401  (XLA flags first)
 
+# isort: split
+
 import jax
 import numpy as np
 
 from mpvic_jax.data import buffer as buffer_lib
-from mpvic_jax.jobs import explore
+from mpvic_jax.jobs import explore, heldout
 from mpvic_jax.jobs.benchmarking import device_info, print_table
 from mpvic_jax.model.dataset import dataset_from_transitions
 from mpvic_jax.model.ensemble import EnsembleConfig, ProbabilisticEnsemble
 from mpvic_jax.sim.env import EnvConfig
-from mpvic_jax.jobs import heldout
 
 
 def parse_run(text: str) -> tuple[int, float]:
@@ -88,7 +89,8 @@ def main():
   columns = [("batch_size", "batch", "d"), ("learning_rate", "lr", "g"), ("epochs", "epochs", "d"),
              ("adam_steps", "Adam steps", ",d"), ("fit_s", "fit s (compile incl.)", ".0f")]
   for name in heldout.HELDOUT_SETS:
-    columns += [(f"{name}_mse_pos", f"{name} pos MSE", ".3e"), (f"{name}_nll", f"{name} NLL", ".2f")]
+    columns += [(f"{name}_mse_pos", f"{name} pos MSE", ".3e"),
+                (f"{name}_nll", f"{name} NLL", ".2f")]
   print_table(rows, columns)
   print(json.dumps({"experiment": "batch_size_fit", **info, "data": args.data,
                     "transitions": len(data.inputs), "rows": rows}))

@@ -1,5 +1,5 @@
-"""K at rest under the CEM's two samplers (``CEMConfig.bound_handling``): 'truncate' (``CEMConfig``'s
-and, since 2026-12-18, the task planner's default) vs 'cap' (PETS's).
+"""K at rest under the CEM's two samplers (``CEMConfig.bound_handling``): 'truncate'
+(``CEMConfig``'s and, since 2026-12-18, the task planner's default) vs 'cap' (PETS's).
 
 1. The ideal-impedance model (``model.analytic``) as model and plant at exact rest (no force, no
    deviation, so only the α_R term costs and the optimum is K_min = 0: what is left is the
@@ -26,6 +26,8 @@ import dataclasses
 import json
 
 import mpvic_jax  # noqa: F401  (XLA flags first)
+
+# isort: split
 
 import jax
 import jax.numpy as jnp

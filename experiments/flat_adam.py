@@ -30,6 +30,8 @@ import sys
 
 import mpvic_jax  # noqa: F401  (XLA flags first)
 
+# isort: split
+
 import jax
 import jax.numpy as jnp
 from jax.flatten_util import ravel_pytree

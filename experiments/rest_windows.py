@@ -21,6 +21,8 @@ import json
 
 import mpvic_jax  # noqa: F401  (XLA flags first)
 
+# isort: split
+
 import jax
 import jax.numpy as jnp
 import numpy as np

@@ -18,6 +18,8 @@ import time
 
 import mpvic_jax  # noqa: F401  (XLA flags first)
 
+# isort: split
+
 import numpy as np
 
 from mpvic_jax.franka import standin

@@ -21,16 +21,15 @@ import pathlib
 
 import mpvic_jax  # noqa: F401  (XLA flags first)
 
+# isort: split
+
 import jax
 import numpy as np
 
-from mpvic_jax import tasks
-from mpvic_jax.jobs import evaluate
-from mpvic_jax.planning import cem, mpc
+from mpvic_jax import platform, tasks
 from mpvic_jax.data import rundir
-from mpvic_jax.planning import presets
-from mpvic_jax.jobs import report
-from mpvic_jax import platform
+from mpvic_jax.jobs import evaluate, report
+from mpvic_jax.planning import cem, mpc, presets
 
 KEYS = ("return_mean", "stiffness_at_rest_mean", "stiffness_push_peak_mean",
         "stiffness_path_peak_mean", "stiffness_push_final_mean", "object_error_mean_m",

@@ -33,6 +33,8 @@ import pathlib
 
 import mpvic_jax  # noqa: F401  (XLA flags first)
 
+# isort: split
+
 import jax
 import numpy as np
 
@@ -40,11 +42,10 @@ from mpvic_jax.data import buffer as buffer_lib
 from mpvic_jax.data import rundir
 from mpvic_jax.franka import runtime, standin
 from mpvic_jax.franka.arm import ArmConfig, FrankaArm
-from mpvic_jax.jobs.benchmarking import device_info, print_table
 from mpvic_jax.jobs import finetune
+from mpvic_jax.jobs.benchmarking import device_info, print_table
 from mpvic_jax.jobs.heldout import score
 from mpvic_jax.model.dataset import dataset_from_transitions
-
 
 HOLD_STEPS = 5  # the task-like set holds each stiffness this many steps
 

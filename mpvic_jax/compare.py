@@ -16,10 +16,13 @@ import sys
 
 import mpvic_jax  # noqa: F401  (XLA flags before JAX starts)
 
+# isort: split
+
 from mpvic_jax import flags, tasks
 from mpvic_jax.compilation_cache import enable_compilation_cache
 from mpvic_jax.data.checkpoint import CheckpointError
 from mpvic_jax.jobs.compare import CompareConfig, compare
+
 
 def parse_args(argv):
   defaults = CompareConfig()
@@ -28,7 +31,8 @@ def parse_args(argv):
   p.add_argument("--tasks", nargs="+", default=list(defaults.tasks), choices=list(tasks.SPECS),
                  help="tasks every method runs on")
   flags.add_task_runs(p, defaults.evaluate, "MPVIC's and PETS's")
-  p.add_argument("--sac-steps", type=int, default=defaults.sac_steps, help="SAC env steps on task a")
+  p.add_argument("--sac-steps", type=int, default=defaults.sac_steps,
+                 help="SAC env steps on task a")
   p.add_argument("--sac-envs", type=int, default=defaults.sac_envs, help="SAC parallel envs")
   p.add_argument("--sac-updates-per-step", type=int, default=defaults.sac_updates_per_step,
                  help="SAC gradient updates per training step of all --sac-envs envs")

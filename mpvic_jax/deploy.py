@@ -25,6 +25,8 @@ import sys
 
 import mpvic_jax  # noqa: F401  (XLA flags before JAX starts)
 
+# isort: split
+
 from mpvic_jax import flags
 from mpvic_jax.compilation_cache import enable_compilation_cache
 from mpvic_jax.data import rundir

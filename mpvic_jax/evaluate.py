@@ -16,10 +16,13 @@ import sys
 
 import mpvic_jax  # noqa: F401  (XLA flags before JAX starts)
 
+# isort: split
+
 from mpvic_jax import flags, platform, sharding, tasks
 from mpvic_jax.compilation_cache import enable_compilation_cache
 from mpvic_jax.data.checkpoint import CheckpointError
 from mpvic_jax.jobs.evaluate import EvaluateConfig, evaluate
+
 
 def parse_args(argv):
   p = flags.parser("python -m mpvic_jax.evaluate", __doc__)

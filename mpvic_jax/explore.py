@@ -17,6 +17,8 @@ import sys
 
 import mpvic_jax  # noqa: F401  (XLA flags before JAX starts)
 
+# isort: split
+
 from mpvic_jax import flags, platform, sharding
 from mpvic_jax.compilation_cache import enable_compilation_cache
 from mpvic_jax.data import rundir
@@ -26,8 +28,10 @@ from mpvic_jax.model.ensemble import ProbabilisticEnsemble
 from mpvic_jax.model.layers import PRECISIONS
 from mpvic_jax.planning import mpc
 from mpvic_jax.planning.presets import CEM_PRESETS
-from mpvic_jax.sim import env_config as env_config_lib, robot
+from mpvic_jax.sim import env_config as env_config_lib
+from mpvic_jax.sim import robot
 from mpvic_jax.sim.env import EnvConfig
+
 
 def parse_args(argv):
   defaults = ExploreConfig.default_for(platform.backend())
@@ -136,9 +140,11 @@ def build_configs(args, exploration):
   config = ExploreConfig(num_envs=args.num_envs, initial_steps=args.initial_steps,
                          round_steps=args.round_steps, rounds=args.rounds, exploration=exploration,
                          num_members=args.members, hidden_sizes=tuple(args.hidden),
-                         max_epochs=args.max_epochs, batch_size=args.batch_size, cem_preset=args.cem_preset,
+                         max_epochs=args.max_epochs, batch_size=args.batch_size,
+                         cem_preset=args.cem_preset,
                          apply=args.apply, position_bound=args.position_bound,
-                         planning_precision=args.planning_precision, heldout_envs=args.heldout_envs, heldout_steps=args.heldout_steps,
+                         planning_precision=args.planning_precision,
+                         heldout_envs=args.heldout_envs, heldout_steps=args.heldout_steps,
                          chunk_steps=args.chunk_steps, seed=args.seed)
   tick = env_config_lib.TICK if args.controller == "franky" else None  # franky: 1 kHz
   env_config = EnvConfig(num_envs=args.num_envs, backend=args.backend,

@@ -2,6 +2,8 @@
 
 import mpvic_jax  # noqa: F401  (sets the XLA CPU flags before JAX starts)
 
+# isort: split
+
 import os
 
 import hypothesis

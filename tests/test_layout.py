@@ -105,7 +105,8 @@ def test_no_import_circle():
 def test_the_checks_catch_an_upward_import_and_a_circle(tmp_path):
   path = tmp_path / "m.py"
   path.write_text("import jax\nfrom mpvic_jax.jobs import explore\nif TYPE_CHECKING:\n"
-                  "  from mpvic_jax import tasks\n\ndef f():\n  from mpvic_jax.planning import cem\n")
+                  "  from mpvic_jax import tasks\n\ndef f():\n"
+                  "  from mpvic_jax.planning import cem\n")
   found = imports(path)
   assert found == {"mpvic_jax.jobs.explore", "mpvic_jax.planning.cem"}
   assert upward({"mpvic_jax.sim.env": found}) == [

@@ -29,6 +29,7 @@ from mpvic_jax.planning import cem
 from mpvic_jax.planning.presets import TASK_BOUND_HANDLING, check_cem_preset, tracking_planner
 from mpvic_jax.sim.env import Transition
 
+
 @dataclasses.dataclass(frozen=True)
 class PETSConfig:
   """PETS settings (validated on construction).

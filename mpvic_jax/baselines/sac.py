@@ -6,10 +6,10 @@ eq. (7) cost) and returns an inference function; ``tasks.run_policy`` then runs 
 identical trials ``tasks.run_mpvic`` runs (same reset keys).
 
 Checkpoints: ``train_sac(..., checkpoint_dir=D)`` has brax save the policy (and observation
-normaliser) in ``D/<step>`` at every evaluation (brax's own orbax checkpoints); ``load_sac_policy(D)``
-reads the latest back. brax's checkpoints hold no Q networks, optimiser states or replay buffer,
-so an interrupted SAC run cannot continue where it stopped: callers restart it (same seed, same
-result).
+normaliser) in ``D/<step>`` at every evaluation (brax's own orbax checkpoints);
+``load_sac_policy(D)`` reads the latest back. brax's checkpoints hold no Q networks, optimiser
+states or replay buffer, so an interrupted SAC run cannot continue where it stopped: callers restart
+it (same seed, same result).
 
 brax 0.14.2 (the newest) still calls ``jax.device_put_replicated``, which JAX removed;
 ``_install_jax_compat`` puts back an equivalent (replicate along a new leading device axis) before
@@ -29,6 +29,7 @@ import jax.numpy as jnp
 from mpvic_jax import tasks
 from mpvic_jax._checks import require_float, require_nonnegative_int, require_positive_int
 from mpvic_jax.data.checkpoint import CheckpointError
+
 
 def _install_jax_compat() -> None:
   try:
@@ -101,7 +102,8 @@ def train_sac(task_config: tasks.TaskConfig, config: SACConfig = SACConfig(),
       discounting=config.discounting, reward_scaling=config.reward_scaling,
       grad_updates_per_step=config.grad_updates_per_step, num_evals=config.num_evals,
       seed=config.seed, deterministic_eval=True, progress_fn=progress_fn,
-      checkpoint_logdir=None if checkpoint_dir is None else str(pathlib.Path(checkpoint_dir).absolute()))
+      checkpoint_logdir=(None if checkpoint_dir is None
+                         else str(pathlib.Path(checkpoint_dir).absolute())))
   inference = make_policy(params, deterministic=True)
   return (lambda obs, key: inference(obs, key)[0]), params, metrics
 

@@ -32,10 +32,21 @@ from typing import NamedTuple
 import numpy as np
 
 from mpvic_jax.franka.arm_config import (  # noqa: F401  (re-exported: the arm's settings)
-    PAYLOAD_LIMIT, ROBOT_STIFFNESS_LIMIT, STIFFNESS_FLOOR, ArmConfig, prior_home)
+  PAYLOAD_LIMIT,
+  ROBOT_STIFFNESS_LIMIT,
+  STIFFNESS_FLOOR,
+  ArmConfig,
+  prior_home,
+)
 from mpvic_jax.franka.stops import (  # noqa: F401  (re-exported: the causes of a stop)
-    ArmStop, ForceLimitError, RobotFaultError, StaleStateError, WorkspaceError)
+  ArmStop,
+  ForceLimitError,
+  RobotFaultError,
+  StaleStateError,
+  WorkspaceError,
+)
 from mpvic_jax.sim import robot
+
 
 class Reading(NamedTuple):
   """The arm as the model sees it: ``time`` s (the robot's clock), ``position`` (3,) m of the TCP

@@ -29,9 +29,8 @@ import threading
 import time
 from typing import Callable
 
-import numpy as np
-
 import jax
+import numpy as np
 
 from mpvic_jax._checks import require_float, require_positive_int
 from mpvic_jax.franka.arm import FrankaArm, ImpedanceSession, Reading

@@ -50,8 +50,7 @@ import time
 import numpy as np
 
 from mpvic_jax.franka import scenes, standin_state
-from mpvic_jax.franka.scenario import (  # noqa: F401  (re-exported: the stand-in's settings)
-    DEFAULT_GAP, GAPS, SCENARIOS, Gap, Scenario, gap_args)
+from mpvic_jax.franka.scenario import DEFAULT_GAP, GAPS, SCENARIOS, Gap, Scenario, gap_args  # noqa: F401  (re-exported: the stand-in's settings)
 
 READING = struct.Struct("<5d")  # robot time s, the force on the hand fx, fy, fz N, the measure
 FAULTS = ("reflex", "stall")
@@ -115,8 +114,8 @@ def serve(host: str, scenario: Scenario, report: tuple[str, int] | None = None,
           gap: Gap = Gap()) -> None:
   """Runs the stand-in robot at ``host`` until SIGTERM / SIGINT (see the module doc), with the
   reality ``gap``; ``ready(control_port)`` is called once clients can connect."""
-  import mujoco  # pylint: disable=import-outside-toplevel
   import franky_sim  # pylint: disable=import-outside-toplevel
+  import mujoco  # pylint: disable=import-outside-toplevel
   from franky_sim.mujoco_simulator import MujocoSimulator  # pylint: disable=import-outside-toplevel
 
   stop = []

@@ -13,8 +13,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mpvic_jax.model.layers import dot_settings
 from mpvic_jax import platform as platform_lib
+from mpvic_jax.model.layers import dot_settings
 
 
 def compile_timed(fn: Callable, *args) -> tuple[Callable, float]:

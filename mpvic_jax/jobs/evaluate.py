@@ -36,8 +36,12 @@ from mpvic_jax._checks import require_float, require_nonnegative_int, require_po
 from mpvic_jax.data import rundir
 from mpvic_jax.jobs import plots, report
 from mpvic_jax.planning import cem, mpc
-from mpvic_jax.planning.presets import (TASK_BOUND_HANDLING, TASK_PROPAGATION, check_cem_preset,
-                                        tracking_planner)
+from mpvic_jax.planning.presets import (
+  TASK_BOUND_HANDLING,
+  TASK_PROPAGATION,
+  check_cem_preset,
+  tracking_planner,
+)
 from mpvic_jax.sim import render
 
 CHUNK_STEPS = 10  # env steps per jitted call (progress granularity)

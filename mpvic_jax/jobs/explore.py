@@ -23,11 +23,12 @@ NLL per set, epochs, skipped steps, diverged envs, non-finite costs, wall time p
 ``checkpoints/`` (orbax, after every round: model, buffer, env and planner state, keys, metrics),
 ``model/`` (orbax, the final ``EnsembleState`` alone: ``load_model(run_dir)`` reads it back, as
 ``python -m mpvic_jax.evaluate --model RUN_DIR`` does), ``heldout.npz``, ``transitions.npz``,
-``learning_curve.png``, ``visited.png``, ``summary.json`` and ``robot0.mp4``. ``--exploration both`` runs curiosity and random on the same budget and seed
-into ``OUT/curiosity`` and ``OUT/random`` and plots both curves in ``OUT/comparison.png``.
-``--resume`` continues a killed run from its last complete round. ``--devices N|all`` shards the
-robots over JAX devices (``sharding``), ``--data-parallel-fit`` splits each training minibatch
-over them too, and ``--distributed`` makes this one process of a multi-host run.
+``learning_curve.png``, ``visited.png``, ``summary.json`` and ``robot0.mp4``. ``--exploration both``
+runs curiosity and random on the same budget and seed into ``OUT/curiosity`` and ``OUT/random`` and
+plots both curves in ``OUT/comparison.png``. ``--resume`` continues a killed run from its last
+complete round. ``--devices N|all`` shards the robots over JAX devices (``sharding``),
+``--data-parallel-fit`` splits each training minibatch over them too, and ``--distributed`` makes
+this one process of a multi-host run.
 """
 
 from __future__ import annotations
@@ -128,7 +129,8 @@ class ExploreConfig:
       try:
         fused_mlp.check_hidden_sizes(tuple(self.hidden_sizes))
       except ValueError as err:
-        raise ValueError(f"{err} (planning_precision='bf16-fused'; 'bf16' plans any width)") from None
+        raise ValueError(f"{err} (planning_precision='bf16-fused'; 'bf16' plans any "
+                         f"width)") from None
     if self.position_bound is not None:
       require_float("position_bound", self.position_bound, 0.0, low_open=True)
     for name in ("initial_steps", "round_steps"):

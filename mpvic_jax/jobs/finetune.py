@@ -6,16 +6,17 @@ first goes home (``FrankaArm.go_home``: a robot prior's home joints, ``arm.prior
 of ``round_steps`` robot steps at ``rate`` Hz (``franka.runtime.run_loop``: random stiffness, or
 curiosity, a CEM plan per step that maximises the ensemble's disagreement, real-robot preset)
 each end with a fit of the ensemble on every robot transition so far (warm start, early
-stopping on robot transitions held out, the prior's epoch budget). The force comes from the robot (a person pushes, as in the paper) or, on
-the stand-in, from its excitation scenario.
+stopping on robot transitions held out, the prior's epoch budget). The force comes from the robot (a
+person pushes, as in the paper) or, on the stand-in, from its excitation scenario.
 
 Run directory (``rundir``): ``config.json`` (the prior's ``explore`` / ``env`` settings, so
 ``load_model`` and ``python -m mpvic_jax.evaluate`` read the result like any run, and this job's
 ``finetune`` settings), ``checkpoints/`` (model, buffer and key after every round, and after a
-stop mid-round; numbered by the robot steps done), ``model/``
-(the final model), ``metrics.csv`` (per round: transitions, holdout MSE, epochs, deadline misses,
-plan latency median / p99), ``transitions.npz``, ``plan_ms.npy`` (every plan's latency) with its histogram
-``latency.png``, and ``summary.json``. A resume continues after the last complete round with the same settings.
+stop mid-round), ``model/`` (the final model), ``metrics.csv`` (per round: transitions, holdout
+MSE, epochs, deadline misses, plan latency median / p99), ``transitions.npz``, ``plan_ms.npy``
+(every plan's latency) with its histogram ``latency.png``, and ``summary.json``. A resume
+continues after the last checkpoint (a round, or the steps of one before a stop) with the same
+settings.
 """
 
 from __future__ import annotations

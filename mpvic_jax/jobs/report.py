@@ -80,9 +80,9 @@ def variant_checks(variants: dict[str, dict]) -> dict:
 
 def _push_summary(out: dict[str, np.ndarray], task_config: tasks.TaskConfig,
                   stiffness: np.ndarray) -> dict:
-  """Tasks that move an object (c, e): the success measure at the end, and K along the push axes while the target
-  moves (the first half of the path, where static friction must be overcome) vs after it
-  arrived (the last second)."""
+  """Tasks that move an object (c, e): the success measure at the end, and K along the push axes
+  while the target moves (the first half of the path, where static friction must be overcome) vs
+  after it arrived (the last second)."""
   dt, c = task_config.env.env_dt, task_config
   t = np.arange(stiffness.shape[0]) * dt  # row i applies its K from t = i dt
   push = stiffness[..., list(c.spec.push_axes)]  # (steps, trials, axes)

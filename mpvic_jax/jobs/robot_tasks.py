@@ -37,6 +37,7 @@ from mpvic_jax.planning import cem, mpc
 from mpvic_jax.planning.presets import check_cem_preset, tracking_planner
 from mpvic_jax.sim import render
 
+
 class RobotTask(NamedTuple):
   """A task's robot side: the stand-in's scene (``scenes.SCENES``), whether the stand-in applies
   the task's sinusoidal force (``tasks.TaskConfig.force_*``), and the record name of the scene's

@@ -1,4 +1,5 @@
-"""The ideal impedance behaviour in closed form: a known model to test learning and planning against.
+"""The ideal impedance behaviour in closed form: a known model to test learning and planning
+against.
 
 Per axis, the VIC of eq. (3) with M = 1 kg and D = 2 sqrt(K) makes the TCP a critically damped
 mass-spring-damper about the target: ``xdd = -K (x - x_r) - 2 sqrt(K) xd + force``. Over a step dt
@@ -53,7 +54,8 @@ def random_inputs(key, n: int, stiffness_range=(0.0, 3000.0), scale: float = 1.0
   Returns (obs (n, 6), stiffness (n, 3), force (n, 3), target (n, 3)), float32."""
   keys = jax.random.split(key, 4)
   u = lambda k, shape, bound: jax.random.uniform(k, shape, minval=-bound, maxval=bound) * scale
-  obs = jnp.concatenate([u(keys[0], (n, 3), 0.1), u(jax.random.fold_in(keys[0], 1), (n, 3), 0.3)], 1)
+  obs = jnp.concatenate([u(keys[0], (n, 3), 0.1), u(jax.random.fold_in(keys[0], 1), (n, 3), 0.3)],
+                        1)
   stiffness = jax.random.uniform(keys[1], (n, 3), minval=stiffness_range[0],
                                  maxval=stiffness_range[1])
   return obs, stiffness, u(keys[2], (n, 3), 20.0), u(keys[3], (n, 3), 0.1)

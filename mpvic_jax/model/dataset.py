@@ -13,6 +13,7 @@ import flax.struct
 import jax
 import jax.numpy as jnp
 
+
 class Dataset(NamedTuple):
   """Model-learning data. inputs: (n, input_dim); targets: (n, output_dim) state changes Δs."""
   inputs: jax.Array
@@ -43,7 +44,8 @@ class Normaliser:
 
   @classmethod
   def identity(cls, input_dim: int, output_dim: int) -> "Normaliser":
-    return cls(jnp.zeros(input_dim), jnp.ones(input_dim), jnp.zeros(output_dim), jnp.ones(output_dim))
+    return cls(jnp.zeros(input_dim), jnp.ones(input_dim), jnp.zeros(output_dim),
+               jnp.ones(output_dim))
 
   @classmethod
   def from_data(cls, data: Dataset, n: jax.Array | int | None = None) -> "Normaliser":

@@ -204,7 +204,8 @@ def _forward_vmap(axis_size, in_batched, params, x):
 @functools.partial(jax.jit, static_argnames=("block_rows", "chunk", "num_warps", "num_stages",
                                              "interpret"))
 def apply(params, x: jax.Array, block_rows: int = SMALL_BLOCK_ROWS, chunk: int = CHUNK,
-          num_warps: int = NUM_WARPS, num_stages: int = NUM_STAGES, interpret: bool = False) -> jax.Array:
+          num_warps: int = NUM_WARPS, num_stages: int = NUM_STAGES,
+          interpret: bool = False) -> jax.Array:
   """The raw last-layer output of ``EnsembleMLP`` (before the log-variance bounds).
 
   Args:

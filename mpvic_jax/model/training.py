@@ -149,8 +149,8 @@ class Trainer:
     """Random (train, holdout) split of the first ``n`` rows of ``data`` (default: all) with
     ``n_hold`` (default ``config.holdout_size(n)``) held out; both may be traced. Without ``n``:
     train has n - n_hold rows, holdout n_hold. With ``n``: train keeps ``data``'s row count
-    (its first n - n_hold rows are the split) and holdout has ``config.holdout_size(rows)`` (its first
-    n_hold). Padding rows past n never change the split of the first n."""
+    (its first n - n_hold rows are the split) and holdout has ``config.holdout_size(rows)`` (its
+    first n_hold). Padding rows past n never change the split of the first n."""
     rows = data.inputs.shape[0]
     take = lambda idx: Dataset(data.inputs[idx], data.targets[idx])
     if n is None:

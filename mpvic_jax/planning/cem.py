@@ -128,7 +128,8 @@ class CEMConfig:
       raise ValueError(f"alpha={self.alpha!r} must be a number in [0, 1)")
     lower, upper = tuple(self.lower), tuple(self.upper)
     if not lower or len(lower) != len(upper):
-      raise ValueError(f"lower={self.lower} and upper={self.upper} must be non-empty and of one length")
+      raise ValueError(f"lower={self.lower} and upper={self.upper} must be non-empty and of one "
+                       f"length")
     for i, (lo, hi) in enumerate(zip(lower, upper)):
       if not (math.isfinite(lo) and math.isfinite(hi)):
         raise ValueError(f"bounds of axis {i} must be finite, got lower={lo}, upper={hi}")

@@ -27,8 +27,8 @@ on z only::
     return params["q"] * (step.target[..., 2] - step.next_obs[..., 2]) ** 2
 
 A model is any object with ``num_members`` and ``predict(model_params, x, per_member)`` returning
-per-member (mean, var) of Δs like ``ProbabilisticEnsemble.predict`` (``analytic.IdealImpedanceModel``
-is one with a known closed form).
+per-member (mean, var) of Δs like ``ProbabilisticEnsemble.predict``
+(``analytic.IdealImpedanceModel`` is one with a known closed form).
 """
 
 from __future__ import annotations
@@ -41,10 +41,10 @@ import jax
 import jax.numpy as jnp
 
 from mpvic_jax import sharding
-from mpvic_jax.planning import cem
 from mpvic_jax._checks import require_float, require_positive_int
 from mpvic_jax.model.dataset import model_inputs
 from mpvic_jax.model.ensemble import epistemic_variance
+from mpvic_jax.planning import cem
 
 PROPAGATIONS = ("ts_inf", "mean")
 APPLY_MODES = ("mean", "best")

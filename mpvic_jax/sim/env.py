@@ -22,14 +22,19 @@ import flax.struct
 import jax
 import jax.numpy as jnp
 
-from mpvic_jax.sim import franky_law
-from mpvic_jax.sim import physics as physics_lib
-from mpvic_jax.sim import robot
 from mpvic_jax import platform as platform_lib
 from mpvic_jax._checks import require_positive_int
+from mpvic_jax.sim import franky_law, robot
+from mpvic_jax.sim import physics as physics_lib
 from mpvic_jax.sim.controller import ArmState, VICParams, external_force_estimate, vic_torque
-from mpvic_jax.sim.env_config import (CONTROLLERS, JOINT_LIMIT_MARGIN, PUSH_POINTS,  # noqa: F401
-                                      VELOCITY_LIMIT_FACTOR, EnvConfig)
+from mpvic_jax.sim.env_config import (  # noqa: F401
+  CONTROLLERS,
+  JOINT_LIMIT_MARGIN,
+  PUSH_POINTS,
+  VELOCITY_LIMIT_FACTOR,
+  EnvConfig,
+)
+
 
 @flax.struct.dataclass
 class EnvState:

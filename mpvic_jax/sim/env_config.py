@@ -6,9 +6,8 @@ import dataclasses
 
 from mpvic_jax import platform as platform_lib
 from mpvic_jax._checks import require_float, require_positive_int
-from mpvic_jax.sim import franky_law
+from mpvic_jax.sim import franky_law, robot
 from mpvic_jax.sim import physics as physics_lib
-from mpvic_jax.sim import robot
 
 # A state counts as diverged beyond these margins (joint limits are soft constraints in MuJoCo).
 JOINT_LIMIT_MARGIN = 0.1  # rad

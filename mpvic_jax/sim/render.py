@@ -20,7 +20,8 @@ from mpvic_jax.sim.env import EnvState, ImpedanceEnv
 
 
 def record_qpos(env: ImpedanceEnv, state: EnvState, stiffness: np.ndarray) -> np.ndarray:
-  """Rolls one (unbatched) robot with stiffness (T, 3); returns qpos (T + 1, nq), the start first."""
+  """Rolls one (unbatched) robot with stiffness (T, 3); returns qpos (T + 1, nq), the start
+  first."""
   stiffness = np.asarray(stiffness, np.float32)
   if stiffness.ndim != 2 or stiffness.shape[1] != 3 or len(stiffness) < 1:
     raise ValueError(f"stiffness shape {stiffness.shape} must be (T >= 1, 3)")

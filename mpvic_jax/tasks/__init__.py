@@ -1,4 +1,5 @@
-"""The evaluation tasks as brax ``Env``s: one task = a scene, a schedule of forces/targets and a cost.
+"""The evaluation tasks as brax ``Env``s: one task = a scene, a schedule of forces/targets and a
+cost.
 
 Each task is a ``brax.envs.base.Env`` (``reset(rng) -> State``, ``step(State, action) -> State``
 with ``State(pipeline_state, obs, reward, done, metrics, info)``), so brax's SAC trains on it
@@ -37,8 +38,8 @@ Tasks (``TASKS``; each a ``TaskEnv`` subclass in ``library``, ``register`` adds 
      moves 10 cm in x and y along a minimum-jerk path of ``target_ramp_s`` (1 s); K_z is held at
      1000 N/m. Success: the cube's final distance to its own target (its start + 10 cm in x, y).
      The cost's compliance weight fades with the work held against the sensed force
-     (``TaskSpec.work_scale``, ``mpc.TrackingCostParams.work_scale``): stiff while pushing, compliant at
-     rest and at the target.
+     (``TaskSpec.work_scale``, ``mpc.TrackingCostParams.work_scale``): stiff while pushing,
+     compliant at rest and at the target.
      A step target (``target_ramp_s = 0``) is possible, but the M = 1 kg impedance then flings
      the cube 0.3–4 m (measured at K = 500–3000 N/m): no stiffness both overcomes a 3 kg cube's
      friction and stops a 0.5 kg one within 1 cm.
@@ -54,11 +55,26 @@ In c, d and e the observed force is the wrist force estimated from the arm's con
 
 from mpvic_jax.tasks.config import OBSERVATION_SIZE, SPECS, TASKS, TaskConfig, TaskSpec
 from mpvic_jax.tasks.env import CLASSES, TaskEnv, register
-from mpvic_jax.tasks.library import (ComplianceTask, CupTask, DrawerTask, DropTask, PushTask,
-                                     TrayTask)
-from mpvic_jax.tasks.rollout import (MPVICCarry, mpvic_start, mpvic_steps, rollout, run_mpvic,
-                                     run_policy, run_stiffness, step_record, transitions,
-                                     with_cost_params)
+from mpvic_jax.tasks.library import (
+                                     ComplianceTask,
+                                     CupTask,
+                                     DrawerTask,
+                                     DropTask,
+                                     PushTask,
+                                     TrayTask,
+)
+from mpvic_jax.tasks.rollout import (
+                                     MPVICCarry,
+                                     mpvic_start,
+                                     mpvic_steps,
+                                     rollout,
+                                     run_mpvic,
+                                     run_policy,
+                                     run_stiffness,
+                                     step_record,
+                                     transitions,
+                                     with_cost_params,
+)
 
 __all__ = ["CLASSES", "OBSERVATION_SIZE", "SPECS", "TASKS", "ComplianceTask", "CupTask",
            "DrawerTask", "DropTask", "MPVICCarry", "PushTask", "TaskConfig", "TaskEnv", "TaskSpec",

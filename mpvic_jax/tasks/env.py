@@ -13,12 +13,13 @@ from typing import ClassVar
 
 import jax
 import jax.numpy as jnp
+from brax.envs.base import Env, State  # pylint: disable=wrong-import-order
+
+from mpvic_jax.planning import mpc
 
 # The simulation before brax: sim.physics imports MJX without its missing-Warp messages.
 from mpvic_jax.sim.env import EnvState, ImpedanceEnv
-from mpvic_jax.planning import mpc
 from mpvic_jax.tasks.config import OBSERVATION_SIZE, SPECS, TaskConfig, TaskSpec
-from brax.envs.base import Env, State  # pylint: disable=wrong-import-order
 
 # task name -> its TaskEnv subclass (``register``)
 CLASSES: dict[str, type] = {}
@@ -109,7 +110,7 @@ class TaskEnv(Env):
     """One 10 Hz step with stiffness ``action_to_stiffness(action)``."""
     return self.step_stiffness(state, self.action_to_stiffness(action))
 
-  # --- the same step in physical units --------------------------------------------------------------
+  # --- the same step in physical units ------------------------------------------------------
   def step_stiffness(self, state: State, stiffness: jax.Array) -> State:
     """One 10 Hz step with stiffness (3,) N/m (clipped to the bounds; the task's fixed axes
     held at their value)."""
@@ -158,7 +159,7 @@ class TaskEnv(Env):
     """Inverse of ``action_to_stiffness`` on the bounds."""
     return 2.0 * (stiffness - self._k_lo) / (self._k_hi - self._k_lo) - 1.0
 
-  # --- helpers --------------------------------------------------------------------------------------
+  # --- helpers -------------------------------------------------------------------------------
   def _obs(self, robot_state: EnvState, contact: jax.Array | None = None) -> jax.Array:
     """[s, f, s_r]: f is the applied force of the next step plus, where the task senses
     contacts, ``contact`` (3,) N (the last step's mean estimate; zero without sensing) or, if

@@ -11,12 +11,11 @@ import sys
 
 import numpy as np
 import pytest
+from conftest import TINY_EXPLORE
 
 from mpvic_jax import explore as explore_cli
 from mpvic_jax import sharding
 from mpvic_jax.jobs import evaluate
-
-from conftest import TINY_EXPLORE
 
 
 def forced_devices_env(device_count):
@@ -130,7 +129,8 @@ for name, batch_devices in (("replicated", None), ("data_parallel", devices)):
   fitted, _ = ensemble.fit(state, data, jax.random.PRNGKey(1))
   bootstrap = sharding.replicate(ensemble.bootstrap_indices(jax.random.PRNGKey(2), 200), devices)
   hlo = jax.jit(ensemble.train_epoch).lower(
-      state, sharding.replicate(data, devices), bootstrap, jax.random.PRNGKey(3)).compile().as_text()
+      state, sharding.replicate(data, devices), bootstrap,
+      jax.random.PRNGKey(3)).compile().as_text()
   out[name] = {"params": [np.asarray(a).tolist() for a in jax.tree.leaves(fitted.params)],
                "all_reduce": "all-reduce" in hlo}
 print(json.dumps(out))

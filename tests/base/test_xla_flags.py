@@ -7,8 +7,7 @@ import textwrap
 
 import pytest
 
-from mpvic_jax import _xla_flags
-from mpvic_jax import platform
+from mpvic_jax import _xla_flags, platform
 
 # An ensemble's forward pass and the mean over its members, as the 'mean' planner computes it:
 # the shape YNNPACK fused into one slow subgraph (docs/speed.md, "YNNPACK fusions off").

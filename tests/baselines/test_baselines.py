@@ -8,12 +8,12 @@ import numpy as np
 import pytest
 
 from mpvic_jax import baselines, tasks
-from mpvic_jax.model import analytic
-from mpvic_jax.planning import cem, mpc
 from mpvic_jax.data.checkpoint import CheckpointError
-from mpvic_jax.model.ensemble import EnsembleConfig
-from mpvic_jax.sim.env import EnvConfig
 from mpvic_jax.jobs import report
+from mpvic_jax.model import analytic
+from mpvic_jax.model.ensemble import EnsembleConfig
+from mpvic_jax.planning import cem, mpc
+from mpvic_jax.sim.env import EnvConfig
 
 TASK = tasks.TaskConfig(duration=1.0, rest_s=0.3, env=EnvConfig(backend="c"))
 TINY = baselines.SACConfig(num_timesteps=400, num_envs=4, batch_size=32, min_replay_size=64,

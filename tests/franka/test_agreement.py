@@ -35,7 +35,8 @@ def record():
 
 def test_the_tracker_state_is_rebuilt_from_the_schedule(record):
   """The rebuilt filter starts at the session's settled gains and moves toward each setting."""
-  tracker = agreement.tracker_states(record, ImpedanceEnv(agreement.robot_config(0.2)).franky_params)
+  params = ImpedanceEnv(agreement.robot_config(0.2)).franky_params
+  tracker = agreement.tracker_states(record, params)
   np.testing.assert_allclose(tracker["stiffness"][0, :3], record["start_stiffness"], rtol=1e-6)
   k = tracker["stiffness"][:, :3]
   goals = np.concatenate([record["start_stiffness"][None], record["stiffness"]])

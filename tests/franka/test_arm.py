@@ -12,8 +12,7 @@ pytest.importorskip("franky")
 pytest.importorskip("franky_sim")
 
 from mpvic_jax.franka import runtime, standin  # noqa: E402
-from mpvic_jax.franka.arm import (ArmConfig, FrankaArm, ForceLimitError, WorkspaceError,  # noqa: E402
-                                  prior_home)
+from mpvic_jax.franka.arm import ArmConfig, ForceLimitError, FrankaArm, WorkspaceError, prior_home  # noqa: E402
 from mpvic_jax.sim import robot as sim_robot  # noqa: E402
 from mpvic_jax.sim.env import EnvConfig  # noqa: E402
 

@@ -13,8 +13,12 @@ pytest.importorskip("franky_sim")
 
 from mpvic_jax.franka import runtime, standin  # noqa: E402
 from mpvic_jax.franka.arm import ArmConfig, FrankaArm  # noqa: E402
-from mpvic_jax.franka.stops import (PlannerStallError, RobotFaultError, StaleStateError,  # noqa: E402
-                                    WatchdogError)
+from mpvic_jax.franka.stops import (  # noqa: E402
+  PlannerStallError,
+  RobotFaultError,
+  StaleStateError,
+  WatchdogError,
+)
 
 HOST = "127.0.0.66"
 PUSH = (4.0, 0.0, -6.0)  # N on the hand

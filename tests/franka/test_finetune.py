@@ -18,6 +18,7 @@ pytest.importorskip("franky")
 pytest.importorskip("franky_sim")
 
 from flag_args import replaced  # noqa: E402
+
 from mpvic_jax import deploy  # noqa: E402
 from mpvic_jax.data import rundir  # noqa: E402
 from mpvic_jax.franka import runtime, standin  # noqa: E402
@@ -50,7 +51,8 @@ def test_rounds_of_robot_steps_and_fits(finetuned, tiny_run):
   assert int(model.steps) > int(prior.steps)  # trained on from the prior's weights
   assert int(model.epochs) > int(prior.epochs)
   for field in ("input_mean", "input_std", "target_mean", "target_std"):  # the prior's scale kept
-    np.testing.assert_array_equal(getattr(model.normaliser, field), getattr(prior.normaliser, field))
+    np.testing.assert_array_equal(getattr(model.normaliser, field),
+                                  getattr(prior.normaliser, field))
 
 
 def test_the_warm_start_is_the_priors_model_with_a_fresh_optimiser(tiny_run):

@@ -13,6 +13,7 @@ pytest.importorskip("franky")
 pytest.importorskip("franky_sim")
 
 from flag_args import replaced  # noqa: E402
+
 from mpvic_jax import deploy  # noqa: E402
 from mpvic_jax.franka import scenes  # noqa: E402
 

@@ -9,8 +9,8 @@ import shutil
 import numpy as np
 import pytest
 
-from mpvic_jax.jobs import compare
 from mpvic_jax import compare as compare_cli
+from mpvic_jax.jobs import compare
 
 TASKS = ("a", "c")
 TINY = ["--trials", "2", "--duration", "2.0", "--sac-steps", "400", "--sac-envs", "4",

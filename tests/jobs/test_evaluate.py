@@ -8,8 +8,8 @@ import shutil
 import numpy as np
 import pytest
 
-from mpvic_jax.jobs import evaluate
 from mpvic_jax import evaluate as evaluate_cli
+from mpvic_jax.jobs import evaluate
 
 FAST = ["--trials", "2", "--duration", "2", "--cem-preset", "real_robot"]
 

@@ -5,21 +5,17 @@ import dataclasses
 import json
 import shutil
 
+import jax
 import numpy as np
 import pytest
+from conftest import TINY_EXPLORE as TINY
 
-import jax
-
-from mpvic_jax.jobs import explore
-from mpvic_jax.model.ensemble import ProbabilisticEnsemble
 from mpvic_jax import explore as explore_cli
 from mpvic_jax.data import rundir
-from mpvic_jax.jobs import heldout
-from mpvic_jax.jobs import plots
+from mpvic_jax.jobs import explore, heldout, plots
+from mpvic_jax.model.ensemble import ProbabilisticEnsemble
 from mpvic_jax.sim.env import EnvConfig
 from mpvic_jax.sim.env_config import robot_prior
-
-from conftest import TINY_EXPLORE as TINY
 
 
 def read_rows(out):
@@ -33,8 +29,8 @@ def reference(tiny_run):
 
 
 def test_run_directory_is_complete(reference):
-  for name in ("tensorboard", "config.json", "metrics.csv", "summary.json", "heldout.npz", "transitions.npz",
-               "learning_curve.png", "visited.png", "robot0.mp4"):
+  for name in ("tensorboard", "config.json", "metrics.csv", "summary.json", "heldout.npz",
+               "transitions.npz", "learning_curve.png", "visited.png", "robot0.mp4"):
     assert (reference / name).stat().st_size > 0, name
   rows = read_rows(reference)
   assert [r["stage"] for r in rows] == ["0", "1", "2"]  # random trials, round 1, final fit
@@ -71,6 +67,7 @@ def test_final_model_reloads_and_reproduces_the_runs_heldout_scores(reference):
 def read_scalars(folder):
   """{tag: {step: value}} from the TFRecord event files in ``folder`` (parsed by hand)."""
   import struct
+
   from tensorboardX.proto import event_pb2
   scalars = {}
   for path in sorted(folder.iterdir()):
@@ -162,8 +159,8 @@ def test_planning_precision_applies_to_the_planner_only(reference, tmp_path, cap
   with pytest.raises(ValueError, match=r"hidden_sizes=\(100, 100\).*'bf16' plans any width"):
     explore.ExploreConfig(planning_precision="bf16-fused", hidden_sizes=(100, 100))
   assert explore.ExploreConfig.default_for("cpu").planning_precision == "highest"
-  config, env_config = explore_cli.build_configs(explore_cli.parse_args(TINY + ["--planning-precision",
-                                                                   "bf16"]), "curiosity")
+  config, env_config = explore_cli.build_configs(
+      explore_cli.parse_args(TINY + ["--planning-precision", "bf16"]), "curiosity")
   explorer = explore.Explorer(config, env_config)
   assert explorer.planner.model.config.matmul_precision == "bf16"
   assert explorer.ensemble.config.matmul_precision == "highest"
@@ -171,7 +168,8 @@ def test_planning_precision_applies_to_the_planner_only(reference, tmp_path, cap
                                                               matmul_precision="bf16")
   fused = dataclasses.replace(config, planning_precision="bf16-fused")
   explorer = explore.Explorer(fused, env_config)  # sharded: test_sharding
-  assert explorer.planning_precision == explorer.planner.model.config.matmul_precision == "bf16-fused"
+  precision = explorer.planner.model.config.matmul_precision
+  assert explorer.planning_precision == precision == "bf16-fused"
   old = tmp_path / "old"
   shutil.copytree(reference, old)
   meta = json.loads((old / "config.json").read_text())
@@ -181,7 +179,8 @@ def test_planning_precision_applies_to_the_planner_only(reference, tmp_path, cap
   (old / "config.json").write_text(json.dumps(meta))
   assert explore_cli.main(TINY + ["--out", str(old), "--resume"]) == 0
   capsys.readouterr()
-  assert explore_cli.main(TINY + ["--planning-precision", "bf16", "--out", str(old), "--resume"]) == 2
+  assert explore_cli.main(TINY + ["--planning-precision", "bf16", "--out", str(old),
+                                  "--resume"]) == 2
   err = capsys.readouterr().err
   assert "['explore.planning_precision']" in err and "pass the run's values" in err
 

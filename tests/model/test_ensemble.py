@@ -13,10 +13,15 @@ import numpy as np
 import pytest
 
 from mpvic_jax.model import analytic, fused_mlp, layers
-from mpvic_jax.planning import mpc
 from mpvic_jax.model.analytic import ideal_impedance_step
 from mpvic_jax.model.dataset import Dataset, dataset_from_transitions, model_inputs
-from mpvic_jax.model.ensemble import (EnsembleConfig, ProbabilisticEnsemble, epistemic_variance, total_variance)
+from mpvic_jax.model.ensemble import (
+  EnsembleConfig,
+  ProbabilisticEnsemble,
+  epistemic_variance,
+  total_variance,
+)
+from mpvic_jax.planning import mpc
 
 NOISE_STD = np.array([1e-2] * 3 + [1e-1] * 3, np.float32)  # m, m/s
 
@@ -105,7 +110,8 @@ def test_for_inference_predicts_the_same_from_fewer_buffers(fitted):
     np.testing.assert_array_equal(a, b)
   # what goes: exactly the optimiser's leaves (Adam: a count and two moments per parameter)
   dropped = len(jax.tree.leaves(state)) - len(jax.tree.leaves(light))
-  assert dropped == len(jax.tree.leaves(state.opt_state)) == 1 + 2 * len(jax.tree.leaves(state.params))
+  params = len(jax.tree.leaves(state.params))
+  assert dropped == len(jax.tree.leaves(state.opt_state)) == 1 + 2 * params
 
 
 def test_bf16_prediction_matches_float32_within_bfloat16_rounding(fitted):
@@ -372,7 +378,8 @@ def test_nonfinite_minibatches_are_skipped_and_counted(tiny):
   steps = 1000 // 64
   all_bad = Dataset(data.inputs, jnp.full_like(data.targets, jnp.nan))
   new, metrics = ensemble.train_epoch(state, all_bad, bootstrap, jax.random.PRNGKey(2))
-  assert int(metrics["skipped"]) == steps and int(new.skipped_steps) == steps and int(new.steps) == 0
+  assert int(metrics["skipped"]) == steps and int(new.skipped_steps) == steps
+  assert int(new.steps) == 0
   for a, b in zip(jax.tree.leaves(new.params), jax.tree.leaves(state.params)):
     np.testing.assert_array_equal(a, b)
   one_bad = Dataset(data.inputs.at[17, 3].set(jnp.inf), data.targets)

@@ -72,7 +72,8 @@ def test_refined_mean_stays_within_bounds(lower, upper, start, handling):
   config = cem.CEMConfig(population=32, elites=4, iterations=3, horizon=2, lower=lower,
                          upper=upper, bound_handling=handling)
   state = cem.CEMState(jnp.broadcast_to(jnp.array(start), (2, 3)), cem.init(config).std)
-  refined, _ = cem.optimise(config, state, lambda a, _: jnp.sum(a ** 2, (1, 2)), jax.random.PRNGKey(0))
+  refined, _ = cem.optimise(config, state, lambda a, _: jnp.sum(a ** 2, (1, 2)),
+                            jax.random.PRNGKey(0))
   assert np.all(np.asarray(refined.mean) >= np.float32(lower))
   assert np.all(np.asarray(refined.mean) <= np.float32(upper))
 
@@ -85,7 +86,8 @@ def test_nonfinite_costs_rank_last_and_are_counted():
     c = jnp.where(actions[:, 0, 0] > 1000.0, jnp.nan, c)
     return jnp.where(actions[:, 1, 0] > 2000.0, jnp.inf, c)
 
-  state, info = jax.jit(lambda k: cem.optimise(config, cem.init(config), cost, k))(jax.random.PRNGKey(1))
+  plan = jax.jit(lambda k: cem.optimise(config, cem.init(config), cost, k))
+  state, info = plan(jax.random.PRNGKey(1))
   assert int(info.nonfinite_costs) > 0
   assert np.all(np.isfinite(np.asarray(state.mean)))
   assert 900.0 < float(state.mean[0, 0]) <= 1000.0  # best finite is just below the cliff
@@ -174,7 +176,8 @@ def test_cost_inputs_reach_the_cost_one_slice_per_iteration_and_are_checked():
 
 def test_same_key_same_result_and_fixed_axes_held():
   config = small_config((0.0,) * 3, (3000.0,) * 3, fixed=(None, None, 1000.0))
-  run = jax.jit(lambda k: cem.optimise(config, cem.init(config), quadratic(jnp.full((2, 3), 400.0)), k))
+  cost = quadratic(jnp.full((2, 3), 400.0))
+  run = jax.jit(lambda k: cem.optimise(config, cem.init(config), cost, k))
   a, b, c = run(jax.random.PRNGKey(3)), run(jax.random.PRNGKey(3)), run(jax.random.PRNGKey(4))
   np.testing.assert_array_equal(a[0].mean, b[0].mean)
   assert not np.array_equal(a[0].mean, c[0].mean)
@@ -238,7 +241,8 @@ def test_standard_normal_moments_quantiles_and_jax_agreement():
 
 
 def test_cap_sampler_collapses_at_a_bound_truncate_does_not():
-  """Why 'truncate' is CEMConfig's default: PETS's cap leaves no spread once the mean sits on K_min."""
+  """Why 'truncate' is CEMConfig's default: PETS's cap leaves no spread once the mean sits on
+  K_min."""
   at_bound = lambda config: cem.CEMState(jnp.zeros((2, 3)), cem.init(config).std)
   cap = small_config((0.0,) * 3, (3000.0,) * 3, bound_handling="cap")
   trunc = small_config((0.0,) * 3, (3000.0,) * 3)

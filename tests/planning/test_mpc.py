@@ -6,17 +6,17 @@ K_min at rest. The tracking cost's own optimum under a constant force F is K* = 
 (``TrackingCostParams`` doc), which the closed loop must approach.
 """
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-import dataclasses
-
 from mpvic_jax.model import analytic, fused_mlp
-from mpvic_jax.planning import cem, mpc
 from mpvic_jax.model.dataset import Normaliser, dataset_from_transitions
 from mpvic_jax.model.ensemble import EnsembleConfig, ProbabilisticEnsemble
+from mpvic_jax.planning import cem, mpc
 
 T = 20
 K_MAX = 3000.0
@@ -297,7 +297,8 @@ def test_planner_through_the_fused_kernel_matches_the_xla_path(propagation, monk
                                                      horizon=3), particles=3,
                                   propagation=propagation)
   planners = [mpc.MPVICPlanner(ProbabilisticEnsemble(dataclasses.replace(
-      config, matmul_precision=precision)), cost, plan_config) for precision in ("bf16", "bf16-fused")]
+      config, matmul_precision=precision)), cost, plan_config)
+              for precision in ("bf16", "bf16-fused")]
   assert planners[1].model.fused and not planners[0].model.fused
   n = 3
   obs, _, force, target = analytic.random_inputs(jax.random.PRNGKey(2), n)
@@ -332,7 +333,8 @@ def test_planner_through_the_fused_kernel_matches_the_xla_path(propagation, monk
      "603 must be divisible by the model's 5 members"),
     (lambda: mpc.MPVICPlanner(analytic.IdealImpedanceModel(num_members=5), mpc.exploration_cost,
                               mpc.PlannerConfig()), "propagation='mean'"),
-    (lambda: mpc.TrackingCostParams(work_scale=0.0), r"work_scale=0.0 must be .* > 0.0 \(N m\) or inf"),
+    (lambda: mpc.TrackingCostParams(work_scale=0.0),
+     r"work_scale=0.0 must be .* > 0.0 \(N m\) or inf"),
     (lambda: mpc.TrackingCostParams(work_scale=float("-inf")), "work_scale=-inf must be"),
     (lambda: mpc.TrackingCostParams(alpha_r=-0.1), "alpha_r=-0.1 must be .* >= 0.0"),
     (lambda: mpc.TrackingCostParams(stiffness_scale=0), "stiffness_scale=0 must be .* > 0.0"),

@@ -12,8 +12,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mpvic_jax.sim.env import EnvConfig, ImpedanceEnv
 from mpvic_jax import platform
+from mpvic_jax.sim.env import EnvConfig, ImpedanceEnv
 
 STEPS = 30  # 3 s at 10 Hz
 
@@ -230,5 +230,6 @@ def test_quiet_phases_are_exact_rests_of_the_expected_frequency_and_length():
 
 def test_default_excitation_has_no_quiet_steps():
   env = ImpedanceEnv(EnvConfig(backend="c"))
-  _, tr = jax.jit(env.rollout)(env.reset_batch(jax.random.PRNGKey(3), 4), jnp.full((5, 4, 3), 500.0))
+  _, tr = jax.jit(env.rollout)(env.reset_batch(jax.random.PRNGKey(3), 4),
+                               jnp.full((5, 4, 3), 500.0))
   assert (np.abs(np.asarray(tr.force)) > 0).all()

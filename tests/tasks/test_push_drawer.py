@@ -17,11 +17,10 @@ import numpy as np
 import pytest
 
 from mpvic_jax import tasks
-from mpvic_jax.model import analytic
-from mpvic_jax.planning import cem
-from mpvic_jax.sim.env import EnvConfig, ImpedanceEnv
-from mpvic_jax.planning import presets
 from mpvic_jax.jobs import report
+from mpvic_jax.model import analytic
+from mpvic_jax.planning import cem, presets
+from mpvic_jax.sim.env import EnvConfig, ImpedanceEnv
 
 K_CONST = 1500.0
 GAP = 0.0005  # m between the paddle / fingers and the cube / handle at home

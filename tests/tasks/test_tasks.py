@@ -16,10 +16,10 @@ import pytest
 from brax.envs.base import Env
 
 from mpvic_jax import tasks
+from mpvic_jax.jobs import report
 from mpvic_jax.model import analytic
 from mpvic_jax.planning import cem, mpc
 from mpvic_jax.sim.env import EnvConfig
-from mpvic_jax.jobs import report
 
 CONFIG = tasks.TaskConfig(duration=3.0, rest_s=1.0, random_phase=True, env=EnvConfig(backend="c"))
 K_CONST = 1500.0
@@ -100,7 +100,8 @@ def test_swapped_cost_params_reward_as_an_env_configured_with_them(task_env):
       return jax.lax.scan(step, state, None, length=5)[1].reward
     return np.asarray(jax.jit(jax.vmap(episode))(jax.random.split(jax.random.PRNGKey(1), 2)))
 
-  swapped, configured, original = rewards(task_env, True), rewards(low, False), rewards(task_env, False)
+  swapped, configured = rewards(task_env, True), rewards(low, False)
+  original = rewards(task_env, False)
   np.testing.assert_allclose(swapped, configured, rtol=1e-6, atol=1e-9)
   # α_R 0.1 -> 0.01 removes 0.09 · Σ(K / K_max)² from the cost of every step
   np.testing.assert_allclose(swapped - original, 0.09 * 3 * (K_CONST / 3000.0) ** 2, rtol=1e-4)
