@@ -64,6 +64,7 @@ def heldout_robot_data(prior_meta: dict, steps: int, seed: int, host: str,
   with standin.running(host, standin.Scenario(), reader.address, gap=gap) as robot:
     arm = FrankaArm(ArmConfig(address=host), scene_reader=reader)
     with arm.impedance(np.full(3, 1500.0)) as session:
+      arm.calibrate_force()  # the force offset at rest, as the fine-tuning measures it
       for name, (scenario, hold) in sets.items():
         draws = rng.uniform(env.stiffness_min, env.stiffness_max, (steps // hold + 1, 3))
         out, _ = runtime.run_loop(arm, session, lambda k, r: draws[k // hold],

@@ -41,9 +41,9 @@ class EnsembleConfig:
     num_members: B, ensemble members (>= 2 for an epistemic variance).
     hidden_sizes: widths of the hidden layers (SiLU after each).
     input_dim, output_dim: widths of x and Δs.
-    batch_size: minibatch per member and step. 256 keeps 390 Adam steps per epoch at 100 000
-      transitions (enough updates per epoch for early stopping to act on) while each layer's
-      matmul is B x 256 rows, large enough to keep a GPU busy.
+    batch_size: minibatch per member and step: small enough for hundreds of Adam steps per
+      epoch at the paper's scale (enough updates for early stopping to act on), large enough
+      for each layer's B x batch_size matmul to keep a GPU busy (docs/speed.md).
     learning_rate: Adam step size.
     weight_decay: L2 coefficient on the weight matrices (not biases or log-variance limits).
     logvar_bound_weight: weight of Σ(max_logvar - min_logvar) in the loss.

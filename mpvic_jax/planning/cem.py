@@ -15,9 +15,8 @@ the distance from the mean to the nearer bound. Its σ collapses to 0 when the m
 bound, so a plan whose optimum is K_min (an arm at rest) can never leave it again once warm started
 there. The default ``'truncate'`` instead truncates the normal at ±2σ *and* at the bounds, so the
 distribution stays one-sided but alive at a bound. Both keep every sample within the bounds.
-The task planner (``presets.TASK_BOUND_HANDLING``) uses 'truncate' too: with TS-inf 'cap' let K
-settle lower at rest, but with the ensemble-mean propagation the tasks now use it slows K's rise
-from near K_min when a push begins (docs/tasks.md, "The ensemble mean for the tasks").
+Which planner uses which, and why, is said where it is chosen (``presets.TASK_BOUND_HANDLING``,
+``jobs.robot_tasks.RobotTaskConfig``).
 
 Warm start (``shift``): the next plan starts from the previous mean shifted by one step, the last
 step filled with the middle of the bounds, and the initial variance (PETS).

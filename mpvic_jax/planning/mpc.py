@@ -335,8 +335,8 @@ class MPVICPlanner:
                            (h, b, n, 3))
     else:  # particle q = b n + j (member b's j-th) follows sequence q mod pop. The sequences are
       # iid samples, so dealing them in turn binds them to members as a random deal (PETS)
-      # would, without its sort, gather and scatter (138 of the 400 XLA thunks of a P = 1 plan
-      # split over two CPU devices).
+      # would, without its sort's gathers and scatters (docs/speed.md, "One JAX device per CPU
+      # core").
       k = jnp.moveaxis(jnp.tile(actions, (p, 1, 1)).reshape(b, n, h, 3), 2, 0)  # (H, B, n, 3)
     noise = self._split(noise, 2)
     start, k = self._split(jnp.broadcast_to(obs, (b, n, 6)), 1), self._split(k, 2)
