@@ -217,6 +217,10 @@ class Standin:
       raise ValueError(f"fault={kind!r} must be one of {FAULTS}")
     self._send({"fault": kind, "seconds": float(seconds)})
 
+  def reset_scene(self) -> None:
+    """The scene's objects back to their start (taken up at the next tick), no force."""
+    self.episode(Scenario(), 0.0, 0.0)
+
   def _send(self, message: dict) -> None:
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
       sock.sendto(json.dumps(message).encode(), self.control)

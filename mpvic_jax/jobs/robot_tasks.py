@@ -195,6 +195,9 @@ def run_task(arm: FrankaArm, robot: standin.Standin | None, model_dir: pathlib.P
       rng = np.random.default_rng([config.seed, v, trial])
       arm.go_home()
       before_trial(name, trial)
+      if robot is not None:  # the scene as a trial starts, before the force offset is measured
+        robot.reset_scene()
+        arm.wait_until(arm.time() + 0.1)
       chooser.reset(jax.random.fold_in(key, v * config.trials + trial), k_start)
       start = lambda t0: None  # noqa: E731  (a real arm: the person's or the scene's own)
       if robot is not None:
@@ -203,7 +206,7 @@ def run_task(arm: FrankaArm, robot: standin.Standin | None, model_dir: pathlib.P
         start = lambda t0: robot.episode(scenario, t0, variant.duration, drops,  # noqa: E731
                                          record=record)
       with arm.impedance(k_start) as session:
-        arm.calibrate_force()  # at rest, before the episode's force begins
+        arm.calibrate_force()  # at rest, the scene reset, before the episode's force begins
         try:
           transitions, stats = runtime.run_loop(arm, session, chooser, chooser.target, loop,
                                                 on_start=start)
