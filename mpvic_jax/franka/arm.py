@@ -336,9 +336,11 @@ class ImpedanceSession:
     """Raises ``ForceLimitError`` if the robot's force reaction stopped the tracker,
     ``RobotFaultError`` if the robot is out of control or in error for another reason (after
     ``soften``: the tracker stopped)."""
-    fault = None if self.reaction_force is not None else self.arm.fault()
-    if self.reaction_force is None and fault is None:
-      return
+    fault = None
+    if self.reaction_force is None:
+      fault = self.arm.fault()
+      if fault is None:
+        return
     limit = self.arm.config.force_limit
     deadline = time.monotonic() + 0.1  # the reaction's callback runs on a thread of franky's
     while self.reaction_force is None and time.monotonic() < deadline:

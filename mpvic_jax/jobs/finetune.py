@@ -220,7 +220,8 @@ def finetune(arm: FrankaArm, prior: pathlib.Path, config: FinetuneConfig, out: p
       log("hands off the arm: its force offset is measured at rest")
     arm.calibrate_force()
     for round_ in range(len(rows), config.rounds):
-      done = partial["steps"] if partial and partial["round"] == round_ else 0
+      before = partial if partial and partial["round"] == round_ else {}  # its steps so far
+      done = before.get("steps", 0)
       round_key = jax.random.fold_in(state["key"], round_)
       # A resumed round's rest draws its own stiffness and forces (the part's key and seed).
       part_key = round_key if not done else jax.random.fold_in(round_key, 1_000_000 + done)
@@ -228,10 +229,9 @@ def finetune(arm: FrankaArm, prior: pathlib.Path, config: FinetuneConfig, out: p
       loop = runtime.LoopConfig(rate=config.rate, steps=max(config.round_steps - done, 1))
       on_start = lambda t0: None  # noqa: E731  (a real arm: the person pushes)
       if robot is not None:
-        seed = round_seed(config, round_) if not done else round_seed(config, round_) + done
-        scenario = excitation(config.rate, seed, env_config.force_range)
+        scenario = excitation(config.rate, round_seed(config, round_) + done,
+                              env_config.force_range)
         on_start = lambda t0: robot.episode(scenario, t0, loop.steps * loop.period)  # noqa: E731
-      before = partial if partial and partial["round"] == round_ else {}
       out_round, stats = None, None
       try:
         if done < config.round_steps:
