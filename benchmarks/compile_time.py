@@ -110,7 +110,7 @@ def main():
           jnp.int32(n) - n_hold, hold, n_hold, keys[7])
 
   tracking = mpc.MPVICPlanner(ensemble, mpc.tracking_cost, mpc.PlannerConfig(
-      cem=dataclasses.replace(presets.cem_config_for("simulation", env_config), unroll=unroll),
+      cem=dataclasses.replace(presets.PlannerSettings().cem_config(env_config), unroll=unroll),
       particles=5))
   measure("single tracking plan (simulation preset, P = 5)", tracking.plan, model,
           tracking.init(), env_state.obs[0], env_state.force[0], env_state.target[0],
@@ -119,7 +119,7 @@ def main():
   info = device_info()
   print(f"\nDevice: {info['device']} ({info['platform']}), jax {info['jax']}; "
         f"{config.num_envs} robots, chunk {config.chunk_steps} steps, model "
-        f"{config.num_members} x {config.hidden_sizes}, CEM {config.cem_preset}, unroll "
+        f"{config.num_members} x {config.hidden_sizes}, CEM {config.planner.cem_preset}, unroll "
         f"{args.unroll} (-> {cem.CEMConfig(unroll=unroll).unroll_loops})")
   print_table(rows, [("what", "what", "s"), ("compile_s", "compile s", ".1f"),
                      ("run_ms", "run ms", ".1f")])

@@ -68,7 +68,7 @@ def main():
   info = device_info()
   print(f"\nDevice: {info['device']} ({info['platform']}), jax {info['jax']}; "
         f"{config.exploration}, model {config.num_members} x {config.hidden_sizes}, "
-        f"CEM {config.cem_preset}")
+        f"CEM {config.planner.cem_preset}")
   print_table([row], [("transitions", "transitions", "d"), ("num_envs", "robots", "d"),
                       ("devices", "devices", "d"), ("planning_precision", "planning", "s"),
                       ("collect_s", "collect s", ".1f"), ("fit_s", "fit s", ".1f"),

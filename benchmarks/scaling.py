@@ -87,8 +87,8 @@ def main():
   info = device_info()
   print(f"\nDevice: {info['device']} ({info['platform']}) x {len(jax.devices())}, "
         f"jax {info['jax']}; "
-        f"model {config.num_members} x {config.hidden_sizes}, CEM {config.cem_preset}, planning "
-        f"{explorer.planning_precision}")
+        f"model {config.num_members} x {config.hidden_sizes}, CEM {config.planner.cem_preset}, "
+        f"planning {explorer.planning_precision}")
   print_table(rows, [("devices", "devices", "d"), ("num_envs", "robots", "d"),
                      ("compile_s", "compile s", ".1f"), ("median_s", "chunk s", ".3f"),
                      ("transitions_per_s", "transitions/s", ",.0f"),

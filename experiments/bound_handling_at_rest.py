@@ -38,7 +38,7 @@ from mpvic_jax.data import rundir
 from mpvic_jax.jobs import evaluate, report
 from mpvic_jax.jobs.benchmarking import device_info, print_table
 from mpvic_jax.model import analytic
-from mpvic_jax.planning import cem, mpc
+from mpvic_jax.planning import cem, mpc, presets
 
 REST_STEPS = 5  # task a's rest_s = 1 s at 5 Hz
 
@@ -85,8 +85,8 @@ def task_a_at_rest(model_dir: str, handling: str) -> dict:
   ensemble, model_state, meta = rundir.load_model(model_dir)
   env_config = dataclasses.replace(meta["env_config"], num_envs=1, backend="auto")
   task_config = tasks.TaskConfig(task="a", duration=6.0, rest_s=3.0, env=env_config)
-  config = evaluate.EvaluateConfig(trials=4, duration=6.0, bound_handling=handling,
-                                   propagation="ts_inf")
+  config = evaluate.EvaluateConfig(trials=4, duration=6.0, planner=presets.PlannerSettings(
+      bound_handling=handling, propagation="ts_inf"))
   task_env = tasks.TaskEnv(task_config)
   planner = evaluate.make_planner(ensemble, task_env, config)
   out = jax.device_get(jax.jit(lambda m, k: tasks.run_mpvic(

@@ -17,6 +17,7 @@ then one JSON line.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 
 import mpvic_jax  # noqa: F401  (XLA flags first)
@@ -27,12 +28,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mpvic_jax import tasks
+from mpvic_jax import flags, tasks
 from mpvic_jax.data import rundir
 from mpvic_jax.jobs import report
 from mpvic_jax.jobs.benchmarking import device_info, print_table
 from mpvic_jax.planning import cem
-from mpvic_jax.planning.presets import tracking_planner
+from mpvic_jax.planning.presets import PlannerSettings, tracking_planner
 
 PUSHES = ((1.0, (0.0, 0.0, 10.0)), (4.0, (10.0, 0.0, 0.0)), (7.0, (0.0, -10.0, 0.0)))  # s, N
 
@@ -56,14 +57,12 @@ def main(argv=None) -> int:
                               formatter_class=argparse.ArgumentDefaultsHelpFormatter)
   p.add_argument("--model", required=True, help="a `python -m mpvic_jax.explore` run")
   p.add_argument("--trials", type=int, default=4)
-  p.add_argument("--cem-preset", default="simulation", choices=["simulation", "real_robot"])
-  p.add_argument("--start-stiffness", type=float, default=None,
-                 help="N/m, the first plan's mean (None: the middle)")
   p.add_argument("--alpha-r", type=float, default=0.1, help="the tracking cost's alpha_R")
-  p.add_argument("--bound-handling", default="truncate", choices=list(cem.BOUND_HANDLING),
-                 help="the CEM sampler at the bounds (the robot tasks': 'cap')")
+  flags.add_planner(p, PlannerSettings(), "the task planner's",
+                    ("cem_preset", "start_stiffness", "bound_handling"))
   p.add_argument("--seed", type=int, default=0)
   args = p.parse_args(argv)
+  settings = flags.planner_settings(args, PlannerSettings())
   ensemble, model, meta = rundir.load_model(args.model)
   env = meta["env_config"]
   rows = []
@@ -72,11 +71,12 @@ def main(argv=None) -> int:
                                                           alpha_r=args.alpha_r, env=env))):
     task = tasks.TaskEnv(config)
     for fill in cem.SHIFT_FILLS:
-      planner = tracking_planner(ensemble, config.env, args.cem_preset, 5,
-                                 config.fixed_stiffness, args.bound_handling, shift_fill=fill)
+      planner = tracking_planner(ensemble, config.env,
+                                 dataclasses.replace(settings, shift_fill=fill),
+                                 config.fixed_stiffness)
       run = jax.jit(lambda key, planner=planner, task=task: tasks.mpvic_steps(
           task, planner, model, task.config.cost_params(),
-          tasks.mpvic_start(task, planner, args.trials, key, args.start_stiffness),
+          tasks.mpvic_start(task, planner, args.trials, key, settings.start_stiffness),
           task.config.steps)[1])
       out = jax.device_get(run(jax.random.PRNGKey(args.seed)))
       summary = report.summarise({k: np.asarray(v) for k, v in out.items()}, config)
@@ -94,8 +94,7 @@ def main(argv=None) -> int:
                      ("return", "return", ".3f"),
                      ("deviation_mm", "deviation mm", ".2f")])
   print(json.dumps({"experiment": "rest_windows", "model": args.model, "trials": args.trials,
-                    "cem_preset": args.cem_preset, "start_stiffness": args.start_stiffness,
-                    "bound_handling": args.bound_handling,
+                    "planner": dataclasses.asdict(settings),
                     "alpha_r": args.alpha_r, "rows": rows, **device_info()}))
   return 0
 

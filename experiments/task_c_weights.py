@@ -26,10 +26,9 @@ import mpvic_jax  # noqa: F401  (XLA flags first)
 import jax
 import numpy as np
 
-from mpvic_jax import platform, tasks
+from mpvic_jax import flags, platform, tasks
 from mpvic_jax.data import rundir
 from mpvic_jax.jobs import evaluate, report
-from mpvic_jax.planning import cem, mpc, presets
 
 KEYS = ("return_mean", "stiffness_at_rest_mean", "stiffness_push_peak_mean",
         "stiffness_path_peak_mean", "stiffness_push_final_mean", "object_error_mean_m",
@@ -60,16 +59,14 @@ def main():
   parser.add_argument("settings", nargs="+", type=setting,
                       help="ALPHA_R,Q_LINEAR,RAMP_S[,WORK_SCALE]")
   parser.add_argument("--trials", type=int, default=10)
-  parser.add_argument("--propagation", default=presets.TASK_PROPAGATION,
-                      choices=list(mpc.PROPAGATIONS))
-  parser.add_argument("--bound-handling", default=presets.TASK_BOUND_HANDLING,
-                      choices=list(cem.BOUND_HANDLING))
+  defaults = evaluate.EvaluateConfig.default_for(platform.backend())
+  flags.add_planner(parser, defaults.planner, "the task planner's",
+                    ("propagation", "bound_handling"))
   args = parser.parse_args()
   ensemble, model_state, meta = rundir.load_model(args.model)
   env_config = dataclasses.replace(meta["env_config"], num_envs=1, backend="auto")
-  config = dataclasses.replace(evaluate.EvaluateConfig.default_for(platform.backend()),
-                               trials=args.trials, propagation=args.propagation,
-                               bound_handling=args.bound_handling)
+  config = dataclasses.replace(defaults, trials=args.trials,
+                               planner=flags.planner_settings(args, defaults.planner))
   envs, programs = {}, {}
   for alpha_r, q_linear, ramp, work_scale in args.settings:
     if ramp not in envs:

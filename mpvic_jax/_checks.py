@@ -1,9 +1,7 @@
-"""Argument checks shared by the configs: each raises ValueError naming the field and its range;
-and ``changed_saved_settings``, which resumable jobs use to refuse a resume with other settings."""
+"""Argument checks shared by the configs: each raises ValueError naming the field and its range."""
 
 from __future__ import annotations
 
-import json
 import math
 import os
 import pathlib
@@ -52,40 +50,3 @@ def require_writable_dir(path, flag: str) -> None:
     probe.unlink()
   except OSError as err:
     raise ValueError(f"{flag} {path} is not writable: {err}") from err
-
-
-def with_legacy_default(saved: dict, dotted_key: str, value) -> dict:
-  """``saved`` settings (read back from JSON) with ``dotted_key`` (e.g. ``"pets.bound_handling"``)
-  set to ``value`` where a run saved before that setting existed lacks it: the value such runs
-  had, so ``changed_settings`` lets them resume. Parents missing too are left alone."""
-  *parents, last = dotted_key.split(".")
-  node = saved
-  for key in parents:
-    node = node.get(key) if isinstance(node, dict) else None
-  if isinstance(node, dict):
-    node.setdefault(last, value)
-  return saved
-
-
-def changed_saved_settings(path, wanted: dict, legacy_defaults: dict | None = None) -> list[str]:
-  """``changed_settings`` of the settings JSON at ``path`` against ``wanted``, after
-  ``with_legacy_default`` for each ``{dotted_key: value}`` of ``legacy_defaults`` (settings added
-  since older runs were saved, with the value those runs had)."""
-  saved = json.loads(pathlib.Path(path).read_text())
-  for dotted_key, value in (legacy_defaults or {}).items():
-    saved = with_legacy_default(saved, dotted_key, value)
-  return changed_settings(saved, wanted)
-
-
-def changed_settings(saved: dict, wanted: dict, prefix: str = "") -> list[str]:
-  """Dotted names of the entries of ``wanted`` (e.g. ``{"env": dataclasses.asdict(config)}``)
-  whose value ``saved`` (the same, read back from JSON) lacks or holds differently; nested dicts
-  are compared entry by entry, values as JSON (a tuple equals the list it was saved as)."""
-  changed = []
-  for key, value in wanted.items():
-    old = saved.get(key) if isinstance(saved, dict) else None
-    if isinstance(value, dict) and isinstance(old, dict):
-      changed += changed_settings(old, value, f"{prefix}{key}.")
-    elif json.dumps(old, default=str) != json.dumps(value, default=str):
-      changed.append(prefix + key)
-  return sorted(changed)

@@ -59,7 +59,7 @@ def main(argv=None) -> int:
         tasks=tuple(args.tasks), sac_steps=args.sac_steps, sac_envs=args.sac_envs,
         sac_updates_per_step=args.sac_updates_per_step, sac_evals=args.sac_evals,
         pets_iterations=args.pets_iterations, pets_trials=args.pets_trials,
-        table2=args.table2, evaluate=flags.evaluate_config(args))
+        table2=args.table2, evaluate=flags.evaluate_config(args, CompareConfig().evaluate))
     result = compare(pathlib.Path(args.model), config, pathlib.Path(args.out),
                      resume=args.resume)
   except (FileNotFoundError, ValueError, CheckpointError) as err:

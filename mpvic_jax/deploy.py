@@ -35,7 +35,6 @@ from mpvic_jax.franka import standin
 from mpvic_jax.franka.arm import ArmConfig, FrankaArm, prior_home
 from mpvic_jax.franka.stops import ArmStop
 from mpvic_jax.jobs import finetune, robot_check, robot_tasks
-from mpvic_jax.planning import cem
 
 SIM_HOST = "127.0.0.2"
 
@@ -103,14 +102,8 @@ def parse_args(argv):
   run.add_argument("--trials", type=int, default=run_defaults.trials, help="episodes per variant")
   run.add_argument("--duration", type=float, default=run_defaults.duration,
                    help="episode length, s")
-  run.add_argument("--cem-preset", default=run_defaults.cem_preset,
-                   choices=("real_robot", "simulation"), help="the planner's CEM settings")
-  run.add_argument("--bound-handling", default=run_defaults.bound_handling,
-                   choices=list(cem.BOUND_HANDLING),
-                   help="the CEM sampler at the stiffness bounds")
-  run.add_argument("--start-stiffness", type=float, default=run_defaults.start_stiffness,
-                   help="N/m: each episode starts at it (and its first plan from it)")
   run.add_argument("--seed", type=int, default=run_defaults.seed, help="the one seed")
+  flags.add_planner(run, run_defaults.planner, "the robot's")
   run.add_argument("--resume", action="store_true",
                    help="run only the tasks --out's summary.json lacks (same settings)")
   args = p.parse_args(sys.argv[1:] if argv is None else argv)
@@ -222,11 +215,9 @@ def _finetune(args, argv) -> int:
                                      rate=args.rate, exploration=args.exploration, seed=args.seed)
     prior = finetune.load_prior(pathlib.Path(args.prior), config)
     arm_config = _arm_config(args, prior[2]["env_config"])
-    resume = rundir.check_out(out, {"finetune": dataclasses.asdict(config),
-                                    "prior": str(pathlib.Path(args.prior)),
-                                    "gains_time_constant": arm_config.gains_time_constant},
-                              # runs saved before the setting was recorded ran franky's 0.1 s
-                              args.resume, {"gains_time_constant": 0.1})
+    settings = {"finetune": dataclasses.asdict(config), "prior": str(pathlib.Path(args.prior)),
+                "gains_time_constant": arm_config.gains_time_constant}
+    resume = rundir.check_out(out, "finetune", settings, args.resume)
   except (FileNotFoundError, ValueError, CheckpointError) as err:
     return flags.fail(err)
   try:  # on the stand-in each round is an episode of its excitation (finetune.excitation)
@@ -248,9 +239,8 @@ def _run(args, argv) -> int:
   out, model_dir = pathlib.Path(args.out), pathlib.Path(args.model)
   try:  # everything that can be checked before the robot moves
     config = robot_tasks.RobotTaskConfig(trials=args.trials, duration=args.duration,
-                                         cem_preset=args.cem_preset,
-                                         bound_handling=args.bound_handling,
-                                         start_stiffness=args.start_stiffness, seed=args.seed)
+                                         planner=flags.planner_settings(
+                                             args, robot_tasks.ROBOT_PLANNER), seed=args.seed)
     loaded = rundir.load_model(model_dir)
     arm_config = _arm_config(args, loaded[2]["env_config"])
     for task in args.task:
@@ -280,9 +270,9 @@ def _run(args, argv) -> int:
                 arm, robot, model_dir, task, config, args.rate, out, loaded=loaded,
                 before_trial=ready)
           except (Exception, KeyboardInterrupt) as err:  # stops.ArmStop, or franky raised
-            rundir.write_json(out / "summary.json", summary)
+            rundir.write_settings(out / "summary.json", summary)
             return _stopped(err, out, _command(argv, "--resume"))
-        rundir.write_json(out / "summary.json", summary)
+        rundir.write_settings(out / "summary.json", summary)
   except (ConnectionError, ValueError) as err:  # unreachable, or its home outside its limits
     return flags.fail(err)
   print(json.dumps({task: {name: {k: v for k, v in result.items() if k.startswith("check")

@@ -38,7 +38,7 @@ def main(argv=None) -> int:
   args = sharding.parse_cli_args(parse_args, argv)
   enable_compilation_cache()
   try:
-    config = flags.evaluate_config(args)
+    config = flags.evaluate_config(args, EvaluateConfig.default_for(platform.backend()))
     devices = sharding.parse_devices(args.devices)
     sharding.resolve_devices(devices, config.trials, "trials")
   except ValueError as err:

@@ -26,8 +26,7 @@ from mpvic_jax.jobs import plots
 from mpvic_jax.jobs.explore import EXPLORATIONS, ExploreConfig, check_out, run
 from mpvic_jax.model.ensemble import ProbabilisticEnsemble
 from mpvic_jax.model.layers import PRECISIONS
-from mpvic_jax.planning import mpc
-from mpvic_jax.planning.presets import CEM_PRESETS
+from mpvic_jax.planning.presets import CURIOSITY_FIELDS
 from mpvic_jax.sim import env_config as env_config_lib
 from mpvic_jax.sim import robot
 from mpvic_jax.sim.env import EnvConfig
@@ -53,11 +52,7 @@ def parse_args(argv):
                  help="hidden layer widths")
   p.add_argument("--max-epochs", type=int, default=defaults.max_epochs, help="per fit")
   p.add_argument("--batch-size", type=int, default=defaults.batch_size, help="training minibatch")
-  p.add_argument("--cem-preset", default=defaults.cem_preset, choices=list(CEM_PRESETS),
-                 help="CEM settings of the exploration planner (paper: simulation 200/40/0.1/10/5, "
-                      "real robot 64/32/0.5/5/5)")
-  p.add_argument("--apply", default=defaults.apply, choices=list(mpc.APPLY_MODES),
-                 help="exploration applies the refined CEM mean or the best sampled sequence")
+  flags.add_planner(p, defaults.planner, "the exploration planner's", CURIOSITY_FIELDS)
   p.add_argument("--position-bound", type=float, default=defaults.position_bound,
                  help="m: curiosity plans pay for predicted TCP positions beyond this from home "
                       "on any axis (default: none, the paper's cost)")
@@ -141,8 +136,9 @@ def build_configs(args, exploration):
                          round_steps=args.round_steps, rounds=args.rounds, exploration=exploration,
                          num_members=args.members, hidden_sizes=tuple(args.hidden),
                          max_epochs=args.max_epochs, batch_size=args.batch_size,
-                         cem_preset=args.cem_preset,
-                         apply=args.apply, position_bound=args.position_bound,
+                         planner=flags.planner_settings(
+                             args, ExploreConfig.default_for(platform.backend()).planner),
+                         position_bound=args.position_bound,
                          planning_precision=args.planning_precision,
                          heldout_envs=args.heldout_envs, heldout_steps=args.heldout_steps,
                          chunk_steps=args.chunk_steps, seed=args.seed)

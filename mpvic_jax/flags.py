@@ -4,11 +4,12 @@ definition, default and help text per flag, and the one way a command reports ba
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 
 from mpvic_jax.jobs.evaluate import EvaluateConfig
 from mpvic_jax.planning import cem, mpc
-from mpvic_jax.planning.presets import CEM_PRESETS
+from mpvic_jax.planning.presets import CEM_PRESETS, PlannerSettings
 
 
 def parser(prog: str, doc: str) -> argparse.ArgumentParser:
@@ -27,33 +28,56 @@ def add_model(p: argparse.ArgumentParser) -> None:
   p.add_argument("--model", required=True, help="run directory of `python -m mpvic_jax.explore`")
 
 
+# The planner flags: one per ``PlannerSettings`` field (its name with dashes), with its help text;
+# a job offers those its planner honours (``add_planner``'s ``fields``).
+PLANNER_FIELDS = tuple(f.name for f in dataclasses.fields(PlannerSettings))
+
+
+def add_planner(p: argparse.ArgumentParser, defaults: PlannerSettings, who: str,
+                fields: tuple[str, ...] = PLANNER_FIELDS) -> None:
+  """The flags of ``PlannerSettings``' ``fields`` at ``defaults``; ``who``: whose planner they
+  set, for the help texts (e.g. "the planner's", "MPVIC's and PETS's")."""
+  g = p.add_argument_group(f"{who} planner")
+  flag = {
+      "cem_preset": dict(choices=list(CEM_PRESETS), help=f"{who} CEM settings (the paper's: "
+                         "simulation 200/40/0.1/10/5, real robot 64/32/0.5/5/5)"),
+      "particles": dict(type=int, help="TS-inf particles per sequence, with --propagation ts_inf "
+                        "(PETS always)"),
+      "propagation": dict(choices=list(mpc.PROPAGATIONS), help=f"{who} model rollouts: the "
+                          "ensemble's mean, or TS-inf (the paper's)"),
+      "bound_handling": dict(choices=list(cem.BOUND_HANDLING),
+                             help=f"{who} CEM sampler at the stiffness bounds"),
+      "shift_fill": dict(choices=list(cem.SHIFT_FILLS), help="what the warm start puts in its new "
+                         "last step: the middle of the bounds, or the plan's last step"),
+      "start_stiffness": dict(type=float, help="N/m: each episode's first plan starts from it "
+                              "(None: the middle of the bounds)"),
+      "apply": dict(choices=list(mpc.APPLY_MODES), help="a plan applies the refined CEM mean or "
+                    "the best sampled sequence"),
+  }
+  for name in fields:
+    g.add_argument("--" + name.replace("_", "-"), default=getattr(defaults, name), **flag[name])
+
+
+def planner_settings(args: argparse.Namespace, defaults: PlannerSettings) -> PlannerSettings:
+  """The ``PlannerSettings`` of ``add_planner``'s flags (fields not offered: ``defaults``';
+  validated: ValueError names a field)."""
+  return dataclasses.replace(defaults, **{name: getattr(args, name) for name in PLANNER_FIELDS
+                                          if hasattr(args, name)})
+
+
 def add_task_runs(p: argparse.ArgumentParser, defaults: EvaluateConfig, who: str) -> None:
-  """The task episodes and their planner (``EvaluateConfig``'s fields); ``who``: whose planner
-  the flags set, for the help texts (e.g. "the planner's", "MPVIC's and PETS's")."""
+  """The task episodes (``EvaluateConfig``'s fields) and their planner (``add_planner``)."""
   p.add_argument("--trials", type=int, default=defaults.trials,
                  help="episodes per variant (per method and task in a comparison)")
   p.add_argument("--duration", type=float, default=defaults.duration, help="episode length, s")
-  p.add_argument("--cem-preset", default=defaults.cem_preset, choices=list(CEM_PRESETS),
-                 help=f"{who} CEM settings")
-  p.add_argument("--particles", type=int, default=defaults.particles,
-                 help="TS-inf particles per sequence, with --propagation ts_inf (PETS always); "
-                      "default by backend: CPU 5, else 20")
-  p.add_argument("--propagation", default=defaults.propagation, choices=list(mpc.PROPAGATIONS),
-                 help="deep MPVIC's model rollouts: the ensemble's mean, or TS-inf (the paper's)")
   p.add_argument("--seed", type=int, default=defaults.seed, help="the one seed")
-  p.add_argument("--bound-handling", default=defaults.bound_handling,
-                 help=f"{who} CEM sampler at the stiffness bounds, one of {cem.BOUND_HANDLING}")
-  p.add_argument("--start-stiffness", type=float, default=defaults.start_stiffness,
-                 help="N/m: each episode's first plan starts from it; None: the middle of the "
-                      "bounds")
+  add_planner(p, defaults.planner, who)
 
 
-def evaluate_config(args: argparse.Namespace) -> EvaluateConfig:
+def evaluate_config(args: argparse.Namespace, defaults: EvaluateConfig) -> EvaluateConfig:
   """The ``EvaluateConfig`` of ``add_task_runs``'s flags (validated: ValueError names a field)."""
-  return EvaluateConfig(trials=args.trials, cem_preset=args.cem_preset, particles=args.particles,
-                        seed=args.seed, duration=args.duration,
-                        bound_handling=args.bound_handling, propagation=args.propagation,
-                        start_stiffness=args.start_stiffness)
+  return EvaluateConfig(trials=args.trials, seed=args.seed, duration=args.duration,
+                        planner=planner_settings(args, defaults.planner))
 
 
 def add_devices(p: argparse.ArgumentParser, what: str, count_flag: str) -> None:

@@ -11,7 +11,6 @@ settings, continues after the last complete round: the result equals an uninterr
 from __future__ import annotations
 
 import dataclasses
-import json
 import os
 import pathlib
 import time
@@ -21,13 +20,16 @@ import jax
 import jax.numpy as jnp
 
 from mpvic_jax import tasks
-from mpvic_jax._checks import changed_saved_settings, require_nonnegative_int, require_positive_int
+from mpvic_jax._checks import require_nonnegative_int, require_positive_int
 from mpvic_jax.data import buffer as buffer_lib
+from mpvic_jax.data import rundir
 from mpvic_jax.data.checkpoint import Checkpointer
 from mpvic_jax.model.ensemble import EnsembleConfig, ProbabilisticEnsemble
-from mpvic_jax.planning import cem
-from mpvic_jax.planning.presets import TASK_BOUND_HANDLING, check_cem_preset, tracking_planner
+from mpvic_jax.planning.presets import PlannerSettings, require_settings, tracking_planner
 from mpvic_jax.sim.env import Transition
+
+# PETS's planner: the paper's TS-inf at P = 20 (deep MPVIC's tasks plan with the ensemble's mean).
+PETS_PLANNER = PlannerSettings(particles=20, propagation="ts_inf")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -39,25 +41,23 @@ class PETSConfig:
       the model fitted on everything so far.
     trials: episodes per round (run at once, vmapped).
     ensemble: the PE model (the paper: the same as deep MPVIC's).
-    cem_preset: 'simulation' or 'real_robot'.
-    particles: TS-inf particles.
-    bound_handling: the CEM sampler at the stiffness bounds (``cem.BOUND_HANDLING``; default the
-      task planner's, ``TASK_BOUND_HANDLING``). PETS always plans with TS-inf.
+    planner: the task planner with TS-inf (PETS's propagation, which it must keep) at the
+      paper's P = 20 (``PETS_PLANNER``); the rest as deep MPVIC's.
     seed: the one seed.
   """
   iterations: int = 10
   trials: int = 10
   ensemble: EnsembleConfig = EnsembleConfig()
-  cem_preset: str = "simulation"
-  particles: int = 20
-  bound_handling: str = TASK_BOUND_HANDLING
+  planner: PlannerSettings = PETS_PLANNER
   seed: int = 0
 
   def __post_init__(self):
-    for name in ("iterations", "trials", "particles"):
+    for name in ("iterations", "trials"):
       require_positive_int(name, getattr(self, name))
-    check_cem_preset(self.cem_preset)
-    cem.check_bound_handling(self.bound_handling)
+    object.__setattr__(self, "planner", require_settings("planner", self.planner))
+    if self.planner.propagation != "ts_inf":
+      raise ValueError(f"planner.propagation={self.planner.propagation!r}: PETS plans with "
+                       f"'ts_inf'")
     if not isinstance(self.ensemble, EnsembleConfig):
       raise ValueError(f"ensemble={self.ensemble!r} must be an EnsembleConfig")
     require_nonnegative_int("seed", self.seed)
@@ -87,14 +87,14 @@ def train_pets(task_config: tasks.TaskConfig, config: PETSConfig = PETSConfig(),
                      f"{config.ensemble.batch_size}: raise trials")
   task_env = tasks.TaskEnv(task_config)
   ensemble = ProbabilisticEnsemble(config.ensemble)
-  planner = tracking_planner(ensemble, task_env.robot.config, config.cem_preset,
-                                      config.particles, task_config.fixed_stiffness,
-                                      config.bound_handling, propagation="ts_inf")
+  planner = tracking_planner(ensemble, task_env.robot.config, config.planner,
+                             task_config.fixed_stiffness)
   cost_params = task_config.cost_params()
   trials = config.trials
   random_policy = lambda obs, key: jax.random.uniform(key, (3,), minval=-1.0, maxval=1.0)
   run_random = jax.jit(lambda k: tasks.run_policy(task_env, random_policy, trials, k))
-  run_planned = jax.jit(lambda m, k: tasks.run_mpvic(task_env, planner, m, cost_params, trials, k))
+  run_planned = jax.jit(lambda m, k: tasks.run_mpvic(task_env, planner, m, cost_params, trials, k,
+                                                    config.planner.start_stiffness))
   buf = buffer_lib.create(config.iterations * trials * task_config.steps)
   append = jax.jit(lambda b, out, k: buffer_lib.append(
       b, episode_transitions(task_env, out, k, trials)))
@@ -103,17 +103,11 @@ def train_pets(task_config: tasks.TaskConfig, config: PETSConfig = PETSConfig(),
   history, ckpt = [], None
   settings = {"pets": dataclasses.asdict(config), "task": dataclasses.asdict(task_config)}
   if checkpoint_dir is not None:
-    settings_path = pathlib.Path(checkpoint_dir) / "settings.json"
-    if settings_path.exists():  # checked before any array is read: shapes may differ
-      # PETS runs saved before the sampler was a setting ran with 'truncate'.
-      diff = changed_saved_settings(settings_path, settings, {"pets.bound_handling": "truncate",
-                                                             "pets.ensemble.platform": None,
-                                                             "task.env.platform": None})
-      if diff:
-        raise ValueError(f"{checkpoint_dir} holds a PETS run with other settings {diff}; "
-                         f"use another directory")
+    # Checked before any array is read: shapes may differ.
+    rundir.check_out(checkpoint_dir, "pets", settings, True, rundir.SETTINGS_FILE,
+                     "checkpoint_dir")
     ckpt = Checkpointer(checkpoint_dir, max_to_keep=2)
-    settings_path.write_text(json.dumps(settings, indent=2, default=str))
+    rundir.write_settings(pathlib.Path(checkpoint_dir) / rundir.SETTINGS_FILE, settings)
     if ckpt.latest_step() is not None:
       (model_state, buf), saved = ckpt.restore((model_state, buf))
       history = saved["history"]

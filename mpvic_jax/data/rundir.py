@@ -1,10 +1,12 @@
-"""The one place that writes and reads a run directory of the main job (``jobs.explore``).
+"""The one place that writes and reads run directories: the main job's (``jobs.explore``), and
+every job's settings files (the contract below: one schema version, one table of upgrades).
 
-A run directory holds ``config.json`` (``{"explore": ..., "env": ..., ...}``: the job's and the
-env's settings), ``checkpoints/`` (the whole run state after every stage, ``Checkpointer``),
-``model/`` (``MODEL_DIR``: the final ``EnsembleState`` alone, which ``load_model`` reads back),
-tables (CSV), arrays (NPZ), JSON summaries, plots and a video. Files are written under a
-temporary name and renamed, so a kill never leaves a half-written file under its final name.
+A run directory holds ``config.json`` (``{"schema_version": ..., "explore": ..., "env": ...,
+...}``: the job's and the env's settings), ``checkpoints/`` (the whole run state after every
+stage, ``Checkpointer``), ``model/`` (``MODEL_DIR``: the final ``EnsembleState`` alone, which
+``load_model`` reads back), tables (CSV), arrays (NPZ), JSON summaries, plots and a video.
+Files are written under a temporary name and renamed, so a kill never leaves a half-written file
+under its final name.
 """
 
 from __future__ import annotations
@@ -18,33 +20,167 @@ from typing import Any
 import jax
 import numpy as np
 
-from mpvic_jax._checks import changed_saved_settings, require_writable_dir
+from mpvic_jax._checks import require_writable_dir
 from mpvic_jax.data.checkpoint import Checkpointer
 from mpvic_jax.model.ensemble import EnsembleConfig, ProbabilisticEnsemble
 from mpvic_jax.sim.env import EnvConfig
 
 CONFIG_FILE = "config.json"
+SETTINGS_FILE = "settings.json"  # of a comparison and of a PETS run
 MODEL_DIR = "model"  # the final model of a run: an orbax checkpoint of the EnsembleState alone
 # The fields of the job's saved settings that are the model's (``ensemble_config``).
 MODEL_FIELDS = ("num_members", "hidden_sizes", "max_epochs", "batch_size")
 
 
-def check_out(out: pathlib.Path, settings: dict, resume: bool,
-              legacy_defaults: dict | None = None) -> bool:
-  """Checks the run directory ``out`` before a job writes into it; returns whether the run there
-  is resumed. Raises ``ValueError`` if ``out`` holds a run and ``resume`` is off, holds one whose
-  ``config.json`` differs from ``settings`` (its ``legacy_defaults`` filled in:
-  ``_checks.changed_saved_settings``), or is not writable."""
+# ------------------------------------------------------------------------------------------------
+# Settings files: what each job saves of its settings, and how an older file is read
+# ------------------------------------------------------------------------------------------------
+# The version of every settings file this code writes (its "schema_version" entry; files written
+# before there was one are version 1). Raise it with an entry in UPGRADES whenever a job's saved
+# settings change shape (a setting added, moved or renamed).
+SCHEMA_VERSION = 2
+# Each job's settings file: explore's and finetune's CONFIG_FILE (``{"explore": ..., "env": ...}``,
+# a fine-tuning adding ``"finetune"``, ``"prior"``, ...), compare's and PETS's settings.json, the
+# robot tasks' summary.json (its model, robot, rate and config).
+JOBS = ("explore", "finetune", "compare", "pets", "robot_tasks")
+
+# The env settings added since the first runs were saved, with the value those runs had.
+_ENV_ADDED = {"platform": None, "dr_link_mass": 0.0, "dr_damping": None, "dr_friction": None,
+              "dr_delay": 0.0, "dr_force_noise": 0.0, "arm": "panda", "home": None,
+              "controller": "vic", "push_at": "tcp", "stiffness_latency": 0.0,
+              "stiffness_rate": None, "rotational_stiffness": 30.0, "gains_time_constant": 0.1,
+              "joint_limit_margin": 0.1, "dr_joint_scale": None, "dr_payload": 0.0,
+              "dr_force_bias": 0.0}
+# Version 2 nested each job's planner settings (``planning.presets.PlannerSettings``): the fields
+# version 1 held flat move into ``planner``, the others get the value version-1 runs planned with.
+_PLANNER_FIELDS = ("cem_preset", "particles", "propagation", "bound_handling", "shift_fill",
+                   "start_stiffness", "apply")
+_TASK_PLANNER_V1 = {"cem_preset": "simulation", "particles": 5, "propagation": "mean",
+                    "bound_handling": "truncate", "shift_fill": "middle",
+                    "start_stiffness": None, "apply": "mean"}
+_CURIOSITY_V1 = {**_TASK_PLANNER_V1, "cem_preset": "real_robot", "apply": "best"}
+
+
+def _added(prefix: str, values: dict) -> list[tuple]:
+  return [("add", f"{prefix}.{name}", value) for name, value in values.items()]
+
+
+def _nested_planner(prefix: str, v1: dict) -> list[tuple]:
+  """Version 1 -> 2 of a planner held flat in ``prefix``: its fields moved into
+  ``prefix.planner``, the rest at ``v1``'s values (what version-1 runs planned with)."""
+  return ([("move", f"{prefix}.{name}", f"{prefix}.planner.{name}") for name in _PLANNER_FIELDS]
+          + [("add", f"{prefix}.planner", {})] + _added(f"{prefix}.planner", v1))
+
+
+_EXPLORE_V1 = (_added("env", _ENV_ADDED) + [("add", "explore.planning_precision", "highest")]
+               + _nested_planner("explore", _CURIOSITY_V1))
+# What older settings files lack or hold elsewhere: UPGRADES[job][v] turns a file of version v
+# into one of v + 1, in order: ("add", dotted key, value) where the key's parent exists and the
+# key does not (a setting older runs lacked, with the value they had); ("move", old, new) where
+# ``old`` exists (a setting that moved; the new parents are created).
+UPGRADES = {
+    "explore": {1: _EXPLORE_V1},
+    "finetune": {1: _EXPLORE_V1 + [("add", "gains_time_constant", 0.1)]
+                 + _added("finetune", {"planner": _CURIOSITY_V1})},
+    "compare": {1: _added("config.evaluate", {"bound_handling": "truncate",
+                                              "propagation": "ts_inf", "start_stiffness": None})
+                + _nested_planner("config.evaluate", _TASK_PLANNER_V1)},
+    "pets": {1: _added("task.env", _ENV_ADDED)
+             + [("add", "pets.bound_handling", "truncate"), ("add", "pets.ensemble.platform", None)]
+             + _nested_planner("pets", {**_TASK_PLANNER_V1, "particles": 20,
+                                        "propagation": "ts_inf"})},
+    "robot_tasks": {1: _nested_planner("config", {**_TASK_PLANNER_V1, "cem_preset": "real_robot",
+                                                  "bound_handling": "cap",
+                                                  "start_stiffness": 300.0})},
+}
+
+
+def _node(settings: dict, dotted_key: str, create: bool = False):
+  """(the dict holding ``dotted_key``'s last part, that part); (None, part) where a parent is
+  missing (created with ``create``)."""
+  *parents, last = dotted_key.split(".")
+  node = settings
+  for key in parents:
+    if create and isinstance(node, dict) and not isinstance(node.get(key), dict):
+      node[key] = {}
+    node = node.get(key) if isinstance(node, dict) else None
+  return (node if isinstance(node, dict) else None), last
+
+
+def upgrade(settings: dict, job: str) -> dict:
+  """``settings`` (a job's settings file as read back from JSON, any version) in this version's
+  shape (``UPGRADES``), with ``schema_version`` = ``SCHEMA_VERSION``. Raises ``ValueError`` for
+  an unknown job or a file written by a newer version."""
+  if job not in UPGRADES:
+    raise ValueError(f"job={job!r} must be one of {JOBS}")
+  if not isinstance(settings, dict):
+    raise ValueError(f"a settings file holds a JSON object, not {type(settings).__name__}")
+  settings = json.loads(json.dumps(settings))  # a copy
+  version = settings.pop("schema_version", 1)
+  if not isinstance(version, int) or not 1 <= version <= SCHEMA_VERSION:
+    raise ValueError(f"schema_version={version!r}: this version of mpvic_jax reads settings "
+                     f"files of versions 1 to {SCHEMA_VERSION}; a newer one wrote it")
+  for v in range(version, SCHEMA_VERSION):
+    for op, key, value in UPGRADES[job].get(v, ()):
+      if op == "move":
+        node, last = _node(settings, key)
+        if node is not None and last in node:
+          moved = node.pop(last)
+          target, new_last = _node(settings, value, create=True)
+          target[new_last] = moved
+      else:
+        node, last = _node(settings, key)
+        if node is not None:
+          node.setdefault(last, value)
+  return {"schema_version": SCHEMA_VERSION, **settings}
+
+
+def write_settings(path: pathlib.Path, settings: dict) -> None:
+  """A job's ``settings`` at ``path`` (atomically), stamped with ``SCHEMA_VERSION``."""
+  write_json(path, {"schema_version": SCHEMA_VERSION, **settings})
+
+
+def read_settings(path: pathlib.Path, job: str) -> dict:
+  """``job``'s settings file at ``path``, of any version, in this version's shape (``upgrade``).
+  ``FileNotFoundError`` names a missing file; ``ValueError`` one this version cannot read."""
+  try:
+    return upgrade(read_json(path), job)
+  except json.JSONDecodeError as err:
+    raise ValueError(f"{path} is not a settings file ({err})") from err
+
+
+def changed_settings(saved: dict, wanted: dict, prefix: str = "") -> list[str]:
+  """Dotted names of the entries of ``wanted`` (e.g. ``{"env": dataclasses.asdict(config)}``)
+  whose value ``saved`` (the same, read back from JSON) lacks or holds differently; nested dicts
+  are compared entry by entry, values as JSON (a tuple equals the list it was saved as)."""
+  changed = []
+  for key, value in wanted.items():
+    old = saved.get(key) if isinstance(saved, dict) else None
+    if isinstance(value, dict) and isinstance(old, dict):
+      changed += changed_settings(old, value, f"{prefix}{key}.")
+    elif json.dumps(old, default=str) != json.dumps(value, default=str):
+      changed.append(prefix + key)
+  return sorted(changed)
+
+
+def check_out(out: pathlib.Path, job: str, settings: dict, resume: bool,
+              file: str = CONFIG_FILE, flag: str = "--out") -> bool:
+  """Checks the directory ``out`` before ``job`` writes into it; returns whether the run there
+  (its settings ``file``) is resumed. Raises ``ValueError`` if ``out`` holds a run and ``resume``
+  is off, holds one whose settings (``read_settings``) differ from ``settings`` in any entry
+  ``settings`` has, or is not writable (``flag``: the command-line flag that named it)."""
   out = pathlib.Path(out)
-  held = (out / CONFIG_FILE).exists()
+  path = out / file
+  held = path.exists()
   if held and not resume:
-    raise ValueError(f"--out {out} already holds a run; choose another directory or pass --resume")
+    raise ValueError(f"{flag} {out} already holds a run; choose another directory or pass "
+                     f"--resume")
   if held:
-    diff = changed_saved_settings(out / CONFIG_FILE, settings, legacy_defaults)
+    diff = changed_settings(read_settings(path, job), settings)
     if diff:
-      raise ValueError(f"--resume with settings that differ from the run's config.json: "
-                       f"{diff}; pass the run's values (see config.json) as flags")
-  require_writable_dir(out, "--out")
+      raise ValueError(f"--resume with settings that differ from the run's {file}: {diff}; "
+                       f"pass the run's values (see {path}) as flags")
+  require_writable_dir(out, flag)
   return held
 
 
@@ -153,7 +289,8 @@ def load_model(run_dir: str | os.PathLike) -> tuple[ProbabilisticEnsemble, Any, 
   if not config_path.is_file():
     raise FileNotFoundError(f"{run_dir} is not an exploration run directory (no config.json)")
   try:
-    meta = json.loads(config_path.read_text())
+    saved = read_json(config_path)  # a fine-tuning's run holds its prior's settings too
+    meta = upgrade(saved, "finetune" if "finetune" in saved else "explore")
     model_config = ensemble_config(meta["explore"])
     env_config = EnvConfig(**meta["env"])
   except (json.JSONDecodeError, KeyError, TypeError, ValueError) as err:

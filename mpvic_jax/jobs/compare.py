@@ -33,7 +33,7 @@ import jax
 import numpy as np
 
 from mpvic_jax import baselines, tasks
-from mpvic_jax._checks import changed_saved_settings, require_positive_int
+from mpvic_jax._checks import require_positive_int
 from mpvic_jax.data import rundir
 from mpvic_jax.jobs import plots
 from mpvic_jax.jobs.evaluate import EvaluateConfig, run_variant
@@ -166,26 +166,11 @@ def compare(model_dir: pathlib.Path, config: CompareConfig, out_dir: pathlib.Pat
 def prepare_out(out_dir: pathlib.Path, settings: dict, resume: bool) -> dict:
   """Creates ``out_dir`` for a new comparison, or checks a resumed one's settings; returns what
   was done before: {"returns": {"METHOD/task": [...]}, "timings_s": {...}}."""
-  path = out_dir / "settings.json"
-  if path.exists():
-    if not resume:
-      raise ValueError(f"--out {out_dir} already holds a comparison; pass --resume to continue "
-                       f"it or choose another directory")
-    # Comparisons saved before the task planner's sampler, propagation and first plan were
-    # settings ran with 'truncate', TS-inf and the middle of the bounds.
-    diff = changed_saved_settings(path, settings, {"config.evaluate.bound_handling": "truncate",
-                                                   "config.evaluate.propagation": "ts_inf",
-                                                   "config.evaluate.start_stiffness": None})
-    if diff:
-      raise ValueError(f"--resume with settings that differ from {path}: {diff}")
+  if rundir.check_out(out_dir, "compare", settings, resume, rundir.SETTINGS_FILE):
     progress = out_dir / "progress.json"
     return json.loads(progress.read_text()) if progress.exists() else {"returns": {},
                                                                         "timings_s": {}}
-  try:
-    out_dir.mkdir(parents=True, exist_ok=True)
-    rundir.write_json(path, settings)
-  except OSError as err:
-    raise ValueError(f"--out {out_dir} is not writable: {err}") from err
+  rundir.write_settings(out_dir / rundir.SETTINGS_FILE, settings)
   return {"returns": {}, "timings_s": {}}
 
 
@@ -236,8 +221,8 @@ def _train_baselines(task_config: tasks.TaskConfig, config: CompareConfig, ensem
         f"steps/s without it", flush=True)
   pets_config = baselines.PETSConfig(
       iterations=config.pets_iterations, trials=config.pets_trials,
-      ensemble=ensemble.config, cem_preset=ev.cem_preset, particles=ev.particles,
-      bound_handling=ev.bound_handling, seed=ev.seed)
+      ensemble=ensemble.config, planner=dataclasses.replace(ev.planner, propagation="ts_inf"),
+      seed=ev.seed)
   pets_ensemble, pets_model, _, history = baselines.train_pets(
       task_config, pets_config, lambda row: log(f"PETS on {task}: {row}", flush=True),
       directory / "pets")

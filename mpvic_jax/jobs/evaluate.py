@@ -32,16 +32,11 @@ import numpy as np
 from tqdm import tqdm
 
 from mpvic_jax import platform, sharding, tasks
-from mpvic_jax._checks import require_float, require_nonnegative_int, require_positive_int
+from mpvic_jax._checks import require_nonnegative_int, require_positive_int
 from mpvic_jax.data import rundir
 from mpvic_jax.jobs import plots, report
-from mpvic_jax.planning import cem, mpc
-from mpvic_jax.planning.presets import (
-  TASK_BOUND_HANDLING,
-  TASK_PROPAGATION,
-  check_cem_preset,
-  tracking_planner,
-)
+from mpvic_jax.planning import mpc
+from mpvic_jax.planning.presets import PlannerSettings, require_settings, tracking_planner
 from mpvic_jax.sim import render
 
 CHUNK_STEPS = 10  # env steps per jitted call (progress granularity)
@@ -53,59 +48,35 @@ class EvaluateConfig:
 
   Attributes:
     trials: episodes per variant (the paper: 20 for task a).
-    cem_preset: 'simulation' (the paper's, 200/40/0.1/10/5) or 'real_robot'.
-    particles: TS-inf particles per sequence (the paper's PETS setting is 20); used with
-      ``propagation='ts_inf'`` only.
     seed: the one seed of the evaluation.
     duration: episode length, s (``tasks.TaskConfig.duration``).
-    bound_handling: the CEM sampler at the stiffness bounds (``cem.BOUND_HANDLING``): 'truncate'
-      (the tasks' default, ``TASK_BOUND_HANDLING``) or PETS's 'cap'.
-    propagation: ``mpc.PROPAGATIONS``: 'mean' (the tasks' default, ``TASK_PROPAGATION``: the
-      ensemble's mean prediction, every member on every sequence) or 'ts_inf' (the paper's
-      trajectory sampling with ``particles``). On the main job's model 'mean' with 'truncate'
-      beat TS-inf with 'cap' on every task's return, with K at rest about half (docs/tasks.md).
-    start_stiffness: N/m, the first plan's CEM mean on every free axis (as ``deploy run``'s
-      compliant start); None (the default): the middle of the bounds.
+    planner: the task planner (``PlannerSettings``' defaults: the simulation preset, the
+      ensemble's mean with 'truncate', from the middle of the bounds; on the main job's model
+      that beat TS-inf with 'cap' on every task's return, with K at rest about half,
+      docs/tasks.md).
   """
   trials: int = 20
-  cem_preset: str = "simulation"
-  particles: int = 5
   seed: int = 0
   duration: float = tasks.TaskConfig.duration
-  bound_handling: str = TASK_BOUND_HANDLING
-  propagation: str = TASK_PROPAGATION
-  start_stiffness: float | None = None
+  planner: PlannerSettings = PlannerSettings()
 
   def __post_init__(self):
     require_positive_int("trials", self.trials)
     tasks.TaskConfig(duration=self.duration)  # validates it
-    require_positive_int("particles", self.particles)
-    check_cem_preset(self.cem_preset)
     require_nonnegative_int("seed", self.seed)
-    cem.check_bound_handling(self.bound_handling)
-    mpc.check_propagation(self.propagation)
-    if self.start_stiffness is not None:
-      require_float("start_stiffness", self.start_stiffness, 0.0, unit=" (N/m)")
+    object.__setattr__(self, "planner", require_settings("planner", self.planner))
 
   @classmethod
   def default_for(cls, platform: str) -> "EvaluateConfig":
     """TS-inf's particles by platform (with ``propagation='ts_inf'``): CPU 5 (one per member),
     a few minutes on 2 cores; accelerators P = 20."""
-    return cls() if platform == "cpu" else cls(particles=20)
-
-
-def propagation_label(config: EvaluateConfig) -> str:
-  """How the planner rolls out its model, for logs: 'ensemble mean' or 'TS-inf, P = 5'."""
-  if config.propagation == "mean":
-    return "ensemble mean"
-  return f"TS-inf, P = {config.particles}"
+    return cls() if platform == "cpu" else cls(planner=PlannerSettings(particles=20))
 
 
 def make_planner(ensemble, task_env: tasks.TaskEnv, config: EvaluateConfig) -> mpc.MPVICPlanner:
   """The planner of ``config`` for one task (its robot's bounds and fixed axes)."""
-  return tracking_planner(ensemble, task_env.robot.config, config.cem_preset, config.particles,
-                          task_env.config.fixed_stiffness, config.bound_handling,
-                          config.propagation)
+  return tracking_planner(ensemble, task_env.robot.config, config.planner,
+                          task_env.config.fixed_stiffness)
 
 
 def run_variant(ensemble, model_state, task_env: tasks.TaskEnv, config: EvaluateConfig,
@@ -130,7 +101,8 @@ def run_variant(ensemble, model_state, task_env: tasks.TaskEnv, config: Evaluate
   if task_env not in programs:
     planner = make_planner(ensemble, task_env, config)
     def start_trials(k, c):
-      carry = tasks.mpvic_start(task_env, planner, config.trials, k, config.start_stiffness)
+      carry = tasks.mpvic_start(task_env, planner, config.trials, k,
+                                 config.planner.start_stiffness)
       return carry._replace(state=tasks.with_cost_params(carry.state, c))
     programs[task_env] = {"begin": jax.jit(start_trials), "advance": jax.jit(
         lambda m, p, c: tasks.mpvic_steps(task_env, planner, m, p, c, chunk))}
@@ -165,8 +137,7 @@ def evaluate(model_dir: pathlib.Path, task_names: list[str], config: EvaluateCon
   model_state = sharding.replicate(model_state, device_list)
   env_config = dataclasses.replace(meta["env_config"], num_envs=1, backend="auto")
   # A bad particle count fails here, before compiling.
-  tracking_planner(ensemble, env_config, config.cem_preset, config.particles,
-                   propagation=config.propagation)
+  tracking_planner(ensemble, env_config, config.planner)
   out_dir.mkdir(parents=True, exist_ok=True)
   summary = {"model": str(model_dir), "config": dataclasses.asdict(config),
              "jax_backend": platform.backend(), "devices": len(device_list), "variants": {}}
@@ -179,7 +150,7 @@ def evaluate(model_dir: pathlib.Path, task_names: list[str], config: EvaluateCon
     for name, alpha_r in task_env.spec.variants:
       task_config = dataclasses.replace(task_env.config, alpha_r=alpha_r)
       print(f"{name}: {config.trials} trials x {task_config.steps} steps "
-            f"({config.cem_preset} CEM, {propagation_label(config)}) ...", flush=True)
+            f"({config.planner.cem_preset} CEM, {config.planner.label}) ...", flush=True)
       out, timing = run_variant(ensemble, model_state, task_env, config,
                                 jax.random.fold_in(key, len(summary["variants"])), name,
                                 cost_params=sharding.replicate(task_config.cost_params(),

@@ -55,7 +55,7 @@ from mpvic_jax.model import fused_mlp
 from mpvic_jax.model.ensemble import EnsembleConfig, ProbabilisticEnsemble
 from mpvic_jax.model.layers import check_precision
 from mpvic_jax.planning import mpc
-from mpvic_jax.planning.presets import cem_config_for, check_cem_preset
+from mpvic_jax.planning.presets import CURIOSITY_PLANNER, PlannerSettings, require_curiosity
 from mpvic_jax.sim.env import EnvConfig, ImpedanceEnv
 
 EXPLORATIONS = ("curiosity", "random")
@@ -75,10 +75,8 @@ class ExploreConfig:
     num_members, hidden_sizes: the PE model.
     max_epochs: most epochs per fit (early stopping usually ends sooner).
     batch_size: training minibatch per member.
-    cem_preset: 'simulation' (200/40/0.1/10/5) or 'real_robot' (64/32/0.5/5/5).
-    apply: which stiffness the exploration planner applies: 'mean' (refined CEM mean) or 'best'
-      (cheapest sampled sequence, the default: it learns faster on the CPU default run,
-      docs/exploration.md); see ``mpc.PlannerConfig``.
+    planner: the exploration planner (``presets.CURIOSITY_PLANNER``; the accelerator default
+      plans with the simulation preset).
     position_bound: m, or None (the paper's cost): curiosity plans pay for predicted TCP
       positions more than this from home on any axis (``mpc.ExplorationCostParams``), which
       keeps robots out of the far, fast states where they leave their joint limits and their
@@ -103,8 +101,7 @@ class ExploreConfig:
   hidden_sizes: tuple[int, ...] = (128, 128, 128)
   max_epochs: int = 40
   batch_size: int = 256
-  cem_preset: str = "real_robot"
-  apply: str = "best"
+  planner: PlannerSettings = CURIOSITY_PLANNER
   position_bound: float | None = None
   planning_precision: str = "highest"
   heldout_envs: int = 16
@@ -121,9 +118,7 @@ class ExploreConfig:
     require_nonnegative_int("seed", self.seed)
     if self.exploration not in EXPLORATIONS:
       raise ValueError(f"exploration={self.exploration!r} must be one of {EXPLORATIONS}")
-    if self.apply not in mpc.APPLY_MODES:
-      raise ValueError(f"apply={self.apply!r} must be one of {mpc.APPLY_MODES}")
-    check_cem_preset(self.cem_preset)
+    object.__setattr__(self, "planner", require_curiosity("planner", self.planner))
     check_precision(self.planning_precision, "planning_precision")
     if self.planning_precision == "bf16-fused":
       try:
@@ -151,7 +146,8 @@ class ExploreConfig:
     if platform == "cpu":
       return cls()
     return cls(num_envs=4096, initial_steps=5, round_steps=5, rounds=4, chunk_steps=5,
-               cem_preset="simulation", planning_precision="bf16-fused",
+               planner=dataclasses.replace(CURIOSITY_PLANNER, cem_preset="simulation"),
+               planning_precision="bf16-fused",
                hidden_sizes=(256, 256, 256), max_epochs=100, heldout_envs=256, heldout_steps=20)
 
   @property
@@ -186,8 +182,7 @@ class Explorer:
           self.ensemble.config, matmul_precision=self.planning_precision))
     self.planner = mpc.MPVICPlanner(
         planning_model, mpc.exploration_cost,
-        mpc.PlannerConfig(cem=cem_config_for(config.cem_preset, env_config), propagation="mean",
-                          apply=config.apply))
+        config.planner.planner_config(env_config))
     self.predict = jax.jit(self.ensemble.predict)
     self.random_chunk = jax.jit(self._random_chunk)
     self.curious_chunk = jax.jit(self._curious_chunk)
@@ -229,23 +224,11 @@ class Explorer:
 # ------------------------------------------------------------------------------------------------
 # The job
 # ------------------------------------------------------------------------------------------------
-# Settings added since older runs were saved, with the value those runs had (a resume accepts them).
-LEGACY_SETTINGS = {"explore.planning_precision": "highest", "env.platform": None,
-                   "env.dr_link_mass": 0.0, "env.dr_damping": None, "env.dr_friction": None,
-                   "env.dr_delay": 0.0, "env.dr_force_noise": 0.0, "env.arm": "panda",
-                   "env.home": None, "env.controller": "vic", "env.push_at": "tcp",
-                   "env.stiffness_latency": 0.0, "env.stiffness_rate": None,
-                   "env.rotational_stiffness": 30.0, "env.gains_time_constant": 0.1,
-                   "env.joint_limit_margin": 0.1, "env.dr_joint_scale": None,
-                   "env.dr_payload": 0.0, "env.dr_force_bias": 0.0}
-
-
 def check_out(out: pathlib.Path, config: ExploreConfig, env_config: EnvConfig,
               resume: bool) -> bool:
-  """``rundir.check_out`` of the main job's settings (older runs' missing keys at their legacy
-  values): whether the run in ``out`` is resumed."""
-  return rundir.check_out(out, {"explore": dataclasses.asdict(config),
-                                "env": dataclasses.asdict(env_config)}, resume, LEGACY_SETTINGS)
+  """``rundir.check_out`` of the main job's settings: whether the run in ``out`` is resumed."""
+  return rundir.check_out(out, "explore", {"explore": dataclasses.asdict(config),
+                                           "env": dataclasses.asdict(env_config)}, resume)
 
 
 @flax.struct.dataclass
@@ -282,12 +265,13 @@ def initial_state(explorer: Explorer) -> ExploreState:
   """The run's start: a fresh model, an empty buffer, the robots at home, cold planners; all
   from ``config.seed``."""
   config, env = explorer.config, explorer.env
+  start = config.planner.start_stiffness
   key_env, key_model, key_loop = jax.random.split(jax.random.PRNGKey(config.seed), 3)
   return ExploreState(
       model=explorer.ensemble.init(key_model), buffer=buffer_lib.create(config.budget),
       env=env.reset_batch(key_env, config.num_envs),
       plan=jax.tree.map(lambda a: jnp.broadcast_to(a, (config.num_envs, *a.shape)),
-                        explorer.planner.init()),
+                        explorer.planner.init(None if start is None else jnp.full(3, start))),
       key=key_loop)
 
 
@@ -363,7 +347,7 @@ def run(config: ExploreConfig, env_config: EnvConfig, out: pathlib.Path, resume:
                   "planning_precision": explorer.planning_precision}}  # the one planned at
   primary = sharding.is_primary()  # the one process that writes files (several hosts)
   if not resume and primary:
-    rundir.write_json(out / rundir.CONFIG_FILE, meta)
+    rundir.write_settings(out / rundir.CONFIG_FILE, meta)
 
   heldout_path = out / "heldout.npz"
   if heldout_path.exists():

@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import json
 import pathlib
 from typing import Any
 
@@ -39,7 +38,7 @@ from mpvic_jax.franka.arm import FrankaArm
 from mpvic_jax.franka.stops import ArmStop
 from mpvic_jax.jobs import plots
 from mpvic_jax.planning import mpc
-from mpvic_jax.planning.presets import cem_config_for
+from mpvic_jax.planning.presets import CURIOSITY_PLANNER, PlannerSettings, require_curiosity
 from mpvic_jax.sim.env import Transition
 
 EXPLORATIONS = ("random", "curiosity")
@@ -54,12 +53,14 @@ class FinetuneConfig:
     round_steps: robot steps between fits (``steps`` must be a multiple of it).
     rate: Hz of the robot's clock; must be the prior's transition rate (1 / env_dt).
     exploration: 'random' (uniform K in the prior's bounds) or 'curiosity'.
+    planner: the curiosity planner (``presets.CURIOSITY_PLANNER``), with 'curiosity'.
     seed: the one seed.
   """
   steps: int = 10_000
   round_steps: int = 500
   rate: float = 5.0
   exploration: str = "random"
+  planner: PlannerSettings = CURIOSITY_PLANNER
   seed: int = 0
 
   def __post_init__(self):
@@ -70,6 +71,7 @@ class FinetuneConfig:
     runtime.LoopConfig(rate=self.rate)  # validates the rate
     if self.exploration not in EXPLORATIONS:
       raise ValueError(f"exploration={self.exploration!r} must be one of {EXPLORATIONS}")
+    object.__setattr__(self, "planner", require_curiosity("planner", self.planner))
     require_nonnegative_int("seed", self.seed)
 
   @property
@@ -103,7 +105,7 @@ def last_round(out: pathlib.Path):
   """(ensemble, model state, robot transitions (numpy dict of ``buffer.FIELDS``), rounds done)
   at the last checkpoint of the fine-tuning run in ``out`` (one still going, or stopped before
   its ``model/``). Raises ``CheckpointError`` if it has none."""
-  settings = json.loads((out / rundir.CONFIG_FILE).read_text())
+  settings = rundir.read_settings(out / rundir.CONFIG_FILE, "finetune")
   config = FinetuneConfig(**settings["finetune"])
   ensemble, model, _ = rundir.load_model(pathlib.Path(settings["prior"]))
   ckpt = Checkpointer(out / "checkpoints", max_to_keep=2)
@@ -174,8 +176,8 @@ def _chooser(config: FinetuneConfig, ensemble, env_config, model, key: jax.Array
   if config.exploration == "random":
     rng = np.random.default_rng(np.asarray(key).ravel().tolist())
     return lambda k, reading: rng.uniform(lo, hi, 3)
-  planner = mpc.MPVICPlanner(ensemble, mpc.exploration_cost, mpc.PlannerConfig(
-      cem=cem_config_for("real_robot", env_config), propagation="mean", apply="best"))
+  planner = mpc.MPVICPlanner(ensemble, mpc.exploration_cost,
+                             config.planner.planner_config(env_config))
   cost = mpc.ExplorationCostParams(output_scale=model.normaliser.target_std ** 2)
   return runtime.PlanChooser(planner, model, cost, lambda k: np.zeros(3), key)
 
@@ -198,7 +200,7 @@ def finetune(arm: FrankaArm, prior: pathlib.Path, config: FinetuneConfig, out: p
               "robot": arm.config.address,
               "gains_time_constant": arm.config.gains_time_constant}
   if not resume:
-    rundir.write_json(out / rundir.CONFIG_FILE, settings)
+    rundir.write_settings(out / rundir.CONFIG_FILE, settings)
   state = _fresh_state(model, config)
   rows, plan_ms, partial = [], [], None
   ckpt = Checkpointer(out / "checkpoints", max_to_keep=2)

@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import json
 import pathlib
 import time
 from typing import NamedTuple
@@ -33,8 +32,8 @@ from mpvic_jax.franka import runtime, scenes, standin
 from mpvic_jax.franka.arm import ROBOT_STIFFNESS_LIMIT, FrankaArm
 from mpvic_jax.franka.stops import ArmStop
 from mpvic_jax.jobs import plots, report
-from mpvic_jax.planning import cem, mpc
-from mpvic_jax.planning.presets import check_cem_preset, tracking_planner
+from mpvic_jax.planning import mpc
+from mpvic_jax.planning.presets import PlannerSettings, require_settings, tracking_planner
 from mpvic_jax.sim import render
 
 
@@ -52,6 +51,15 @@ ROBOT_TASKS = {"a": RobotTask("none", sinusoid=True), "d": RobotTask("tray"),
                "e": RobotTask("drawer", measure="drawer_opening")}
 
 
+# The robot tasks' planner, where it differs from the simulated tasks': the paper's robot preset;
+# PETS's 'cap' (with that preset's sigma restarting at a quarter of the range each plan,
+# 'truncate' holds K near 650 N/m at rest even with the ideal model: docs/robot.md, "Why it was
+# stiff at rest"); from 300 N/m, compliant as in the paper ("a very low initial stiffness"), as
+# the preset's five iterations come down from the middle of the bounds over several steps.
+ROBOT_PLANNER = PlannerSettings(cem_preset="real_robot", bound_handling="cap",
+                                start_stiffness=300.0)
+
+
 @dataclasses.dataclass(frozen=True)
 class RobotTaskConfig:
   """How the tasks run on the robot (validated on construction).
@@ -59,31 +67,24 @@ class RobotTaskConfig:
   Attributes:
     trials: episodes per variant.
     duration: s per episode (``tasks.TaskConfig.duration``; a whole number of the model's steps).
-    cem_preset: 'real_robot' (the paper's robot preset, 64 / 32 / 0.5 / 5 / 5) or 'simulation'.
-    bound_handling: the CEM sampler at the stiffness bounds (``cem.BOUND_HANDLING``): PETS's
-      'cap' (``evaluate``'s simulation tasks: 'truncate'). With the robot preset's σ restarting
-      at a quarter of the range each plan, 'truncate' holds K near 650 N/m at rest even with
-      the ideal model, 'cap' near K_min (docs/robot.md, "Why it was stiff at rest").
-    start_stiffness: N/m, each episode starts at it, compliant at rest as in the paper ("a very
-      low initial stiffness"), and the first plan's CEM mean with it: the robot preset's five
-      iterations at momentum 0.5 come down from the middle of [K_min, K_max] over several
-      steps, not within the task's first second. Held axes start at their values.
+    planner: the task planner (``ROBOT_PLANNER``); its ``start_stiffness`` is where each episode
+      starts (held axes at their values) and the first plan's CEM mean.
     seed: the one seed (plans, the force noise, the drop spots).
   """
   trials: int = 1
   duration: float = 10.0
-  cem_preset: str = "real_robot"
-  bound_handling: str = "cap"
-  start_stiffness: float = 300.0
+  planner: PlannerSettings = ROBOT_PLANNER
   seed: int = 0
 
   def __post_init__(self):
     require_positive_int("trials", self.trials)
     tasks.TaskConfig(duration=self.duration)  # validates it
-    check_cem_preset(self.cem_preset)
-    cem.check_bound_handling(self.bound_handling)
-    require_float("start_stiffness", self.start_stiffness, 0.0, ROBOT_STIFFNESS_LIMIT,
-                  unit=" (N/m)")
+    object.__setattr__(self, "planner", require_settings("planner", self.planner))
+    start = self.planner.start_stiffness
+    if start is None:
+      raise ValueError("start_stiffness=None: the robot tasks start from a stiffness, N/m in "
+                       f"[0.0, {ROBOT_STIFFNESS_LIMIT}]")
+    require_float("start_stiffness", start, 0.0, ROBOT_STIFFNESS_LIMIT, unit=" (N/m)")
     require_nonnegative_int("seed", self.seed)
 
 
@@ -91,11 +92,11 @@ def resumed_summary(path: pathlib.Path, summary: dict) -> dict:
   """The summary of the run being resumed (its ``summary.json`` at ``path``: the tasks done),
   checked against this run's ``summary`` (model, robot, rate and config). Raises
   ``FileNotFoundError`` for none, ``ValueError`` naming what differs."""
-  saved = rundir.read_json(path)
-  for key in ("model", "robot", "rate", "config"):
-    if saved.get(key) != json.loads(json.dumps(summary[key], default=str)):
-      raise ValueError(f"cannot resume {path.parent}: its {key} was {saved.get(key)!r}, this run's "
-                       f"is {summary[key]!r}")
+  saved = rundir.read_settings(path, "robot_tasks")
+  diff = rundir.changed_settings(saved, {key: summary[key]
+                                         for key in ("model", "robot", "rate", "config")})
+  if diff:
+    raise ValueError(f"cannot resume {path.parent}: its settings differ in {diff} (see {path})")
   return saved
 
 
@@ -174,16 +175,16 @@ def run_task(arm: FrankaArm, robot: standin.Standin | None, model_dir: pathlib.P
   ensemble, model, meta = rundir.load_model(model_dir) if loaded is None else loaded
   base = task_config(task, meta["env_config"], config, rate)
   model = model.for_inference()
-  planner = tracking_planner(ensemble, base.env, config.cem_preset, particles=5,
-                             fixed=base.fixed_stiffness, bound_handling=config.bound_handling)
+  planner = tracking_planner(ensemble, base.env, config.planner, base.fixed_stiffness)
   key = jax.random.PRNGKey(config.seed)
   clock = time.perf_counter()
   chooser = runtime.PlanChooser(planner, model, base.cost_params(),
                                 lambda k: base.target_at(k * base.env.env_dt), key)
-  log(f"task {task}: the {config.cem_preset} plan compiled in {time.perf_counter() - clock:.1f} s")
+  log(f"task {task}: the {config.planner.cem_preset} plan compiled in "
+      f"{time.perf_counter() - clock:.1f} s")
   out.mkdir(parents=True, exist_ok=True)
   loop = runtime.LoopConfig(rate=rate, steps=base.steps)
-  k_start = np.asarray([config.start_stiffness if held is None else held
+  k_start = np.asarray([config.planner.start_stiffness if held is None else held
                         for held in base.fixed_stiffness or (None,) * 3])
   summary, plan_ms, misses = {}, [], 0
   for v, (name, alpha_r) in enumerate(base.spec.variants):

@@ -1,5 +1,6 @@
-"""The planners the jobs build: the paper's CEM presets over an env's stiffness bounds, and the
-task planner (eq. (7) cost) that deep MPVIC and PETS run on the tasks.
+"""How the jobs' planners are set: ``PlannerSettings`` (one config, nested in every job that plans:
+``evaluate``, the robot tasks, PETS, exploration), the paper's CEM presets over an env's stiffness
+bounds, and the task planner (eq. (7) cost) that deep MPVIC and PETS run on the tasks.
 
 ``env_config`` arguments are any config with ``stiffness_min`` / ``stiffness_max`` (N/m), e.g.
 ``sim.env.EnvConfig``.
@@ -7,8 +8,10 @@ task planner (eq. (7) cost) that deep MPVIC and PETS run on the tasks.
 
 from __future__ import annotations
 
+import dataclasses
 from typing import TYPE_CHECKING
 
+from mpvic_jax._checks import require_float, require_positive_int
 from mpvic_jax.planning import cem, mpc
 
 if TYPE_CHECKING:
@@ -32,32 +35,107 @@ def check_cem_preset(preset: str) -> None:
     raise ValueError(f"cem_preset={preset!r} must be one of {tuple(CEM_PRESETS)}")
 
 
-def cem_config_for(preset: str, env_config: EnvConfig,
-                   fixed: tuple[float | None, ...] | None = None,
-                   bound_handling: str = "truncate", shift_fill: str = "middle") -> cem.CEMConfig:
-  """The CEM preset (a key of ``CEM_PRESETS``) over the env's stiffness bounds on every axis,
-  holding the ``fixed`` axes (N/m, None = optimised), with the sampler ``bound_handling``
-  (``cem.BOUND_HANDLING``) and the warm start's ``shift_fill`` (``cem.SHIFT_FILLS``), for plans
-  batched over robots inside a jitted episode or chunk (exploration, task evaluation, PETS).
+@dataclasses.dataclass(frozen=True)
+class PlannerSettings:
+  """How a job's planner plans (validated on construction); ``cem_config`` and
+  ``tracking_planner`` turn it into the planner over an env's stiffness bounds. Each job nests
+  one, with its own defaults where they differ from these (the task planner's in simulation).
 
-  Its loops stay rolled on every backend: a batched plan's iteration is large, so unrolling
-  (``CEMConfig``'s choice on accelerators, which pays off for one robot's plan latency) only
-  multiplies the compile time of the program around it."""
-  check_cem_preset(preset)
-  return CEM_PRESETS[preset](lower=(env_config.stiffness_min,) * 3,
-                             upper=(env_config.stiffness_max,) * 3, fixed=fixed,
-                             bound_handling=bound_handling, shift_fill=shift_fill,
-                             unroll=False)
+  Attributes:
+    cem_preset: a key of ``CEM_PRESETS``: 'simulation' (the paper's, 200/40/0.1/10/5) or
+      'real_robot' (64/32/0.5/5/5).
+    particles: TS-inf particles per sequence (the paper's PETS setting is 20); used with
+      ``propagation='ts_inf'`` only.
+    propagation: ``mpc.PROPAGATIONS``: 'mean' (the ensemble's mean prediction, every member on
+      every sequence) or 'ts_inf' (the paper's trajectory sampling with ``particles``).
+    bound_handling: the CEM sampler at the stiffness bounds (``cem.BOUND_HANDLING``): 'truncate'
+      or PETS's 'cap'.
+    shift_fill: what the warm start puts in its new last step (``cem.SHIFT_FILLS``).
+    start_stiffness: N/m, the first plan's CEM mean on every free axis (a compliant start);
+      None: the middle of the bounds.
+    apply: which stiffness a plan applies (``mpc.APPLY_MODES``): the refined CEM mean's first
+      step, or the cheapest sampled sequence's ('best').
+  """
+  cem_preset: str = "simulation"
+  particles: int = 5
+  propagation: str = TASK_PROPAGATION
+  bound_handling: str = TASK_BOUND_HANDLING
+  shift_fill: str = TASK_SHIFT_FILL
+  start_stiffness: float | None = None
+  apply: str = "mean"
+
+  def __post_init__(self):
+    check_cem_preset(self.cem_preset)
+    require_positive_int("particles", self.particles)
+    mpc.check_propagation(self.propagation)
+    cem.check_bound_handling(self.bound_handling)
+    if self.shift_fill not in cem.SHIFT_FILLS:
+      raise ValueError(f"shift_fill={self.shift_fill!r} must be one of {cem.SHIFT_FILLS}")
+    if self.start_stiffness is not None:
+      require_float("start_stiffness", self.start_stiffness, 0.0, unit=" (N/m)")
+    if self.apply not in mpc.APPLY_MODES:
+      raise ValueError(f"apply={self.apply!r} must be one of {mpc.APPLY_MODES}")
+
+  @property
+  def label(self) -> str:
+    """How the planner rolls out its model, for logs: 'ensemble mean' or 'TS-inf, P = 5'."""
+    return "ensemble mean" if self.propagation == "mean" else f"TS-inf, P = {self.particles}"
+
+  def cem_config(self, env_config: EnvConfig,
+                 fixed: tuple[float | None, ...] | None = None) -> cem.CEMConfig:
+    """The CEM preset over the env's stiffness bounds on every axis, holding the ``fixed`` axes
+    (N/m, None = optimised), for plans batched over robots inside a jitted episode or chunk
+    (exploration, task evaluation, PETS).
+
+    Its loops stay rolled on every backend: a batched plan's iteration is large, so unrolling
+    (``CEMConfig``'s choice on accelerators, which pays off for one robot's plan latency) only
+    multiplies the compile time of the program around it."""
+    return CEM_PRESETS[self.cem_preset](
+        lower=(env_config.stiffness_min,) * 3, upper=(env_config.stiffness_max,) * 3,
+        fixed=fixed, bound_handling=self.bound_handling, shift_fill=self.shift_fill,
+        unroll=False)
+
+  def planner_config(self, env_config: EnvConfig,
+                     fixed: tuple[float | None, ...] | None = None) -> mpc.PlannerConfig:
+    """``mpc.PlannerConfig`` of these settings over the env's bounds with the ``fixed`` axes."""
+    return mpc.PlannerConfig(cem=self.cem_config(env_config, fixed), particles=self.particles,
+                             propagation=self.propagation, apply=self.apply)
 
 
-def tracking_planner(ensemble, env_config, cem_preset: str, particles: int,
-                     fixed: tuple[float | None, ...] | None = None,
-                     bound_handling: str = TASK_BOUND_HANDLING,
-                     propagation: str = TASK_PROPAGATION,
-                     shift_fill: str = TASK_SHIFT_FILL) -> mpc.MPVICPlanner:
-  """The task planner: eq. (7) cost, ``propagation`` ('ts_inf' with ``particles``), the CEM
-  preset over the env's stiffness bounds with the task's ``fixed`` axes, the sampler
-  ``bound_handling`` and the warm start's ``shift_fill`` (deep MPVIC's and PETS's)."""
-  return mpc.MPVICPlanner(ensemble, mpc.tracking_cost, mpc.PlannerConfig(
-      cem=cem_config_for(cem_preset, env_config, fixed, bound_handling, shift_fill),
-      particles=particles, propagation=propagation))
+def tracking_planner(ensemble, env_config, settings: PlannerSettings,
+                     fixed: tuple[float | None, ...] | None = None) -> mpc.MPVICPlanner:
+  """The task planner (deep MPVIC's and PETS's): eq. (7) cost, ``settings`` over the env's
+  stiffness bounds with the task's ``fixed`` axes."""
+  return mpc.MPVICPlanner(ensemble, mpc.tracking_cost, settings.planner_config(env_config, fixed))
+
+
+# The curiosity planner of exploration and of the fine-tuning's 'curiosity' rounds: the paper's
+# robot preset (a run of a few minutes on 2 cores; the robot's 5 Hz), applying the cheapest sampled
+# sequence (it learns faster on the CPU default run than the CEM mean, whose elites of a
+# two-sided objective land between its modes: docs/exploration.md).
+CURIOSITY_PLANNER = PlannerSettings(cem_preset="real_robot", apply="best")
+# The curiosity planner's settings: the exploration cost is the members' disagreement, so the
+# ensemble's mean is its only propagation (no TS-inf particles).
+CURIOSITY_FIELDS = ("cem_preset", "bound_handling", "shift_fill", "start_stiffness", "apply")
+
+
+def require_curiosity(name: str, value) -> PlannerSettings:
+  """``require_settings`` for a curiosity planner: its propagation must be 'mean'."""
+  settings = require_settings(name, value)
+  if settings.propagation != "mean":
+    raise ValueError(f"{name}.propagation={settings.propagation!r}: the exploration cost needs "
+                     f"'mean' (the members' disagreement)")
+  return settings
+
+
+def require_settings(name: str, value) -> PlannerSettings:
+  """``value`` as ``PlannerSettings``: itself, or built from a dict (as read back from a run's
+  settings file); ``ValueError`` naming ``name`` for anything else."""
+  if isinstance(value, dict):
+    try:
+      return PlannerSettings(**value)
+    except TypeError as err:
+      raise ValueError(f"{name}={value!r}: {err}") from None
+  if not isinstance(value, PlannerSettings):
+    raise ValueError(f"{name}={value!r} must be a PlannerSettings")
+  return value

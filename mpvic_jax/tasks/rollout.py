@@ -120,10 +120,12 @@ def mpvic_steps(task_env: TaskEnv, planner: mpc.MPVICPlanner, model_state, cost_
 
 
 def run_mpvic(task_env: TaskEnv, planner: mpc.MPVICPlanner, model_state, cost_params,
-              trials: int, key: jax.Array) -> dict[str, jax.Array]:
-  """Deep MPVIC on ``trials`` whole episodes of a task: ``mpvic_start`` then one ``mpvic_steps``
-  over the episode. Returns its dict of (steps, trials, ...) arrays."""
-  carry = mpvic_start(task_env, planner, trials, key)
+              trials: int, key: jax.Array,
+              start_stiffness: float | None = None) -> dict[str, jax.Array]:
+  """Deep MPVIC on ``trials`` whole episodes of a task: ``mpvic_start`` (from
+  ``start_stiffness``) then one ``mpvic_steps`` over the episode. Returns its dict of (steps,
+  trials, ...) arrays."""
+  carry = mpvic_start(task_env, planner, trials, key, start_stiffness)
   return mpvic_steps(task_env, planner, model_state, cost_params, carry, task_env.config.steps)[1]
 
 

@@ -13,6 +13,7 @@ from mpvic_jax.jobs import report
 from mpvic_jax.model import analytic
 from mpvic_jax.model.ensemble import EnsembleConfig
 from mpvic_jax.planning import cem, mpc
+from mpvic_jax.planning.presets import PlannerSettings
 from mpvic_jax.sim.env import EnvConfig
 
 TASK = tasks.TaskConfig(duration=1.0, rest_s=0.3, env=EnvConfig(backend="c"))
@@ -73,7 +74,9 @@ def test_bad_sac_config_rejected(field, value):
     baselines.SACConfig(**{field: value})
 
 
-PETS = baselines.PETSConfig(iterations=2, trials=2, cem_preset="real_robot", particles=2,
+PETS = baselines.PETSConfig(iterations=2, trials=2,
+                            planner=PlannerSettings(cem_preset="real_robot", particles=2,
+                                                    propagation="ts_inf"),
                             ensemble=EnsembleConfig(num_members=2, hidden_sizes=(16,),
                                                     max_epochs=2, batch_size=8))
 
@@ -132,9 +135,11 @@ def test_episode_transitions_chain_the_observations():
   np.testing.assert_allclose(np.asarray(tr.stiffness), 1500.0)
 
 
-@pytest.mark.parametrize("field, value", [("iterations", 0), ("trials", -1),
-                                          ("cem_preset", "fast"), ("particles", 0),
-                                          ("bound_handling", "clip")])
-def test_bad_pets_config_rejected(field, value):
-  with pytest.raises(ValueError, match=field):
+@pytest.mark.parametrize("field, value, message", [
+    ("iterations", 0, "iterations"), ("trials", -1, "trials"),
+    ("planner", {"cem_preset": "fast", "propagation": "ts_inf"}, "cem_preset"),
+    ("planner", {"particles": 0, "propagation": "ts_inf"}, "particles"),
+    ("planner", PlannerSettings(), "PETS plans with 'ts_inf'")])
+def test_bad_pets_config_rejected(field, value, message):
+  with pytest.raises(ValueError, match=message):
     baselines.PETSConfig(**{field: value})

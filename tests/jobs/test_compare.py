@@ -82,14 +82,19 @@ def test_compare_resumes_a_cut_short_run_to_the_same_numbers(compared, tiny_run,
   assert compare_cli.main(args + ["--trials", "3", "--resume"]) == 2
   assert "config.evaluate" in capsys.readouterr().err
   settings = json.loads((out / "settings.json").read_text())
-  for name in ("bound_handling", "propagation"):  # as saved before they were settings
-    del settings["config"]["evaluate"][name]
+  # As saved by schema version 1 (the planner flat in "evaluate") before the sampler and the
+  # propagation were settings.
+  del settings["schema_version"]
+  evaluate = settings["config"]["evaluate"]
+  evaluate.update(evaluate.pop("planner"))
+  for name in ("bound_handling", "propagation", "shift_fill", "apply"):
+    del evaluate[name]
   (out / "settings.json").write_text(json.dumps(settings))
   assert compare_cli.main(args + ["--resume"]) == 2  # such runs planned with TS-inf, not the mean
   err = capsys.readouterr().err  # and sampled with 'truncate', today's default
-  assert "config.evaluate.propagation" in err and "bound_handling" not in err
-  settings["config"]["evaluate"].update(bound_handling="truncate", propagation="ts_inf")
-  assert compare.prepare_out(out, settings, resume=True)["returns"] == after["returns"]
+  assert "config.evaluate.planner.propagation" in err and "bound_handling" not in err
+  assert compare_cli.main(args + ["--resume", "--propagation", "ts_inf"]) == 0
+  assert "MPVIC on task c: evaluated before" in capsys.readouterr().out
 
 
 def test_samples_to_match_is_the_first_curve_point_at_or_above_the_goal():

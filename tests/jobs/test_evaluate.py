@@ -10,6 +10,7 @@ import pytest
 
 from mpvic_jax import evaluate as evaluate_cli
 from mpvic_jax.jobs import evaluate
+from mpvic_jax.planning import presets
 
 FAST = ["--trials", "2", "--duration", "2", "--cem-preset", "real_robot"]
 
@@ -81,15 +82,28 @@ def test_bad_model_directory_is_a_clear_error(tiny_run, tmp_path, capsys, damage
 @pytest.mark.parametrize("flags, field", [(["--trials", "0"], "trials"),
                                           (["--particles", "-1"], "particles"),
                                           (["--duration", "-2"], "duration"),
-                                          (["--bound-handling", "clip"], "bound_handling")])
+                                          (["--start-stiffness", "-5"], "start_stiffness"),
+                                          (["--bound-handling", "clip"], "--bound-handling")])
 def test_bad_flags_rejected(tiny_run, tmp_path, capsys, flags, field):
-  assert evaluate_cli.main(["--model", str(tiny_run), "--out", str(tmp_path / "e")] + flags) == 2
-  assert field in capsys.readouterr().err
+  argv = ["--model", str(tiny_run), "--out", str(tmp_path / "e")] + flags
+  if field.startswith("--"):  # a flag of fixed choices: argparse lists them, exit status 2
+    with pytest.raises(SystemExit, match="2"):
+      evaluate_cli.main(argv)
+  else:
+    assert evaluate_cli.main(argv) == 2
+  err = capsys.readouterr().err
+  assert field in err and (not field.startswith("--") or "'truncate', 'cap'" in err)
 
 
 @pytest.mark.parametrize("field, value", [("propagation", "sampled"), ("bound_handling", "clip"),
                                           ("particles", 0), ("start_stiffness", -1.0),
-                                          ("start_stiffness", float("nan"))])
-def test_bad_evaluate_config_rejected(field, value):
+                                          ("start_stiffness", float("nan")),
+                                          ("cem_preset", "fast"), ("shift_fill", "first"),
+                                          ("apply", "median")])
+def test_bad_planner_settings_rejected(field, value):
   with pytest.raises(ValueError, match=field):
-    evaluate.EvaluateConfig(**{field: value})
+    presets.PlannerSettings(**{field: value})
+  with pytest.raises(ValueError, match=field):  # as read back from a settings file
+    evaluate.EvaluateConfig(planner={field: value})
+  with pytest.raises(ValueError, match="planner"):
+    evaluate.EvaluateConfig(planner="simulation")

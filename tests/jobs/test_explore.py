@@ -173,8 +173,12 @@ def test_planning_precision_applies_to_the_planner_only(reference, tmp_path, cap
   old = tmp_path / "old"
   shutil.copytree(reference, old)
   meta = json.loads((old / "config.json").read_text())
-  del meta["explore"]["planning_precision"]
-  for key in [k for k in meta["env"] if k.startswith("dr_")]:  # saved before randomisation
+  # As the first runs saved it (schema version 1): the planner flat, no planning precision, no
+  # randomisation.
+  del meta["schema_version"], meta["explore"]["planning_precision"]
+  planner = meta["explore"].pop("planner")
+  meta["explore"].update(cem_preset=planner["cem_preset"], apply=planner["apply"])
+  for key in [k for k in meta["env"] if k.startswith("dr_")]:
     del meta["env"][key]
   (old / "config.json").write_text(json.dumps(meta))
   assert explore_cli.main(TINY + ["--out", str(old), "--resume"]) == 0

@@ -182,7 +182,7 @@ def ideal_mpvic_runs(request):
   config = tasks.TaskConfig(task=request.param, duration=4.0, env=EnvConfig(backend="c"))
   env = tasks.TaskEnv(config)
   planner = presets.tracking_planner(analytic.IdealImpedanceModel(num_members=5),
-                                      env.robot.config, "simulation", 5,
+                                      env.robot.config, presets.PlannerSettings(),
                                       config.fixed_stiffness)
   out = jax.jit(lambda k: tasks.run_mpvic(env, planner, None, config.cost_params(), 2, k))(
       jax.random.PRNGKey(5))
@@ -205,7 +205,8 @@ def test_mpvic_stiffens_to_push_and_relaxes_at_the_target(ideal_mpvic_runs):
 def test_planner_holds_the_tasks_fixed_axis():
   env_config = tasks.TaskConfig(task="c").robot_config()
   planner = presets.tracking_planner(analytic.IdealImpedanceModel(num_members=5), env_config,
-                                      "real_robot", 5, (None, None, 1000.0))
+                                      presets.PlannerSettings(cem_preset="real_robot"),
+                                      (None, None, 1000.0))
   assert planner.config.cem.fixed == (None, None, 1000.0)
   with pytest.raises(ValueError, match="fixed"):
     cem.CEMConfig(fixed=(None, None, 5000.0))
