@@ -87,7 +87,7 @@ def task_a_at_rest(model_dir: str, handling: str) -> dict:
   task_config = tasks.TaskConfig(task="a", duration=6.0, rest_s=3.0, env=env_config)
   config = evaluate.EvaluateConfig(trials=4, duration=6.0, planner=presets.PlannerSettings(
       bound_handling=handling, propagation="ts_inf"))
-  task_env = tasks.TaskEnv(task_config)
+  task_env = tasks.make(task_config)
   planner = evaluate.make_planner(ensemble, task_env, config)
   out = jax.device_get(jax.jit(lambda m, k: tasks.run_mpvic(
       task_env, planner, m, task_config.cost_params(), config.trials, k))(

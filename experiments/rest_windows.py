@@ -44,7 +44,7 @@ class PressTask(tasks.TaskEnv):
   spec = tasks.TaskSpec("press_release", "free_space", sense_contacts=False)
 
   def force(self, info):
-    t = info["t"] * self.robot.config.env_dt
+    t = info.t * self.robot.config.env_dt
     total = jnp.zeros(3)
     for start, push in PUSHES:
       on = (t >= start - 1e-6) & (t < start + 1.0 - 1e-6)
@@ -69,7 +69,7 @@ def main(argv=None) -> int:
   for name, config in (("a", tasks.TaskConfig(task="a", alpha_r=args.alpha_r, env=env)),
                        ("press_release", tasks.TaskConfig(task="press_release", duration=10.0,
                                                           alpha_r=args.alpha_r, env=env))):
-    task = tasks.TaskEnv(config)
+    task = tasks.make(config)
     for fill in cem.SHIFT_FILLS:
       planner = tracking_planner(ensemble, config.env,
                                  dataclasses.replace(settings, shift_fill=fill),

@@ -70,7 +70,7 @@ def main():
   envs, programs = {}, {}
   for alpha_r, q_linear, ramp, work_scale in args.settings:
     if ramp not in envs:
-      envs[ramp] = tasks.TaskEnv(tasks.TaskConfig(task="c", env=env_config, target_ramp_s=ramp))
+      envs[ramp] = tasks.make(tasks.TaskConfig(task="c", env=env_config, target_ramp_s=ramp))
     task_config = dataclasses.replace(envs[ramp].config, alpha_r=alpha_r, q_linear=q_linear,
                                       work_scale=work_scale)
     out, timing = evaluate.run_variant(ensemble, model_state, envs[ramp], config,

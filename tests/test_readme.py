@@ -77,5 +77,7 @@ def test_readme_api_examples_run_with_the_shapes_they_state():
     elif first == "@tasks.register":  # the new task runs, and its force acts on the arm
       out = ns["out"]
       assert out["stiffness_x"].shape == (10, 2) and ns["press"].spec.name == "press"
-      np.testing.assert_allclose(out["force_z"], -5.0)
+      # the force of the step ahead: none for steps 0-3, the push from step 4's observation on
+      np.testing.assert_allclose(out["force_z"][:4], 0.0)
+      np.testing.assert_allclose(out["force_z"][4:], -5.0)
       assert (out["dpos_z"][-1] < 0).all()  # pushed down from home

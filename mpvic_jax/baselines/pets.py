@@ -85,7 +85,7 @@ def train_pets(task_config: tasks.TaskConfig, config: PETSConfig = PETSConfig(),
     raise ValueError(f"trials={config.trials} x {task_config.steps} steps give the first fit "
                      f"{training} training transitions, fewer than the ensemble's batch_size="
                      f"{config.ensemble.batch_size}: raise trials")
-  task_env = tasks.TaskEnv(task_config)
+  task_env = tasks.make(task_config)
   ensemble = ProbabilisticEnsemble(config.ensemble)
   planner = tracking_planner(ensemble, task_env.robot.config, config.planner,
                              task_config.fixed_stiffness)

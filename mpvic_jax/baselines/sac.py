@@ -93,7 +93,7 @@ def train_sac(task_config: tasks.TaskConfig, config: SACConfig = SACConfig(),
   ``checkpoint_dir`` brax saves the policy there at each evaluation (``load_sac_policy``)."""
   _install_jax_compat()
   from brax.training.agents.sac import train as sac_train  # pylint: disable=import-outside-toplevel
-  env = tasks.TaskEnv(task_config)
+  env = tasks.make(task_config)
   make_policy, params, metrics = sac_train.train(
       environment=env, num_timesteps=config.num_timesteps, episode_length=task_config.steps,
       num_envs=config.num_envs, num_eval_envs=config.num_eval_envs,

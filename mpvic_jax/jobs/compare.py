@@ -101,7 +101,7 @@ def compare(model_dir: pathlib.Path, config: CompareConfig, out_dir: pathlib.Pat
   key = jax.random.PRNGKey(ev.seed)
   returns = {}
   for index, task in enumerate(config.tasks):
-    task_env = tasks.TaskEnv(task_configs[task])
+    task_env = tasks.make(task_configs[task])
     k = jax.random.fold_in(key, index)
     runs = {  # the same trials (reset keys) for every method
         "MPVIC": lambda: run_variant(ensemble, model_state, task_env, ev, k,

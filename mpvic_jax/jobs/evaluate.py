@@ -145,7 +145,7 @@ def evaluate(model_dir: pathlib.Path, task_names: list[str], config: EvaluateCon
   programs = {}
   for task in task_names:
     # The variants of a task differ only in cost weights, traced: one env and one compile
-    task_env = tasks.TaskEnv(tasks.TaskConfig(task=task, env=env_config,
+    task_env = tasks.make(tasks.TaskConfig(task=task, env=env_config,
                                               duration=config.duration))
     for name, alpha_r in task_env.spec.variants:
       task_config = dataclasses.replace(task_env.config, alpha_r=alpha_r)

@@ -75,7 +75,7 @@ def _task_transitions(task_config: tasks.TaskConfig, key: jax.Array,
                       stiffness: jax.Array) -> dict[str, jax.Array]:
   """(steps, n, ...) transitions of n task episodes under ``stiffness`` (steps, n, 3) N/m (the
   stiffness recorded is the one applied: the task may hold an axis)."""
-  task = tasks.TaskEnv(task_config)
+  task = tasks.make(task_config)
   run = jax.jit(lambda ks, keys: tasks.transitions(*tasks.run_stiffness(task, ks, keys)))
   return run(stiffness, jax.random.split(key, stiffness.shape[1]))._asdict()
 

@@ -17,11 +17,13 @@ unchanged, and deep MPVIC runs on it through ``step_stiffness`` (the same step, 
 * ``reward``: minus the task's eq. (7) cost (``mpc.tracking_cost`` with the task's weights) of the
   real transition, the very cost deep MPVIC plans with, so rewards compare across methods.
 * ``done``: 1.0 at the end of the episode (``TaskConfig.duration``).
-* ``info['t']``: steps taken; ``info['cost_params']``: the reward's ``mpc.TrackingCostParams``
-  (the config's at reset; ``with_cost_params`` swaps them, e.g. task a's α_R, without a new
-  env or compile); ``metrics``: the per-step quantities the paper plots.
+* ``info["task"]``: the episode's ``TaskInfo`` (steps taken ``t``, the reward's
+  ``mpc.TrackingCostParams`` that ``with_cost_params`` swaps, e.g. task a's α_R, without a new env
+  or compile; the force's phase and noise key; the task's own draws); the rest of ``info`` is
+  brax's wrappers'. ``metrics``: the per-step quantities the paper plots.
 
-Tasks (``TASKS``; each a ``TaskEnv`` subclass in ``library``, ``register`` adds more):
+Tasks (``TASKS``; each a ``TaskEnv`` subclass in ``library``, ``register`` adds more, ``make``
+builds one from its ``TaskConfig``):
   a: Cartesian compliance (paper Fig. 6 a, b). Free space, hold the home pose (target 0) while an
      external force acts on the TCP from ``rest_s`` on: per axis
      f(t) = A sin(2π ν (t - rest_s) + φ) + U(-n, n), A = 10 N, ν = 0.2 Hz, n = 5 N, the noise
@@ -54,7 +56,7 @@ In c, d and e the observed force is the wrist force estimated from the arm's con
 """
 
 from mpvic_jax.tasks.config import OBSERVATION_SIZE, SPECS, TASKS, TaskConfig, TaskSpec
-from mpvic_jax.tasks.env import CLASSES, TaskEnv, register
+from mpvic_jax.tasks.env import CLASSES, TaskEnv, TaskInfo, make, register
 from mpvic_jax.tasks.library import (
                                      ComplianceTask,
                                      CupTask,
@@ -77,6 +79,7 @@ from mpvic_jax.tasks.rollout import (
 )
 
 __all__ = ["CLASSES", "OBSERVATION_SIZE", "SPECS", "TASKS", "ComplianceTask", "CupTask",
-           "DrawerTask", "DropTask", "MPVICCarry", "PushTask", "TaskConfig", "TaskEnv", "TaskSpec",
-           "TrayTask", "mpvic_start", "mpvic_steps", "register", "rollout", "run_mpvic",
-           "run_policy", "run_stiffness", "step_record", "transitions", "with_cost_params"]
+           "DrawerTask", "DropTask", "MPVICCarry", "PushTask", "TaskConfig", "TaskEnv", "TaskInfo",
+           "TaskSpec", "TrayTask", "make", "mpvic_start", "mpvic_steps", "register", "rollout",
+           "run_mpvic", "run_policy", "run_stiffness", "step_record", "transitions",
+           "with_cost_params"]

@@ -1,16 +1,19 @@
 """The shared Panda task: a brax ``Env`` over one VIC-controlled Panda (see ``mpvic_jax.tasks``).
 
-``TaskEnv(config)`` builds the class registered for ``config.task`` (``register``, ``CLASSES``):
-each task is a subclass with its ``TaskSpec`` and the hooks where it differs from the base,
-``force`` (an applied force schedule), ``target`` (a moving target), ``_after_step`` (objects
-that appear) and ``_success`` (its success measures).
+``make(config)`` builds the class registered for ``config.task`` (``register``, ``CLASSES``):
+each task is a subclass with its ``TaskSpec`` and the hooks where it differs from the base:
+``draw`` (its random draws at reset), ``force`` (an applied force schedule), ``target`` (a
+moving target), ``after_step`` (objects that appear) and ``success`` (its success measures).
+The hooks see the episode's ``TaskInfo`` (``State.info["task"]``; the rest of ``State.info``
+is brax's, whose training wrappers add their own entries).
 """
 
 from __future__ import annotations
 
 import math
-from typing import ClassVar
+from typing import Any, ClassVar
 
+import flax.struct
 import jax
 import jax.numpy as jnp
 from brax.envs.base import Env, State  # pylint: disable=wrong-import-order
@@ -25,6 +28,34 @@ from mpvic_jax.tasks.config import OBSERVATION_SIZE, SPECS, TaskConfig, TaskSpec
 CLASSES: dict[str, type] = {}
 
 
+@flax.struct.dataclass
+class TaskInfo:
+  """What a task carries through an episode (``State.info["task"]``; add leading axes for a
+  batch).
+
+  Attributes:
+    t: () int32, steps taken.
+    cost_params: the reward's ``mpc.TrackingCostParams`` (the config's at reset;
+      ``rollout.with_cost_params`` swaps them, e.g. task a's α_R, without a new env or compile).
+    phase: (3,) rad, the applied force's phase per axis (random with ``random_phase``).
+    noise_key: the key of the applied force's per-step noise.
+    draws: the task's own random draws at reset (``TaskEnv.draw``; None where it has none).
+  """
+  t: jax.Array
+  cost_params: mpc.TrackingCostParams
+  phase: jax.Array
+  noise_key: jax.Array
+  draws: Any = None
+
+
+def make(config: TaskConfig | None = None) -> "TaskEnv":
+  """The task ``config.task`` (default: task a), an instance of its registered class."""
+  config = TaskConfig() if config is None else config
+  if config.task not in CLASSES:
+    raise ValueError(f"task={config.task!r} is not registered; registered: {tuple(CLASSES)}")
+  return CLASSES[config.task](config)
+
+
 def register(cls: type) -> type:
   """Adds a ``TaskEnv`` subclass (its ``spec`` names it) to ``CLASSES`` and its spec to
   ``config.SPECS``, so ``TaskConfig(task=name)``, ``TaskEnv`` and the CLIs' ``--task`` know it;
@@ -37,14 +68,9 @@ def register(cls: type) -> type:
 
 
 class TaskEnv(Env):
-  """A task as a brax ``Env`` over one VIC-controlled Panda (see the module doc);
-  ``TaskEnv(config)`` is the instance of ``CLASSES[config.task]``."""
+  """A task as a brax ``Env`` over one VIC-controlled Panda (see the module doc); a subclass
+  per task, built by ``make(config)`` or as ``Subclass(config)``."""
   spec: ClassVar[TaskSpec | None] = None
-
-  def __new__(cls, config: TaskConfig | None = None):
-    if cls is TaskEnv:
-      cls = CLASSES[(config or TaskConfig()).task]
-    return super().__new__(cls)
 
   @classmethod
   def default_config(cls, **overrides) -> TaskConfig:
@@ -52,6 +78,9 @@ class TaskEnv(Env):
     return TaskConfig(task=cls.spec.name, **overrides)
 
   def __init__(self, config: TaskConfig | None = None):
+    if self.spec is None:
+      raise TypeError("TaskEnv is the tasks' base class: build a task with tasks.make(config) "
+                      "or its own class")
     config = self.default_config() if config is None else config
     if config.task != self.spec.name:
       raise ValueError(f"{type(self).__name__} is task {self.spec.name!r}, not "
@@ -80,22 +109,15 @@ class TaskEnv(Env):
 
   def reset(self, rng: jax.Array) -> State:
     """A robot at rest at home; the trial's random schedule parameters drawn from ``rng``."""
-    k_robot, k_phase, k_noise, k_drop = jax.random.split(rng, 4)
+    k_robot, k_phase, k_noise, k_draw = jax.random.split(rng, 4)
     robot_state = self.robot.reset(k_robot)
     spec = self.spec
-    lo, hi = self.config.drop_range
-    spots = jnp.asarray(spec.drop_spots or ((0.0, 0.0),) * 4, jnp.float32)
-    n = len(spots)
-    info = {"t": jnp.zeros((), jnp.int32),
-            "cost_params": jax.tree.map(lambda v: jnp.asarray(v, jnp.float32),
-                                        self.config.cost_params()),  # see with_cost_params
-            "phase": (jax.random.uniform(k_phase, (3,), maxval=2 * math.pi)
-                      if self.config.random_phase else jnp.zeros(3)),
-            "noise_key": k_noise,
-            "drop_offset": jnp.concatenate([
-                spots + jax.random.uniform(k_drop, (n, 2), minval=-0.01, maxval=0.01),
-                jax.random.uniform(jax.random.fold_in(k_drop, 1), (n, 1), minval=lo,
-                                   maxval=hi)], axis=1)}
+    info = TaskInfo(t=jnp.zeros((), jnp.int32),
+                    cost_params=jax.tree.map(lambda v: jnp.asarray(v, jnp.float32),
+                                             self.config.cost_params()),
+                    phase=(jax.random.uniform(k_phase, (3,), maxval=2 * math.pi)
+                           if self.config.random_phase else jnp.zeros(3)),
+                    noise_key=k_noise, draws=self.draw(k_draw))
     robot_state = robot_state.replace(force=self.force(info), target=self.target(info))
     if spec.mass_bodies:  # a stream of its own: the other tasks draw what they drew before
       lo, hi = self.config.object_mass
@@ -104,7 +126,7 @@ class TaskEnv(Env):
     zero = jnp.zeros((), jnp.float32)
     obs = self._obs(robot_state)
     return State(pipeline_state=robot_state, obs=obs, reward=zero, done=zero,
-                 metrics=self._metrics(obs, jnp.zeros(3), robot_state), info=info)
+                 metrics=self._metrics(obs, jnp.zeros(3), robot_state), info={"task": info})
 
   def step(self, state: State, action: jax.Array) -> State:
     """One 10 Hz step with stiffness ``action_to_stiffness(action)``."""
@@ -117,37 +139,43 @@ class TaskEnv(Env):
     before: EnvState = state.pipeline_state
     stiffness = jnp.where(self._fixed_mask, self._fixed_value, stiffness)
     after, transition = self.robot.step(before, stiffness)
-    info = {**state.info, "t": state.info["t"] + 1}
-    after = self._after_step(after.replace(force=self.force(info), target=self.target(info)),
-                             info)
+    info = state.info["task"].replace(t=state.info["task"].t + 1)
+    after = self.after_step(after.replace(force=self.force(info), target=self.target(info)),
+                            info)
     step = mpc.StepInfo(transition.obs, transition.next_obs, transition.stiffness,
                         transition.force, transition.target, None, jnp.zeros((), jnp.int32))
-    reward = -mpc.tracking_cost(state.info["cost_params"], step)
-    done = (info["t"] >= self.config.steps).astype(jnp.float32)
+    reward = -mpc.tracking_cost(info.cost_params, step)
+    done = (info.t >= self.config.steps).astype(jnp.float32)
     obs = self._obs(after, contact=transition.force - before.force)
     # Keep every metric already there (brax's wrappers add their own to the reset state).
     metrics = {**state.metrics, **self._metrics(obs, transition.stiffness, after),
                "diverged": (~transition.valid).astype(jnp.float32)}
     return State(pipeline_state=after, obs=obs, reward=reward, done=done,
-                 metrics=metrics, info=info)
+                 metrics=metrics, info={**state.info, "task": info})
 
-  # --- where the tasks differ ---------------------------------------------------------------------
-  def force(self, info: dict) -> jax.Array:
-    """(3,) N, the applied external force during step ``info['t']`` (none here: the contact
+  # --- where the tasks differ: the hooks ---------------------------------------------------------
+  def draw(self, key: jax.Array) -> Any:
+    """The task's own random draws for an episode (``TaskInfo.draws``), from ``key`` (a
+    pytree of arrays; None: the task draws nothing)."""
+    return None
+
+  def force(self, info: TaskInfo) -> jax.Array:
+    """(3,) N, the applied external force during step ``info.t`` (none here: the contact
     tasks' forces come from their contacts)."""
     return jnp.zeros(3)
 
-  def target(self, info: dict) -> jax.Array:
-    """(3,) m relative to home, the VIC target during step ``info['t']``
+  def target(self, info: TaskInfo) -> jax.Array:
+    """(3,) m relative to home, the VIC target during step ``info.t``
     (``TaskConfig.target_at``)."""
-    return self.config.target_at(info["t"] * self.robot.config.env_dt)
+    return self.config.target_at(info.t * self.robot.config.env_dt)
 
-  def _after_step(self, robot_state: EnvState, info: dict) -> EnvState:
-    """The robot state after step ``info['t']``'s physics, changed by the task's schedule."""
+  def after_step(self, robot_state: EnvState, info: TaskInfo) -> EnvState:
+    """The robot state after step ``info.t``'s physics, changed by the task's schedule."""
     return robot_state
 
-  def _success(self, qpos: jax.Array) -> dict[str, jax.Array]:
-    """The task's success measures from the scene's qpos (nq,)."""
+  def success(self, qpos: jax.Array) -> dict[str, jax.Array]:
+    """The task's success measures from the scene's qpos (nq,): name -> () array, reported per
+    step in ``State.metrics`` (``jobs.report`` summarises the last step's)."""
     return {}
 
   def action_to_stiffness(self, action: jax.Array) -> jax.Array:
@@ -173,10 +201,10 @@ class TaskEnv(Env):
   def _metrics(self, obs: jax.Array, stiffness: jax.Array,
                robot_state: EnvState) -> dict[str, jax.Array]:
     """Per-step quantities (physical units) from an observation ``_obs``: deviation from the
-    target, K, the force observed, and the task's success measures (``_success``)."""
+    target, K, the force observed, and the task's success measures (``success``)."""
     metrics = {f"dpos_{a}": obs[i] - obs[9 + i] for i, a in enumerate("xyz")}
     metrics.update({f"stiffness_{a}": stiffness[i] for i, a in enumerate("xyz")})
     metrics.update({f"force_{a}": obs[6 + i] for i, a in enumerate("xyz")})
     metrics["diverged"] = jnp.zeros((), jnp.float32)
-    metrics.update(self._success(self.robot.physics.qpos(robot_state.physics)))
+    metrics.update(self.success(self.robot.physics.qpos(robot_state.physics)))
     return metrics

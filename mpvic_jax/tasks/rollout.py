@@ -90,10 +90,10 @@ def mpvic_start(task_env: TaskEnv, planner: mpc.MPVICPlanner, trials: int,
 def with_cost_params(state: State, cost_params: mpc.TrackingCostParams) -> State:
   """``state`` (any leading batch axes) with the reward's cost weights replaced by
   ``cost_params`` (scalars, broadcast over the batch)."""
-  old = state.info["cost_params"]
+  task = state.info["task"]
   new = jax.tree.map(lambda o, v: jnp.broadcast_to(jnp.asarray(v, jnp.float32), jnp.shape(o)),
-                     old, cost_params)
-  return state.replace(info={**state.info, "cost_params": new})
+                     task.cost_params, cost_params)
+  return state.replace(info={**state.info, "task": task.replace(cost_params=new)})
 
 
 def mpvic_steps(task_env: TaskEnv, planner: mpc.MPVICPlanner, model_state, cost_params,
@@ -108,7 +108,7 @@ def mpvic_steps(task_env: TaskEnv, planner: mpc.MPVICPlanner, model_state, cost_
   """
   def act(state, control):
     plan_state, plan_key = control
-    key = jax.random.fold_in(plan_key, state.info["t"])
+    key = jax.random.fold_in(plan_key, state.info["task"].t)
     obs, force, target = state.obs[:6], state.obs[6:9], state.obs[9:12]
     stiffness, plan_state, info = planner.plan(model_state, plan_state, obs, force, target,
                                                cost_params, key)
@@ -137,7 +137,7 @@ def run_policy(task_env: TaskEnv, policy, trials: int, key: jax.Array) -> dict[s
   k_reset, k_act = jax.random.split(key)
 
   def act(state, act_key):
-    action = policy(state.obs, jax.random.fold_in(act_key, state.info["t"]))
+    action = policy(state.obs, jax.random.fold_in(act_key, state.info["task"].t))
     return task_env.action_to_stiffness(action), act_key, jnp.zeros((), jnp.int32)
 
   states = jax.vmap(task_env.reset)(jax.random.split(k_reset, trials))
@@ -152,7 +152,7 @@ def run_stiffness(task_env: TaskEnv, stiffness: jax.Array,
   dict of (steps, trials, ...) arrays): ``transitions`` of the two are the episodes' model
   transitions."""
   def act(state, schedule):
-    return schedule[state.info["t"]], schedule, jnp.zeros((), jnp.int32)
+    return schedule[state.info["task"].t], schedule, jnp.zeros((), jnp.int32)
 
   states = jax.vmap(task_env.reset)(reset_keys)
   out = rollout(task_env, act, states, jnp.swapaxes(stiffness, 0, 1), stiffness.shape[0])[2]

@@ -49,7 +49,7 @@ def test_sac_checkpoint_reloads_the_trained_policy(trained, tmp_path):
 
 def test_sac_policy_runs_on_mpvics_trials(trained):
   policy, _, _, _ = trained
-  env = tasks.TaskEnv(TASK)
+  env = tasks.make(TASK)
   key = jax.random.PRNGKey(7)
   sac_out = jax.tree.map(np.asarray, jax.jit(
       lambda k: tasks.run_policy(env, policy, 3, k))(key))
@@ -95,7 +95,7 @@ def test_pets_learns_from_task_episodes_and_transfers_end_to_end(pets_run):
   assert all(np.isfinite(r["return_mean"]) for r in rows)
   # the task-a model, untouched, on task b (the paper's transfer test)
   task_b = tasks.TaskConfig(task="b", duration=2.5, env=EnvConfig(backend="c"))
-  out = jax.jit(lambda k: tasks.run_mpvic(tasks.TaskEnv(task_b), planner, model,
+  out = jax.jit(lambda k: tasks.run_mpvic(tasks.make(task_b), planner, model,
                                           task_b.cost_params(), 2, k))(jax.random.PRNGKey(1))
   assert np.isfinite(np.asarray(out["reward"])).all()
 
@@ -125,7 +125,7 @@ def test_pets_killed_after_a_round_resumes_to_the_uninterrupted_result(pets_run,
 
 
 def test_episode_transitions_chain_the_observations():
-  env = tasks.TaskEnv(TASK)
+  env = tasks.make(TASK)
   key = jax.random.PRNGKey(2)
   policy = lambda obs, k: jax.numpy.zeros(3)  # K = 1500 N/m
   out = jax.jit(lambda k: tasks.run_policy(env, policy, 2, k))(key)

@@ -27,7 +27,7 @@ GAP = 0.0005  # m between the paddle / fingers and the cube / handle at home
 
 
 def _constant_k_episodes(task, trials, duration, key=0):
-  env = tasks.TaskEnv(tasks.TaskConfig(task=task, duration=duration, env=EnvConfig(backend="c")))
+  env = tasks.make(tasks.TaskConfig(task=task, duration=duration, env=EnvConfig(backend="c")))
 
   def episode(k):
     def step(state, _):
@@ -143,7 +143,7 @@ def test_observed_contact_force_is_the_steps_mean_estimate(push_episodes):
 
 
 def test_push_at_constant_stiffness_delivers_the_cube_and_friction_scales_with_mass():
-  env = tasks.TaskEnv(tasks.TaskConfig(task="c", duration=3.5, env=EnvConfig(backend="c")))
+  env = tasks.make(tasks.TaskConfig(task="c", duration=3.5, env=EnvConfig(backend="c")))
   light_heavy = jnp.array([[0.5], [3.0]])  # two trials: the lightest and the heaviest cube
 
   def episode(state):
@@ -180,7 +180,7 @@ def test_drawer_opens_as_far_as_the_hand_pulls_and_the_handle_only_pulls(drawer_
 def ideal_mpvic_runs(request):
   """Deep MPVIC with the ideal model on task c or e, 4 s, 2 trials."""
   config = tasks.TaskConfig(task=request.param, duration=4.0, env=EnvConfig(backend="c"))
-  env = tasks.TaskEnv(config)
+  env = tasks.make(config)
   planner = presets.tracking_planner(analytic.IdealImpedanceModel(num_members=5),
                                       env.robot.config, presets.PlannerSettings(),
                                       config.fixed_stiffness)

@@ -27,7 +27,7 @@ K_CONST = 1500.0
 
 @pytest.fixture(scope="module")
 def task_env():
-  return tasks.TaskEnv(CONFIG)
+  return tasks.make(CONFIG)
 
 
 @pytest.fixture(scope="module")
@@ -58,11 +58,23 @@ def test_is_a_brax_env_with_the_models_inputs_as_observation(task_env):
                              rtol=1e-5)
 
 
+def test_tasks_are_made_by_name_with_a_typed_info(task_env):
+  state = task_env.reset(jax.random.PRNGKey(1))
+  info = state.info["task"]
+  assert isinstance(info, tasks.TaskInfo) and info.draws is None  # task a draws no drop spots
+  assert int(task_env.step_stiffness(state, jnp.full(3, 500.0)).info["task"].t) == 1
+  assert type(tasks.make(dataclasses.replace(CONFIG, task="d"))) is tasks.TrayTask
+  with pytest.raises(TypeError, match="tasks.make"):
+    tasks.TaskEnv(CONFIG)  # the base class is no task of its own
+  with pytest.raises(ValueError, match="task='a'"):
+    tasks.TrayTask(CONFIG)  # a task's class refuses another task's config
+
+
 def test_force_schedule_follows_its_closed_form(constant_k_episodes):
   states = constant_k_episodes
   t = np.arange(1, CONFIG.steps + 1) * 0.1  # force ahead of step i acts from t = (i + 1) dt
   force = np.asarray(states.obs[..., 6:9])  # (trials, steps, 3)
-  phase = np.asarray(states.info["phase"][:, 0])  # (trials, 3)
+  phase = np.asarray(states.info["task"].phase[:, 0])  # (trials, 3)
   wave = 10.0 * np.sin(2 * math.pi * 0.2 * (t[None, :, None] - 1.0) + phase[:, None, :])
   active = t >= 1.0 - 1e-6
   assert np.all(force[:, ~active] == 0)
@@ -70,8 +82,9 @@ def test_force_schedule_follows_its_closed_form(constant_k_episodes):
   assert np.all(np.abs(noise) <= 5.0 + 1e-4)
   assert noise.std() > 2.0  # uniform on [-5, 5]: std 2.89
   assert np.ptp(phase) > 1.0  # random phases here; the default is phase 0 on every axis
-  default = tasks.TaskEnv(dataclasses.replace(CONFIG, random_phase=False))
-  np.testing.assert_array_equal(default.reset(jax.random.PRNGKey(4)).info["phase"], np.zeros(3))
+  default = tasks.make(dataclasses.replace(CONFIG, random_phase=False))
+  np.testing.assert_array_equal(default.reset(jax.random.PRNGKey(4)).info["task"].phase,
+                                np.zeros(3))
   np.testing.assert_array_equal(np.asarray(states.done[:, -1]), 1.0)
   assert np.all(np.asarray(states.done[:, :-1]) == 0)
 
@@ -89,7 +102,7 @@ def test_reward_is_minus_eq7_of_the_real_transition(constant_k_episodes):
 
 def test_swapped_cost_params_reward_as_an_env_configured_with_them(task_env):
   """``with_cost_params`` (traced, one env) gives the rewards of an env built with those weights."""
-  low = tasks.TaskEnv(dataclasses.replace(CONFIG, alpha_r=0.01))
+  low = tasks.make(dataclasses.replace(CONFIG, alpha_r=0.01))
   action = task_env.stiffness_to_action(jnp.full(3, K_CONST))
 
   def rewards(env, swap):
@@ -128,7 +141,7 @@ def mpvic_runs():
   for alpha_r in (0.1, 0.01):
     config = tasks.TaskConfig(duration=4.0, rest_s=1.5, alpha_r=alpha_r,
                               env=EnvConfig(backend="c"))
-    env = tasks.TaskEnv(config)
+    env = tasks.make(config)
     out = jax.jit(lambda k, env=env, config=config: tasks.run_mpvic(
         env, planner, None, config.cost_params(), 3, k))(jax.random.PRNGKey(2))
     runs[alpha_r] = jax.tree.map(np.asarray, out)
@@ -164,7 +177,7 @@ def test_mpvic_in_chunks_equals_one_call():
   planner = mpc.MPVICPlanner(analytic.IdealImpedanceModel(num_members=5), mpc.tracking_cost,
                              mpc.PlannerConfig(cem=cem.CEMConfig.real_robot(), particles=5))
   config = tasks.TaskConfig(duration=1.2, rest_s=0.5, env=EnvConfig(backend="c"))
-  env, params, key = tasks.TaskEnv(config), config.cost_params(), jax.random.PRNGKey(5)
+  env, params, key = tasks.make(config), config.cost_params(), jax.random.PRNGKey(5)
   whole = jax.jit(lambda k: tasks.run_mpvic(env, planner, None, params, 2, k))(key)
   carry = tasks.mpvic_start(env, planner, 2, key)
   pieces = []
@@ -182,7 +195,7 @@ def test_first_plan_starts_from_the_start_stiffness():
   planner = mpc.MPVICPlanner(analytic.IdealImpedanceModel(num_members=5), mpc.tracking_cost,
                              mpc.PlannerConfig(cem=cem.CEMConfig.real_robot(), propagation="mean"))
   config = tasks.TaskConfig(duration=1.0, env=EnvConfig(backend="c"))
-  env, params, key = tasks.TaskEnv(config), config.cost_params(), jax.random.PRNGKey(5)
+  env, params, key = tasks.make(config), config.cost_params(), jax.random.PRNGKey(5)
   start = jax.jit(lambda k, s: tasks.mpvic_start(env, planner, 2, k, s))
   step = jax.jit(lambda c: tasks.mpvic_steps(env, planner, None, params, c, 1)[1])
   first = {}
@@ -200,7 +213,7 @@ FIRST_MASSES = {"b": (0.1, 0.25), "d": (0.2, 0.4)}  # kg: the first two objects 
 def drop_runs(request):
   """Deep MPVIC with the ideal model on task b (cup) or d (tray), 6 s (two objects), 2 trials."""
   config = tasks.TaskConfig(task=request.param, duration=6.0, env=EnvConfig(backend="c"))
-  env = tasks.TaskEnv(config)
+  env = tasks.make(config)
   planner = mpc.MPVICPlanner(analytic.IdealImpedanceModel(num_members=5), mpc.tracking_cost,
                              mpc.PlannerConfig(cem=cem.CEMConfig.simulation(), particles=5))
   out = jax.jit(lambda k: tasks.run_mpvic(env, planner, None, config.cost_params(), 2, k))(
@@ -226,6 +239,16 @@ def test_objects_arrive_on_schedule_and_their_weight_is_sensed(drop_runs):
   np.testing.assert_allclose(np.median(fz[34:38], axis=0), -m0 * g, atol=0.1)
   np.testing.assert_allclose(np.median(fz[54:58], axis=0), -(m0 + m1) * g, atol=0.15)
   assert np.all(out["diverged"] == 0)
+
+
+def test_drop_tasks_draw_their_spots_at_reset(drop_runs):
+  env, config, _ = drop_runs
+  draws = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(2), 50)).info["task"].draws
+  assert draws.shape == (50, len(config.spec.dropped_bodies), 3)
+  spots = np.asarray(config.spec.drop_spots)  # (x, y) m per object, +- 1 cm
+  assert np.all(np.abs(draws[..., :2] - spots) <= 0.01)
+  lo, hi = config.drop_range
+  assert np.all((draws[..., 2] >= lo) & (draws[..., 2] <= hi)) and np.ptp(draws[..., 2]) > 0
 
 
 def test_stiffens_at_each_object_and_returns_to_rest(drop_runs):
