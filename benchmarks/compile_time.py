@@ -52,13 +52,14 @@ def main():
   if args.repeats < 1:
     parser.error("--repeats must be >= 1")
   try:
-    config = dataclasses.replace(defaults, num_envs=args.num_envs, chunk_steps=args.chunk_steps,
-                                 initial_steps=args.chunk_steps, round_steps=args.chunk_steps)
+    config = dataclasses.replace(defaults, env=EnvConfig(num_envs=args.num_envs),
+                                 chunk_steps=args.chunk_steps, initial_steps=args.chunk_steps,
+                                 round_steps=args.chunk_steps)
   except ValueError as err:
     parser.error(str(err))
   unroll = UNROLL[args.unroll]
-  env_config = EnvConfig(num_envs=config.num_envs)
-  explorer = explore.Explorer(config, env_config)
+  env_config = config.env
+  explorer = explore.Explorer(config)
   explorer.planner = mpc.MPVICPlanner(  # before the chunk is first traced
       explorer.ensemble, mpc.exploration_cost,
       dataclasses.replace(explorer.planner.config, cem=dataclasses.replace(
@@ -80,7 +81,7 @@ def main():
     return compiled(*fargs)
 
   start = time.perf_counter()
-  heldout.heldout_sets(env_config, config)
+  heldout.heldout_sets(config)
   rows.append({"what": "held-out sets (compile + run, all)", "compile_s": None,
                "run_ms": 1e3 * (time.perf_counter() - start)})
   print(rows[-1], flush=True)
@@ -119,7 +120,8 @@ def main():
   info = device_info()
   print(f"\nDevice: {info['device']} ({info['platform']}), jax {info['jax']}; "
         f"{config.num_envs} robots, chunk {config.chunk_steps} steps, model "
-        f"{config.num_members} x {config.hidden_sizes}, CEM {config.planner.cem_preset}, unroll "
+        f"{config.model.num_members} x {config.model.hidden_sizes}, "
+        f"CEM {config.planner.cem_preset}, unroll "
         f"{args.unroll} (-> {cem.CEMConfig(unroll=unroll).unroll_loops})")
   print_table(rows, [("what", "what", "s"), ("compile_s", "compile s", ".1f"),
                      ("run_ms", "run ms", ".1f")])

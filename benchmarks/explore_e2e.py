@@ -43,20 +43,19 @@ def main():
                       help="devices to shard the robots over (0 = all)")
   args = parser.parse_args()
   try:
-    config = dataclasses.replace(defaults, **{k: getattr(args, k) for k in (
-        "num_envs", "initial_steps", "round_steps", "rounds", "chunk_steps", "exploration",
-        "planning_precision")})
+    config = dataclasses.replace(defaults, env=EnvConfig(num_envs=args.num_envs), **{
+        k: getattr(args, k) for k in ("initial_steps", "round_steps", "rounds", "chunk_steps",
+                                      "exploration", "planning_precision")})
     device_list = sharding.resolve_devices(args.devices, config.num_envs, "num_envs")
   except ValueError as err:
     parser.error(str(err))
-  env_config = EnvConfig(num_envs=config.num_envs)
-  explorer = explore.Explorer(config, env_config, devices=device_list)
+  explorer = explore.Explorer(config, devices=device_list)
   devices = len(device_list)
   walls, summaries = [], []
   for attempt in range(2):
     with tempfile.TemporaryDirectory() as tmp:
       start = time.perf_counter()
-      summaries.append(explore.run(config, env_config, pathlib.Path(tmp), resume=False,
+      summaries.append(explore.run(config, pathlib.Path(tmp), resume=False,
                                    progress_bar=False, explorer=explorer, devices=devices))
       walls.append(time.perf_counter() - start)
   timed = summaries[1]
@@ -67,7 +66,7 @@ def main():
          "transitions_per_s": timed["transitions"] / walls[1]}
   info = device_info()
   print(f"\nDevice: {info['device']} ({info['platform']}), jax {info['jax']}; "
-        f"{config.exploration}, model {config.num_members} x {config.hidden_sizes}, "
+        f"{config.exploration}, model {config.model.num_members} x {config.model.hidden_sizes}, "
         f"CEM {config.planner.cem_preset}")
   print_table([row], [("transitions", "transitions", "d"), ("num_envs", "robots", "d"),
                       ("devices", "devices", "d"), ("planning_precision", "planning", "s"),

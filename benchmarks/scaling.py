@@ -46,20 +46,21 @@ def main():
   if not counts or args.repeats < 1 or args.chunk_steps < 1:
     parser.error(f"need --repeats, --chunk-steps >= 1 and a device count <= {len(jax.devices())}")
   try:
-    config = dataclasses.replace(defaults, num_envs=args.num_envs, chunk_steps=args.chunk_steps,
-                                 initial_steps=args.chunk_steps, round_steps=args.chunk_steps,
-                                 batch_size=1)  # no training here
+    config = dataclasses.replace(defaults, env=EnvConfig(num_envs=args.num_envs),
+                                 chunk_steps=args.chunk_steps, initial_steps=args.chunk_steps,
+                                 round_steps=args.chunk_steps,
+                                 model=dataclasses.replace(defaults.model, batch_size=1))
     for d in counts:
       sharding.resolve_devices(d, config.num_envs, "num_envs")
   except ValueError as err:
     parser.error(str(err))
 
-  explorer = explore.Explorer(config, EnvConfig(num_envs=config.num_envs))
+  explorer = explore.Explorer(config)
   base = explore.initial_state(explorer)
   rows = []
   for d in counts:
     devices = sharding.resolve_devices(d, config.num_envs, "num_envs")
-    explorer = explore.Explorer(config, EnvConfig(num_envs=config.num_envs), devices=devices)
+    explorer = explore.Explorer(config, devices=devices)
     state = base.sharded(devices)
 
     def plan_batch(model, plan_state, obs, force, target, key):  # the chunk's planner call
@@ -87,7 +88,8 @@ def main():
   info = device_info()
   print(f"\nDevice: {info['device']} ({info['platform']}) x {len(jax.devices())}, "
         f"jax {info['jax']}; "
-        f"model {config.num_members} x {config.hidden_sizes}, CEM {config.planner.cem_preset}, "
+        f"model {config.model.num_members} x {config.model.hidden_sizes}, "
+        f"CEM {config.planner.cem_preset}, "
         f"planning {explorer.planning_precision}")
   print_table(rows, [("devices", "devices", "d"), ("num_envs", "robots", "d"),
                      ("compile_s", "compile s", ".1f"), ("median_s", "chunk s", ".3f"),

@@ -62,11 +62,11 @@ def main():
   try:
     configs = [EnsembleConfig(hidden_sizes=tuple(args.hidden), batch_size=b, learning_rate=lr,
                               max_epochs=args.max_epochs) for b, lr in args.runs]
-    heldout_config = explore.ExploreConfig(heldout_envs=args.heldout_envs,
+    heldout_config = explore.ExploreConfig(env=EnvConfig(), heldout_envs=args.heldout_envs,
                                            heldout_steps=args.heldout_steps, seed=args.seed + 1)
   except ValueError as err:
     parser.error(str(err))
-  heldout_data = heldout.heldout_sets(EnvConfig(), heldout_config)
+  heldout_data = heldout.heldout_sets(heldout_config)
 
   rows = []
   for config in configs:

@@ -11,6 +11,7 @@ override them). ``--help`` lists every flag.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import pathlib
 import sys
@@ -47,11 +48,12 @@ def parse_args(argv):
   p.add_argument("--rounds", type=int, default=defaults.rounds, help="exploration rounds")
   p.add_argument("--exploration", default=defaults.exploration, choices=[*EXPLORATIONS, "both"],
                  help="curiosity: CEM maximising ensemble disagreement; random: uniform K")
-  p.add_argument("--members", type=int, default=defaults.num_members, help="ensemble members")
-  p.add_argument("--hidden", type=int, nargs="+", default=list(defaults.hidden_sizes),
+  p.add_argument("--members", type=int, default=defaults.model.num_members, help="ensemble members")
+  p.add_argument("--hidden", type=int, nargs="+", default=list(defaults.model.hidden_sizes),
                  help="hidden layer widths")
-  p.add_argument("--max-epochs", type=int, default=defaults.max_epochs, help="per fit")
-  p.add_argument("--batch-size", type=int, default=defaults.batch_size, help="training minibatch")
+  p.add_argument("--max-epochs", type=int, default=defaults.model.max_epochs, help="per fit")
+  p.add_argument("--batch-size", type=int, default=defaults.model.batch_size,
+                 help="training minibatch")
   flags.add_planner(p, defaults.planner, "the exploration planner's", CURIOSITY_FIELDS)
   p.add_argument("--position-bound", type=float, default=defaults.position_bound,
                  help="m: curiosity plans pay for predicted TCP positions beyond this from home "
@@ -131,34 +133,39 @@ def parse_args(argv):
   return p.parse_args(argv)
 
 
-def build_configs(args, exploration):
-  config = ExploreConfig(num_envs=args.num_envs, initial_steps=args.initial_steps,
-                         round_steps=args.round_steps, rounds=args.rounds, exploration=exploration,
-                         num_members=args.members, hidden_sizes=tuple(args.hidden),
-                         max_epochs=args.max_epochs, batch_size=args.batch_size,
-                         planner=flags.planner_settings(
-                             args, ExploreConfig.default_for(platform.backend()).planner),
-                         position_bound=args.position_bound,
-                         planning_precision=args.planning_precision,
-                         heldout_envs=args.heldout_envs, heldout_steps=args.heldout_steps,
-                         chunk_steps=args.chunk_steps, seed=args.seed)
+def build_configs(args, exploration: str) -> ExploreConfig:
+  """The one place the flags become the job's config (its env and model nested)."""
+  defaults = ExploreConfig.default_for(platform.backend())
+  model = dataclasses.replace(defaults.model, num_members=args.members,
+                              hidden_sizes=tuple(args.hidden), max_epochs=args.max_epochs,
+                              batch_size=args.batch_size)
+  return ExploreConfig(env=env_config(args), model=model, initial_steps=args.initial_steps,
+                       round_steps=args.round_steps, rounds=args.rounds, exploration=exploration,
+                       planner=flags.planner_settings(args, defaults.planner),
+                       position_bound=args.position_bound,
+                       planning_precision=args.planning_precision,
+                       heldout_envs=args.heldout_envs, heldout_steps=args.heldout_steps,
+                       chunk_steps=args.chunk_steps, seed=args.seed)
+
+
+def env_config(args) -> EnvConfig:
+  """The robots' ``EnvConfig`` of the flags."""
   tick = env_config_lib.TICK if args.controller == "franky" else None  # franky: 1 kHz
-  env_config = EnvConfig(num_envs=args.num_envs, backend=args.backend,
-                         stiffness_max=args.stiffness_max, env_dt=args.env_dt,
-                         arm=args.arm, home=args.home and tuple(args.home),
-                         controller=args.controller, push_at=args.push_at,
-                         target_range=args.target_range,
-                         stiffness_latency=args.stiffness_latency,
-                         stiffness_rate=args.stiffness_rate,
-                         **({"physics_dt": tick, "control_dt": tick} if tick else {}),
-                         rest_start=args.rest_start, rest_stay=args.rest_stay,
-                         dr_link_mass=args.dr_link_mass,
-                         dr_damping=args.dr_damping and tuple(args.dr_damping),
-                         dr_friction=args.dr_friction and tuple(args.dr_friction),
-                         dr_delay=args.dr_delay, dr_force_noise=args.dr_force_noise,
-                         dr_joint_scale=args.dr_joint_scale and tuple(args.dr_joint_scale),
-                         dr_payload=args.dr_payload, dr_force_bias=args.dr_force_bias)
-  return config, env_config
+  return EnvConfig(num_envs=args.num_envs, backend=args.backend,
+                   stiffness_max=args.stiffness_max, env_dt=args.env_dt,
+                   arm=args.arm, home=args.home and tuple(args.home),
+                   controller=args.controller, push_at=args.push_at,
+                   target_range=args.target_range,
+                   stiffness_latency=args.stiffness_latency,
+                   stiffness_rate=args.stiffness_rate,
+                   **({"physics_dt": tick, "control_dt": tick} if tick else {}),
+                   rest_start=args.rest_start, rest_stay=args.rest_stay,
+                   dr_link_mass=args.dr_link_mass,
+                   dr_damping=args.dr_damping and tuple(args.dr_damping),
+                   dr_friction=args.dr_friction and tuple(args.dr_friction),
+                   dr_delay=args.dr_delay, dr_force_noise=args.dr_force_noise,
+                   dr_joint_scale=args.dr_joint_scale and tuple(args.dr_joint_scale),
+                   dr_payload=args.dr_payload, dr_force_bias=args.dr_force_bias)
 
 
 def main(argv=None) -> int:
@@ -170,7 +177,7 @@ def main(argv=None) -> int:
     args.devices = sharding.parse_devices(args.devices)
     device_list = sharding.resolve_devices(args.devices, args.num_envs, "num_envs")
     if args.data_parallel_fit:  # checks that the minibatch splits over the devices
-      ProbabilisticEnsemble(configs[explorations[0]][0].ensemble_config(), device_list)
+      ProbabilisticEnsemble(configs[explorations[0]].model, device_list)
   except ValueError as err:
     return flags.fail(err)
   root = pathlib.Path(args.out)
@@ -178,17 +185,17 @@ def main(argv=None) -> int:
   resumes = {}  # read before any process writes: the same answer on every host
   try:
     for name, out in outs.items():
-      resumes[name] = check_out(out, *configs[name], args.resume)
+      resumes[name] = check_out(out, configs[name], args.resume)
   except ValueError as err:
     return flags.fail(err)
   sharding.barrier("explore: --out checked")  # before any process writes into it
 
   summaries, curves = {}, {}
   for name in explorations:
-    config, env_config = configs[name]
+    config = configs[name]
     print(f"{name} exploration: {config.budget} transitions from {config.num_envs} robots on "
           f"{platform.backend()} into {outs[name]}")
-    summaries[name] = run(config, env_config, outs[name],
+    summaries[name] = run(config, outs[name],
                           resume=resumes[name], devices=args.devices,
                           data_parallel_fit=args.data_parallel_fit)
     if sharding.is_primary():

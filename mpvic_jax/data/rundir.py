@@ -28,8 +28,6 @@ from mpvic_jax.sim.env import EnvConfig
 CONFIG_FILE = "config.json"
 SETTINGS_FILE = "settings.json"  # of a comparison and of a PETS run
 MODEL_DIR = "model"  # the final model of a run: an orbax checkpoint of the EnsembleState alone
-# The fields of the job's saved settings that are the model's (``ensemble_config``).
-MODEL_FIELDS = ("num_members", "hidden_sizes", "max_epochs", "batch_size")
 
 
 # ------------------------------------------------------------------------------------------------
@@ -38,10 +36,10 @@ MODEL_FIELDS = ("num_members", "hidden_sizes", "max_epochs", "batch_size")
 # The version of every settings file this code writes (its "schema_version" entry; files written
 # before there was one are version 1). Raise it with an entry in UPGRADES whenever a job's saved
 # settings change shape (a setting added, moved or renamed).
-SCHEMA_VERSION = 2
-# Each job's settings file: explore's and finetune's CONFIG_FILE (``{"explore": ..., "env": ...}``,
-# a fine-tuning adding ``"finetune"``, ``"prior"``, ...), compare's and PETS's settings.json, the
-# robot tasks' summary.json (its model, robot, rate and config).
+SCHEMA_VERSION = 3
+# Each job's settings file: explore's and finetune's CONFIG_FILE (``{"explore": ...}``, its env
+# and model nested; a fine-tuning adding ``"finetune"``, ``"prior"``, ...), compare's and PETS's
+# settings.json, the robot tasks' summary.json (its model, robot, rate and config).
 JOBS = ("explore", "finetune", "compare", "pets", "robot_tasks")
 
 # The env settings added since the first runs were saved, with the value those runs had.
@@ -74,14 +72,26 @@ def _nested_planner(prefix: str, v1: dict) -> list[tuple]:
 
 _EXPLORE_V1 = (_added("env", _ENV_ADDED) + [("add", "explore.planning_precision", "highest")]
                + _nested_planner("explore", _CURIOSITY_V1))
+# Version 3 nested the exploration's env and model configs in its own: the env moves in (the
+# robots' count, held twice before, with it), the model's four fields saved before move into
+# ``model`` with the rest of its ``EnsembleConfig`` at the values version-2 runs were built with.
+_MODEL_FIELDS_V2 = ("num_members", "hidden_sizes", "max_epochs", "batch_size")
+_MODEL_REST_V2 = {"input_dim": 15, "output_dim": 6, "learning_rate": 1e-3, "weight_decay": 5e-5,
+                  "logvar_bound_weight": 0.01, "holdout_fraction": 0.1, "patience": 5,
+                  "improvement_threshold": 0.01, "matmul_precision": "highest",
+                  "platform": None}
+_EXPLORE_V2 = ([("move", "env", "explore.env"),
+                ("move", "explore.num_envs", "explore.env.num_envs")]
+               + [("move", f"explore.{name}", f"explore.model.{name}")
+                  for name in _MODEL_FIELDS_V2] + _added("explore.model", _MODEL_REST_V2))
 # What older settings files lack or hold elsewhere: UPGRADES[job][v] turns a file of version v
 # into one of v + 1, in order: ("add", dotted key, value) where the key's parent exists and the
 # key does not (a setting older runs lacked, with the value they had); ("move", old, new) where
 # ``old`` exists (a setting that moved; the new parents are created).
 UPGRADES = {
-    "explore": {1: _EXPLORE_V1},
+    "explore": {1: _EXPLORE_V1, 2: _EXPLORE_V2},
     "finetune": {1: _EXPLORE_V1 + [("add", "gains_time_constant", 0.1)]
-                 + _added("finetune", {"planner": _CURIOSITY_V1})},
+                 + _added("finetune", {"planner": _CURIOSITY_V1}), 2: _EXPLORE_V2},
     "compare": {1: _added("config.evaluate", {"bound_handling": "truncate",
                                               "propagation": "ts_inf", "start_stiffness": None})
                 + _nested_planner("config.evaluate", _TASK_PLANNER_V1)},
@@ -184,14 +194,6 @@ def check_out(out: pathlib.Path, job: str, settings: dict, resume: bool,
   return held
 
 
-def ensemble_config(settings: dict[str, Any]) -> EnsembleConfig:
-  """The ``EnsembleConfig`` of a job's settings (a dict with ``MODEL_FIELDS``; the rest of
-  ``EnsembleConfig`` at its defaults). Raises ``ValueError`` for values it rejects."""
-  fields = {name: settings[name] for name in MODEL_FIELDS}
-  fields["hidden_sizes"] = tuple(fields["hidden_sizes"])
-  return EnsembleConfig(**fields)
-
-
 def write_json(path: pathlib.Path, value) -> None:
   """``value`` as indented JSON at ``path`` (atomically)."""
   path = pathlib.Path(path)
@@ -291,8 +293,10 @@ def load_model(run_dir: str | os.PathLike) -> tuple[ProbabilisticEnsemble, Any, 
   try:
     saved = read_json(config_path)  # a fine-tuning's run holds its prior's settings too
     meta = upgrade(saved, "finetune" if "finetune" in saved else "explore")
-    model_config = ensemble_config(meta["explore"])
-    env_config = EnvConfig(**meta["env"])
+    saved_model = meta["explore"]["model"]
+    model_config = EnsembleConfig(**{**saved_model,
+                                     "hidden_sizes": tuple(saved_model["hidden_sizes"])})
+    env_config = EnvConfig(**meta["explore"]["env"])
   except (json.JSONDecodeError, KeyError, TypeError, ValueError) as err:
     raise ValueError(f"{config_path} holds a config this version cannot use "
                      f"({type(err).__name__}: {err})") from err

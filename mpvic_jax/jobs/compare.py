@@ -128,7 +128,7 @@ def compare(model_dir: pathlib.Path, config: CompareConfig, out_dir: pathlib.Pat
   table2 = None
   if config.table2:
     explored = meta["explore"]
-    mpvic_samples = explored["num_envs"] * (explored["initial_steps"]
+    mpvic_samples = explored["env"]["num_envs"] * (explored["initial_steps"]
                                             + explored["rounds"] * explored["round_steps"])
     table2 = {}
     for task in config.tasks:

@@ -59,22 +59,24 @@ from mpvic_jax.planning.presets import CURIOSITY_PLANNER, PlannerSettings, requi
 from mpvic_jax.sim.env import EnvConfig, ImpedanceEnv
 
 EXPLORATIONS = ("curiosity", "random")
+# The main job's model on the CPU default: a run of a few minutes on 2 cores (the accelerator
+# default is the paper's 5 x 3 x 256, ``ExploreConfig.default_for``).
+EXPLORE_MODEL = EnsembleConfig(hidden_sizes=(128, 128, 128), max_epochs=40)
 
 
 @dataclasses.dataclass(frozen=True)
 class ExploreConfig:
   """What the job runs (validated on construction). Budget: num_envs x (initial_steps + rounds x
-  round_steps) transitions (10 Hz steps of all robots).
+  round_steps) transitions (env steps of all robots).
 
   Attributes:
-    num_envs: parallel robots.
+    env: the robots' ``EnvConfig`` (its ``num_envs``: parallel robots, ``num_envs`` here).
+    model: the PE model's ``EnsembleConfig`` (``EXPLORE_MODEL``; its ``batch_size`` must fit the
+      first fit's training part).
     initial_steps: env steps of random trials before the first fit.
     round_steps: env steps per exploration round.
     rounds: exploration rounds.
     exploration: 'curiosity' (CEM on the epistemic cost) or 'random' (uniform K).
-    num_members, hidden_sizes: the PE model.
-    max_epochs: most epochs per fit (early stopping usually ends sooner).
-    batch_size: training minibatch per member.
     planner: the exploration planner (``presets.CURIOSITY_PLANNER``; the accelerator default
       plans with the simulation preset).
     position_bound: m, or None (the paper's cost): curiosity plans pay for predicted TCP
@@ -92,15 +94,12 @@ class ExploreConfig:
     seed: the one seed every random choice flows from.
     keep_checkpoints: checkpoints kept.
   """
-  num_envs: int = 32
+  env: EnvConfig = EnvConfig(num_envs=32)
+  model: EnsembleConfig = EXPLORE_MODEL
   initial_steps: int = 50
   round_steps: int = 50
   rounds: int = 3
   exploration: str = "curiosity"
-  num_members: int = 5
-  hidden_sizes: tuple[int, ...] = (128, 128, 128)
-  max_epochs: int = 40
-  batch_size: int = 256
   planner: PlannerSettings = CURIOSITY_PLANNER
   position_bound: float | None = None
   planning_precision: str = "highest"
@@ -111,8 +110,16 @@ class ExploreConfig:
   keep_checkpoints: int = 3
 
   def __post_init__(self):
-    for name in ("num_envs", "initial_steps", "round_steps", "max_epochs", "heldout_envs",
-                 "heldout_steps", "chunk_steps", "keep_checkpoints", "num_members", "batch_size"):
+    if isinstance(self.env, dict):  # as read back from a run's config.json
+      object.__setattr__(self, "env", EnvConfig(**self.env))
+    if isinstance(self.model, dict):
+      object.__setattr__(self, "model", EnsembleConfig(
+          **{**self.model, "hidden_sizes": tuple(self.model.get("hidden_sizes", ()))}))
+    if not isinstance(self.env, EnvConfig) or not isinstance(self.model, EnsembleConfig):
+      raise ValueError(f"env={self.env!r} and model={self.model!r} must be an EnvConfig and an "
+                       f"EnsembleConfig")
+    for name in ("initial_steps", "round_steps", "heldout_envs", "heldout_steps", "chunk_steps",
+                 "keep_checkpoints"):
       require_positive_int(name, getattr(self, name))
     require_nonnegative_int("rounds", self.rounds)
     require_nonnegative_int("seed", self.seed)
@@ -122,7 +129,7 @@ class ExploreConfig:
     check_precision(self.planning_precision, "planning_precision")
     if self.planning_precision == "bf16-fused":
       try:
-        fused_mlp.check_hidden_sizes(tuple(self.hidden_sizes))
+        fused_mlp.check_hidden_sizes(self.model.hidden_sizes)
       except ValueError as err:
         raise ValueError(f"{err} (planning_precision='bf16-fused'; 'bf16' plans any "
                          f"width)") from None
@@ -132,11 +139,10 @@ class ExploreConfig:
       if getattr(self, name) % self.chunk_steps:
         raise ValueError(f"{name}={getattr(self, name)} must be a multiple of chunk_steps="
                          f"{self.chunk_steps}")
-    ensemble = self.ensemble_config()  # validates members / widths
     first = self.num_envs * self.initial_steps
-    if first - ensemble.holdout_size(first) < self.batch_size:
-      raise ValueError(f"batch_size={self.batch_size} must be <= the training part of the first "
-                       f"fit's num_envs x initial_steps = {first} transitions (90%)")
+    if first - self.model.holdout_size(first) < self.model.batch_size:
+      raise ValueError(f"batch_size={self.model.batch_size} must be <= the training part of the "
+                       f"first fit's num_envs x initial_steps = {first} transitions (90%)")
 
   @classmethod
   def default_for(cls, platform: str) -> "ExploreConfig":
@@ -145,18 +151,22 @@ class ExploreConfig:
     in bf16 with the fused forward kernel."""
     if platform == "cpu":
       return cls()
-    return cls(num_envs=4096, initial_steps=5, round_steps=5, rounds=4, chunk_steps=5,
+    return cls(env=EnvConfig(num_envs=4096), initial_steps=5, round_steps=5, rounds=4,
+               chunk_steps=5,
                planner=dataclasses.replace(CURIOSITY_PLANNER, cem_preset="simulation"),
                planning_precision="bf16-fused",
-               hidden_sizes=(256, 256, 256), max_epochs=100, heldout_envs=256, heldout_steps=20)
+               model=dataclasses.replace(EXPLORE_MODEL, hidden_sizes=(256, 256, 256),
+                                         max_epochs=100),
+               heldout_envs=256, heldout_steps=20)
+
+  @property
+  def num_envs(self) -> int:
+    """Parallel robots (the env's)."""
+    return self.env.num_envs
 
   @property
   def budget(self) -> int:
     return self.num_envs * (self.initial_steps + self.rounds * self.round_steps)
-
-  def ensemble_config(self) -> EnsembleConfig:
-    """The model's config (``rundir.MODEL_FIELDS`` of this one, the rest at their defaults)."""
-    return rundir.ensemble_config(dataclasses.asdict(self))
 
 
 # ------------------------------------------------------------------------------------------------
@@ -170,10 +180,10 @@ class Explorer:
   so 'bf16-fused' planning runs its kernel per device (XLA would not partition it).
   ``planning_precision``: the precision the planner runs at (the config's)."""
 
-  def __init__(self, config: ExploreConfig, env_config: EnvConfig,
-               fit_devices: list | None = None, devices: list | None = None):
-    self.config, self.env = config, ImpedanceEnv(env_config)
-    self.ensemble = ProbabilisticEnsemble(config.ensemble_config(), batch_devices=fit_devices)
+  def __init__(self, config: ExploreConfig, fit_devices: list | None = None,
+               devices: list | None = None):
+    self.config, self.env = config, ImpedanceEnv(config.env)
+    self.ensemble = ProbabilisticEnsemble(config.model, batch_devices=fit_devices)
     self.devices = list(devices) if devices is not None and len(devices) > 1 else None
     self.planning_precision = config.planning_precision
     planning_model = self.ensemble  # the same parameters, evaluated at planning_precision
@@ -182,7 +192,7 @@ class Explorer:
           self.ensemble.config, matmul_precision=self.planning_precision))
     self.planner = mpc.MPVICPlanner(
         planning_model, mpc.exploration_cost,
-        config.planner.planner_config(env_config))
+        config.planner.planner_config(config.env))
     self.predict = jax.jit(self.ensemble.predict)
     self.random_chunk = jax.jit(self._random_chunk)
     self.curious_chunk = jax.jit(self._curious_chunk)
@@ -224,11 +234,9 @@ class Explorer:
 # ------------------------------------------------------------------------------------------------
 # The job
 # ------------------------------------------------------------------------------------------------
-def check_out(out: pathlib.Path, config: ExploreConfig, env_config: EnvConfig,
-              resume: bool) -> bool:
+def check_out(out: pathlib.Path, config: ExploreConfig, resume: bool) -> bool:
   """``rundir.check_out`` of the main job's settings: whether the run in ``out`` is resumed."""
-  return rundir.check_out(out, "explore", {"explore": dataclasses.asdict(config),
-                                           "env": dataclasses.asdict(env_config)}, resume)
+  return rundir.check_out(out, "explore", {"explore": dataclasses.asdict(config)}, resume)
 
 
 @flax.struct.dataclass
@@ -324,7 +332,7 @@ def summarise(config: ExploreConfig, state: ExploreState, rows: list[dict]) -> d
                      for phase in ("collect_s", "fit_s")}}
 
 
-def run(config: ExploreConfig, env_config: EnvConfig, out: pathlib.Path, resume: bool,
+def run(config: ExploreConfig, out: pathlib.Path, resume: bool,
         progress_bar: bool = True, explorer: Explorer | None = None, devices: int = 1,
         data_parallel_fit: bool = False) -> dict:
   """Runs (or resumes) one exploration run into ``out``; returns the summary dict.
@@ -337,10 +345,9 @@ def run(config: ExploreConfig, env_config: EnvConfig, out: pathlib.Path, resume:
   float rounding; ignored where ``explorer`` is given: build it with ``fit_devices``).
   """
   device_list = sharding.resolve_devices(devices, config.num_envs, "num_envs")
-  explorer = explorer or Explorer(config, env_config,
-                                  fit_devices=device_list if data_parallel_fit else None,
+  explorer = explorer or Explorer(config, fit_devices=device_list if data_parallel_fit else None,
                                   devices=device_list)
-  meta = {"explore": dataclasses.asdict(config), "env": dataclasses.asdict(env_config),
+  meta = {"explore": dataclasses.asdict(config),
           "resolved_backend": explorer.env.backend, "jax_backend": platform.backend(),
           "device": jax.devices()[0].device_kind,
           "run": {"devices": len(device_list), "data_parallel_fit": bool(data_parallel_fit),
@@ -351,9 +358,9 @@ def run(config: ExploreConfig, env_config: EnvConfig, out: pathlib.Path, resume:
 
   heldout_path = out / "heldout.npz"
   if heldout_path.exists():
-    heldout = rundir.load_npz_sets(heldout_path, set_names(env_config))
+    heldout = rundir.load_npz_sets(heldout_path, set_names(config.env))
   else:
-    heldout = heldout_sets(env_config, config)
+    heldout = heldout_sets(config)
     if primary:
       rundir.save_npz_sets(heldout_path, heldout)
 
@@ -407,8 +414,7 @@ def run(config: ExploreConfig, env_config: EnvConfig, out: pathlib.Path, resume:
     plots.plot_learning_curves({config.exploration: rows}, out / "learning_curve.png")
     plots.plot_visited(data, out / "visited.png")
     rundir.write_json(out / "summary.json", summary)
-  rundir.save_model(out, total_stages - 1, state.model,
-                    {"explore": meta["explore"], "env": meta["env"]})
+  rundir.save_model(out, total_stages - 1, state.model, {"explore": meta["explore"]})
   if chosen_k and primary:
     _write_video(explorer.env, np.concatenate(chosen_k)[-50:], out / "robot0.mp4", config.seed)
   return summary

@@ -195,9 +195,8 @@ def finetune(arm: FrankaArm, prior: pathlib.Path, config: FinetuneConfig, out: p
   remaining steps."""
   ensemble, model, meta = load_prior(prior, config) if loaded is None else loaded
   env_config = meta["env_config"]
-  settings = {"explore": meta["explore"], "env": meta["env"],
-              "finetune": dataclasses.asdict(config), "prior": str(prior),
-              "robot": arm.config.address,
+  settings = {"explore": meta["explore"], "finetune": dataclasses.asdict(config),
+              "prior": str(prior), "robot": arm.config.address,
               "gains_time_constant": arm.config.gains_time_constant}
   if not resume:
     rundir.write_settings(out / rundir.CONFIG_FILE, settings)
@@ -289,7 +288,7 @@ def finetune(arm: FrankaArm, prior: pathlib.Path, config: FinetuneConfig, out: p
   plots.plot_latency(plan_ms, 1.0 / config.rate, sum(r["misses"] for r in rows),
                      out / "latency.png")
   rundir.save_model(out, config.rounds - 1, state["model"],
-                    {"explore": meta["explore"], "env": meta["env"]})
+                    {"explore": meta["explore"]})
   summary = {"prior": str(prior), "transitions": int(state["buffer"].size),
              "rejected": int(state["buffer"].rejected),
              "misses": int(sum(r["misses"] for r in rows)),

@@ -34,10 +34,10 @@ def set_names(env_config: EnvConfig) -> tuple[str, ...]:
   return HELDOUT_SETS if env_config.arm == "panda" else HELDOUT_SETS[:2]
 
 
-def heldout_sets(env_config: EnvConfig, config: ExploreConfig) -> dict[str, dict[str, np.ndarray]]:
+def heldout_sets(config: ExploreConfig) -> dict[str, dict[str, np.ndarray]]:
   """The held-out transitions (valid only), seeded apart from exploration, under uniformly random
   stiffness: ``free_space`` (the excitation of model learning), ``task_a`` (task a's schedule,
-  ``tasks.TaskEnv``, with a random phase per robot and axis and force from the first step) and
+  ``tasks.make``, with a random phase per robot and axis and force from the first step) and
   ``task_c`` (task c pushing from the first step, its 1 s path shortened to fit the set). Each:
   dict of (n, dim) arrays of FIELDS.
 
@@ -47,7 +47,7 @@ def heldout_sets(env_config: EnvConfig, config: ExploreConfig) -> dict[str, dict
   n, steps = config.heldout_envs, config.heldout_steps
   key = jax.random.fold_in(jax.random.PRNGKey(config.seed), 1_000_003)
   k_free, k_task, k_kfree, k_ktask = jax.random.split(key, 4)
-  ec = dataclasses.replace(env_config, backend="c")
+  ec = dataclasses.replace(config.env, backend="c")
   stiffness = lambda k: jax.random.uniform(k, (steps, n, 3), minval=ec.stiffness_min,
                                            maxval=ec.stiffness_max)
   free_env = ImpedanceEnv(dataclasses.replace(ec, num_envs=n))
@@ -57,7 +57,7 @@ def heldout_sets(env_config: EnvConfig, config: ExploreConfig) -> dict[str, dict
   out["task_a"] = _task_transitions(
       tasks.TaskConfig(task="a", duration=duration, rest_s=0.0, random_phase=True, env=robot),
       k_task, stiffness(k_ktask))
-  if "task_c" in set_names(env_config):
+  if "task_c" in set_names(config.env):
     k_push, k_kpush = jax.random.split(jax.random.fold_in(key, 3))
     out["task_c"] = _task_transitions(
         tasks.TaskConfig(task="c", duration=duration, rest_s=0.0,

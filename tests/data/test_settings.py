@@ -1,6 +1,7 @@
 """The settings-file contract (``rundir``: schema version, upgrades, ``check_out``) on settings
-files stored as older versions of each job wrote them (``legacy/``: written by the code before
-schema_version 2, from the runs of the CPU defaults and the robot chain)."""
+files stored as older versions of each job wrote them (``legacy/``: version 1, written by the code
+before there was a schema_version, from the runs of the CPU defaults and the robot chain; version
+2, a tiny main job's from the code of ddde1c0)."""
 
 import dataclasses
 import json
@@ -35,14 +36,26 @@ def test_an_old_default_main_job_reads_as_todays_defaults():
   run resumes with no flags (nothing differs)."""
   old = stored("explore_config_v1.json")
   assert "schema_version" not in old and old["explore"]["cem_preset"] == "real_robot"
-  config, env_config = explore_cli.build_configs(explore_cli.parse_args([]), "curiosity")
-  today = {"explore": dataclasses.asdict(config), "env": dataclasses.asdict(env_config)}
+  config = explore_cli.build_configs(explore_cli.parse_args([]), "curiosity")
+  today = {"explore": dataclasses.asdict(config)}
   upgraded = rundir.upgrade(old, "explore")
   assert upgraded["schema_version"] == rundir.SCHEMA_VERSION
   assert rundir.changed_settings(upgraded, today) == []
   assert upgraded["explore"]["planner"] == as_json(dataclasses.asdict(CURIOSITY_PLANNER))
   assert "cem_preset" not in upgraded["explore"] and "apply" not in upgraded["explore"]
+  assert "env" not in upgraded and "num_envs" not in upgraded["explore"]  # one place each
+  assert ExploreConfig(**upgraded["explore"]) == config
   assert old["explore"]["cem_preset"] == "real_robot"  # the file read is not changed
+
+
+def test_a_version_2_run_reads_with_its_env_and_model_nested():
+  old = stored("explore_config_v2_tiny.json")
+  assert old["schema_version"] == 2 and "env" in old and "hidden_sizes" in old["explore"]
+  config = ExploreConfig(**rundir.upgrade(old, "explore")["explore"])
+  assert config.env == EnvConfig(**old["env"]) and config.num_envs == 4
+  assert config.model.hidden_sizes == (16,) and config.model.batch_size == 8
+  assert config.model.max_epochs == 2 and config.model.num_members == 5
+  assert config.planner == CURIOSITY_PLANNER and config.rounds == 1
 
 
 def test_the_first_runs_settings_get_the_values_those_runs_had():
@@ -62,12 +75,10 @@ def test_an_old_fine_tuning_reads_with_its_planner_and_its_prior():
   assert FinetuneConfig(**upgraded["finetune"]) == FinetuneConfig(
       **{k: v for k, v in old["finetune"].items()})
   assert FinetuneConfig(**upgraded["finetune"]).planner == CURIOSITY_PLANNER
-  explore = ExploreConfig(**{**upgraded["explore"],
-                             "hidden_sizes": tuple(upgraded["explore"]["hidden_sizes"])})
+  explore = ExploreConfig(**upgraded["explore"])
   assert as_json(dataclasses.asdict(explore)) == upgraded["explore"]  # nothing lost, nothing new
-  env = EnvConfig(**upgraded["env"])
-  assert env.arm == "fr3" and env.controller == "franky"  # the robot prior's
-  assert as_json(dataclasses.asdict(env)) == upgraded["env"]
+  assert explore.env.arm == "fr3" and explore.env.controller == "franky"  # the robot prior's
+  assert explore.num_envs == 200 and explore.model.hidden_sizes == (128, 128, 128)
   old_first = json.loads(json.dumps(old))
   del old_first["gains_time_constant"]  # saved before it was recorded: franky's 0.1 s
   assert rundir.upgrade(old_first, "finetune") == upgraded

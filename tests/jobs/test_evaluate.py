@@ -65,11 +65,11 @@ def test_bad_model_directory_is_a_clear_error(tiny_run, tmp_path, capsys, damage
     shutil.rmtree(run / "model")
   elif damage == "bad_config":
     meta = json.loads((run / "config.json").read_text())
-    meta["explore"]["num_members"] = -1
+    meta["explore"]["model"]["num_members"] = -1
     (run / "config.json").write_text(json.dumps(meta))
   elif damage == "other_shape":  # a config that no longer matches the saved model's arrays
     meta = json.loads((run / "config.json").read_text())
-    meta["explore"]["hidden_sizes"] = [24]
+    meta["explore"]["model"]["hidden_sizes"] = [24]
     (run / "config.json").write_text(json.dumps(meta))
   elif damage == "corrupt":
     _corrupt_largest(run / "model")

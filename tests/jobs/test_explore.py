@@ -13,7 +13,7 @@ from conftest import TINY_EXPLORE as TINY
 from mpvic_jax import explore as explore_cli
 from mpvic_jax.data import rundir
 from mpvic_jax.jobs import explore, heldout, plots
-from mpvic_jax.model.ensemble import ProbabilisticEnsemble
+from mpvic_jax.model.ensemble import EnsembleConfig, ProbabilisticEnsemble
 from mpvic_jax.sim.env import EnvConfig
 from mpvic_jax.sim.env_config import robot_prior
 
@@ -55,7 +55,7 @@ def test_final_model_reloads_and_reproduces_the_runs_heldout_scores(reference):
   """``load_model`` gives back the model the run scored last: its held-out errors, recomputed
   from the saved held-out set, equal summary.json's (computed in the run from memory)."""
   ensemble, model_state, meta = rundir.load_model(reference)
-  assert ensemble.config.hidden_sizes == (16,) and meta["explore"]["num_envs"] == 4
+  assert ensemble.config.hidden_sizes == (16,) and meta["explore"]["env"]["num_envs"] == 4
   summary = json.loads((reference / "summary.json").read_text())
   with np.load(reference / "heldout.npz") as f:
     free = {k.split("/", 1)[1]: f[k] for k in f.files if k.startswith("free_space/")}
@@ -157,27 +157,32 @@ def test_planning_precision_applies_to_the_planner_only(reference, tmp_path, cap
   checked with the other settings."""
   assert explore.ExploreConfig.default_for("gpu").planning_precision == "bf16-fused"
   with pytest.raises(ValueError, match=r"hidden_sizes=\(100, 100\).*'bf16' plans any width"):
-    explore.ExploreConfig(planning_precision="bf16-fused", hidden_sizes=(100, 100))
+    explore.ExploreConfig(planning_precision="bf16-fused",
+                          model=EnsembleConfig(hidden_sizes=(100, 100)))
   assert explore.ExploreConfig.default_for("cpu").planning_precision == "highest"
-  config, env_config = explore_cli.build_configs(
+  config = explore_cli.build_configs(
       explore_cli.parse_args(TINY + ["--planning-precision", "bf16"]), "curiosity")
-  explorer = explore.Explorer(config, env_config)
+  explorer = explore.Explorer(config)
   assert explorer.planner.model.config.matmul_precision == "bf16"
   assert explorer.ensemble.config.matmul_precision == "highest"
   assert explorer.planner.model.config == dataclasses.replace(explorer.ensemble.config,
                                                               matmul_precision="bf16")
   fused = dataclasses.replace(config, planning_precision="bf16-fused")
-  explorer = explore.Explorer(fused, env_config)  # sharded: test_sharding
+  explorer = explore.Explorer(fused)  # sharded: test_sharding
   precision = explorer.planner.model.config.matmul_precision
   assert explorer.planning_precision == precision == "bf16-fused"
   old = tmp_path / "old"
   shutil.copytree(reference, old)
   meta = json.loads((old / "config.json").read_text())
-  # As the first runs saved it (schema version 1): the planner flat, no planning precision, no
-  # randomisation.
+  # As the first runs saved it (schema version 1): the env and the model's four fields beside the
+  # job's, the planner flat, no planning precision, no randomisation.
   del meta["schema_version"], meta["explore"]["planning_precision"]
-  planner = meta["explore"].pop("planner")
-  meta["explore"].update(cem_preset=planner["cem_preset"], apply=planner["apply"])
+  explore_v1 = meta["explore"]
+  planner, model, meta["env"] = (explore_v1.pop(k) for k in ("planner", "model", "env"))
+  explore_v1.update(cem_preset=planner["cem_preset"], apply=planner["apply"],
+                    num_envs=meta["env"]["num_envs"],
+                    **{k: model[k] for k in ("num_members", "hidden_sizes", "max_epochs",
+                                             "batch_size")})
   for key in [k for k in meta["env"] if k.startswith("dr_")]:
     del meta["env"][key]
   (old / "config.json").write_text(json.dumps(meta))
@@ -207,28 +212,28 @@ def test_learning_curves_plot_from_metrics_csv(reference, tmp_path):
 def test_robot_prior_sets_the_robot_sides_simulation():
   """--robot-prior fr3 is env_config.robot_prior('fr3') (franky's law at 1 kHz on the FR3, 5 Hz);
   a flag given beside it still wins."""
-  _, env_config = explore_cli.build_configs(explore_cli.parse_args(TINY + ["--robot-prior",
-                                                                          "fr3"]), "curiosity")
+  env_config = explore_cli.build_configs(explore_cli.parse_args(TINY + ["--robot-prior", "fr3"]),
+                                         "curiosity").env
   expected = EnvConfig(**{**robot_prior("fr3"), "num_envs": env_config.num_envs,
                           "backend": env_config.backend})
   assert env_config == expected
   assert (env_config.arm, env_config.controller, env_config.control_steps) == ("fr3", "franky",
                                                                               200)
-  _, faster = explore_cli.build_configs(explore_cli.parse_args(
+  faster = explore_cli.build_configs(explore_cli.parse_args(
       TINY + ["--robot-prior", "fr3", "--env-dt", "0.1", "--stiffness-latency", "0"]),
-      "curiosity")
+      "curiosity").env
   assert (faster.env_dt, faster.stiffness_latency, faster.arm) == (0.1, 0.0, "fr3")
 
 
 def test_model_period_is_a_setting_of_the_exploration(capsys):
   """--env-dt sets the model's transition period (the robot's 5 Hz: 20 VIC updates a step); a
   period that is no whole number of VIC updates is refused, naming the setting."""
-  _, env_config = explore_cli.build_configs(explore_cli.parse_args(TINY + ["--env-dt", "0.2"]),
-                                            "curiosity")
+  env_config = explore_cli.build_configs(explore_cli.parse_args(TINY + ["--env-dt", "0.2"]),
+                                         "curiosity").env
   assert env_config.env_dt == 0.2 and env_config.control_steps == 20
-  _, randomized = explore_cli.build_configs(explore_cli.parse_args(TINY + [
+  randomized = explore_cli.build_configs(explore_cli.parse_args(TINY + [
       "--dr-link-mass", "0.3", "--dr-damping", "0", "0.5", "--dr-friction", "0.1", "1.5",
-      "--dr-delay", "0.004", "--dr-force-noise", "1"]), "curiosity")
+      "--dr-delay", "0.004", "--dr-force-noise", "1"]), "curiosity").env
   assert (randomized.dr_link_mass, randomized.dr_damping, randomized.dr_friction,
           randomized.dr_delay, randomized.dr_force_noise) == (0.3, (0.0, 0.5), (0.1, 1.5),
                                                               0.004, 1.0)
