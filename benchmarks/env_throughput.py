@@ -113,7 +113,7 @@ def main():
                       help="env settings timed side by side (see the module doc)")
   parser.add_argument("--mjx-max-envs-on-cpu", type=int, default=16,
                       help="skip larger MJX sizes on a CPU-only JAX (MJX is pathologically slow "
-                           "there; see docs/speed.md)")
+                           "there; see docs/journal/speed.md)")
   parser.add_argument("--steps", type=int, default=5, help="env steps per timed call")
   parser.add_argument("--repeats", type=int, default=5)
   parser.add_argument("--open-loop", action="store_true", help="also time vmap(mjx.step)")

@@ -11,7 +11,7 @@
    K_x over the force's first 0.4 s and from its first second on, the deviation at the end.
 3. For each model directory given: task a with 3 s of rest before the force (4 trials x 6 s,
    simulation preset, TS-inf rollouts: the task planner's until 2026-12-18; the table in
-   docs/tasks.md, "Why K stays up at rest"): K over the last second of rest, K under force,
+   docs/journal/tasks.md, "Why K stays up at rest"): K over the last second of rest, K under force,
    corr(K, |f|), mean deviation and return.
 
   python experiments/bound_handling_at_rest.py [RUN ...] [--start 300]

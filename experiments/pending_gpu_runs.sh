@@ -11,14 +11,14 @@
 #      with the default flags (a host round trip per loop iteration) and with graphs of any size
 #      (--xla_gpu_graph_min_graph_size=1); command buffers off.
 #   7. issue 3: an epoch with Adam on one flat vector vs the tree (experiments/flat_adam.py; it
-#      cannot reach the 2x floor on its own, docs/speed.md, so it comes after issue 4's levers).
+#      cannot reach the 2x floor on its own, docs/journal/speed.md, so it comes after issue 4's levers).
 #   8. the default again (the card's drift over the run).
 #   9-10. the main job at the GPU's paper scale without and with domain randomisation of the arm
 #      (explore --dr-*: per-robot masses, damping, friction and delay make MJX recompute every
-#      stage each call); wall time and held-out errors of each, for docs/robot.md.
+#      stage each call); wall time and held-out errors of each, for docs/journal/robot.md.
 #   11-12. issue 58: the robot prior (franky's law at 1 kHz on the FR3, MJX) beside the VIC at
 #      5 Hz: env throughput at 4 096 robots, and the main job's wall time at the GPU default
-#      with --robot-prior fr3 against --env-dt 0.2 (the CPU measured 1.54x, docs/robot.md).
+#      with --robot-prior fr3 against --env-dt 0.2 (the CPU measured 1.54x, docs/journal/robot.md).
 # Measured 2026-12-24 on an H200 (../shared/gpu-results/2026-12-24_h200.md): steps 1, 2 and the
 # main job at the GPU default (9 without DR): still to run are 3-8, 10, 11, 12.
 # ~9 min on one H100. MODEL: a run directory of the GPU-sized model (5 x 3 x 256), e.g. from

@@ -6,7 +6,7 @@ for each setting ALPHA_R,Q_LINEAR,RAMP_S[,WORK_SCALE] (compliance weight α_R, t
 q_linear in 1/m, the target path's duration in s, and the compliance weight's fade with the work
 against the contact in N m, inf: none; default the task's); the cost weights are traced, so
 settings with the same path share one compiled program. Prints one JSON line per setting (the
-tables under task c in docs/tasks.md; those before 2026-12-18 ran ``--propagation ts_inf
+tables under task c in docs/journal/tasks.md; those before 2026-12-18 ran ``--propagation ts_inf
 --bound-handling cap`` without a fade, the task planner's then).
 
   python experiments/task_c_weights.py runs/explore 0.1,0,1,inf 0.1,0,1,1e-4 0.1,0,1,3e-5

@@ -3,13 +3,13 @@
 Two CPU-backend defaults, each added to ``XLA_FLAGS`` unless the user already set that flag:
 
 * ``--xla_backend_optimization_level=2``: batched MJX on XLA's CPU backend is pathologically slow
-  at the default LLVM optimisation level (O3), far faster at level 2 (docs/speed.md, "CPU
+  at the default LLVM optimisation level (O3), far faster at level 2 (docs/journal/speed.md, "CPU
   speed").
 * ``--xla_cpu_experimental_ynn_fusion_type=`` (empty: no YNNPACK fusions): with them, XLA fused
   the ensemble's whole forward pass and the mean over its members into one YNNPACK subgraph,
   which ran a vmapped ensemble-mean plan (the task planner over its trials) slower; without
   them every planning preset, the batched exploration plans and a training epoch were as fast or
-  faster (docs/speed.md, "YNNPACK fusions off").
+  faster (docs/journal/speed.md, "YNNPACK fusions off").
 
 Both only change how the CPU backend compiles; a GPU's programs are untouched. Set
 ``MPVIC_KEEP_XLA_FLAGS=1`` to leave ``XLA_FLAGS`` untouched.

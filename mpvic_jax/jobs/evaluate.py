@@ -53,7 +53,7 @@ class EvaluateConfig:
     planner: the task planner (``PlannerSettings``' defaults: the simulation preset, the
       ensemble's mean with 'truncate', from the middle of the bounds; on the main job's model
       that beat TS-inf with 'cap' on every task's return, with K at rest about half,
-      docs/tasks.md).
+      docs/journal/tasks.md).
   """
   trials: int = 20
   seed: int = 0

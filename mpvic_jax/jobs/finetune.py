@@ -83,7 +83,7 @@ def warm_start(ensemble, prior):
   """The fine-tuning's start from the prior's ``EnsembleState``: its weights and normaliser with
   a fresh optimiser state. The prior's Adam moments are statistics of its simulation gradients;
   carried onto robot data they made each early fit's steps worsen the holdout error until early
-  stopping returned the prior unchanged (docs/robot.md, "The optimiser state")."""
+  stopping returned the prior unchanged (docs/journal/robot.md, "The optimiser state")."""
   return prior.replace(opt_state=ensemble.optimizer.init(prior.params))
 
 

@@ -43,7 +43,7 @@ class EnsembleConfig:
     input_dim, output_dim: widths of x and Δs.
     batch_size: minibatch per member and step: small enough for hundreds of Adam steps per
       epoch at the paper's scale (enough updates for early stopping to act on), large enough
-      for each layer's B x batch_size matmul to keep a GPU busy (docs/speed.md).
+      for each layer's B x batch_size matmul to keep a GPU busy (docs/journal/speed.md).
     learning_rate: Adam step size.
     weight_decay: L2 coefficient on the weight matrices (not biases or log-variance limits).
     logvar_bound_weight: weight of Σ(max_logvar - min_logvar) in the loss.
@@ -127,7 +127,7 @@ class EnsembleState:
     """This state without the optimiser's (``opt_state=None``): all that ``predict`` and the
     planners read, in fewer device buffers (5 x 3 x 256 with Adam: 17 instead of 38). Pass it to a
     planner called once per control step: a single plan on a GPU pays host time for every
-    argument buffer (docs/speed.md, "Where the host time of a single plan goes"). Training
+    argument buffer (docs/journal/speed.md, "Where the host time of a single plan goes"). Training
     (``fit``, ``train_epoch``, ``train_steps``) refuses it."""
     return self.replace(opt_state=None)
 

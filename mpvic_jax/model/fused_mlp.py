@@ -8,7 +8,7 @@ iterations x 5 horizon steps of 800 rows per member), so a plan is hundreds of s
 kernels' round trips through GPU memory cost as much as the matmuls. Here one kernel takes a
 block of ``block_rows`` rows of one member through every layer with the activations kept in
 registers: batched exploration planning runs faster, a single plan no faster (a pass at planning
-size streams one member's weights either way; docs/speed.md, "The fused forward kernel").
+size streams one member's weights either way; docs/journal/speed.md, "The fused forward kernel").
 
 Layers go in pairs (i, i + 1): layer i's output is computed ``chunk`` columns at a time in a loop
 and each chunk, activated, is multiplied straight into layer i + 1's accumulator (rows ``chunk``
@@ -29,7 +29,7 @@ block of one member's particles keeps its states in registers and loops over the
 normalise [s, K, f, s_r], the MLP as above (the last layer as a mean head and a log-variance
 head), the log-variance bounds, s' = s + μ + σ ε with ε drawn beforehand. A simulation-preset
 plan is then 10 kernel launches for the model instead of 50 passes and the small kernels between
-them (docs/speed.md, "The fused rollout kernel").
+them (docs/journal/speed.md, "The fused rollout kernel").
 """
 
 from __future__ import annotations
@@ -139,7 +139,7 @@ def _member_weights(layers):
   return operands, specs
 
 
-# Tuned on an H200 with benchmarks/mlp_forward.py's --sweep grid (docs/speed.md): 32-row blocks
+# Tuned on an H200 with benchmarks/mlp_forward.py's --sweep grid (docs/journal/speed.md): 32-row blocks
 # for planning-sized calls, 64-row blocks from LARGE_ROWS rows.
 SMALL_BLOCK_ROWS, LARGE_BLOCK_ROWS, LARGE_ROWS = 32, 64, 16384
 CHUNK, NUM_WARPS, NUM_STAGES = 64, 4, 3

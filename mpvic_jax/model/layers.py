@@ -40,7 +40,7 @@ class EnsembleDense(nn.Module):
   float32 round trip of these activations through GPU memory costs more than the matmuls. On
   the CPU they return float32 (bias and SiLU in float32, rounded to bf16 by the next layer, as
   ``fused_mlp``'s kernel does): XLA's CPU code for bf16 elementwise work is slow, and with it
-  a bf16 plan ran slower than float32 (docs/speed.md, "bf16 planning on the CPU"). Every other layer
+  a bf16 plan ran slower than float32 (docs/journal/speed.md, "bf16 planning on the CPU"). Every other layer
   and precision returns float32."""
   num_members: int
   features: int
@@ -55,7 +55,7 @@ class EnsembleDense(nn.Module):
     blocks (B, n, features / heads) of that output (one weight matrix all the same). On the
     CPU each head is its own matmul: elementwise code on a column slice of a narrow output
     (the log-variance half of [5, n, 12]) is not vectorised by XLA's CPU backend, so it is kept
-    on a matmul's own output (docs/speed.md, "bf16 planning on the CPU")."""
+    on a matmul's own output (docs/journal/speed.md, "bf16 planning on the CPU")."""
     init = nn.initializers.variance_scaling(1.0, "fan_in", "truncated_normal", in_axis=-2,
                                             out_axis=-1, batch_axis=(0,))
     kernel = self.param("kernel", init, (self.num_members, x.shape[-1], self.features))
@@ -101,7 +101,7 @@ class EnsembleMLP(nn.Module):
 
 def silu(x: jax.Array) -> jax.Array:
   """x · sigmoid(x), written 0.5 x (1 + tanh(x / 2)) (the same function): XLA's CPU code for it
-  is faster than for flax's ``nn.silu`` (docs/speed.md, "bf16 planning on the CPU")."""
+  is faster than for flax's ``nn.silu`` (docs/journal/speed.md, "bf16 planning on the CPU")."""
   return 0.5 * x * (1.0 + jnp.tanh(0.5 * x))
 
 

@@ -250,7 +250,7 @@ def select(costs: jax.Array, elites: int) -> tuple[jax.Array, jax.Array]:
   Up to ``RANK_SELECTION_MAX_POPULATION`` by each cost's rank (how many costs sort before it: a
   population² comparison that XLA fuses with its sum), above it by ``top_k``. On a GPU ``top_k``
   of a few hundred costs is a sort kernel and a copy of its own in every iteration, and
-  a single plan's launch time grows with its kernels (docs/speed.md, "Where the host time of
+  a single plan's launch time grows with its kernels (docs/journal/speed.md, "Where the host time of
   a single plan goes")."""
   population = costs.shape[-1]
   index = jnp.arange(population)
@@ -351,7 +351,7 @@ def optimise(config: CEMConfig, state: CEMState, cost_fn: Callable[[jax.Array, A
   lower, upper = _bounds(config)
   state = CEMState(jnp.where(mask, values, jnp.clip(state.mean, lower, upper)), state.std)
   # Every iteration's random numbers in two draws, not two per iteration: on a GPU a draw can be
-  # a kernel of its own, and a single plan's launch time grows with its kernels (docs/speed.md,
+  # a kernel of its own, and a single plan's launch time grows with its kernels (docs/journal/speed.md,
   # "Where the host time of a single plan goes").
   key_sample, key_cost = jax.random.split(key)
   uniforms = jax.random.uniform(

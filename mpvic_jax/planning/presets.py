@@ -19,14 +19,14 @@ if TYPE_CHECKING:
 
 CEM_PRESETS = {"simulation": cem.CEMConfig.simulation, "real_robot": cem.CEMConfig.real_robot}
 
-# The task planner's propagation and CEM sampler at the stiffness bounds (docs/tasks.md, "The
+# The task planner's propagation and CEM sampler at the stiffness bounds (docs/journal/tasks.md, "The
 # ensemble mean for the tasks"): TS-inf's sampled aleatoric noise holds K up at rest and flattens
 # the cost over high K; PETS's 'cap' slows K's rise from near K_min.
 TASK_PROPAGATION = "mean"
 TASK_BOUND_HANDLING = "truncate"
 # The task planner's warm start keeps PETS's middle of the bounds for its new last step: 'last'
 # kept simulated rests more compliant, but on the stand-in robot (the real-robot preset, 'cap')
-# it held K low under force too (docs/tasks.md, "Every rest window").
+# it held K low under force too (docs/journal/tasks.md, "Every rest window").
 TASK_SHIFT_FILL = "middle"
 
 
@@ -112,7 +112,7 @@ def tracking_planner(ensemble, env_config, settings: PlannerSettings,
 # The curiosity planner of exploration and of the fine-tuning's 'curiosity' rounds: the paper's
 # robot preset (a run of a few minutes on 2 cores; the robot's 5 Hz), applying the cheapest sampled
 # sequence (it learns faster on the CPU default run than the CEM mean, whose elites of a
-# two-sided objective land between its modes: docs/exploration.md).
+# two-sided objective land between its modes: docs/journal/exploration.md).
 CURIOSITY_PLANNER = PlannerSettings(cem_preset="real_robot", apply="best")
 # The curiosity planner's settings: the exploration cost is the members' disagreement, so the
 # ensemble's mean is its only propagation (no TS-inf particles).

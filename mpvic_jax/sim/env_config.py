@@ -15,7 +15,7 @@ VELOCITY_LIMIT_FACTOR = 3.0  # x the arm's qd_max
 CONTROLLERS = ("vic", "franky")
 TICK = 0.001  # s, franky's control period (and franky-sim's physics step)
 # The model's period on the paper's robot (5 Hz), and the robot loop's plan time at it (deploy
-# run's median latency with the real-robot preset, docs/robot.md).
+# run's median latency with the real-robot preset, docs/journal/robot.md).
 ROBOT_ENV_DT = 0.2
 ROBOT_PLAN_LATENCY = 0.006
 PUSH_POINTS = ("tcp", "hand")

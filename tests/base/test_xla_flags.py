@@ -10,7 +10,7 @@ import pytest
 from mpvic_jax import _xla_flags, platform
 
 # An ensemble's forward pass and the mean over its members, as the 'mean' planner computes it:
-# the shape YNNPACK fused into one slow subgraph (docs/speed.md, "YNNPACK fusions off").
+# the shape YNNPACK fused into one slow subgraph (docs/journal/speed.md, "YNNPACK fusions off").
 MEMBER_MEAN = textwrap.dedent("""
     import jax, jax.numpy as jnp
     def member_mean(x, w1, w2):
