@@ -16,10 +16,11 @@ bound, so a plan whose optimum is K_min (an arm at rest) can never leave it agai
 there. The default ``'truncate'`` instead truncates the normal at ±2σ *and* at the bounds, so the
 distribution stays one-sided but alive at a bound. Both keep every sample within the bounds.
 Which planner uses which, and why, is said where it is chosen (``presets.TASK_BOUND_HANDLING``,
-``jobs.robot_tasks.RobotTaskConfig``).
+``jobs.robot_tasks.ROBOT_PLANNER``).
 
 Warm start (``shift``): the next plan starts from the previous mean shifted by one step, the last
-step filled with the middle of the bounds, and the initial variance (PETS).
+step filled with the middle of the bounds (PETS) or the plan's own last step (``shift_fill``),
+and the initial variance.
 """
 
 from __future__ import annotations

@@ -43,8 +43,8 @@ builds one from its ``TaskConfig``):
      (``TaskSpec.work_scale``, ``mpc.TrackingCostParams.work_scale``): stiff while pushing,
      compliant at rest and at the target.
      A step target (``target_ramp_s = 0``) is possible, but the M = 1 kg impedance then flings
-     the cube 0.3–4 m (measured at K = 500–3000 N/m): no stiffness both overcomes a 3 kg cube's
-     friction and stops a 0.5 kg one within 1 cm.
+     the cube away: no stiffness both overcomes a 3 kg cube's friction and stops a 0.5 kg one
+     within 1 cm (docs/journal/tasks.md).
   d: objects added to a tray (the paper's real-robot task, here simulated): like b with the tray
      (flange up) and boxes of 0.2, 0.4, 0.6, 0.8 kg set down 5–10 cm above it, one per quadrant.
   e: opening a drawer (the paper's real-robot task, here simulated): the closed fingers of the hand
