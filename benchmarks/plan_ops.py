@@ -1,8 +1,8 @@
 """How many XLA ops a single plan compiles to: a proxy for its GPU kernels, countable anywhere.
 
 A single plan on a GPU costs about 3 µs of host launch per kernel on top of its GPU time
-(docs/journal/speed.md, "Where the host time of a single plan goes"), so fewer ops is the lever; a GPU is
-not always at hand to count kernels (``cem_latency.py --profile``). This compiles
+(docs/journal/speed.md, "Where the host time of a single plan goes"), so fewer ops is the lever; a
+GPU is not always at hand to count kernels (``cem_latency.py --profile``). This compiles
 ``MPVICPlanner.plan`` for each preset on the default backend with the CEM iterations unrolled
 (``CEMConfig(unroll=True)``, as on a GPU) and counts the ops of the compiled entry computation
 by kind (on a CPU: fusions, copies, ...). ``--opaque-rollout`` replaces the TS-inf rollout by one

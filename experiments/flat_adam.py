@@ -5,8 +5,8 @@
 the roll-back ``where`` once per leaf. ``FlatAdamEnsemble`` below is the same step on one vector
 (``jax.flatten_util.ravel_pytree``): one op each for those, and the weight decay as one masked
 sum of squares. Same loss, same minibatches, same Adam; only float rounding differs. The GPU step
-is kernel-bound (docs/journal/speed.md, "GPUs: training": ~60 kernels, 146 us an Adam step on one H100,
-~60 us of it in six 256 x 256 matmuls), so this can only trim the other ~86 us, and it is only
+is kernel-bound (docs/journal/speed.md, "GPUs: training": ~60 kernels, 146 us an Adam step on one
+H100, ~60 us of it in six 256 x 256 matmuls), so this can only trim the other ~86 us, and it is only
 worth moving into the package if it wins there. Its ``train_steps`` and loss are copies of the
 package's with those changes (the only way to A/B them on one commit); if it wins, it replaces
 ``ProbabilisticEnsemble.train_steps``' body (keeping its ``batch_devices`` constraint) and this

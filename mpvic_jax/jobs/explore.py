@@ -87,8 +87,8 @@ class ExploreConfig:
       (``layers.PRECISIONS``); fitting and held-out scoring stay at full precision. On GPUs
       'bf16' and 'bf16-fused' (the model's forward pass as one Pallas kernel, ``fused_mlp``;
       hidden widths powers of two in [16, 256]) plan faster at the same held-out errors, so
-      'bf16-fused' is the accelerator default; the CPU default stays 'highest' (docs/journal/speed.md,
-      "bf16 hidden activations", "bf16 planning on the CPU").
+      'bf16-fused' is the accelerator default; the CPU default stays 'highest'
+      (docs/journal/speed.md, "bf16 hidden activations", "bf16 planning on the CPU").
     heldout_envs, heldout_steps: size of each held-out set (robots x steps).
     chunk_steps: env steps per jitted exploration call (progress granularity).
     seed: the one seed every random choice flows from.

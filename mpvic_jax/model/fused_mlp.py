@@ -139,7 +139,8 @@ def _member_weights(layers):
   return operands, specs
 
 
-# Tuned on an H200 with benchmarks/mlp_forward.py's --sweep grid (docs/journal/speed.md): 32-row blocks
+# Tuned on an H200 with benchmarks/mlp_forward.py's --sweep grid (docs/journal/speed.md): 32-row
+# blocks
 # for planning-sized calls, 64-row blocks from LARGE_ROWS rows.
 SMALL_BLOCK_ROWS, LARGE_BLOCK_ROWS, LARGE_ROWS = 32, 64, 16384
 CHUNK, NUM_WARPS, NUM_STAGES = 64, 4, 3

@@ -40,8 +40,8 @@ class EnsembleDense(nn.Module):
   float32 round trip of these activations through GPU memory costs more than the matmuls. On
   the CPU they return float32 (bias and SiLU in float32, rounded to bf16 by the next layer, as
   ``fused_mlp``'s kernel does): XLA's CPU code for bf16 elementwise work is slow, and with it
-  a bf16 plan ran slower than float32 (docs/journal/speed.md, "bf16 planning on the CPU"). Every other layer
-  and precision returns float32."""
+  a bf16 plan ran slower than float32 (docs/journal/speed.md, "bf16 planning on the CPU"). Every
+  other layer and precision returns float32."""
   num_members: int
   features: int
   precision: str = "highest"

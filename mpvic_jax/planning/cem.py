@@ -352,7 +352,8 @@ def optimise(config: CEMConfig, state: CEMState, cost_fn: Callable[[jax.Array, A
   lower, upper = _bounds(config)
   state = CEMState(jnp.where(mask, values, jnp.clip(state.mean, lower, upper)), state.std)
   # Every iteration's random numbers in two draws, not two per iteration: on a GPU a draw can be
-  # a kernel of its own, and a single plan's launch time grows with its kernels (docs/journal/speed.md,
+  # a kernel of its own, and a single plan's launch time grows with its kernels
+  # (docs/journal/speed.md,
   # "Where the host time of a single plan goes").
   key_sample, key_cost = jax.random.split(key)
   uniforms = jax.random.uniform(

@@ -222,8 +222,8 @@ class MPVICPlanner:
   rollout (GSPMD); the plan's numbers are one device's up to float rounding. Meant for one plan
   on a multi-core CPU started with one JAX device per core (``sharding.start_cpu_devices()``
   before JAX starts): each core then rolls out its share on its own, which beat XLA's threads
-  of one device on the 2-core machine (docs/journal/speed.md, "One JAX device per CPU core"). The rows
-  split (population x particles / members, or the population) must divide evenly; not with a
+  of one device on the 2-core machine (docs/journal/speed.md, "One JAX device per CPU core"). The
+  rows split (population x particles / members, or the population) must divide evenly; not with a
   'bf16-fused' model (XLA cannot partition its kernel) nor with ``plan_batch(devices=...)``.
   """
 
@@ -335,7 +335,8 @@ class MPVICPlanner:
                            (h, b, n, 3))
     else:  # particle q = b n + j (member b's j-th) follows sequence q mod pop. The sequences are
       # iid samples, so dealing them in turn binds them to members as a random deal (PETS)
-      # would, without its sort's gathers and scatters (docs/journal/speed.md, "One JAX device per CPU
+      # would, without its sort's gathers and scatters (docs/journal/speed.md, "One JAX device per
+      # CPU
       # core").
       k = jnp.moveaxis(jnp.tile(actions, (p, 1, 1)).reshape(b, n, h, 3), 2, 0)  # (H, B, n, 3)
     noise = self._split(noise, 2)

@@ -19,7 +19,8 @@ if TYPE_CHECKING:
 
 CEM_PRESETS = {"simulation": cem.CEMConfig.simulation, "real_robot": cem.CEMConfig.real_robot}
 
-# The task planner's propagation and CEM sampler at the stiffness bounds (docs/journal/tasks.md, "The
+# The task planner's propagation and CEM sampler at the stiffness bounds (docs/journal/tasks.md,
+# "The
 # ensemble mean for the tasks"): TS-inf's sampled aleatoric noise holds K up at rest and flattens
 # the cost over high K; PETS's 'cap' slows K's rise from near K_min.
 TASK_PROPAGATION = "mean"

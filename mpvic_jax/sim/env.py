@@ -142,7 +142,8 @@ class ImpedanceEnv:
         friction=jnp.asarray(self.mj_model.dof_frictionloss[:n], jnp.float32),
         delay=jnp.zeros((), jnp.int32))
     # XLA's CPU code for a vmapped MJX step is several times slower per robot than its code for
-    # one robot (docs/journal/speed.md, "CPU speed"), so on the CPU ``step_batch`` runs MJX robots one
+    # one robot (docs/journal/speed.md, "CPU speed"), so on the CPU ``step_batch`` runs MJX robots
+    # one
     # after another (lax.map).
     self.batch_by_map = self.backend == "mjx" and platform_lib.is_cpu(config.platform)
     qpos0 = robot.home_qpos(self.mj_model)

@@ -15,7 +15,8 @@ can hold e.g. a cube of a different mass per trial. ``joints`` (``Joints``, back
 actuation delay.
 
 MJX is the default on accelerators. On the CPU, batched MJX runs far below MuJoCo's C engine (see
-docs/journal/speed.md, "CPU speed"), so ``backend="auto"`` picks the C engine there: its ``advance`` calls
+docs/journal/speed.md, "CPU speed"), so ``backend="auto"`` picks the C engine there: its
+``advance`` calls
 ``mujoco.rollout`` on all cores and ``sense`` calls mj_fwdPosition / mj_fwdVelocity / mj_fullM /
 mj_jacSite, both through ``jax.pure_callback`` so the env stays one jitted function.
 """

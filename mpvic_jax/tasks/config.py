@@ -60,7 +60,8 @@ class TaskSpec:
       raise ValueError(f"task {self.name!r}: drop_spots must give one (x, y) per dropped body")
 
 
-# N m: the fade of the push and the pull (docs/journal/tasks.md, "Compliance that fades with the work
+# N m: the fade of the push and the pull (docs/journal/tasks.md, "Compliance that fades with the
+# work
 # against the contact").
 CONTACT_WORK_SCALE = 3e-5
 # The built-in tasks (the module doc of ``mpvic_jax.tasks``); ``tasks.register`` adds more.

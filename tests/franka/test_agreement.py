@@ -16,7 +16,8 @@ from mpvic_jax.sim.env import EnvConfig, ImpedanceEnv  # noqa: E402
 
 HOST = "127.0.0.64"
 STEPS = 24
-# m², the Panda-simulation prior's error on stand-in data at the paper's scale (docs/journal/robot.md):
+# m², the Panda-simulation prior's error on stand-in data at the paper's scale
+# (docs/journal/robot.md):
 # the simulation of the robot must be at least 30x below it.
 PRIOR_GAP = 3.2e-4
 

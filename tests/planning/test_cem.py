@@ -252,7 +252,8 @@ def test_cap_sampler_collapses_at_a_bound_truncate_does_not():
 
 
 def test_warm_started_plans_settle_near_a_bound_the_cost_always_prefers():
-  """The ceiling task c's stiffness is judged against (docs/journal/tasks.md): with a cost that always
+  """The ceiling task c's stiffness is judged against (docs/journal/tasks.md): with a cost that
+  always
   prefers more K on x and y, warm-started simulation-preset plans (shift between plans, PETS's
   initial std) put the first step's K within a few percent of the upper bound, never above it
   ('truncate' keeps its window inside the bounds, so its mean settles ~3% short; 'cap' closer)."""
