@@ -1,8 +1,8 @@
 """JAX's persistent compilation cache for the command-line jobs.
 
 On a GPU the main job at its default scale spends most of its time compiling
-(docs/journal/main_job.md, "On GPUs"); with the cache a second run with the same shapes loads the compiled programs
-instead. ``python -m mpvic_jax.explore``, ``.evaluate`` and ``.compare`` call
+(docs/journal/main_job.md, "On GPUs"); with the cache a second run with the same shapes loads
+the compiled programs instead. ``python -m mpvic_jax.explore``, ``.evaluate`` and ``.compare`` call
 ``enable_compilation_cache()`` first. The library itself and the benchmarks (which time
 compilation) leave JAX's setting alone.
 
