@@ -53,6 +53,8 @@ def add_planner(p: argparse.ArgumentParser, defaults: PlannerSettings, who: str,
                               "(None: the middle of the bounds)"),
       "apply": dict(choices=list(mpc.APPLY_MODES), help="a plan applies the refined CEM mean or "
                     "the best sampled sequence"),
+      "initial_std": dict(type=float, help="N/m: the CEM's sigma at each plan's start (None: a "
+                          "quarter of the bounds' range)"),
   }
   for name in fields:
     g.add_argument("--" + name.replace("_", "-"), default=getattr(defaults, name), **flag[name])

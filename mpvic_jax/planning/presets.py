@@ -56,6 +56,9 @@ class PlannerSettings:
       None: the middle of the bounds.
     apply: which stiffness a plan applies (``mpc.APPLY_MODES``): the refined CEM mean's first
       step, or the cheapest sampled sequence's ('best').
+    initial_std: N/m, the CEM's standard deviation at the start of every plan on each axis;
+      None: a quarter of the bounds' range (PETS). Smaller, a plan near K_min samples less far
+      above it.
   """
   cem_preset: str = "simulation"
   particles: int = 5
@@ -64,6 +67,7 @@ class PlannerSettings:
   shift_fill: str = TASK_SHIFT_FILL
   start_stiffness: float | None = None
   apply: str = "mean"
+  initial_std: float | None = None
 
   def __post_init__(self):
     check_cem_preset(self.cem_preset)
@@ -76,6 +80,8 @@ class PlannerSettings:
       require_float("start_stiffness", self.start_stiffness, 0.0, unit=" (N/m)")
     if self.apply not in mpc.APPLY_MODES:
       raise ValueError(f"apply={self.apply!r} must be one of {mpc.APPLY_MODES}")
+    if self.initial_std is not None:
+      require_float("initial_std", self.initial_std, 0.0, low_open=True, unit=" (N/m)")
 
   @property
   def label(self) -> str:
@@ -94,7 +100,7 @@ class PlannerSettings:
     return CEM_PRESETS[self.cem_preset](
         lower=(env_config.stiffness_min,) * 3, upper=(env_config.stiffness_max,) * 3,
         fixed=fixed, bound_handling=self.bound_handling, shift_fill=self.shift_fill,
-        unroll=False)
+        initial_std=None if self.initial_std is None else (self.initial_std,) * 3, unroll=False)
 
   def planner_config(self, env_config: EnvConfig,
                      fixed: tuple[float | None, ...] | None = None) -> mpc.PlannerConfig:
@@ -117,7 +123,8 @@ def tracking_planner(ensemble, env_config, settings: PlannerSettings,
 CURIOSITY_PLANNER = PlannerSettings(cem_preset="real_robot", apply="best")
 # The curiosity planner's settings: the exploration cost is the members' disagreement, so the
 # ensemble's mean is its only propagation (no TS-inf particles).
-CURIOSITY_FIELDS = ("cem_preset", "bound_handling", "shift_fill", "start_stiffness", "apply")
+CURIOSITY_FIELDS = ("cem_preset", "bound_handling", "shift_fill", "start_stiffness", "apply",
+                    "initial_std")
 
 
 def require_curiosity(name: str, value) -> PlannerSettings:

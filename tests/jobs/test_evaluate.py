@@ -11,6 +11,7 @@ import pytest
 from mpvic_jax import evaluate as evaluate_cli
 from mpvic_jax.jobs import evaluate
 from mpvic_jax.planning import presets
+from mpvic_jax.sim.env import EnvConfig
 
 FAST = ["--trials", "2", "--duration", "2", "--cem-preset", "real_robot"]
 
@@ -99,7 +100,7 @@ def test_bad_flags_rejected(tiny_run, tmp_path, capsys, flags, field):
                                           ("particles", 0), ("start_stiffness", -1.0),
                                           ("start_stiffness", float("nan")),
                                           ("cem_preset", "fast"), ("shift_fill", "first"),
-                                          ("apply", "median")])
+                                          ("apply", "median"), ("initial_std", 0.0)])
 def test_bad_planner_settings_rejected(field, value):
   with pytest.raises(ValueError, match=field):
     presets.PlannerSettings(**{field: value})
@@ -107,3 +108,15 @@ def test_bad_planner_settings_rejected(field, value):
     evaluate.EvaluateConfig(planner={field: value})
   with pytest.raises(ValueError, match="planner"):
     evaluate.EvaluateConfig(planner="simulation")
+
+
+def test_planner_settings_reach_the_cem():
+  """Each setting lands in the CEM config the planner runs (over the env's bounds)."""
+  env = EnvConfig(stiffness_min=50.0, stiffness_max=2000.0)
+  config = presets.PlannerSettings(cem_preset="real_robot", bound_handling="cap",
+                                    shift_fill="last", initial_std=200.0).cem_config(env)
+  assert (config.population, config.elites, config.iterations) == (64, 32, 5)
+  assert config.lower == (50.0,) * 3 and config.upper == (2000.0,) * 3
+  assert (config.bound_handling, config.shift_fill, config.initial_std) == ("cap", "last",
+                                                                            (200.0,) * 3)
+  assert presets.PlannerSettings().cem_config(env).initial_std is None  # a quarter range
