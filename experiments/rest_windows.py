@@ -8,7 +8,7 @@ shows): 10 s at home, 10 N pushes of 1 s along +z (from 1 s), +x (from 4 s) and 
 rest between and after. Task a's own first second is in the same table.
 
   python experiments/rest_windows.py --model RUN [--trials 4] [--cem-preset simulation]
-      [--start-stiffness 300] [--bound-handling cap]
+      [--start-stiffness 300] [--bound-handling cap] [--initial-std 300]
 
 Prints a table (K over the first second, over every step with no force, and under force, N/m),
 then one JSON line.
@@ -59,7 +59,7 @@ def main(argv=None) -> int:
   p.add_argument("--trials", type=int, default=4)
   p.add_argument("--alpha-r", type=float, default=0.1, help="the tracking cost's alpha_R")
   flags.add_planner(p, PlannerSettings(), "the task planner's",
-                    ("cem_preset", "start_stiffness", "bound_handling"))
+                    ("cem_preset", "start_stiffness", "bound_handling", "initial_std"))
   p.add_argument("--seed", type=int, default=0)
   args = p.parse_args(argv)
   settings = flags.planner_settings(args, PlannerSettings())
