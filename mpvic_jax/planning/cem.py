@@ -170,14 +170,6 @@ class CEMConfig:
     return cls(**{**dict(population=64, elites=32, alpha=0.5, iterations=5, horizon=5),
                   **overrides})
 
-  @classmethod
-  def robot_refined(cls, **overrides) -> "CEMConfig":
-    """The real-robot preset's population with the simulation preset's refinement: population
-    64, elites 13 (its 20%), alpha 0.1, 10 iterations, H 5; twice the real-robot preset's model
-    evaluations, a third of the simulation preset's."""
-    return cls(**{**dict(population=64, elites=13, alpha=0.1, iterations=10, horizon=5),
-                  **overrides})
-
 
 class CEMState(NamedTuple):
   """Sampling distribution: mean and std, each (H, A)."""

@@ -17,8 +17,7 @@ from mpvic_jax.planning import cem, mpc
 if TYPE_CHECKING:
   from mpvic_jax.sim.env import EnvConfig
 
-CEM_PRESETS = {"simulation": cem.CEMConfig.simulation, "real_robot": cem.CEMConfig.real_robot,
-               "robot_refined": cem.CEMConfig.robot_refined}
+CEM_PRESETS = {"simulation": cem.CEMConfig.simulation, "real_robot": cem.CEMConfig.real_robot}
 
 # The task planner's propagation and CEM sampler at the stiffness bounds (docs/journal/tasks.md,
 # "The
