@@ -27,14 +27,14 @@ from mpvic_jax.franka.arm import ArmConfig, FrankaArm
 from mpvic_jax.jobs import agreement
 from mpvic_jax.jobs.benchmarking import device_info, print_table
 from mpvic_jax.sim import robot
-from mpvic_jax.sim.env import EnvConfig, ImpedanceEnv
+from mpvic_jax.sim.env import DomainRandomisation, EnvConfig, ImpedanceEnv
 
 FR3_HOME = tuple(robot.FR3_Q_HOME)
 VARIANTS = {
     "FR3, franky's law (the robot prior)": {},
     "  push at the TCP": {"push_at": "tcp"},
     "  no gains filter (K at once)": {"gains_time_constant": 1e-4},
-    "  no joint friction": {"dr_friction": (0.0, 0.0)},
+    "  no joint friction": {"randomisation": DomainRandomisation(friction=(0.0, 0.0))},
     "  Panda arm": {"arm": "panda", "home": FR3_HOME},
 }
 

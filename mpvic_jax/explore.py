@@ -30,7 +30,7 @@ from mpvic_jax.model.layers import PRECISIONS
 from mpvic_jax.planning.presets import CURIOSITY_FIELDS
 from mpvic_jax.sim import env_config as env_config_lib
 from mpvic_jax.sim import robot
-from mpvic_jax.sim.env import EnvConfig
+from mpvic_jax.sim.env import DomainRandomisation, EnvConfig
 
 
 def parse_args(argv):
@@ -101,23 +101,25 @@ def parse_args(argv):
   arm.add_argument("--stiffness-rate", type=float, default=env_defaults.stiffness_rate,
                    help="N/m per s, the fastest the stiffness may change (--controller franky; "
                         "default: no limit)")
-  dr = p.add_argument_group("domain randomisation of the arm, drawn per robot (EnvConfig.dr_*)")
-  dr.add_argument("--dr-link-mass", type=float, default=env_defaults.dr_link_mass,
+  dr = p.add_argument_group("domain randomisation of the arm, drawn per robot "
+                            "(EnvConfig.randomisation)")
+  dr_defaults = env_defaults.randomisation
+  dr.add_argument("--dr-link-mass", type=float, default=dr_defaults.link_mass,
                   help="r: each link's mass x U[1-r, 1+r] (the VIC keeps the nominal masses)")
   dr.add_argument("--dr-damping", type=float, nargs=2, metavar=("LO", "HI"),
                   help="joint damping U[LO, HI] N m s/rad (default: the model's 0.1)")
   dr.add_argument("--dr-friction", type=float, nargs=2, metavar=("LO", "HI"),
                   help="dry joint friction U[LO, HI] N m (default: none)")
-  dr.add_argument("--dr-delay", type=float, default=env_defaults.dr_delay,
+  dr.add_argument("--dr-delay", type=float, default=dr_defaults.delay,
                   help="s, the largest actuation delay (whole 2 ms physics steps, <= 0.01)")
-  dr.add_argument("--dr-force-noise", type=float, default=env_defaults.dr_force_noise,
+  dr.add_argument("--dr-force-noise", type=float, default=dr_defaults.force_noise,
                   help="N, standard deviation of the noise on the recorded force")
   dr.add_argument("--dr-joint-scale", type=float, nargs=2, metavar=("LO", "HI"),
                   help="each joint's own damping and friction x U[LO, HI] (not with "
                        "--dr-damping / --dr-friction; default: none)")
-  dr.add_argument("--dr-payload", type=float, default=env_defaults.dr_payload,
+  dr.add_argument("--dr-payload", type=float, default=dr_defaults.payload,
                   help="kg, an unknown payload at the hand, U[0, this]")
-  dr.add_argument("--dr-force-bias", type=float, default=env_defaults.dr_force_bias,
+  dr.add_argument("--dr-force-bias", type=float, default=dr_defaults.force_bias,
                   help="N, a constant bias U[-b, b] per axis on the recorded force")
   flags.add_devices(p, "robots", "--num-envs")
   p.add_argument("--data-parallel-fit", action="store_true",
@@ -160,12 +162,13 @@ def env_config(args) -> EnvConfig:
                    stiffness_rate=args.stiffness_rate,
                    **({"physics_dt": tick, "control_dt": tick} if tick else {}),
                    rest_start=args.rest_start, rest_stay=args.rest_stay,
-                   dr_link_mass=args.dr_link_mass,
-                   dr_damping=args.dr_damping and tuple(args.dr_damping),
-                   dr_friction=args.dr_friction and tuple(args.dr_friction),
-                   dr_delay=args.dr_delay, dr_force_noise=args.dr_force_noise,
-                   dr_joint_scale=args.dr_joint_scale and tuple(args.dr_joint_scale),
-                   dr_payload=args.dr_payload, dr_force_bias=args.dr_force_bias)
+                   randomisation=DomainRandomisation(
+                       link_mass=args.dr_link_mass,
+                       damping=args.dr_damping and tuple(args.dr_damping),
+                       friction=args.dr_friction and tuple(args.dr_friction),
+                       delay=args.dr_delay, force_noise=args.dr_force_noise,
+                       joint_scale=args.dr_joint_scale and tuple(args.dr_joint_scale),
+                       payload=args.dr_payload, force_bias=args.dr_force_bias))
 
 
 def main(argv=None) -> int:

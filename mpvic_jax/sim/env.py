@@ -32,6 +32,7 @@ from mpvic_jax.sim.env_config import (  # noqa: F401
   JOINT_LIMIT_MARGIN,
   PUSH_POINTS,
   VELOCITY_LIMIT_FACTOR,
+  DomainRandomisation,
   EnvConfig,
 )
 
@@ -73,16 +74,16 @@ class EnvState:
 
 
 class Dynamics(NamedTuple):
-  """One robot's arm where domain randomisation draws it (``EnvConfig.dr_*``; the model's own
-  values otherwise).
+  """One robot's arm where domain randomisation draws it (``EnvConfig.randomisation``; the
+  model's own values otherwise).
 
   Attributes:
-    link_mass: (L,) kg of ``robot.LINK_BODIES`` (with ``dr_link_mass``) and then of the hand
-      (with ``dr_payload``), the bodies the physics draws; L = 0 without either.
+    link_mass: (L,) kg of ``robot.LINK_BODIES`` (with ``link_mass``) and then of the hand
+      (with ``payload``), the bodies the physics draws; L = 0 without either.
     damping: (7,) joint damping, N m s/rad.
     friction: (7,) dry joint friction, N m.
     delay: () int32, physics steps each VIC torque waits.
-    force_bias: (3,) N on every recorded force (with ``dr_force_bias``; else None).
+    force_bias: (3,) N on every recorded force (with ``force_bias``; else None).
   """
   link_mass: jax.Array
   damping: jax.Array
@@ -126,8 +127,12 @@ class ImpedanceEnv:
         raise ValueError(f"mass_bodies: no body {name!r} in scene {config.scene!r}") from None
     # Randomised link masses are the physics' mass bodies after the task's objects.
     links = ([self.mj_model.body(name).id for name in robot.LINK_BODIES]
-             if config.dr_link_mass else [])
-    links += [self.mj_model.body("ee/hand").id] if config.dr_payload else []
+             if config.randomisation.link_mass else [])
+    # The payload sits on the end effector's root body (the hand, cup, tray or pusher): every
+    # scene has one, so the held-out sets of another scene draw it too.
+    ee_root = next(i for i in range(self.mj_model.nbody)
+                   if self.mj_model.body(i).name.startswith("ee/"))
+    links += [ee_root] if config.randomisation.payload else []
     self.physics = physics_lib.make_physics(self.mj_model, self.backend, config.substeps,
                                             sense_constraints=config.sense_contact_force,
                                             mass_bodies=tuple(mass_bodies + links),
@@ -190,8 +195,8 @@ class ImpedanceEnv:
                                                         self.nominal_dynamics.link_mass]))
 
   def draw_dynamics(self, key: jax.Array) -> Dynamics:
-    """One robot's arm drawn by the config's ``dr_*`` ranges (the nominal one where unset)."""
-    cfg, nominal = self.config, self.nominal_dynamics
+    """One robot's arm drawn by the config's ``randomisation`` (the nominal one where unset)."""
+    cfg, nominal = self.config.randomisation, self.nominal_dynamics
     k_mass, k_damp, k_fric, k_delay = jax.random.split(key, 4)
     n = robot.N_JOINTS
 
@@ -200,26 +205,26 @@ class ImpedanceEnv:
         return fallback
       return jax.random.uniform(k, (n,), minval=bounds[0], maxval=bounds[1])
 
-    r = cfg.dr_link_mass
-    max_delay = round(cfg.dr_delay / cfg.physics_dt + 1e-9)
+    r = cfg.link_mass
+    max_delay = round(cfg.delay / self.config.physics_dt + 1e-9)
     link_mass = nominal.link_mass
-    if cfg.dr_link_mass:
+    if cfg.link_mass:
       links = len(robot.LINK_BODIES)
       link_mass = link_mass.at[:links].multiply(jax.random.uniform(
           k_mass, (links,), minval=1.0 - r, maxval=1.0 + r))
-    if cfg.dr_payload:  # the hand is the last drawn body
+    if cfg.payload:  # the hand is the last drawn body
       link_mass = link_mass.at[-1].add(jax.random.uniform(jax.random.fold_in(k_mass, 1), (),
-                                                          maxval=cfg.dr_payload))
-    damping = uniform(k_damp, cfg.dr_damping, nominal.damping)
-    friction = uniform(k_fric, cfg.dr_friction, nominal.friction)
-    if cfg.dr_joint_scale is not None:
-      damping = nominal.damping * uniform(jax.random.fold_in(k_damp, 1), cfg.dr_joint_scale, 1.0)
-      friction = nominal.friction * uniform(jax.random.fold_in(k_fric, 1), cfg.dr_joint_scale,
+                                                          maxval=cfg.payload))
+    damping = uniform(k_damp, cfg.damping, nominal.damping)
+    friction = uniform(k_fric, cfg.friction, nominal.friction)
+    if cfg.joint_scale is not None:
+      damping = nominal.damping * uniform(jax.random.fold_in(k_damp, 1), cfg.joint_scale, 1.0)
+      friction = nominal.friction * uniform(jax.random.fold_in(k_fric, 1), cfg.joint_scale,
                                             1.0)
     bias = None
-    if cfg.dr_force_bias:
-      bias = jax.random.uniform(jax.random.fold_in(key, 5), (3,), minval=-cfg.dr_force_bias,
-                                maxval=cfg.dr_force_bias)
+    if cfg.force_bias:
+      bias = jax.random.uniform(jax.random.fold_in(key, 5), (3,), minval=-cfg.force_bias,
+                                maxval=cfg.force_bias)
     return Dynamics(link_mass=link_mass, damping=damping, friction=friction,
                     delay=jax.random.randint(k_delay, (), 0, max_delay + 1), force_bias=bias)
 
@@ -326,8 +331,8 @@ class ImpedanceEnv:
       force = jnp.mean(sensed, axis=0)
     if dyn.force_bias is not None:
       force = force + dyn.force_bias
-    if self.config.dr_force_noise:
-      force = force + self.config.dr_force_noise * jax.random.normal(
+    if self.config.randomisation.force_noise:
+      force = force + self.config.randomisation.force_noise * jax.random.normal(
           jax.random.fold_in(state.key, 11), (3,))
 
     qpos, qvel = self.physics.qpos(phys), self.physics.qvel(phys)

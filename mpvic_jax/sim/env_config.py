@@ -22,6 +22,67 @@ PUSH_POINTS = ("tcp", "hand")
 
 
 @dataclasses.dataclass(frozen=True)
+class DomainRandomisation:
+  """Domain randomisation of the arm, drawn per robot at ``reset`` (``EnvState.dynamics``, kept
+  through divergence resets) from the reset key's own stream (validated on construction; the
+  env checks ``delay`` against its ``control_dt``).
+
+  Attributes:
+    link_mass: each link's mass x U[1 - r, 1 + r], r in [0, 0.9].
+    damping, friction: joint damping U[lo, hi] N m s/rad and dry friction U[lo, hi] N m per joint
+      ((lo, hi) pairs; None: the model's own).
+    delay: s, an actuation delay of whole physics steps in [0, delay] (at most control_dt): each
+      new torque waits, the last one acting meanwhile.
+    force_noise: N, the standard deviation of Gaussian noise, drawn per step and axis, on the
+      force reading a transition records (the controller still compensates the applied force).
+    joint_scale: relative to the arm's own model (a robot prior, whose arm has per-joint
+      friction): each joint's damping and friction x U[lo, hi] (drawn apart; not with
+      ``damping`` / ``friction``).
+    payload: kg, U[0, payload] at the hand that the controller does not know.
+    force_bias: N, a constant bias U[-b, b] per axis on the force each transition records.
+  The controller keeps the nominal model (it senses the mass matrix and gravity with the model's
+  masses) while the physics uses the drawn one, as a real robot's controller does.
+  """
+  link_mass: float = 0.0
+  damping: tuple[float, float] | None = None
+  friction: tuple[float, float] | None = None
+  delay: float = 0.0
+  force_noise: float = 0.0
+  joint_scale: tuple[float, float] | None = None
+  payload: float = 0.0
+  force_bias: float = 0.0
+
+  def __post_init__(self):
+    require_float("randomisation.link_mass", self.link_mass, 0.0, 0.9,
+                  unit=" (a fraction of each mass)")
+    for name, unit in (("damping", " N m s/rad"), ("friction", " N m"),
+                       ("joint_scale", " (a factor)")):
+      value = getattr(self, name)
+      if isinstance(value, list):  # as read back from a run's config.json
+        object.__setattr__(self, name, value := tuple(value))
+      if value is not None:
+        _range(f"randomisation.{name}", value, unit)
+    if self.joint_scale is not None and (self.damping is not None or self.friction is not None):
+      raise ValueError("randomisation.joint_scale scales the model's own joints: give it without "
+                       "damping and friction")
+    require_float("randomisation.payload", self.payload, 0.0, 3.0, unit=" (kg)")
+    require_float("randomisation.force_bias", self.force_bias, 0.0, 20.0, unit=" (N)")
+    require_float("randomisation.delay", self.delay, 0.0, unit=" (s)")
+    require_float("randomisation.force_noise", self.force_noise, 0.0, unit=" N")
+
+  @property
+  def draws(self) -> bool:
+    """Whether ``reset`` draws each robot's arm (any setting on)."""
+    return bool(self.link_mass or self.payload or self.force_bias or self.randomizes_joints)
+
+  @property
+  def randomizes_joints(self) -> bool:
+    """Whether each robot has its own joint damping, friction or actuation delay."""
+    return (self.damping is not None or self.friction is not None
+            or self.joint_scale is not None or self.delay > 0.0)
+
+
+@dataclasses.dataclass(frozen=True)
 class EnvConfig:
   """Static configuration of the impedance environment (validated on construction).
 
@@ -53,21 +114,7 @@ class EnvConfig:
       raise them for contact-rich scenes.
     mass_bodies: names of bodies (e.g. ``"scene/cube"``) whose mass each robot carries in
       ``EnvState.body_mass`` (a task's object masses; the model's masses at ``reset``).
-    dr_link_mass, dr_damping, dr_friction, dr_delay, dr_force_noise: domain randomisation of the
-      arm, drawn per robot at ``reset`` (``EnvState.dynamics``, kept through divergence resets)
-      from the reset key's own stream: each link's mass x U[1 - r, 1 + r] (r = dr_link_mass in
-      [0, 0.9]); joint damping U[lo, hi] N m s/rad and dry friction U[lo, hi] N m per joint
-      ((lo, hi) pairs; None: the model's own); an actuation delay of whole physics steps in
-      [0, dr_delay] s (at most control_dt): each new VIC torque waits, the last one acting
-      meanwhile. The VIC keeps the nominal model (it senses the mass matrix and gravity with the
-      model's masses) while the physics uses the drawn one, as a real robot's controller does.
-      ``dr_force_noise``: N, the standard deviation of Gaussian noise, drawn per step and axis,
-      on the force reading a transition records (the VIC still compensates the applied force).
-    dr_joint_scale, dr_payload, dr_force_bias: domain randomisation relative to the arm's own
-      model (for a robot prior, whose arm has per-joint friction): each joint's damping and
-      friction x U[lo, hi] (drawn apart; not with ``dr_damping`` / ``dr_friction``); a payload of
-      U[0, dr_payload] kg at the hand that the controller does not know; a constant bias of
-      U[-b, b] N per axis (b = dr_force_bias) on the force each transition records.
+    randomisation: the arm's domain randomisation (``DomainRandomisation``; none by default).
     platform: whose program structure to build (``platform.PLATFORMS``; None: JAX's default
       backend): 'auto' physics is the C engine on 'cpu' and MJX elsewhere, and on 'cpu' MJX
       robots step one after another (``ImpedanceEnv.batch_by_map``).
@@ -104,15 +151,8 @@ class EnvConfig:
   solver_iterations: int = 1
   ls_iterations: int = 4
   mass_bodies: tuple[str, ...] = ()
-  dr_link_mass: float = 0.0
-  dr_damping: tuple[float, float] | None = None
-  dr_friction: tuple[float, float] | None = None
-  dr_delay: float = 0.0
-  dr_force_noise: float = 0.0
+  randomisation: DomainRandomisation = DomainRandomisation()
   platform: str | None = None
-  dr_joint_scale: tuple[float, float] | None = None
-  dr_payload: float = 0.0
-  dr_force_bias: float = 0.0
   arm: str = "panda"
   home: tuple[float, ...] | None = None
   controller: str = "vic"
@@ -157,23 +197,12 @@ class EnvConfig:
     if not isinstance(self.mass_bodies, tuple) or not all(
         isinstance(b, str) for b in self.mass_bodies):
       raise ValueError(f"mass_bodies={self.mass_bodies!r} must be a tuple of body names")
-    require_float("dr_link_mass", self.dr_link_mass, 0.0, 0.9, unit=" (a fraction of each mass)")
-    for name, unit in (("dr_damping", " N m s/rad"), ("dr_friction", " N m"),
-                       ("dr_joint_scale", " (a factor)")):
-      value = getattr(self, name)
-      if isinstance(value, list):  # as read back from a run's config.json
-        object.__setattr__(self, name, value := tuple(value))
-      if value is not None:
-        _range(name, value, unit)
-    if self.dr_joint_scale is not None and (self.dr_damping is not None
-                                            or self.dr_friction is not None):
-      raise ValueError("dr_joint_scale scales the model's own joints: give it without "
-                       "dr_damping and dr_friction")
-    require_float("dr_payload", self.dr_payload, 0.0, 3.0, unit=" (kg)")
-    require_float("dr_force_bias", self.dr_force_bias, 0.0, 20.0, unit=" (N)")
-    require_float("dr_delay", self.dr_delay, 0.0, self.control_dt,
+    if isinstance(self.randomisation, dict):  # as read back from a run's config.json
+      object.__setattr__(self, "randomisation", DomainRandomisation(**self.randomisation))
+    if not isinstance(self.randomisation, DomainRandomisation):
+      raise ValueError(f"randomisation={self.randomisation!r} must be a DomainRandomisation")
+    require_float("randomisation.delay", self.randomisation.delay, 0.0, self.control_dt,
                   unit=f" s (at most control_dt={self.control_dt})")
-    require_float("dr_force_noise", self.dr_force_noise, 0.0, unit=" N")
     self._check_franky()
 
   def _check_franky(self) -> None:
@@ -199,15 +228,13 @@ class EnvConfig:
 
   @property
   def randomized(self) -> bool:
-    """Whether ``reset`` draws each robot's arm (any of ``dr_*``)."""
-    return bool(self.dr_link_mass or self.dr_payload or self.dr_force_bias
-                or self.randomizes_joints)
+    """Whether ``reset`` draws each robot's arm (any of ``randomisation``'s)."""
+    return self.randomisation.draws
 
   @property
   def randomizes_joints(self) -> bool:
     """Whether each robot has its own joint damping, friction or actuation delay."""
-    return (self.dr_damping is not None or self.dr_friction is not None
-            or self.dr_joint_scale is not None or self.dr_delay > 0.0)
+    return self.randomisation.randomizes_joints
 
   @property
   def substeps(self) -> int:

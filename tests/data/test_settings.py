@@ -18,7 +18,7 @@ from mpvic_jax.jobs.explore import ExploreConfig
 from mpvic_jax.jobs.finetune import FinetuneConfig
 from mpvic_jax.jobs.robot_tasks import ROBOT_PLANNER, RobotTaskConfig
 from mpvic_jax.planning.presets import CURIOSITY_PLANNER
-from mpvic_jax.sim.env import EnvConfig
+from mpvic_jax.sim.env import DomainRandomisation, EnvConfig
 
 LEGACY = pathlib.Path(__file__).parent / "legacy"
 
@@ -52,7 +52,9 @@ def test_a_version_2_run_reads_with_its_env_and_model_nested():
   old = stored("explore_config_v2_tiny.json")
   assert old["schema_version"] == 2 and "env" in old and "hidden_sizes" in old["explore"]
   config = ExploreConfig(**rundir.upgrade(old, "explore")["explore"])
-  assert config.env == EnvConfig(**old["env"]) and config.num_envs == 4
+  flat = {k: v for k, v in old["env"].items() if not k.startswith("dr_")}
+  assert config.env == EnvConfig(**flat) and config.num_envs == 4  # version 5: dr_* nested
+  assert config.env.randomisation == DomainRandomisation()  # the run randomised nothing
   assert config.model.hidden_sizes == (16,) and config.model.batch_size == 8
   assert config.model.max_epochs == 2 and config.model.num_members == 5
   assert config.planner == CURIOSITY_PLANNER and config.rounds == 1
@@ -142,3 +144,15 @@ def test_check_out_holds_resumes_diffs_and_checks_writability(tmp_path):
   blocker.write_text("x")
   with pytest.raises(ValueError, match="--out .* not writable"):
     rundir.check_out(blocker / "sub", "pets", settings, resume=False)
+
+
+def test_a_randomised_prior_keeps_its_randomisation():
+  """The domain-randomised robot prior's settings (version 1, flat ``dr_*``) read with the same
+  draws nested."""
+  old = stored("explore_config_v1.json")
+  old["env"].update(dr_joint_scale=[0.7, 1.8], dr_payload=0.5, dr_force_bias=1.5,
+                    dr_force_noise=0.5)
+  env = ExploreConfig(**rundir.upgrade(old, "explore")["explore"]).env
+  assert env.randomisation == DomainRandomisation(joint_scale=(0.7, 1.8), payload=0.5,
+                                                  force_bias=1.5, force_noise=0.5)
+  assert env.randomized and env.randomizes_joints

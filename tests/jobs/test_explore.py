@@ -137,8 +137,8 @@ def test_killed_run_resumes_with_nothing_lost_or_duplicated(tmp_path, reference,
     (["--hidden", "0"], "hidden_sizes"),
     (["--position-bound", "-0.1"], "position_bound=-0.1 must be a finite number > 0.0"),
     (["--planning-precision", "fp8"], "planning_precision='fp8' must be one of"),
-    (["--dr-damping", "0.5", "0.1"], "dr_damping=(0.5, 0.1) must be a pair (lo, hi)"),
-    (["--dr-delay", "0.05"], "dr_delay=0.05 must be a finite number in [0.0, 0.01]"),
+    (["--dr-damping", "0.5", "0.1"], "randomisation.damping=(0.5, 0.1) must be a pair (lo, hi)"),
+    (["--dr-delay", "0.05"], "randomisation.delay=0.05 must be a finite number in [0.0, 0.01]"),
     (["--robot-prior", "fr3", "--stiffness-latency", "0.0005"], "stiffness_latency=0.0005"),
     (["--arm", "fr3", "--home", "0", "0", "0", "0", "0", "0", "0"], "home=(0.0, 0.0, 0.0, 0.0"),
     (["--controller", "vic", "--stiffness-rate", "100"], "need controller='franky'"),
@@ -234,10 +234,10 @@ def test_model_period_is_a_setting_of_the_exploration(capsys):
   randomized = explore_cli.build_configs(explore_cli.parse_args(TINY + [
       "--dr-link-mass", "0.3", "--dr-damping", "0", "0.5", "--dr-friction", "0.1", "1.5",
       "--dr-delay", "0.004", "--dr-force-noise", "1"]), "curiosity").env
-  assert (randomized.dr_link_mass, randomized.dr_damping, randomized.dr_friction,
-          randomized.dr_delay, randomized.dr_force_noise) == (0.3, (0.0, 0.5), (0.1, 1.5),
-                                                              0.004, 1.0)
-  assert env_config.dr_damping is None and not env_config.randomizes_joints
+  dr = randomized.randomisation
+  assert (dr.link_mass, dr.damping, dr.friction, dr.delay, dr.force_noise) == (
+      0.3, (0.0, 0.5), (0.1, 1.5), 0.004, 1.0)
+  assert env_config.randomisation.damping is None and not env_config.randomizes_joints
   saved = json.loads(json.dumps(dataclasses.asdict(randomized)))  # config.json's round trip
   assert EnvConfig(**saved) == randomized
   assert explore_cli.main(TINY + ["--env-dt", "0.015", "--out", "/nonexistent/x"]) == 2

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from mpvic_jax.sim import franky_law, physics, robot
-from mpvic_jax.sim.env import EnvConfig, ImpedanceEnv
+from mpvic_jax.sim.env import DomainRandomisation, EnvConfig, ImpedanceEnv
 from mpvic_jax.sim.env_config import robot_prior
 
 DT = 0.001
@@ -92,7 +92,8 @@ def test_joint_limit_repulsion_matches_frankys_formula(params):
 def test_fr3_under_frankys_law_settles_at_force_over_stiffness():
   """Without joint friction, a push F on the hand settles the TCP at F / K along it (a spring)."""
   config = EnvConfig(arm="fr3", controller="franky", physics_dt=DT, control_dt=DT, env_dt=0.5,
-                     excitation=False, push_at="hand", dr_friction=(0.0, 0.0), backend="c")
+                     excitation=False, push_at="hand",
+                     randomisation=DomainRandomisation(friction=(0.0, 0.0)), backend="c")
   env = ImpedanceEnv(config)
   state = env.reset_batch(jax.random.PRNGKey(0), 2)
   state = state.replace(force=jnp.array([[8.0, 0.0, 0.0], [0.0, 0.0, -8.0]]))
@@ -115,6 +116,7 @@ def test_mjx_honours_the_fr3s_joint_friction():
     _, tr = jax.jit(env.step_batch)(state, jnp.array([[300.0, 900.0, 1500.0],
                                                       [2500.0, 100.0, 700.0]]))
     return np.asarray(tr.next_obs[:, :3])
-  c, m, frictionless = one_step("c"), one_step("mjx"), one_step("c", dr_friction=(0.0, 0.0))
+  c, m, frictionless = one_step("c"), one_step("mjx"), one_step(
+      "c", randomisation=DomainRandomisation(friction=(0.0, 0.0)))
   assert np.abs(frictionless - c).max() > 2e-3  # the friction matters: mm
   np.testing.assert_allclose(m, c, atol=2e-4)

@@ -1,6 +1,7 @@
-"""Domain randomisation of the arm (``EnvConfig.dr_*``) against independent expectations: MuJoCo
-stepped by hand with the drawn joints, the static sag that a gravity error gives under the
-nominal VIC (closed form from the nominal model), and noise that touches only the reading."""
+"""Domain randomisation of the arm (``EnvConfig.randomisation``) against independent
+expectations: MuJoCo stepped by hand with the drawn joints, the static sag that a gravity error
+gives under the nominal VIC (closed form from the nominal model), and noise that touches only the
+reading."""
 
 import copy
 
@@ -12,9 +13,9 @@ import pytest
 
 from mpvic_jax.sim import physics, robot
 from mpvic_jax.sim.controller import VICParams
-from mpvic_jax.sim.env import EnvConfig, ImpedanceEnv
+from mpvic_jax.sim.env import DomainRandomisation, EnvConfig, ImpedanceEnv
 
-DR = dict(dr_link_mass=0.3, dr_damping=(0.0, 0.5), dr_friction=(0.0, 1.5), dr_delay=0.004)
+DR = DomainRandomisation(link_mass=0.3, damping=(0.0, 0.5), friction=(0.0, 1.5), delay=0.004)
 
 
 def test_drawn_joints_are_what_mujoco_stepped_by_hand_simulates():
@@ -57,7 +58,7 @@ def test_drawn_joints_are_what_mujoco_stepped_by_hand_simulates():
 
 @pytest.fixture(scope="module")
 def dr_env():
-  return ImpedanceEnv(EnvConfig(backend="c", excitation=False, **DR))
+  return ImpedanceEnv(EnvConfig(backend="c", excitation=False, randomisation=DR))
 
 
 def test_heavier_links_sag_as_the_nominal_vic_predicts(dr_env):
@@ -117,7 +118,7 @@ def test_draws_follow_the_ranges_and_the_seed(dr_env):
   assert set(dyn.delay.tolist()) == {0, 1, 2}  # 0.004 s = 2 physics steps of 2 ms
   # The draws have a stream of their own: the excitation is the unrandomised env's.
   plain = ImpedanceEnv(EnvConfig(backend="c", num_envs=4))
-  randomized = ImpedanceEnv(EnvConfig(backend="c", num_envs=4, **DR))
+  randomized = ImpedanceEnv(EnvConfig(backend="c", num_envs=4, randomisation=DR))
   p, r = plain.reset_batch(jax.random.PRNGKey(5)), randomized.reset_batch(jax.random.PRNGKey(5))
   np.testing.assert_array_equal(p.force, r.force)
   np.testing.assert_array_equal(p.target, r.target)
@@ -128,7 +129,8 @@ def test_force_noise_touches_only_the_recorded_force():
   force off the applied one by zero-mean noise of that standard deviation."""
   runs = []
   for noise in (0.0, 2.0):
-    env = ImpedanceEnv(EnvConfig(backend="c", num_envs=16, dr_force_noise=noise))
+    env = ImpedanceEnv(EnvConfig(backend="c", num_envs=16,
+                                  randomisation=DomainRandomisation(force_noise=noise)))
     state = env.reset_batch(jax.random.PRNGKey(1))
     _, tr = jax.jit(env.rollout)(state, jnp.full((10, 16, 3), 800.0))
     runs.append(jax.tree.map(np.asarray, tr))
@@ -139,14 +141,14 @@ def test_force_noise_touches_only_the_recorded_force():
 
 
 def test_relative_draws_payload_and_force_bias():
-  """dr_joint_scale scales the arm's own per-joint damping and friction (the FR3's differ by
-  joint), dr_payload adds a mass at the hand that the controller does not know (under franky's
-  law, without friction: the hand sags by the extra m g / K_z), dr_force_bias offsets only the
+  """joint_scale scales the arm's own per-joint damping and friction (the FR3's differ by
+  joint), payload adds a mass at the hand that the controller does not know (under franky's
+  law, without friction: the hand sags by the extra m g / K_z), force_bias offsets only the
   recorded force, by one constant per robot."""
   base = dict(arm="fr3", controller="franky", physics_dt=0.001, control_dt=0.001, env_dt=0.5,
               excitation=False, backend="c", num_envs=8)
-  env = ImpedanceEnv(EnvConfig(**base, dr_joint_scale=(0.5, 2.0), dr_payload=0.8,
-                               dr_force_bias=2.0))
+  env = ImpedanceEnv(EnvConfig(**base, randomisation=DomainRandomisation(
+      joint_scale=(0.5, 2.0), payload=0.8, force_bias=2.0)))
   state = env.reset_batch(jax.random.PRNGKey(2))
   dyn = jax.tree.map(np.asarray, state.dynamics)
   model = env.mj_model
@@ -160,8 +162,8 @@ def test_relative_draws_payload_and_force_bias():
   assert np.abs(dyn.force_bias).max() <= 2.0 and dyn.force_bias.std() > 0.5
 
   # Frictionless, no bias: the payload alone against the spring.
-  sag_env = ImpedanceEnv(EnvConfig(**{**base, "num_envs": 2}, dr_joint_scale=(0.0, 0.0),
-                                   dr_payload=0.8))
+  sag_env = ImpedanceEnv(EnvConfig(**{**base, "num_envs": 2}, randomisation=DomainRandomisation(
+      joint_scale=(0.0, 0.0), payload=0.8)))
   state = sag_env.reset_batch(jax.random.PRNGKey(2))
   k = 1000.0
   _, tr = jax.jit(sag_env.rollout)(state, jnp.full((4, 2, 3), k))
@@ -170,7 +172,8 @@ def test_relative_draws_payload_and_force_bias():
                              atol=2e-4)
 
   # The bias: the recorded force is the applied one plus the robot's constant.
-  biased = ImpedanceEnv(EnvConfig(**{**base, "excitation": True}, dr_force_bias=2.0))
+  biased = ImpedanceEnv(EnvConfig(**{**base, "excitation": True},
+                                  randomisation=DomainRandomisation(force_bias=2.0)))
   state = biased.reset_batch(jax.random.PRNGKey(4))
   applied = np.asarray(state.force)
   _, tr = jax.jit(biased.step_batch)(state, jnp.full((8, 3), 800.0))
@@ -179,15 +182,29 @@ def test_relative_draws_payload_and_force_bias():
 
 
 @pytest.mark.parametrize("field, value", [
-    ("dr_link_mass", 1.0), ("dr_link_mass", -0.1), ("dr_damping", (0.5, 0.1)),
-    ("dr_damping", (-1.0, 0.0)), ("dr_friction", (0.0, float("nan"))), ("dr_friction", 1.0),
-    ("dr_delay", 0.02), ("dr_delay", -0.001), ("dr_force_noise", float("inf")),
-    ("dr_joint_scale", (2.0, 1.0)), ("dr_payload", -0.5), ("dr_payload", 10.0),
-    ("dr_force_bias", float("nan")),
+    ("link_mass", 1.0), ("link_mass", -0.1), ("damping", (0.5, 0.1)),
+    ("damping", (-1.0, 0.0)), ("friction", (0.0, float("nan"))), ("friction", 1.0),
+    ("delay", 0.02), ("delay", -0.001), ("force_noise", float("inf")),
+    ("joint_scale", (2.0, 1.0)), ("payload", -0.5), ("payload", 10.0),
+    ("force_bias", float("nan")),
 ])
 def test_bad_randomisation_names_the_field(field, value):
-  with pytest.raises(ValueError, match=field):
-    EnvConfig(**{field: value})
-  if field == "dr_link_mass":
-    with pytest.raises(ValueError, match="dr_joint_scale scales the model's own joints"):
-      EnvConfig(dr_joint_scale=(0.5, 1.5), dr_friction=(0.0, 1.0))
+  with pytest.raises(ValueError, match=f"randomisation.{field}"):
+    EnvConfig(randomisation={field: value})  # a delay past control_dt: the env's check
+  if field == "link_mass":
+    with pytest.raises(ValueError, match="randomisation.joint_scale scales the model's own"):
+      DomainRandomisation(joint_scale=(0.5, 1.5), friction=(0.0, 1.0))
+    with pytest.raises(ValueError, match="randomisation=.* must be a DomainRandomisation"):
+      EnvConfig(randomisation=0.3)
+
+
+def test_the_payload_sits_on_every_scenes_end_effector():
+  """The unknown payload goes on the end effector's root body in every scene (the hand, the
+  pusher of task c's held-out set, the tray), the last of the drawn bodies."""
+  for scene, body in (("free_space", "ee/hand"), ("push", "ee/pusher"), ("tray", "ee/tray")):
+    env = ImpedanceEnv(EnvConfig(scene=scene, backend="c", num_envs=2,
+                                 randomisation=DomainRandomisation(payload=0.5)))
+    nominal = env.mj_model.body(body).mass[0]
+    state = env.reset_batch(jax.random.PRNGKey(1))
+    drawn = np.asarray(state.dynamics.link_mass)[:, -1]
+    assert np.all((drawn >= nominal) & (drawn <= nominal + 0.5)) and np.ptp(drawn) > 0, scene
