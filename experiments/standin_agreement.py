@@ -13,6 +13,7 @@ JSON line.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import time
 
@@ -27,16 +28,25 @@ from mpvic_jax.franka.arm import ArmConfig, FrankaArm
 from mpvic_jax.jobs import agreement
 from mpvic_jax.jobs.benchmarking import device_info, print_table
 from mpvic_jax.sim import robot
-from mpvic_jax.sim.env import DomainRandomisation, EnvConfig, ImpedanceEnv
+from mpvic_jax.sim.env import DomainRandomisation, EnvConfig, Excitation, ImpedanceEnv
 
 FR3_HOME = tuple(robot.FR3_Q_HOME)
 VARIANTS = {
     "FR3, franky's law (the robot prior)": {},
     "  push at the TCP": {"push_at": "tcp"},
-    "  no gains filter (K at once)": {"gains_time_constant": 1e-4},
+    "  no gains filter (K at once)": {"gains_time_constant": 1e-4},  # a tracker setting
     "  no joint friction": {"randomisation": DomainRandomisation(friction=(0.0, 0.0))},
     "  Panda arm": {"arm": "panda", "home": FR3_HOME},
 }
+
+
+def _variant(config: EnvConfig, overrides: dict) -> EnvConfig:
+  """``config`` with ``overrides``: its own fields, or its tracker's (``FrankyTracker``)."""
+  tracker_fields = {f.name for f in dataclasses.fields(config.tracker)}
+  tracker = {k: v for k, v in overrides.items() if k in tracker_fields}
+  rest = {k: v for k, v in overrides.items() if k not in tracker_fields}
+  return dataclasses.replace(config, tracker=dataclasses.replace(config.tracker, **tracker),
+                             **rest)
 
 
 def main(argv=None) -> int:
@@ -63,10 +73,11 @@ def main(argv=None) -> int:
   ticks = agreement.latency_ticks(record)
   latency = float(np.median(ticks)) * agreement.TICK
   env_dt = 1.0 / args.rate
-  configs = {name: agreement.robot_config(env_dt, latency, **overrides)
+  configs = {name: _variant(agreement.robot_config(env_dt, latency), overrides)
              for name, overrides in VARIANTS.items()}
   configs["Panda, the paper's VIC (today's prior)"] = EnvConfig(
-      arm="panda", home=FR3_HOME, env_dt=env_dt, excitation=False, target_range=0.0)
+      arm="panda", home=FR3_HOME, env_dt=env_dt,
+      excitation=Excitation(enabled=False, target_range=0.0))
   rows, results = [], {}
   for name, config in configs.items():
     env = ImpedanceEnv(config)

@@ -30,7 +30,7 @@ from mpvic_jax.model.layers import PRECISIONS
 from mpvic_jax.planning.presets import CURIOSITY_FIELDS
 from mpvic_jax.sim import env_config as env_config_lib
 from mpvic_jax.sim import robot
-from mpvic_jax.sim.env import DomainRandomisation, EnvConfig
+from mpvic_jax.sim.env import DomainRandomisation, EnvConfig, Excitation, FrankyTracker
 
 
 def parse_args(argv):
@@ -75,10 +75,10 @@ def parse_args(argv):
                  help="s, the model's transition period (a multiple of the controller's "
                       "period): 0.1 is the paper's simulation rate, 0.2 its robot's 5 Hz (a "
                       "prior for mpvic_jax.franka)")
-  p.add_argument("--rest-start", type=float, default=env_defaults.rest_start,
+  p.add_argument("--rest-start", type=float, default=env_defaults.excitation.rest_start,
                  help="probability that an excited step is followed by a quiet one (no force, "
                       "target at home; see EnvConfig)")
-  p.add_argument("--rest-stay", type=float, default=env_defaults.rest_stay,
+  p.add_argument("--rest-stay", type=float, default=env_defaults.excitation.rest_stay,
                  help="probability that a quiet step is followed by another")
   arm = p.add_argument_group("the simulated arm and its controller (EnvConfig)")
   arm.add_argument("--arm", default=env_defaults.arm, choices=list(robot.ARMS),
@@ -93,12 +93,13 @@ def parse_args(argv):
                    choices=list(env_config_lib.PUSH_POINTS),
                    help="where the excitation's force acts: the TCP, or the hand's centre of "
                         "mass (where the stand-in pushes)")
-  arm.add_argument("--target-range", type=float, default=env_defaults.target_range,
+  arm.add_argument("--target-range", type=float, default=env_defaults.excitation.target_range,
                    help="m, the excitation's target bound around home (0: targets at home)")
-  arm.add_argument("--stiffness-latency", type=float, default=env_defaults.stiffness_latency,
+  arm.add_argument("--stiffness-latency", type=float,
+                   default=env_defaults.tracker.stiffness_latency,
                    help="s into each step at which the new stiffness and target act "
                         "(--controller franky)")
-  arm.add_argument("--stiffness-rate", type=float, default=env_defaults.stiffness_rate,
+  arm.add_argument("--stiffness-rate", type=float, default=env_defaults.tracker.stiffness_rate,
                    help="N/m per s, the fastest the stiffness may change (--controller franky; "
                         "default: no limit)")
   dr = p.add_argument_group("domain randomisation of the arm, drawn per robot "
@@ -130,9 +131,23 @@ def parse_args(argv):
                  help="continue the run in --out from its last complete stage")
   preset, _ = p.parse_known_args(argv)
   if preset.robot_prior:  # its settings become the defaults of the flags they set
-    p.set_defaults(**{k: v for k, v in env_config_lib.robot_prior(preset.robot_prior).items()
-                      if k not in ("physics_dt", "control_dt")})
+    p.set_defaults(**_prior_flags(env_config_lib.robot_prior(preset.robot_prior)))
   return p.parse_args(argv)
+
+
+# The flags of the env's sub-configs: (sub-config, its fields that have a flag of that name).
+SUB_FLAGS = (("excitation", ("target_range", "rest_start", "rest_stay")),
+             ("tracker", ("stiffness_latency", "stiffness_rate")))
+
+
+def _prior_flags(prior: dict) -> dict:
+  """A robot prior's ``EnvConfig`` fields as the defaults of the flags that set them (the
+  controller's 1 kHz periods follow --controller)."""
+  flat = {k: v for k, v in prior.items()
+          if k not in ("physics_dt", "control_dt", *(name for name, _ in SUB_FLAGS))}
+  for name, fields in SUB_FLAGS:
+    flat.update({f: getattr(prior[name], f) for f in fields if name in prior})
+  return flat
 
 
 def build_configs(args, exploration: str) -> ExploreConfig:
@@ -157,11 +172,11 @@ def env_config(args) -> EnvConfig:
                    stiffness_max=args.stiffness_max, env_dt=args.env_dt,
                    arm=args.arm, home=args.home and tuple(args.home),
                    controller=args.controller, push_at=args.push_at,
-                   target_range=args.target_range,
-                   stiffness_latency=args.stiffness_latency,
-                   stiffness_rate=args.stiffness_rate,
+                   excitation=Excitation(target_range=args.target_range,
+                                         rest_start=args.rest_start, rest_stay=args.rest_stay),
+                   tracker=FrankyTracker(stiffness_latency=args.stiffness_latency,
+                                         stiffness_rate=args.stiffness_rate),
                    **({"physics_dt": tick, "control_dt": tick} if tick else {}),
-                   rest_start=args.rest_start, rest_stay=args.rest_stay,
                    randomisation=DomainRandomisation(
                        link_mass=args.dr_link_mass,
                        damping=args.dr_damping and tuple(args.dr_damping),

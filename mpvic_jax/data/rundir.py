@@ -36,7 +36,7 @@ MODEL_DIR = "model"  # the final model of a run: an orbax checkpoint of the Ense
 # The version of every settings file this code writes (its "schema_version" entry; files written
 # before there was one are version 1). Raise it with an entry in UPGRADES whenever a job's saved
 # settings change shape (a setting added, moved or renamed).
-SCHEMA_VERSION = 5
+SCHEMA_VERSION = 6
 # Each job's settings file: explore's and finetune's CONFIG_FILE (``{"explore": ...}``, its env
 # and model nested; a fine-tuning adding ``"finetune"``, ``"prior"``, ...), compare's and PETS's
 # settings.json, the robot tasks' summary.json (its model, robot, rate and config).
@@ -95,17 +95,30 @@ def _nested_randomisation(env: str) -> list[tuple]:
   return [("move", f"{env}.dr_{name}", f"{env}.randomisation.{name}") for name in _DR_FIELDS]
 
 
+# Version 6 nested the env's excitation (its on/off flag, ``excitation``, becomes
+# ``excitation.enabled``) and franky's tracker settings.
+_EXCITATION_FIELDS = ("force_range", "target_range", "rest_start", "rest_stay")
+_TRACKER_FIELDS = ("stiffness_latency", "stiffness_rate", "rotational_stiffness",
+                   "gains_time_constant", "joint_limit_margin")
+
+
+def _nested_env_parts(env: str) -> list[tuple]:
+  return ([("move", f"{env}.excitation", f"{env}.excitation.enabled")]
+          + [("move", f"{env}.{name}", f"{env}.excitation.{name}") for name in _EXCITATION_FIELDS]
+          + [("move", f"{env}.{name}", f"{env}.tracker.{name}") for name in _TRACKER_FIELDS])
+
+
 # What older settings files lack or hold elsewhere: UPGRADES[job][v] turns a file of version v
 # into one of v + 1, in order: ("add", dotted key, value) where the key's parent exists and the
 # key does not (a setting older runs lacked, with the value they had); ("move", old, new) where
 # ``old`` exists (a setting that moved; the new parents are created).
 UPGRADES = {
     "explore": {1: _EXPLORE_V1, 2: _EXPLORE_V2, 3: _added("explore.planner", _STD_V3),
-                4: _nested_randomisation("explore.env")},
+                4: _nested_randomisation("explore.env"), 5: _nested_env_parts("explore.env")},
     "finetune": {1: _EXPLORE_V1 + [("add", "gains_time_constant", 0.1)]
                  + _added("finetune", {"planner": _CURIOSITY_V1}), 2: _EXPLORE_V2,
                  3: _added("explore.planner", _STD_V3) + _added("finetune.planner", _STD_V3),
-                 4: _nested_randomisation("explore.env")},
+                 4: _nested_randomisation("explore.env"), 5: _nested_env_parts("explore.env")},
     "compare": {1: _added("config.evaluate", {"bound_handling": "truncate",
                                               "propagation": "ts_inf", "start_stiffness": None})
                 + _nested_planner("config.evaluate", _TASK_PLANNER_V1),
@@ -114,7 +127,8 @@ UPGRADES = {
              + [("add", "pets.bound_handling", "truncate"), ("add", "pets.ensemble.platform", None)]
              + _nested_planner("pets", {**_TASK_PLANNER_V1, "particles": 20,
                                         "propagation": "ts_inf"}),
-             3: _added("pets.planner", _STD_V3), 4: _nested_randomisation("task.env")},
+             3: _added("pets.planner", _STD_V3), 4: _nested_randomisation("task.env"),
+             5: _nested_env_parts("task.env")},
     "robot_tasks": {1: _nested_planner("config", {**_TASK_PLANNER_V1, "cem_preset": "real_robot",
                                                   "bound_handling": "cap",
                                                   "start_stiffness": 300.0}),

@@ -17,6 +17,8 @@ comparison sees the motion, not two kinematics.
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -98,8 +100,10 @@ def robot_config(env_dt: float, latency: float = 0.0, **overrides) -> EnvConfig:
   """The robot prior's simulation (``env_config.robot_prior('fr3')``) at ``env_dt`` s with the
   stiffness reaching the tracker ``latency`` s into a step, and no excitation of its own (the
   caller sets each step's force and target); ``overrides``: more ``EnvConfig`` fields."""
-  settings = {**robot_prior("fr3"), "env_dt": env_dt, "excitation": False,
-              "stiffness_latency": latency}
+  prior = robot_prior("fr3")
+  settings = {**prior, "env_dt": env_dt,
+              "excitation": dataclasses.replace(prior["excitation"], enabled=False),
+              "tracker": dataclasses.replace(prior["tracker"], stiffness_latency=latency)}
   return EnvConfig(**{**settings, **overrides})
 
 

@@ -160,8 +160,9 @@ class _Coach:
 
 
 def excitation(rate: float, seed: int, force_range: float) -> standin.Scenario:
-  """The stand-in's random excitation, the simulation's (``EnvConfig.force_range``): a uniform
-  force in [-force_range, force_range] N per axis, a new one every step at ``rate`` Hz."""
+  """The stand-in's random excitation, the simulation's (``EnvConfig.excitation``'s
+  ``force_range``): a uniform force in [-force_range, force_range] N per axis, a new one every
+  step at ``rate`` Hz."""
   return standin.Scenario("excitation", force=(force_range,) * 3, hold=1.0 / rate, seed=seed)
 
 
@@ -215,7 +216,8 @@ def finetune(arm: FrankaArm, prior: pathlib.Path, config: FinetuneConfig, out: p
   # stand-in's; on a real arm, the person's) would push it far (and into the floor).
   k_mid = 0.5 * (env_config.stiffness_min + env_config.stiffness_max)
   arm.go_home()  # the home the prior learned about (ArmConfig.home_joints), or where it was
-  coach = _Coach(env_config.force_range, config.steps, log) if robot is None else None
+  force_range = env_config.excitation.force_range
+  coach = _Coach(force_range, config.steps, log) if robot is None else None
   with arm.impedance(np.full(3, k_mid)) as session:
     if coach is not None:
       log("hands off the arm: its force offset is measured at rest")
@@ -231,7 +233,7 @@ def finetune(arm: FrankaArm, prior: pathlib.Path, config: FinetuneConfig, out: p
       on_start = lambda t0: None  # noqa: E731  (a real arm: the person pushes)
       if robot is not None:
         scenario = excitation(config.rate, round_seed(config, round_) + done,
-                              env_config.force_range)
+                              force_range)
         on_start = lambda t0: robot.episode(scenario, t0, loop.steps * loop.period)  # noqa: E731
       out_round, stats = None, None
       try:

@@ -5,9 +5,9 @@ updates (the paper's VIC at 100 Hz, or franky's tracker at 1 kHz: ``EnvConfig.co
 holding its torque for ``control_dt / physics_dt`` physics steps. The state the model
 sees is ``obs = [x, y, z, xd, yd, zd]`` of the TCP relative to its home position (m, m/s); the
 model's extra inputs are the external force on the TCP ``force`` (3,) N and the target ``target``
-(3,) m relative to home. In the model-learning scenario (``excitation=True``, the paper's) a new
-uniform force in [-force_range, force_range] N and target in [-target_range, target_range] m per
-axis are drawn after every step, for the next one.
+(3,) m relative to home. In the model-learning scenario (``EnvConfig.excitation``, the paper's) a
+new uniform force in [-force_range, force_range] N and target in [-target_range, target_range] m
+per axis are drawn after every step, for the next one.
 
 All functions act on one robot; batch them with ``jax.vmap`` (``reset_batch``/``step_batch`` do) and
 loop over time with ``rollout`` (a ``lax.scan``). A robot whose state becomes non-finite or leaves
@@ -34,6 +34,8 @@ from mpvic_jax.sim.env_config import (  # noqa: F401
   VELOCITY_LIMIT_FACTOR,
   DomainRandomisation,
   EnvConfig,
+  Excitation,
+  FrankyTracker,
 )
 
 
@@ -163,8 +165,8 @@ class ImpedanceEnv:
     self._q_hi = jnp.asarray(arm_spec.q_max + JOINT_LIMIT_MARGIN, jnp.float32)
     self._qd_max = jnp.asarray(arm_spec.qd_max * VELOCITY_LIMIT_FACTOR, jnp.float32)
     self.franky_params = franky_law.FrankyParams.default(
-        *arm_spec.repulsion_limits, arm_spec.tau_max, config.rotational_stiffness,
-        config.gains_time_constant, config.joint_limit_margin)
+        *arm_spec.repulsion_limits, arm_spec.tau_max, config.tracker.rotational_stiffness,
+        config.tracker.gains_time_constant, config.tracker.joint_limit_margin)
     # The rest state at home is the same for every reset: simulate and sense it once (jitted:
     # run eagerly, MJX's forward pass compiles hundreds of one-op programs on a GPU).
     self._home_physics, self._home_arm = jax.jit(self._rest_at)(
@@ -240,7 +242,7 @@ class ImpedanceEnv:
                       ) -> tuple[jax.Array, jax.Array]:
     """The next step's (force, target): uniform, or zeros in a quiet phase (``rest_start``,
     ``rest_stay``; ``quiet_now``: this step was quiet)."""
-    cfg = self.config
+    cfg = self.config.excitation
     k_force, k_target = jax.random.split(key)
     force = jax.random.uniform(k_force, (3,), minval=-cfg.force_range, maxval=cfg.force_range)
     target = jax.random.uniform(k_target, (3,), minval=-cfg.target_range,
@@ -265,7 +267,7 @@ class ImpedanceEnv:
     """A robot at rest at the home pose, with a fresh force/target (zeros without excitation)."""
     key, k_cmd = jax.random.split(key)
     phys, arm = self._home_physics, self._home_arm
-    if self.config.excitation:
+    if self.config.excitation.enabled:
       force, target = self._sample_command(k_cmd)
     else:
       force, target = jnp.zeros(3), jnp.zeros(3)
@@ -298,10 +300,10 @@ class ImpedanceEnv:
     franky = self.config.controller == "franky"
     if franky:  # what the robot side sends the tracker, rate-limited, after the latency
       law = state.law
-      if self.config.stiffness_rate is not None:
-        reach = self.config.stiffness_rate * self.config.env_dt
+      if self.config.tracker.stiffness_rate is not None:
+        reach = self.config.tracker.stiffness_rate * self.config.env_dt
         stiffness = jnp.clip(stiffness, law.set_stiffness - reach, law.set_stiffness + reach)
-      latency = round(self.config.stiffness_latency / self.config.control_dt)
+      latency = round(self.config.tracker.stiffness_latency / self.config.control_dt)
 
     def control_update(carry, i):
       phys, arm, last_tau, law = carry
@@ -344,7 +346,7 @@ class ImpedanceEnv:
     key, k_cmd, k_reset = jax.random.split(state.key, 3)
     stepped = state.replace(physics=phys, arm=arm, obs=self._observe(arm), key=key,
                             steps=state.steps + 1, torque=torque, law=law)
-    if self.config.excitation:
+    if self.config.excitation.enabled:
       quiet_now = jnp.all(state.force == 0.0) & jnp.all(state.target == 0.0)
       force_next, target_next = self._sample_command(k_cmd, quiet_now)
       stepped = stepped.replace(force=force_next, target=target_next)

@@ -22,6 +22,71 @@ PUSH_POINTS = ("tcp", "hand")
 
 
 @dataclasses.dataclass(frozen=True)
+class Excitation:
+  """The model-learning excitation (validated on construction).
+
+  Attributes:
+    enabled: resample force and target after every step (model learning); off, the force and
+      target stay what the caller sets (the tasks).
+    force_range: N, the force bound (force ~ U[-r, r]^3).
+    target_range: m, the target bound around home.
+    rest_start, rest_stay: quiet phases: after an excited step the next one is quiet (no force,
+      target at home) with probability ``rest_start``; after a quiet step it stays quiet with
+      probability ``rest_stay`` (phases of 1 / (1 - rest_stay) steps on average). The paper's
+      excitation has none (0, 0): its data then hold almost no robot at rest, where the tasks
+      start.
+  """
+  enabled: bool = True
+  force_range: float = 20.0
+  target_range: float = 0.1
+  rest_start: float = 0.0
+  rest_stay: float = 0.0
+
+  def __post_init__(self):
+    if not isinstance(self.enabled, bool):
+      raise ValueError(f"excitation.enabled={self.enabled!r} must be a bool")
+    for name in ("force_range", "target_range"):
+      require_float(f"excitation.{name}", getattr(self, name), 0.0)
+    require_float("excitation.rest_start", self.rest_start, 0.0, 1.0)
+    require_float("excitation.rest_stay", self.rest_stay, 0.0, 0.99)
+
+  def __bool__(self):
+    raise TypeError("an Excitation is no bool: read its .enabled")
+
+
+@dataclasses.dataclass(frozen=True)
+class FrankyTracker:
+  """franky's tracker settings as the robot side sets them (``controller='franky'`` only;
+  validated on construction, the latency against the env's periods by ``EnvConfig``).
+
+  Attributes:
+    stiffness_latency: s into each step at which the new stiffness and target reach the tracker
+      (the robot loop's plan time; a multiple of control_dt).
+    stiffness_rate: N/m per s, the fastest the set stiffness may change on an axis, as the robot
+      side limits it (``franka.arm_config.ArmConfig.stiffness_rate``; None: no limit).
+    rotational_stiffness, gains_time_constant, joint_limit_margin: ``ArmConfig``'s fields of
+      those names.
+  """
+  stiffness_latency: float = 0.0
+  stiffness_rate: float | None = None
+  rotational_stiffness: float = franky_law.ROTATIONAL_STIFFNESS
+  gains_time_constant: float = franky_law.GAINS_TIME_CONSTANT
+  joint_limit_margin: float = franky_law.JOINT_LIMIT_MARGIN
+
+  def __post_init__(self):
+    require_float("tracker.stiffness_latency", self.stiffness_latency, 0.0, unit=" (s)")
+    if self.stiffness_rate is not None:
+      require_float("tracker.stiffness_rate", self.stiffness_rate, 0.0, low_open=True,
+                    unit=" (N/m per s)")
+    require_float("tracker.rotational_stiffness", self.rotational_stiffness, 0.0, 300.0,
+                  low_open=True, unit=" (N m/rad)")
+    require_float("tracker.gains_time_constant", self.gains_time_constant, 0.0, 1.0,
+                  low_open=True, unit=" (s)")
+    require_float("tracker.joint_limit_margin", self.joint_limit_margin, 0.0, 0.5,
+                  unit=" (rad)")
+
+
+@dataclasses.dataclass(frozen=True)
 class DomainRandomisation:
   """Domain randomisation of the arm, drawn per robot at ``reset`` (``EnvState.dynamics``, kept
   through divergence resets) from the reset key's own stream (validated on construction; the
@@ -93,14 +158,7 @@ class EnvConfig:
     control_dt: VIC update period, s (100 Hz); a multiple of physics_dt.
     env_dt: model transition period, s (10 Hz); a multiple of control_dt.
     stiffness_min, stiffness_max: per-axis translational stiffness bounds, N/m.
-    force_range: excitation force bound, N (force ~ U[-r, r]^3).
-    target_range: excitation target bound around home, m.
-    excitation: resample force and target after every step (model learning).
-    rest_start, rest_stay: quiet phases of the excitation: after an excited step the next one is
-      quiet (no force, target at home) with probability ``rest_start``; after a quiet step it
-      stays quiet with probability ``rest_stay`` (phases of 1 / (1 - rest_stay) steps on
-      average). The paper's excitation has none (0, 0): its data then hold almost no robot at
-      rest, where the tasks start.
+    excitation: the model-learning excitation (``Excitation``; off for the tasks).
     backend: 'auto' (C engine on CPU, MJX elsewhere), 'mjx' or 'c'.
     sense_contact_force: report, in ``Transition.force`` (mean over the step's VIC updates), the
       applied force plus the force that contacts and equality constraints exert on the TCP,
@@ -126,13 +184,8 @@ class EnvConfig:
       control_dt = physics_dt = 0.001, franky's 1 kHz).
     push_at: where the applied force acts: 'tcp' (the paper's) or 'hand' (the hand body's
       centre of mass, where the stand-in pushes).
-    stiffness_latency: s into each step at which the new stiffness and target reach the
-      tracker (the robot loop's plan time; 'franky' only; a multiple of control_dt).
-    stiffness_rate: N/m per s, the fastest the set stiffness may change on an axis, as the
-      robot side limits it (``franka.arm.ArmConfig.stiffness_rate``; None: no limit; 'franky'
-      only).
-    rotational_stiffness, gains_time_constant, joint_limit_margin: franky's tracker settings
-      as the robot side sets them (``ArmConfig``'s fields of those names; 'franky' only).
+    tracker: franky's tracker settings as the robot side sets them (``FrankyTracker``;
+      'franky' only).
   """
   scene: str = "free_space"
   num_envs: int = 1
@@ -141,11 +194,7 @@ class EnvConfig:
   env_dt: float = 0.1
   stiffness_min: float = 0.0
   stiffness_max: float = 3000.0
-  force_range: float = 20.0
-  target_range: float = 0.1
-  excitation: bool = True
-  rest_start: float = 0.0
-  rest_stay: float = 0.0
+  excitation: Excitation = Excitation()
   backend: str = "auto"
   sense_contact_force: bool = False
   solver_iterations: int = 1
@@ -157,11 +206,7 @@ class EnvConfig:
   home: tuple[float, ...] | None = None
   controller: str = "vic"
   push_at: str = "tcp"
-  stiffness_latency: float = 0.0
-  stiffness_rate: float | None = None
-  rotational_stiffness: float = franky_law.ROTATIONAL_STIFFNESS
-  gains_time_constant: float = franky_law.GAINS_TIME_CONSTANT
-  joint_limit_margin: float = franky_law.JOINT_LIMIT_MARGIN
+  tracker: FrankyTracker = FrankyTracker()
 
   def __post_init__(self):
     robot.check_scene_name(self.scene)
@@ -179,10 +224,15 @@ class EnvConfig:
       raise ValueError(f"physics_dt={self.physics_dt} must be <= 0.002 s")
     _ratio("control_dt", self.control_dt, "physics_dt", self.physics_dt)
     _ratio("env_dt", self.env_dt, "control_dt", self.control_dt)
-    for name in ("stiffness_min", "stiffness_max", "force_range", "target_range"):
+    for name in ("stiffness_min", "stiffness_max"):
       require_float(name, getattr(self, name), 0.0)
-    require_float("rest_start", self.rest_start, 0.0, 1.0)
-    require_float("rest_stay", self.rest_stay, 0.0, 0.99)
+    for name, cls in (("excitation", Excitation), ("randomisation", DomainRandomisation),
+                      ("tracker", FrankyTracker)):
+      value = getattr(self, name)
+      if isinstance(value, dict):  # as read back from a run's config.json
+        object.__setattr__(self, name, value := cls(**value))
+      if not isinstance(value, cls):
+        raise ValueError(f"{name}={value!r} must be a {cls.__name__}")
     if self.stiffness_min > self.stiffness_max:
       raise ValueError(f"stiffness_min={self.stiffness_min} must be <= "
                        f"stiffness_max={self.stiffness_max}")
@@ -197,34 +247,23 @@ class EnvConfig:
     if not isinstance(self.mass_bodies, tuple) or not all(
         isinstance(b, str) for b in self.mass_bodies):
       raise ValueError(f"mass_bodies={self.mass_bodies!r} must be a tuple of body names")
-    if isinstance(self.randomisation, dict):  # as read back from a run's config.json
-      object.__setattr__(self, "randomisation", DomainRandomisation(**self.randomisation))
-    if not isinstance(self.randomisation, DomainRandomisation):
-      raise ValueError(f"randomisation={self.randomisation!r} must be a DomainRandomisation")
     require_float("randomisation.delay", self.randomisation.delay, 0.0, self.control_dt,
                   unit=f" s (at most control_dt={self.control_dt})")
     self._check_franky()
 
   def _check_franky(self) -> None:
-    franky = self.controller == "franky"
+    franky, tracker = self.controller == "franky", self.tracker
     if franky and (abs(self.control_dt - 0.001) > 1e-12 or abs(self.physics_dt - 0.001) > 1e-12):
       raise ValueError(f"controller='franky' runs at franky's 1 kHz: control_dt="
                        f"{self.control_dt} and physics_dt={self.physics_dt} must both be 0.001 s")
-    require_float("stiffness_latency", self.stiffness_latency, 0.0,
+    require_float("tracker.stiffness_latency", tracker.stiffness_latency, 0.0,
                   self.env_dt - self.control_dt, unit=" s (less than env_dt)")
-    if self.stiffness_rate is not None:
-      require_float("stiffness_rate", self.stiffness_rate, 0.0, low_open=True,
-                    unit=" (N/m per s)")
-    require_float("rotational_stiffness", self.rotational_stiffness, 0.0, 300.0, low_open=True,
-                  unit=" (N m/rad)")
-    require_float("gains_time_constant", self.gains_time_constant, 0.0, 1.0, low_open=True,
-                  unit=" (s)")
-    require_float("joint_limit_margin", self.joint_limit_margin, 0.0, 0.5, unit=" (rad)")
-    if not franky and (self.stiffness_latency or self.stiffness_rate is not None):
-      raise ValueError("stiffness_latency and stiffness_rate model franky's tracker: they need "
-                       "controller='franky'")
-    if franky and self.stiffness_latency:
-      _ratio("stiffness_latency", self.stiffness_latency, "control_dt", self.control_dt)
+    if not franky and (tracker.stiffness_latency or tracker.stiffness_rate is not None):
+      raise ValueError("tracker.stiffness_latency and tracker.stiffness_rate model franky's "
+                       "tracker: they need controller='franky'")
+    if franky and tracker.stiffness_latency:
+      _ratio("tracker.stiffness_latency", tracker.stiffness_latency, "control_dt",
+             self.control_dt)
 
   @property
   def randomized(self) -> bool:
@@ -273,6 +312,7 @@ def robot_prior(name: str) -> dict:
   if name not in ROBOT_PRIORS:
     raise ValueError(f"robot_prior={name!r} is unknown; allowed: {list(ROBOT_PRIORS)}")
   return dict(arm="fr3", controller="franky", physics_dt=TICK, control_dt=TICK,
-              env_dt=ROBOT_ENV_DT, push_at="hand", target_range=0.0,
-              stiffness_latency=ROBOT_PLAN_LATENCY, stiffness_rate=franky_law.STIFFNESS_RATE)
+              env_dt=ROBOT_ENV_DT, push_at="hand", excitation=Excitation(target_range=0.0),
+              tracker=FrankyTracker(stiffness_latency=ROBOT_PLAN_LATENCY,
+                                    stiffness_rate=franky_law.STIFFNESS_RATE))
 

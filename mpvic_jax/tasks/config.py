@@ -189,7 +189,8 @@ class TaskConfig:
 
   def robot_config(self) -> EnvConfig:
     """The robot's ``EnvConfig`` for this task."""
-    env = dataclasses.replace(self.env, scene=self.scene, num_envs=1, excitation=False)
+    env = dataclasses.replace(self.env, scene=self.scene, num_envs=1,
+                              excitation=dataclasses.replace(self.env.excitation, enabled=False))
     if self.spec.sense_contacts:
       env = dataclasses.replace(env, sense_contact_force=True,
                                 solver_iterations=max(env.solver_iterations, 4),

@@ -18,7 +18,7 @@ from mpvic_jax.jobs.explore import ExploreConfig
 from mpvic_jax.jobs.finetune import FinetuneConfig
 from mpvic_jax.jobs.robot_tasks import ROBOT_PLANNER, RobotTaskConfig
 from mpvic_jax.planning.presets import CURIOSITY_PLANNER
-from mpvic_jax.sim.env import DomainRandomisation, EnvConfig
+from mpvic_jax.sim.env import DomainRandomisation, EnvConfig, Excitation
 
 LEGACY = pathlib.Path(__file__).parent / "legacy"
 
@@ -52,9 +52,11 @@ def test_a_version_2_run_reads_with_its_env_and_model_nested():
   old = stored("explore_config_v2_tiny.json")
   assert old["schema_version"] == 2 and "env" in old and "hidden_sizes" in old["explore"]
   config = ExploreConfig(**rundir.upgrade(old, "explore")["explore"])
-  flat = {k: v for k, v in old["env"].items() if not k.startswith("dr_")}
-  assert config.env == EnvConfig(**flat) and config.num_envs == 4  # version 5: dr_* nested
-  assert config.env.randomisation == DomainRandomisation()  # the run randomised nothing
+  # The tiny run's flags set the robots' count and the C engine; the rest at the defaults, its
+  # excitation, tracker and (no) randomisation nested since (versions 5 and 6).
+  assert config.env == EnvConfig(num_envs=4, backend="c") and config.num_envs == 4
+  assert old["env"]["excitation"] is True and config.env.excitation == Excitation()
+  assert config.env.randomisation == DomainRandomisation()
   assert config.model.hidden_sizes == (16,) and config.model.batch_size == 8
   assert config.model.max_epochs == 2 and config.model.num_members == 5
   assert config.planner == CURIOSITY_PLANNER and config.rounds == 1

@@ -12,7 +12,7 @@ from mpvic_jax.franka import standin  # noqa: E402
 from mpvic_jax.franka.arm import ArmConfig, FrankaArm  # noqa: E402
 from mpvic_jax.jobs import agreement  # noqa: E402
 from mpvic_jax.sim import robot  # noqa: E402
-from mpvic_jax.sim.env import EnvConfig, ImpedanceEnv  # noqa: E402
+from mpvic_jax.sim.env import EnvConfig, Excitation, ImpedanceEnv  # noqa: E402
 
 HOST = "127.0.0.64"
 STEPS = 24
@@ -61,7 +61,7 @@ def test_the_robot_simulation_agrees_with_the_standin(record):
   real = agreement.robot_deltas(env, record)
   ours = agreement.agreement(agreement.simulate(env, record), real)
   vic = ImpedanceEnv(EnvConfig(arm="panda", home=tuple(robot.FR3_Q_HOME), env_dt=0.2,
-                               excitation=False, target_range=0.0))
+                               excitation=Excitation(enabled=False, target_range=0.0)))
   paper = agreement.agreement(agreement.simulate(vic, record), agreement.robot_deltas(vic, record))
   assert ours["invalid"] == 0 and ours["steps"] == STEPS
   assert ours["position_ms"] > 1e-5  # the steps moved the arm (cm, not noise)

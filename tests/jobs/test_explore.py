@@ -139,7 +139,8 @@ def test_killed_run_resumes_with_nothing_lost_or_duplicated(tmp_path, reference,
     (["--planning-precision", "fp8"], "planning_precision='fp8' must be one of"),
     (["--dr-damping", "0.5", "0.1"], "randomisation.damping=(0.5, 0.1) must be a pair (lo, hi)"),
     (["--dr-delay", "0.05"], "randomisation.delay=0.05 must be a finite number in [0.0, 0.01]"),
-    (["--robot-prior", "fr3", "--stiffness-latency", "0.0005"], "stiffness_latency=0.0005"),
+    (["--robot-prior", "fr3", "--stiffness-latency", "0.0005"],
+     "tracker.stiffness_latency=0.0005"),
     (["--arm", "fr3", "--home", "0", "0", "0", "0", "0", "0", "0"], "home=(0.0, 0.0, 0.0, 0.0"),
     (["--controller", "vic", "--stiffness-rate", "100"], "need controller='franky'"),
 ])
@@ -183,6 +184,10 @@ def test_planning_precision_applies_to_the_planner_only(reference, tmp_path, cap
                     num_envs=meta["env"]["num_envs"],
                     **{k: model[k] for k in ("num_members", "hidden_sizes", "max_epochs",
                                              "batch_size")})
+  env = meta["env"]  # flat too
+  excitation = env.pop("excitation")
+  env.update(excitation=excitation.pop("enabled"), **excitation, **env.pop("tracker"))
+  env.update({f"dr_{k}": v for k, v in env.pop("randomisation").items()})
   for key in [k for k in meta["env"] if k.startswith("dr_")]:
     del meta["env"][key]
   (old / "config.json").write_text(json.dumps(meta))
@@ -222,7 +227,7 @@ def test_robot_prior_sets_the_robot_sides_simulation():
   faster = explore_cli.build_configs(explore_cli.parse_args(
       TINY + ["--robot-prior", "fr3", "--env-dt", "0.1", "--stiffness-latency", "0"]),
       "curiosity").env
-  assert (faster.env_dt, faster.stiffness_latency, faster.arm) == (0.1, 0.0, "fr3")
+  assert (faster.env_dt, faster.tracker.stiffness_latency, faster.arm) == (0.1, 0.0, "fr3")
 
 
 def test_model_period_is_a_setting_of_the_exploration(capsys):

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from mpvic_jax.sim import franky_law, physics, robot
-from mpvic_jax.sim.env import DomainRandomisation, EnvConfig, ImpedanceEnv
+from mpvic_jax.sim.env import DomainRandomisation, EnvConfig, Excitation, ImpedanceEnv
 from mpvic_jax.sim.env_config import robot_prior
 
 DT = 0.001
@@ -92,7 +92,7 @@ def test_joint_limit_repulsion_matches_frankys_formula(params):
 def test_fr3_under_frankys_law_settles_at_force_over_stiffness():
   """Without joint friction, a push F on the hand settles the TCP at F / K along it (a spring)."""
   config = EnvConfig(arm="fr3", controller="franky", physics_dt=DT, control_dt=DT, env_dt=0.5,
-                     excitation=False, push_at="hand",
+                     excitation=Excitation(enabled=False), push_at="hand",
                      randomisation=DomainRandomisation(friction=(0.0, 0.0)), backend="c")
   env = ImpedanceEnv(config)
   state = env.reset_batch(jax.random.PRNGKey(0), 2)
@@ -110,7 +110,7 @@ def test_mjx_honours_the_fr3s_joint_friction():
   MJX and by MuJoCo's C engine agree far closer than the friction moves the arm."""
   def one_step(backend, **overrides):
     env = ImpedanceEnv(EnvConfig(**{**robot_prior("fr3"), "backend": backend,
-                                    "excitation": False, **overrides}))
+                                    "excitation": Excitation(enabled=False), **overrides}))
     state = env.reset_batch(jax.random.PRNGKey(0), 2)
     state = state.replace(force=jnp.array([[8.0, -5.0, 3.0], [-12.0, 4.0, 9.0]]))
     _, tr = jax.jit(env.step_batch)(state, jnp.array([[300.0, 900.0, 1500.0],

@@ -13,7 +13,7 @@ import pytest
 
 from mpvic_jax.sim import physics, robot
 from mpvic_jax.sim.controller import VICParams
-from mpvic_jax.sim.env import DomainRandomisation, EnvConfig, ImpedanceEnv
+from mpvic_jax.sim.env import DomainRandomisation, EnvConfig, Excitation, ImpedanceEnv
 
 DR = DomainRandomisation(link_mass=0.3, damping=(0.0, 0.5), friction=(0.0, 1.5), delay=0.004)
 
@@ -58,7 +58,8 @@ def test_drawn_joints_are_what_mujoco_stepped_by_hand_simulates():
 
 @pytest.fixture(scope="module")
 def dr_env():
-  return ImpedanceEnv(EnvConfig(backend="c", excitation=False, randomisation=DR))
+  return ImpedanceEnv(EnvConfig(backend="c", excitation=Excitation(enabled=False),
+                                randomisation=DR))
 
 
 def test_heavier_links_sag_as_the_nominal_vic_predicts(dr_env):
@@ -146,7 +147,7 @@ def test_relative_draws_payload_and_force_bias():
   law, without friction: the hand sags by the extra m g / K_z), force_bias offsets only the
   recorded force, by one constant per robot."""
   base = dict(arm="fr3", controller="franky", physics_dt=0.001, control_dt=0.001, env_dt=0.5,
-              excitation=False, backend="c", num_envs=8)
+              excitation=Excitation(enabled=False), backend="c", num_envs=8)
   env = ImpedanceEnv(EnvConfig(**base, randomisation=DomainRandomisation(
       joint_scale=(0.5, 2.0), payload=0.8, force_bias=2.0)))
   state = env.reset_batch(jax.random.PRNGKey(2))
@@ -172,7 +173,7 @@ def test_relative_draws_payload_and_force_bias():
                              atol=2e-4)
 
   # The bias: the recorded force is the applied one plus the robot's constant.
-  biased = ImpedanceEnv(EnvConfig(**{**base, "excitation": True},
+  biased = ImpedanceEnv(EnvConfig(**{**base, "excitation": Excitation()},
                                   randomisation=DomainRandomisation(force_bias=2.0)))
   state = biased.reset_batch(jax.random.PRNGKey(4))
   applied = np.asarray(state.force)

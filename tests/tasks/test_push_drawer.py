@@ -20,7 +20,7 @@ from mpvic_jax import tasks
 from mpvic_jax.jobs import report
 from mpvic_jax.model import analytic
 from mpvic_jax.planning import cem, presets
-from mpvic_jax.sim.env import EnvConfig, ImpedanceEnv
+from mpvic_jax.sim.env import EnvConfig, Excitation, ImpedanceEnv
 
 K_CONST = 1500.0
 GAP = 0.0005  # m between the paddle / fingers and the cube / handle at home
@@ -58,7 +58,7 @@ MASSES = (0.5, 3.0)  # kg, the cube of two robots in one batch
 def _push_resting_cubes(backend):
   """5 N along +x on the resting cube of two robots (0.5 and 3.0 kg) for one VIC update: 0.5 kg
   slides (a = 10 m/s² - μg), 3 kg sticks (μ m g ≈ 12 N). Returns (env, dof, start, stepped)."""
-  env = ImpedanceEnv(EnvConfig(scene="push", backend=backend, excitation=False,
+  env = ImpedanceEnv(EnvConfig(scene="push", backend=backend, excitation=Excitation(enabled=False),
                                solver_iterations=4, ls_iterations=8, mass_bodies=("scene/cube",)))
   model = env.mj_model
   dof = model.jnt_dofadr[model.body("scene/cube").jntadr[0]]
