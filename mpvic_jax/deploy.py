@@ -247,8 +247,7 @@ def _run(args, argv) -> int:
       robot_tasks.task_config(task, loaded[2]["env_config"], config, args.rate)
     summary = {"model": str(model_dir), "robot": args.robot, "rate": args.rate,
                "config": dataclasses.asdict(config), "tasks": {}}
-    if args.resume:
-      summary = robot_tasks.resumed_summary(out / "summary.json", summary)
+    summary = robot_tasks.check_out(out, summary, args.resume)
   except (FileNotFoundError, ValueError, CheckpointError) as err:
     return flags.fail(err)
   left = [task for task in args.task if task not in summary["tasks"]]
@@ -270,9 +269,9 @@ def _run(args, argv) -> int:
                 arm, robot, model_dir, task, config, args.rate, out, loaded=loaded,
                 before_trial=ready)
           except (Exception, KeyboardInterrupt) as err:  # stops.ArmStop, or franky raised
-            rundir.write_settings(out / "summary.json", summary)
+            rundir.write_settings(out / robot_tasks.SUMMARY_FILE, summary)
             return _stopped(err, out, _command(argv, "--resume"))
-        rundir.write_settings(out / "summary.json", summary)
+        rundir.write_settings(out / robot_tasks.SUMMARY_FILE, summary)
   except (ConnectionError, ValueError) as err:  # unreachable, or its home outside its limits
     return flags.fail(err)
   print(json.dumps({task: {name: {k: v for k, v in result.items() if k.startswith("check")

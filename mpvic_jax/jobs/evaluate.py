@@ -22,7 +22,6 @@ measures, the qualitative checks of the paper's claims, timing and fault counts.
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 import pathlib
 import time
@@ -182,5 +181,5 @@ def evaluate(model_dir: pathlib.Path, task_names: list[str], config: EvaluateCon
                                out_dir / f"{name}.mp4")
   summary.update(report.variant_checks(summary["variants"]))
   if sharding.is_primary():
-    (out_dir / "summary.json").write_text(json.dumps(summary, indent=2))
+    rundir.write_settings(out_dir / "summary.json", summary)  # its config, version-stamped
   return summary

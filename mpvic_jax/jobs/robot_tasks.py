@@ -89,16 +89,17 @@ class RobotTaskConfig:
     require_nonnegative_int("seed", self.seed)
 
 
-def resumed_summary(path: pathlib.Path, summary: dict) -> dict:
-  """The summary of the run being resumed (its ``summary.json`` at ``path``: the tasks done),
-  checked against this run's ``summary`` (model, robot, rate and config). Raises
-  ``FileNotFoundError`` for none, ``ValueError`` naming what differs."""
-  saved = rundir.read_settings(path, "robot_tasks")
-  diff = rundir.changed_settings(saved, {key: summary[key]
-                                         for key in ("model", "robot", "rate", "config")})
-  if diff:
-    raise ValueError(f"cannot resume {path.parent}: its settings differ in {diff} (see {path})")
-  return saved
+SUMMARY_FILE = "summary.json"  # the run's settings and the tasks done (``rundir``'s contract)
+
+
+def check_out(out: pathlib.Path, summary: dict, resume: bool) -> dict:
+  """``rundir.check_out`` of the robot tasks' settings (``summary``'s model, robot, rate and
+  config) in ``out``: the summary to carry on, with the tasks a resumed run has done. Raises
+  ``ValueError`` for a run there without ``resume``, other settings, or no writable ``out``."""
+  settings = {key: summary[key] for key in ("model", "robot", "rate", "config")}
+  if rundir.check_out(out, "robot_tasks", settings, resume, SUMMARY_FILE):
+    return {**summary, "tasks": rundir.read_settings(out / SUMMARY_FILE, "robot_tasks")["tasks"]}
+  return summary
 
 
 def check_task(task: str) -> RobotTask:

@@ -108,7 +108,9 @@ def test_a_resume_runs_only_the_tasks_left(ran, tiny_run, capsys):
   assert deploy.main(args) == 0
   assert (out / "summary.json").stat().st_mtime_ns == before
   assert deploy.main(args + ["--trials", "2"]) == 2
-  assert "cannot resume" in capsys.readouterr().err
+  assert "['config.trials']" in capsys.readouterr().err
+  assert deploy.main(args[:-1]) == 2  # a run there, no --resume: nothing is overwritten
+  assert "already holds a run" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize("sign, code", [("-1", 0), ("1", 1)])
