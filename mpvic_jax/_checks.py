@@ -1,4 +1,5 @@
-"""Argument checks shared by the configs: each raises ValueError naming the field and its range."""
+"""Argument checks shared by the configs: each raises ValueError naming the field and its range;
+``as_config`` turns a nested config read back from a settings file into its class."""
 
 from __future__ import annotations
 
@@ -50,3 +51,16 @@ def require_writable_dir(path, flag: str) -> None:
     probe.unlink()
   except OSError as err:
     raise ValueError(f"{flag} {path} is not writable: {err}") from err
+
+
+def as_config(name: str, value: Any, cls: type) -> Any:
+  """``value`` as a ``cls`` config: itself, or built from a dict (a settings file read back);
+  ``ValueError`` naming ``name`` for anything else, or for fields ``cls`` does not have."""
+  if isinstance(value, dict):
+    try:
+      value = cls(**value)
+    except TypeError as err:  # a field the config does not have
+      raise ValueError(f"{name}={value!r}: {err}") from None
+  if not isinstance(value, cls):
+    raise ValueError(f"{name}={value!r} must be a {cls.__name__}")
+  return value

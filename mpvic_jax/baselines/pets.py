@@ -20,12 +20,12 @@ import jax
 import jax.numpy as jnp
 
 from mpvic_jax import tasks
-from mpvic_jax._checks import require_nonnegative_int, require_positive_int
+from mpvic_jax._checks import as_config, require_nonnegative_int, require_positive_int
 from mpvic_jax.data import buffer as buffer_lib
 from mpvic_jax.data import rundir
 from mpvic_jax.data.checkpoint import Checkpointer
 from mpvic_jax.model.ensemble import EnsembleConfig, ProbabilisticEnsemble
-from mpvic_jax.planning.presets import PlannerSettings, require_settings, tracking_planner
+from mpvic_jax.planning.presets import PlannerSettings, tracking_planner
 from mpvic_jax.sim.env import Transition
 
 # PETS's planner: the paper's TS-inf at P = 20 (deep MPVIC's tasks plan with the ensemble's mean).
@@ -54,12 +54,11 @@ class PETSConfig:
   def __post_init__(self):
     for name in ("iterations", "trials"):
       require_positive_int(name, getattr(self, name))
-    object.__setattr__(self, "planner", require_settings("planner", self.planner))
+    object.__setattr__(self, "planner", as_config("planner", self.planner, PlannerSettings))
     if self.planner.propagation != "ts_inf":
       raise ValueError(f"planner.propagation={self.planner.propagation!r}: PETS plans with "
                        f"'ts_inf'")
-    if not isinstance(self.ensemble, EnsembleConfig):
-      raise ValueError(f"ensemble={self.ensemble!r} must be an EnsembleConfig")
+    object.__setattr__(self, "ensemble", as_config("ensemble", self.ensemble, EnsembleConfig))
     require_nonnegative_int("seed", self.seed)
 
 

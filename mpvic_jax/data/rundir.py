@@ -63,10 +63,15 @@ def _added(prefix: str, values: dict) -> list[tuple]:
   return [("add", f"{prefix}.{name}", value) for name, value in values.items()]
 
 
+def _moved(old: str, new: str, names) -> list[tuple]:
+  """The moves of each of ``names`` from ``old.format(name)`` to ``new.format(name)``."""
+  return [("move", old.format(name), new.format(name)) for name in names]
+
+
 def _nested_planner(prefix: str, v1: dict) -> list[tuple]:
   """Version 1 -> 2 of a planner held flat in ``prefix``: its fields moved into
   ``prefix.planner``, the rest at ``v1``'s values (what version-1 runs planned with)."""
-  return ([("move", f"{prefix}.{name}", f"{prefix}.planner.{name}") for name in _PLANNER_FIELDS]
+  return (_moved(prefix + ".{}", prefix + ".planner.{}", _PLANNER_FIELDS)
           + [("add", f"{prefix}.planner", {})] + _added(f"{prefix}.planner", v1))
 
 
@@ -82,8 +87,8 @@ _MODEL_REST_V2 = {"input_dim": 15, "output_dim": 6, "learning_rate": 1e-3, "weig
                   "platform": None}
 _EXPLORE_V2 = ([("move", "env", "explore.env"),
                 ("move", "explore.num_envs", "explore.env.num_envs")]
-               + [("move", f"explore.{name}", f"explore.model.{name}")
-                  for name in _MODEL_FIELDS_V2] + _added("explore.model", _MODEL_REST_V2))
+               + _moved("explore.{}", "explore.model.{}", _MODEL_FIELDS_V2)
+               + _added("explore.model", _MODEL_REST_V2))
 # Version 4 added the planners' ``initial_std`` (None: the quarter range every plan had before).
 _STD_V3 = {"initial_std": None}
 # Version 5 nested the env's domain randomisation (``dr_X`` -> ``randomisation.X``).
@@ -92,7 +97,7 @@ _DR_FIELDS = ("link_mass", "damping", "friction", "delay", "force_noise", "joint
 
 
 def _nested_randomisation(env: str) -> list[tuple]:
-  return [("move", f"{env}.dr_{name}", f"{env}.randomisation.{name}") for name in _DR_FIELDS]
+  return _moved(env + ".dr_{}", env + ".randomisation.{}", _DR_FIELDS)
 
 
 # Version 6 nested the env's excitation (its on/off flag, ``excitation``, becomes
@@ -104,8 +109,8 @@ _TRACKER_FIELDS = ("stiffness_latency", "stiffness_rate", "rotational_stiffness"
 
 def _nested_env_parts(env: str) -> list[tuple]:
   return ([("move", f"{env}.excitation", f"{env}.excitation.enabled")]
-          + [("move", f"{env}.{name}", f"{env}.excitation.{name}") for name in _EXCITATION_FIELDS]
-          + [("move", f"{env}.{name}", f"{env}.tracker.{name}") for name in _TRACKER_FIELDS])
+          + _moved(env + ".{}", env + ".excitation.{}", _EXCITATION_FIELDS)
+          + _moved(env + ".{}", env + ".tracker.{}", _TRACKER_FIELDS))
 
 
 # What older settings files lack or hold elsewhere: UPGRADES[job][v] turns a file of version v
@@ -324,9 +329,7 @@ def load_model(run_dir: str | os.PathLike) -> tuple[ProbabilisticEnsemble, Any, 
   try:
     saved = read_json(config_path)  # a fine-tuning's run holds its prior's settings too
     meta = upgrade(saved, "finetune" if "finetune" in saved else "explore")
-    saved_model = meta["explore"]["model"]
-    model_config = EnsembleConfig(**{**saved_model,
-                                     "hidden_sizes": tuple(saved_model["hidden_sizes"])})
+    model_config = EnsembleConfig(**meta["explore"]["model"])
     env_config = EnvConfig(**meta["explore"]["env"])
   except (json.JSONDecodeError, KeyError, TypeError, ValueError) as err:
     raise ValueError(f"{config_path} holds a config this version cannot use "

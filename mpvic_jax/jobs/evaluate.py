@@ -31,11 +31,11 @@ import numpy as np
 from tqdm import tqdm
 
 from mpvic_jax import platform, sharding, tasks
-from mpvic_jax._checks import require_nonnegative_int, require_positive_int
+from mpvic_jax._checks import as_config, require_nonnegative_int, require_positive_int
 from mpvic_jax.data import rundir
 from mpvic_jax.jobs import plots, report
 from mpvic_jax.planning import mpc
-from mpvic_jax.planning.presets import PlannerSettings, require_settings, tracking_planner
+from mpvic_jax.planning.presets import PlannerSettings, tracking_planner
 from mpvic_jax.sim import render
 
 CHUNK_STEPS = 10  # env steps per jitted call (progress granularity)
@@ -63,7 +63,7 @@ class EvaluateConfig:
     require_positive_int("trials", self.trials)
     tasks.TaskConfig(duration=self.duration)  # validates it
     require_nonnegative_int("seed", self.seed)
-    object.__setattr__(self, "planner", require_settings("planner", self.planner))
+    object.__setattr__(self, "planner", as_config("planner", self.planner, PlannerSettings))
 
   @classmethod
   def default_for(cls, platform: str) -> "EvaluateConfig":

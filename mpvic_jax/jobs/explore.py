@@ -45,7 +45,12 @@ import numpy as np
 from tqdm import tqdm
 
 from mpvic_jax import platform, sharding
-from mpvic_jax._checks import require_float, require_nonnegative_int, require_positive_int
+from mpvic_jax._checks import (
+  as_config,
+  require_float,
+  require_nonnegative_int,
+  require_positive_int,
+)
 from mpvic_jax.data import buffer as buffer_lib
 from mpvic_jax.data import rundir
 from mpvic_jax.data.checkpoint import Checkpointer
@@ -110,14 +115,8 @@ class ExploreConfig:
   keep_checkpoints: int = 3
 
   def __post_init__(self):
-    if isinstance(self.env, dict):  # as read back from a run's config.json
-      object.__setattr__(self, "env", EnvConfig(**self.env))
-    if isinstance(self.model, dict):
-      object.__setattr__(self, "model", EnsembleConfig(
-          **{**self.model, "hidden_sizes": tuple(self.model.get("hidden_sizes", ()))}))
-    if not isinstance(self.env, EnvConfig) or not isinstance(self.model, EnsembleConfig):
-      raise ValueError(f"env={self.env!r} and model={self.model!r} must be an EnvConfig and an "
-                       f"EnsembleConfig")
+    object.__setattr__(self, "env", as_config("env", self.env, EnvConfig))
+    object.__setattr__(self, "model", as_config("model", self.model, EnsembleConfig))
     for name in ("initial_steps", "round_steps", "heldout_envs", "heldout_steps", "chunk_steps",
                  "keep_checkpoints"):
       require_positive_int(name, getattr(self, name))

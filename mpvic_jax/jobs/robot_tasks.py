@@ -26,14 +26,19 @@ import jax
 import numpy as np
 
 from mpvic_jax import tasks
-from mpvic_jax._checks import require_float, require_nonnegative_int, require_positive_int
+from mpvic_jax._checks import (
+  as_config,
+  require_float,
+  require_nonnegative_int,
+  require_positive_int,
+)
 from mpvic_jax.data import rundir
 from mpvic_jax.franka import runtime, scenes, standin
 from mpvic_jax.franka.arm import ROBOT_STIFFNESS_LIMIT, FrankaArm
 from mpvic_jax.franka.stops import ArmStop
 from mpvic_jax.jobs import plots, report
 from mpvic_jax.planning import mpc
-from mpvic_jax.planning.presets import PlannerSettings, require_settings, tracking_planner
+from mpvic_jax.planning.presets import PlannerSettings, tracking_planner
 from mpvic_jax.sim import render
 
 
@@ -80,7 +85,7 @@ class RobotTaskConfig:
   def __post_init__(self):
     require_positive_int("trials", self.trials)
     tasks.TaskConfig(duration=self.duration)  # validates it
-    object.__setattr__(self, "planner", require_settings("planner", self.planner))
+    object.__setattr__(self, "planner", as_config("planner", self.planner, PlannerSettings))
     start = self.planner.start_stiffness
     if start is None:
       raise ValueError("start_stiffness=None: the robot tasks start from a stiffness, N/m in "

@@ -80,6 +80,8 @@ class EnsembleConfig:
       require_positive_int(name, getattr(self, name))
     if self.num_members < 2:
       raise ValueError(f"num_members={self.num_members} must be >= 2 (eq. (6) needs B - 1 > 0)")
+    if isinstance(self.hidden_sizes, list):  # as read back from a run's config.json
+      object.__setattr__(self, "hidden_sizes", tuple(self.hidden_sizes))
     if not isinstance(self.hidden_sizes, tuple) or not self.hidden_sizes:
       raise ValueError(f"hidden_sizes={self.hidden_sizes!r} must be a non-empty tuple of ints >= 1")
     for width in self.hidden_sizes:

@@ -11,7 +11,7 @@ from __future__ import annotations
 import dataclasses
 from typing import TYPE_CHECKING
 
-from mpvic_jax._checks import require_float, require_positive_int
+from mpvic_jax._checks import as_config, require_float, require_positive_int
 from mpvic_jax.planning import cem, mpc
 
 if TYPE_CHECKING:
@@ -128,22 +128,10 @@ CURIOSITY_FIELDS = ("cem_preset", "bound_handling", "shift_fill", "start_stiffne
 
 
 def require_curiosity(name: str, value) -> PlannerSettings:
-  """``require_settings`` for a curiosity planner: its propagation must be 'mean'."""
-  settings = require_settings(name, value)
+  """``value`` as ``PlannerSettings`` (``_checks.as_config``) of a curiosity planner: its
+  propagation must be 'mean'."""
+  settings = as_config(name, value, PlannerSettings)
   if settings.propagation != "mean":
     raise ValueError(f"{name}.propagation={settings.propagation!r}: the exploration cost needs "
                      f"'mean' (the members' disagreement)")
   return settings
-
-
-def require_settings(name: str, value) -> PlannerSettings:
-  """``value`` as ``PlannerSettings``: itself, or built from a dict (as read back from a run's
-  settings file); ``ValueError`` naming ``name`` for anything else."""
-  if isinstance(value, dict):
-    try:
-      return PlannerSettings(**value)
-    except TypeError as err:
-      raise ValueError(f"{name}={value!r}: {err}") from None
-  if not isinstance(value, PlannerSettings):
-    raise ValueError(f"{name}={value!r} must be a PlannerSettings")
-  return value

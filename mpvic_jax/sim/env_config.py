@@ -5,7 +5,7 @@ from __future__ import annotations
 import dataclasses
 
 from mpvic_jax import platform as platform_lib
-from mpvic_jax._checks import require_float, require_positive_int
+from mpvic_jax._checks import as_config, require_float, require_positive_int
 from mpvic_jax.sim import franky_law, robot
 from mpvic_jax.sim import physics as physics_lib
 
@@ -228,11 +228,7 @@ class EnvConfig:
       require_float(name, getattr(self, name), 0.0)
     for name, cls in (("excitation", Excitation), ("randomisation", DomainRandomisation),
                       ("tracker", FrankyTracker)):
-      value = getattr(self, name)
-      if isinstance(value, dict):  # as read back from a run's config.json
-        object.__setattr__(self, name, value := cls(**value))
-      if not isinstance(value, cls):
-        raise ValueError(f"{name}={value!r} must be a {cls.__name__}")
+      object.__setattr__(self, name, as_config(name, getattr(self, name), cls))
     if self.stiffness_min > self.stiffness_max:
       raise ValueError(f"stiffness_min={self.stiffness_min} must be <= "
                        f"stiffness_max={self.stiffness_max}")

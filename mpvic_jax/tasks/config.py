@@ -9,7 +9,7 @@ import math
 
 import jax.numpy as jnp
 
-from mpvic_jax._checks import require_float
+from mpvic_jax._checks import as_config, require_float
 from mpvic_jax.planning import mpc
 from mpvic_jax.sim.env import EnvConfig
 
@@ -151,8 +151,7 @@ class TaskConfig:
             and 0.0 < self.object_mass[0] <= self.object_mass[1]):
       raise ValueError(f"object_mass={self.object_mass} must be (low, high) with "
                        f"0 < low <= high, kg")
-    if not isinstance(self.env, EnvConfig):
-      raise ValueError(f"env={self.env!r} must be an EnvConfig")
+    object.__setattr__(self, "env", as_config("env", self.env, EnvConfig))
     steps = self.duration / self.env.env_dt
     if abs(steps - round(steps)) > 1e-6:
       raise ValueError(f"duration={self.duration} must be a whole number of env_dt="
