@@ -19,6 +19,7 @@ Prints a table, then one JSON line with every figure.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import platform
@@ -39,16 +40,16 @@ from mujoco import mjx
 from mpvic_jax import platform as platform_lib
 from mpvic_jax.jobs.benchmarking import time_calls
 from mpvic_jax.sim import robot
-from mpvic_jax.sim.env import EnvConfig, ImpedanceEnv
+from mpvic_jax.sim.env import EnvConfig, ImpedanceEnv, Physics
 from mpvic_jax.sim.env_config import robot_prior
 
 ENVS = {"default": {}, "vic-5hz": {"env_dt": 0.2}, "robot-fr3": robot_prior("fr3")}
 
 
 def bench_env(backend, num_envs, steps, repeats, solver, seed=0, envs="default"):
-  env = ImpedanceEnv(EnvConfig(**{"backend": backend, "num_envs": num_envs,
-                                  "solver_iterations": solver[0], "ls_iterations": solver[1],
-                                  **ENVS[envs]}))
+  config = EnvConfig(num_envs=num_envs, **ENVS[envs])
+  env = ImpedanceEnv(dataclasses.replace(config, physics=dataclasses.replace(
+      config.physics, backend=backend, solver_iterations=solver[0], ls_iterations=solver[1])))
   key_reset, key_k = jax.random.split(jax.random.PRNGKey(seed))
   state = env.reset_batch(key_reset)
   stiffness = jax.random.uniform(key_k, (steps, num_envs, 3), minval=0.0, maxval=3000.0)
@@ -117,9 +118,9 @@ def main():
   parser.add_argument("--steps", type=int, default=5, help="env steps per timed call")
   parser.add_argument("--repeats", type=int, default=5)
   parser.add_argument("--open-loop", action="store_true", help="also time vmap(mjx.step)")
-  parser.add_argument("--solver-iterations", type=int, default=EnvConfig.solver_iterations,
+  parser.add_argument("--solver-iterations", type=int, default=Physics.solver_iterations,
                       help="MuJoCo solver iterations (default: EnvConfig's)")
-  parser.add_argument("--ls-iterations", type=int, default=EnvConfig.ls_iterations,
+  parser.add_argument("--ls-iterations", type=int, default=Physics.ls_iterations,
                       help="MuJoCo line-search iterations (default: EnvConfig's)")
   parser.add_argument("--no-peer", action="store_true", help="skip the C-engine peer")
   parser.add_argument("--peer-steps", type=int, default=200,

@@ -22,7 +22,6 @@ Prints lines and a table, then one JSON line.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 
 import mpvic_jax  # noqa: F401  (XLA flags first)
@@ -83,7 +82,7 @@ def robot_preset_row(handling: str, start: float | None, alpha_r: float,
 
 def task_a_at_rest(model_dir: str, handling: str) -> dict:
   ensemble, model_state, meta = rundir.load_model(model_dir)
-  env_config = dataclasses.replace(meta["env_config"], num_envs=1, backend="auto")
+  env_config = meta["env_config"].with_backend("auto", num_envs=1)
   task_config = tasks.TaskConfig(task="a", duration=6.0, rest_s=3.0, env=env_config)
   config = evaluate.EvaluateConfig(trials=4, duration=6.0, planner=presets.PlannerSettings(
       bound_handling=handling, propagation="ts_inf"))

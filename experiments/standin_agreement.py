@@ -28,7 +28,7 @@ from mpvic_jax.franka.arm import ArmConfig, FrankaArm
 from mpvic_jax.jobs import agreement
 from mpvic_jax.jobs.benchmarking import device_info, print_table
 from mpvic_jax.sim import robot
-from mpvic_jax.sim.env import DomainRandomisation, EnvConfig, Excitation, ImpedanceEnv
+from mpvic_jax.sim.env import Arm, DomainRandomisation, EnvConfig, Excitation, ImpedanceEnv
 
 FR3_HOME = tuple(robot.FR3_Q_HOME)
 VARIANTS = {
@@ -36,7 +36,7 @@ VARIANTS = {
     "  push at the TCP": {"push_at": "tcp"},
     "  no gains filter (K at once)": {"gains_time_constant": 1e-4},  # a tracker setting
     "  no joint friction": {"randomisation": DomainRandomisation(friction=(0.0, 0.0))},
-    "  Panda arm": {"arm": "panda", "home": FR3_HOME},
+    "  Panda arm": {"arm": Arm("panda", FR3_HOME)},
 }
 
 
@@ -76,7 +76,7 @@ def main(argv=None) -> int:
   configs = {name: _variant(agreement.robot_config(env_dt, latency), overrides)
              for name, overrides in VARIANTS.items()}
   configs["Panda, the paper's VIC (today's prior)"] = EnvConfig(
-      arm="panda", home=FR3_HOME, env_dt=env_dt,
+      arm=Arm("panda", FR3_HOME), env_dt=env_dt,
       excitation=Excitation(enabled=False, target_range=0.0))
   rows, results = [], {}
   for name, config in configs.items():

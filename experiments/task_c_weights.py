@@ -64,7 +64,7 @@ def main():
                     ("propagation", "bound_handling"))
   args = parser.parse_args()
   ensemble, model_state, meta = rundir.load_model(args.model)
-  env_config = dataclasses.replace(meta["env_config"], num_envs=1, backend="auto")
+  env_config = meta["env_config"].with_backend("auto", num_envs=1)
   config = dataclasses.replace(defaults, trials=args.trials,
                                planner=flags.planner_settings(args, defaults.planner))
   envs, programs = {}, {}

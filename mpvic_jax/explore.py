@@ -30,7 +30,14 @@ from mpvic_jax.model.layers import PRECISIONS
 from mpvic_jax.planning.presets import CURIOSITY_FIELDS
 from mpvic_jax.sim import env_config as env_config_lib
 from mpvic_jax.sim import robot
-from mpvic_jax.sim.env import DomainRandomisation, EnvConfig, Excitation, FrankyTracker
+from mpvic_jax.sim.env import (
+  Arm,
+  DomainRandomisation,
+  EnvConfig,
+  Excitation,
+  FrankyTracker,
+  Physics,
+)
 
 
 def parse_args(argv):
@@ -68,7 +75,7 @@ def parse_args(argv):
   p.add_argument("--chunk-steps", type=int, default=defaults.chunk_steps,
                  help="env steps per jitted call (progress granularity)")
   p.add_argument("--seed", type=int, default=defaults.seed, help="the one seed of the run")
-  p.add_argument("--backend", default=env_defaults.backend, choices=["auto", "mjx", "c"],
+  p.add_argument("--backend", default=env_defaults.physics.backend, choices=["auto", "mjx", "c"],
                  help="physics: auto = MuJoCo's C engine on a CPU-only JAX, MJX otherwise")
   p.add_argument("--stiffness-max", type=float, default=env_defaults.stiffness_max, help="N/m")
   p.add_argument("--env-dt", type=float, default=env_defaults.env_dt,
@@ -81,7 +88,7 @@ def parse_args(argv):
   p.add_argument("--rest-stay", type=float, default=env_defaults.excitation.rest_stay,
                  help="probability that a quiet step is followed by another")
   arm = p.add_argument_group("the simulated arm and its controller (EnvConfig)")
-  arm.add_argument("--arm", default=env_defaults.arm, choices=list(robot.ARMS),
+  arm.add_argument("--arm", default=env_defaults.arm.name, choices=list(robot.ARMS),
                    help="panda: the paper's; fr3: the stand-in's (and franky-sim's) arm")
   arm.add_argument("--home", type=float, nargs=7, default=None, metavar="Q",
                    help="rad, the arm's home joints (default: the arm's own)")
@@ -135,18 +142,21 @@ def parse_args(argv):
   return p.parse_args(argv)
 
 
-# The flags of the env's sub-configs: (sub-config, its fields that have a flag of that name).
-SUB_FLAGS = (("excitation", ("target_range", "rest_start", "rest_stay")),
-             ("tracker", ("stiffness_latency", "stiffness_rate")))
+# The flags of the env's sub-configs: (sub-config, {its field: the flag's dest}); the physics'
+# timestep follows --controller.
+SUB_FLAGS = (("physics", {"backend": "backend"}), ("arm", {"name": "arm", "home": "home"}),
+             ("excitation", {f: f for f in ("target_range", "rest_start", "rest_stay")}),
+             ("tracker", {f: f for f in ("stiffness_latency", "stiffness_rate")}))
 
 
 def _prior_flags(prior: dict) -> dict:
   """A robot prior's ``EnvConfig`` fields as the defaults of the flags that set them (the
   controller's 1 kHz periods follow --controller)."""
   flat = {k: v for k, v in prior.items()
-          if k not in ("physics_dt", "control_dt", *(name for name, _ in SUB_FLAGS))}
+          if k not in ("control_dt", *(name for name, _ in SUB_FLAGS))}
   for name, fields in SUB_FLAGS:
-    flat.update({f: getattr(prior[name], f) for f in fields if name in prior})
+    if name in prior:
+      flat.update({dest: getattr(prior[name], f) for f, dest in fields.items()})
   return flat
 
 
@@ -168,15 +178,16 @@ def build_configs(args, exploration: str) -> ExploreConfig:
 def env_config(args) -> EnvConfig:
   """The robots' ``EnvConfig`` of the flags."""
   tick = env_config_lib.TICK if args.controller == "franky" else None  # franky: 1 kHz
-  return EnvConfig(num_envs=args.num_envs, backend=args.backend,
+  return EnvConfig(num_envs=args.num_envs,
+                   physics=Physics(backend=args.backend, **({"dt": tick} if tick else {})),
                    stiffness_max=args.stiffness_max, env_dt=args.env_dt,
-                   arm=args.arm, home=args.home and tuple(args.home),
+                   arm=Arm(args.arm, args.home and tuple(args.home)),
                    controller=args.controller, push_at=args.push_at,
                    excitation=Excitation(target_range=args.target_range,
                                          rest_start=args.rest_start, rest_stay=args.rest_stay),
                    tracker=FrankyTracker(stiffness_latency=args.stiffness_latency,
                                          stiffness_rate=args.stiffness_rate),
-                   **({"physics_dt": tick, "control_dt": tick} if tick else {}),
+                   **({"control_dt": tick} if tick else {}),
                    randomisation=DomainRandomisation(
                        link_mass=args.dr_link_mass,
                        damping=args.dr_damping and tuple(args.dr_damping),

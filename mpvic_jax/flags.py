@@ -58,13 +58,19 @@ def add_planner(p: argparse.ArgumentParser, defaults: PlannerSettings, who: str,
   }
   for name in fields:
     g.add_argument("--" + name.replace("_", "-"), default=getattr(defaults, name), **flag[name])
+  p.set_defaults(**{_OFFERED: tuple(fields)})  # what planner_settings reads, and nothing else
+
+
+_OFFERED = "planner_fields_offered"
 
 
 def planner_settings(args: argparse.Namespace, defaults: PlannerSettings) -> PlannerSettings:
   """The ``PlannerSettings`` of ``add_planner``'s flags (fields not offered: ``defaults``';
   validated: ValueError names a field)."""
-  return dataclasses.replace(defaults, **{name: getattr(args, name) for name in PLANNER_FIELDS
-                                          if hasattr(args, name)})
+  offered = getattr(args, _OFFERED, None)
+  if offered is None:
+    raise ValueError("planner_settings reads the flags of add_planner: the parser has none")
+  return dataclasses.replace(defaults, **{name: getattr(args, name) for name in offered})
 
 
 def add_task_runs(p: argparse.ArgumentParser, defaults: EvaluateConfig, who: str) -> None:

@@ -36,7 +36,7 @@ MODEL_DIR = "model"  # the final model of a run: an orbax checkpoint of the Ense
 # The version of every settings file this code writes (its "schema_version" entry; files written
 # before there was one are version 1). Raise it with an entry in UPGRADES whenever a job's saved
 # settings change shape (a setting added, moved or renamed).
-SCHEMA_VERSION = 6
+SCHEMA_VERSION = 7
 # Each job's settings file: explore's and finetune's CONFIG_FILE (``{"explore": ...}``, its env
 # and model nested; a fine-tuning adding ``"finetune"``, ``"prior"``, ...), compare's and PETS's
 # settings.json, the robot tasks' summary.json (its model, robot, rate and config).
@@ -113,17 +113,30 @@ def _nested_env_parts(env: str) -> list[tuple]:
           + _moved(env + ".{}", env + ".tracker.{}", _TRACKER_FIELDS))
 
 
+# Version 7 nested the env's physics (``physics_dt`` -> ``physics.dt``, and the engine's settings)
+# and its arm (``arm`` -> ``arm.name``, ``home`` -> ``arm.home``).
+_PHYSICS_FIELDS = ("backend", "solver_iterations", "ls_iterations", "platform")
+
+
+def _nested_physics_arm(env: str) -> list[tuple]:
+  return ([("move", f"{env}.physics_dt", f"{env}.physics.dt")]
+          + _moved(env + ".{}", env + ".physics.{}", _PHYSICS_FIELDS)
+          + [("move", f"{env}.arm", f"{env}.arm.name"), ("move", f"{env}.home", f"{env}.arm.home")])
+
+
 # What older settings files lack or hold elsewhere: UPGRADES[job][v] turns a file of version v
 # into one of v + 1, in order: ("add", dotted key, value) where the key's parent exists and the
 # key does not (a setting older runs lacked, with the value they had); ("move", old, new) where
 # ``old`` exists (a setting that moved; the new parents are created).
 UPGRADES = {
     "explore": {1: _EXPLORE_V1, 2: _EXPLORE_V2, 3: _added("explore.planner", _STD_V3),
-                4: _nested_randomisation("explore.env"), 5: _nested_env_parts("explore.env")},
+                4: _nested_randomisation("explore.env"), 5: _nested_env_parts("explore.env"),
+                6: _nested_physics_arm("explore.env")},
     "finetune": {1: _EXPLORE_V1 + [("add", "gains_time_constant", 0.1)]
                  + _added("finetune", {"planner": _CURIOSITY_V1}), 2: _EXPLORE_V2,
                  3: _added("explore.planner", _STD_V3) + _added("finetune.planner", _STD_V3),
-                 4: _nested_randomisation("explore.env"), 5: _nested_env_parts("explore.env")},
+                 4: _nested_randomisation("explore.env"), 5: _nested_env_parts("explore.env"),
+                 6: _nested_physics_arm("explore.env")},
     "compare": {1: _added("config.evaluate", {"bound_handling": "truncate",
                                               "propagation": "ts_inf", "start_stiffness": None})
                 + _nested_planner("config.evaluate", _TASK_PLANNER_V1),
@@ -133,7 +146,7 @@ UPGRADES = {
              + _nested_planner("pets", {**_TASK_PLANNER_V1, "particles": 20,
                                         "propagation": "ts_inf"}),
              3: _added("pets.planner", _STD_V3), 4: _nested_randomisation("task.env"),
-             5: _nested_env_parts("task.env")},
+             5: _nested_env_parts("task.env"), 6: _nested_physics_arm("task.env")},
     "robot_tasks": {1: _nested_planner("config", {**_TASK_PLANNER_V1, "cem_preset": "real_robot",
                                                   "bound_handling": "cap",
                                                   "start_stiffness": 300.0}),

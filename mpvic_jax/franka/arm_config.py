@@ -119,6 +119,7 @@ def prior_home(env_config) -> tuple[float, ...] | None:
   (``sim.env.EnvConfig``): a robot prior's (an arm other than the paper's Panda) home, its
   ``home`` or the arm's own; None for a Panda prior, whose home is the Panda simulation's (the
   robot then keeps where it was at connection)."""
-  if env_config.arm == "panda":
+  arm = env_config.arm
+  if arm.name == "panda":
     return None
-  return tuple(env_config.home if env_config.home is not None else robot.ARMS[env_config.arm].home)
+  return tuple(arm.home if arm.home is not None else robot.ARMS[arm.name].home)

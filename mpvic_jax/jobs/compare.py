@@ -87,7 +87,7 @@ def compare(model_dir: pathlib.Path, config: CompareConfig, out_dir: pathlib.Pat
   ensemble, model_state, meta = rundir.load_model(model_dir)
   done = prepare_out(out_dir, {"model": str(model_dir), "config": dataclasses.asdict(config)},
                       resume)
-  env_config = dataclasses.replace(meta["env_config"], num_envs=1, backend="auto")
+  env_config = meta["env_config"].with_backend("auto", num_envs=1)
   ev = config.evaluate
   task_configs = {t: tasks.TaskConfig(task=t, duration=ev.duration, env=env_config)
                   for t in dict.fromkeys(("a",) + config.tasks)}

@@ -134,7 +134,7 @@ def evaluate(model_dir: pathlib.Path, task_names: list[str], config: EvaluateCon
   device_list = sharding.resolve_devices(devices, config.trials, "trials")
   ensemble, model_state, meta = rundir.load_model(model_dir)
   model_state = sharding.replicate(model_state, device_list)
-  env_config = dataclasses.replace(meta["env_config"], num_envs=1, backend="auto")
+  env_config = meta["env_config"].with_backend("auto", num_envs=1)
   # A bad particle count fails here, before compiling.
   tracking_planner(ensemble, env_config, config.planner)
   out_dir.mkdir(parents=True, exist_ok=True)

@@ -425,6 +425,6 @@ def _write_video(env: ImpedanceEnv, stiffness: np.ndarray, path: pathlib.Path, s
   compile one more program for 50 steps of one robot)."""
   from mpvic_jax.sim import render  # pylint: disable=import-outside-toplevel
   if env.backend != "c":
-    env = ImpedanceEnv(dataclasses.replace(env.config, num_envs=1, backend="c"))
+    env = ImpedanceEnv(env.config.with_backend("c", num_envs=1))
   state = env.reset(jax.random.PRNGKey(seed + 1))
   render.write_mp4_or_warn(env.mj_model, render.record_qpos(env, state, stiffness), path)

@@ -31,7 +31,7 @@ HELDOUT_SETS = ("free_space", "task_a", "task_c")
 def set_names(env_config: EnvConfig) -> tuple[str, ...]:
   """The held-out sets of a run: task c's scene is laid out around the Panda's home, so a prior
   of another arm (a robot prior) has the free-space and task-a sets only."""
-  return HELDOUT_SETS if env_config.arm == "panda" else HELDOUT_SETS[:2]
+  return HELDOUT_SETS if env_config.arm.name == "panda" else HELDOUT_SETS[:2]
 
 
 def heldout_sets(config: ExploreConfig) -> dict[str, dict[str, np.ndarray]]:
@@ -47,7 +47,7 @@ def heldout_sets(config: ExploreConfig) -> dict[str, dict[str, np.ndarray]]:
   n, steps = config.heldout_envs, config.heldout_steps
   key = jax.random.fold_in(jax.random.PRNGKey(config.seed), 1_000_003)
   k_free, k_task, k_kfree, k_ktask = jax.random.split(key, 4)
-  ec = dataclasses.replace(config.env, backend="c")
+  ec = config.env.with_backend("c")
   stiffness = lambda k: jax.random.uniform(k, (steps, n, 3), minval=ec.stiffness_min,
                                            maxval=ec.stiffness_max)
   free_env = ImpedanceEnv(dataclasses.replace(ec, num_envs=n))

@@ -2,7 +2,7 @@
 
 One ``step`` applies a stiffness K (3,) for ``env_dt`` seconds: ``env_dt / control_dt`` controller
 updates (the paper's VIC at 100 Hz, or franky's tracker at 1 kHz: ``EnvConfig.controller``), each
-holding its torque for ``control_dt / physics_dt`` physics steps. The state the model
+holding its torque for ``control_dt / physics.dt`` physics steps. The state the model
 sees is ``obs = [x, y, z, xd, yd, zd]`` of the TCP relative to its home position (m, m/s); the
 model's extra inputs are the external force on the TCP ``force`` (3,) N and the target ``target``
 (3,) m relative to home. In the model-learning scenario (``EnvConfig.excitation``, the paper's) a
@@ -32,10 +32,12 @@ from mpvic_jax.sim.env_config import (  # noqa: F401
   JOINT_LIMIT_MARGIN,
   PUSH_POINTS,
   VELOCITY_LIMIT_FACTOR,
+  Arm,
   DomainRandomisation,
   EnvConfig,
   Excitation,
   FrankyTracker,
+  Physics,
 )
 
 
@@ -115,12 +117,13 @@ class ImpedanceEnv:
 
   def __init__(self, config: EnvConfig = EnvConfig(), vic_params: VICParams | None = None):
     self.config = config
-    self.backend = physics_lib.resolve_backend(config.backend, config.platform)
-    self.mj_model = robot.load_model(config.scene, physics_dt=config.physics_dt,
-                                     solver_iterations=config.solver_iterations,
-                                     ls_iterations=config.ls_iterations, arm=config.arm,
-                                     home=config.home)
-    arm_spec = robot.ARMS[config.arm]
+    sim = config.physics
+    self.backend = physics_lib.resolve_backend(sim.backend, sim.platform)
+    self.mj_model = robot.load_model(config.scene, physics_dt=sim.dt,
+                                     solver_iterations=sim.solver_iterations,
+                                     ls_iterations=sim.ls_iterations, arm=config.arm.name,
+                                     home=config.arm.home)
+    arm_spec = robot.ARMS[config.arm.name]
     mass_bodies = []
     for name in config.mass_bodies:
       try:
@@ -152,7 +155,7 @@ class ImpedanceEnv:
     # one robot (docs/journal/speed.md, "CPU speed"), so on the CPU ``step_batch`` runs MJX robots
     # one
     # after another (lax.map).
-    self.batch_by_map = self.backend == "mjx" and platform_lib.is_cpu(config.platform)
+    self.batch_by_map = self.backend == "mjx" and platform_lib.is_cpu(config.physics.platform)
     qpos0 = robot.home_qpos(self.mj_model)
     # The posture the null space holds is the scene's home (flange up for the cup and tray).
     self.vic_params = vic_params or VICParams.default().replace(
@@ -208,7 +211,7 @@ class ImpedanceEnv:
       return jax.random.uniform(k, (n,), minval=bounds[0], maxval=bounds[1])
 
     r = cfg.link_mass
-    max_delay = round(cfg.delay / self.config.physics_dt + 1e-9)
+    max_delay = round(cfg.delay / self.config.physics.dt + 1e-9)
     link_mass = nominal.link_mass
     if cfg.link_mass:
       links = len(robot.LINK_BODIES)

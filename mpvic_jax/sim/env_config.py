@@ -148,18 +148,65 @@ class DomainRandomisation:
 
 
 @dataclasses.dataclass(frozen=True)
+class Physics:
+  """MuJoCo's settings and the engine that steps it (validated on construction).
+
+  Attributes:
+    dt: MuJoCo's timestep, s (<= 0.002 as the design asks).
+    backend: 'auto' (the C engine on a CPU platform, MJX elsewhere), 'mjx' or 'c'.
+    solver_iterations, ls_iterations: MuJoCo's constraint-solver / line-search iterations. Free
+      space has only joint limits, for which 1 / 4 suffices (and is faster in MJX than 4 / 8);
+      raise them for contact-rich scenes.
+    platform: whose program structure to build (``platform.PLATFORMS``; None: JAX's default
+      backend): 'auto' physics is the C engine on 'cpu' and MJX elsewhere, and on 'cpu' MJX
+      robots step one after another (``ImpedanceEnv.batch_by_map``).
+  """
+  dt: float = 0.002
+  backend: str = "auto"
+  solver_iterations: int = 1
+  ls_iterations: int = 4
+  platform: str | None = None
+
+  def __post_init__(self):
+    require_float("physics.dt", self.dt, 0.0, 0.002, low_open=True, unit=" (seconds)")
+    physics_lib.check_backend(self.backend, "physics.backend")  # resolved by the env
+    platform_lib.check_platform(self.platform, "physics.platform")
+    require_positive_int("physics.solver_iterations", self.solver_iterations)
+    require_positive_int("physics.ls_iterations", self.ls_iterations)
+
+
+@dataclasses.dataclass(frozen=True)
+class Arm:
+  """Which arm the simulation models, and where it starts (validated on construction).
+
+  Attributes:
+    name: ``robot.ARMS``: 'panda' (the paper's) or 'fr3' (the stand-in's arm).
+    home: (7,) rad, the arm's home joints (None: the scene's home for the Panda, the arm's own
+      home otherwise); a robot prior's home is also where the robot side starts.
+  """
+  name: str = "panda"
+  home: tuple[float, ...] | None = None
+
+  def __post_init__(self):
+    robot.check_arm_name(self.name, "arm.name")
+    if isinstance(self.home, list):  # as read back from a run's config.json
+      object.__setattr__(self, "home", tuple(self.home))
+    robot.check_home(self.name, self.home, "arm.home")
+
+
+@dataclasses.dataclass(frozen=True)
 class EnvConfig:
   """Static configuration of the impedance environment (validated on construction).
 
   Attributes:
     scene: a key of ``robot.SCENES``.
     num_envs: number of parallel robots for ``reset_batch``.
-    physics_dt: MuJoCo timestep, s (<= 0.002 as the design asks).
-    control_dt: VIC update period, s (100 Hz); a multiple of physics_dt.
+    physics: MuJoCo's timestep, solver and engine (``Physics``).
+    arm: the arm and its home (``Arm``).
+    control_dt: the controller's update period, s (the VIC's 100 Hz); a multiple of physics.dt.
     env_dt: model transition period, s (10 Hz); a multiple of control_dt.
     stiffness_min, stiffness_max: per-axis translational stiffness bounds, N/m.
     excitation: the model-learning excitation (``Excitation``; off for the tasks).
-    backend: 'auto' (C engine on CPU, MJX elsewhere), 'mjx' or 'c'.
     sense_contact_force: report, in ``Transition.force`` (mean over the step's VIC updates), the
       applied force plus the force that contacts and equality constraints exert on the TCP,
       estimated from the arm's constraint torques (``controller.external_force_estimate``, as the
@@ -167,21 +214,12 @@ class EnvConfig:
       compensates only the applied force: fed back into the inertia-shaping law, the estimate
       (one VIC update old) makes a rigid contact unstable whenever the arm's task inertia exceeds
       twice the apparent mass (loop gain Λ/M - 1 > 1).
-    solver_iterations, ls_iterations: MuJoCo constraint-solver / line-search iterations. Free
-      space has only joint limits, for which 1 / 4 suffices (and is faster in MJX than 4 / 8);
-      raise them for contact-rich scenes.
     mass_bodies: names of bodies (e.g. ``"scene/cube"``) whose mass each robot carries in
       ``EnvState.body_mass`` (a task's object masses; the model's masses at ``reset``).
     randomisation: the arm's domain randomisation (``DomainRandomisation``; none by default).
-    platform: whose program structure to build (``platform.PLATFORMS``; None: JAX's default
-      backend): 'auto' physics is the C engine on 'cpu' and MJX elsewhere, and on 'cpu' MJX
-      robots step one after another (``ImpedanceEnv.batch_by_map``).
-    arm: ``robot.ARMS``: 'panda' (the paper's) or 'fr3' (the stand-in's arm).
-    home: (7,) rad, the arm's home joints (None: the scene's home for the Panda, the arm's own
-      home otherwise).
     controller: 'vic' (the paper's VIC, ``controller.vic_torque``) or 'franky' (franky's
       Cartesian impedance tracker, ``franky_law``, as the robot runs it: needs
-      control_dt = physics_dt = 0.001, franky's 1 kHz).
+      control_dt = physics.dt = 0.001, franky's 1 kHz).
     push_at: where the applied force acts: 'tcp' (the paper's) or 'hand' (the hand body's
       centre of mass, where the stand-in pushes).
     tracker: franky's tracker settings as the robot side sets them (``FrankyTracker``;
@@ -189,55 +227,40 @@ class EnvConfig:
   """
   scene: str = "free_space"
   num_envs: int = 1
-  physics_dt: float = 0.002
+  physics: Physics = Physics()
+  arm: Arm = Arm()
   control_dt: float = 0.01
   env_dt: float = 0.1
   stiffness_min: float = 0.0
   stiffness_max: float = 3000.0
   excitation: Excitation = Excitation()
-  backend: str = "auto"
   sense_contact_force: bool = False
-  solver_iterations: int = 1
-  ls_iterations: int = 4
   mass_bodies: tuple[str, ...] = ()
   randomisation: DomainRandomisation = DomainRandomisation()
-  platform: str | None = None
-  arm: str = "panda"
-  home: tuple[float, ...] | None = None
   controller: str = "vic"
   push_at: str = "tcp"
   tracker: FrankyTracker = FrankyTracker()
 
   def __post_init__(self):
     robot.check_scene_name(self.scene)
-    robot.check_arm_name(self.arm)
-    if isinstance(self.home, list):  # as read back from a run's config.json
-      object.__setattr__(self, "home", tuple(self.home))
-    robot.check_home(self.arm, self.home)
+    for name, cls in (("physics", Physics), ("arm", Arm), ("excitation", Excitation),
+                      ("randomisation", DomainRandomisation), ("tracker", FrankyTracker)):
+      object.__setattr__(self, name, as_config(name, getattr(self, name), cls))
     for name, allowed in (("controller", CONTROLLERS), ("push_at", PUSH_POINTS)):
       if getattr(self, name) not in allowed:
         raise ValueError(f"{name}={getattr(self, name)!r} is unknown; allowed: {list(allowed)}")
     require_positive_int("num_envs", self.num_envs)
-    for name in ("physics_dt", "control_dt", "env_dt"):
+    for name in ("control_dt", "env_dt"):
       require_float(name, getattr(self, name), 0.0, low_open=True, unit=" (seconds)")
-    if self.physics_dt > 0.002 + 1e-12:
-      raise ValueError(f"physics_dt={self.physics_dt} must be <= 0.002 s")
-    _ratio("control_dt", self.control_dt, "physics_dt", self.physics_dt)
+    _ratio("control_dt", self.control_dt, "physics.dt", self.physics.dt)
     _ratio("env_dt", self.env_dt, "control_dt", self.control_dt)
     for name in ("stiffness_min", "stiffness_max"):
       require_float(name, getattr(self, name), 0.0)
-    for name, cls in (("excitation", Excitation), ("randomisation", DomainRandomisation),
-                      ("tracker", FrankyTracker)):
-      object.__setattr__(self, name, as_config(name, getattr(self, name), cls))
     if self.stiffness_min > self.stiffness_max:
       raise ValueError(f"stiffness_min={self.stiffness_min} must be <= "
                        f"stiffness_max={self.stiffness_max}")
     if self.stiffness_max <= 0:
       raise ValueError(f"stiffness_max={self.stiffness_max} must be > 0 N/m")
-    physics_lib.check_backend(self.backend)  # resolved when the env is built (JAX may not be up)
-    platform_lib.check_platform(self.platform)
-    require_positive_int("solver_iterations", self.solver_iterations)
-    require_positive_int("ls_iterations", self.ls_iterations)
     if isinstance(self.mass_bodies, list):  # as read back from a run's config.json
       object.__setattr__(self, "mass_bodies", tuple(self.mass_bodies))
     if not isinstance(self.mass_bodies, tuple) or not all(
@@ -249,9 +272,9 @@ class EnvConfig:
 
   def _check_franky(self) -> None:
     franky, tracker = self.controller == "franky", self.tracker
-    if franky and (abs(self.control_dt - 0.001) > 1e-12 or abs(self.physics_dt - 0.001) > 1e-12):
+    if franky and (abs(self.control_dt - 0.001) > 1e-12 or abs(self.physics.dt - 0.001) > 1e-12):
       raise ValueError(f"controller='franky' runs at franky's 1 kHz: control_dt="
-                       f"{self.control_dt} and physics_dt={self.physics_dt} must both be 0.001 s")
+                       f"{self.control_dt} and physics.dt={self.physics.dt} must both be 0.001 s")
     require_float("tracker.stiffness_latency", tracker.stiffness_latency, 0.0,
                   self.env_dt - self.control_dt, unit=" s (less than env_dt)")
     if not franky and (tracker.stiffness_latency or tracker.stiffness_rate is not None):
@@ -260,6 +283,12 @@ class EnvConfig:
     if franky and tracker.stiffness_latency:
       _ratio("tracker.stiffness_latency", tracker.stiffness_latency, "control_dt",
              self.control_dt)
+
+  def with_backend(self, backend: str, **changes) -> EnvConfig:
+    """This config stepped by ``backend`` ('auto', 'mjx' or 'c'), with ``changes`` to its other
+    fields (e.g. ``num_envs=1`` for one robot's planning)."""
+    return dataclasses.replace(self, physics=dataclasses.replace(self.physics, backend=backend),
+                               **changes)
 
   @property
   def randomized(self) -> bool:
@@ -274,7 +303,7 @@ class EnvConfig:
   @property
   def substeps(self) -> int:
     """Physics steps per VIC update."""
-    return round(self.control_dt / self.physics_dt)
+    return round(self.control_dt / self.physics.dt)
 
   @property
   def control_steps(self) -> int:
@@ -307,7 +336,7 @@ def robot_prior(name: str) -> dict:
   the excitation's targets at home as the fine-tuning's)."""
   if name not in ROBOT_PRIORS:
     raise ValueError(f"robot_prior={name!r} is unknown; allowed: {list(ROBOT_PRIORS)}")
-  return dict(arm="fr3", controller="franky", physics_dt=TICK, control_dt=TICK,
+  return dict(arm=Arm("fr3"), controller="franky", physics=Physics(dt=TICK), control_dt=TICK,
               env_dt=ROBOT_ENV_DT, push_at="hand", excitation=Excitation(target_range=0.0),
               tracker=FrankyTracker(stiffness_latency=ROBOT_PLAN_LATENCY,
                                     stiffness_rate=franky_law.STIFFNESS_RATE))

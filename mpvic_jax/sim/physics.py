@@ -72,10 +72,11 @@ def _sensed_fields(n: int, push: bool = False):
           + ((("push_jacobian", (3, n)),) if push else ()))
 
 
-def check_backend(name: str) -> None:
-  """``name`` must be one of ``BACKENDS`` (checked without starting JAX's backends)."""
+def check_backend(name: str, field: str = "backend") -> None:
+  """``name`` must be one of ``BACKENDS`` (checked without starting JAX's backends; the error
+  names ``field``)."""
   if name not in BACKENDS:
-    raise ValueError(f"backend={name!r} is unknown; allowed: {list(BACKENDS)}")
+    raise ValueError(f"{field}={name!r} is unknown; allowed: {list(BACKENDS)}")
 
 
 def resolve_backend(name: str, platform: str | None = None) -> str:

@@ -71,20 +71,22 @@ _INTEGRATORS = {"euler": mujoco.mjtIntegrator.mjINT_EULER,
                 "implicitfast": mujoco.mjtIntegrator.mjINT_IMPLICITFAST}
 
 
-def check_arm_name(arm: str) -> None:
+def check_arm_name(arm: str, field: str = "arm") -> None:
+  """``arm`` must be a key of ``ARMS`` (the error names ``field``)."""
   if arm not in ARMS:
-    raise ValueError(f"arm={arm!r} is unknown; allowed: {sorted(ARMS)}")
+    raise ValueError(f"{field}={arm!r} is unknown; allowed: {sorted(ARMS)}")
 
 
-def check_home(arm: str, home) -> None:
-  """``home`` (7,) rad, or None, must lie inside the arm's joint limits."""
+def check_home(arm: str, home, field: str = "home") -> None:
+  """``home`` (7,) rad, or None, must lie inside the arm's joint limits (the error names
+  ``field``)."""
   if home is None:
     return
   q = np.asarray(home, float)
   spec = ARMS[arm]
   if q.shape != (N_JOINTS,) or not np.all(np.isfinite(q)) or np.any(q < spec.q_min) or np.any(
       q > spec.q_max):
-    raise ValueError(f"home={tuple(home)!r} must be {N_JOINTS} finite joint angles (rad) within "
+    raise ValueError(f"{field}={tuple(home)!r} must be {N_JOINTS} finite joint angles (rad) within "
                      f"the {arm}'s limits [{np.round(spec.q_min, 4).tolist()}, "
                      f"{np.round(spec.q_max, 4).tolist()}]")
 

@@ -191,9 +191,10 @@ class TaskConfig:
     env = dataclasses.replace(self.env, scene=self.scene, num_envs=1,
                               excitation=dataclasses.replace(self.env.excitation, enabled=False))
     if self.spec.sense_contacts:
-      env = dataclasses.replace(env, sense_contact_force=True,
-                                solver_iterations=max(env.solver_iterations, 4),
-                                ls_iterations=max(env.ls_iterations, 8))
+      sim = env.physics
+      env = dataclasses.replace(env, sense_contact_force=True, physics=dataclasses.replace(
+          sim, solver_iterations=max(sim.solver_iterations, 4),
+          ls_iterations=max(sim.ls_iterations, 8)))
     if self.spec.mass_bodies:
       env = dataclasses.replace(env, mass_bodies=self.spec.mass_bodies)
     return env

@@ -14,9 +14,12 @@ from mpvic_jax.model import analytic
 from mpvic_jax.model.ensemble import EnsembleConfig
 from mpvic_jax.planning import cem, mpc
 from mpvic_jax.planning.presets import PlannerSettings
-from mpvic_jax.sim.env import EnvConfig
+from mpvic_jax.sim.env import EnvConfig, Physics
 
-TASK = tasks.TaskConfig(duration=1.0, rest_s=0.3, env=EnvConfig(backend="c"))
+# The tasks in MuJoCo's C engine (the CPU's fast physics), one robot.
+C_ENGINE = EnvConfig(physics=Physics(backend="c"))
+
+TASK = tasks.TaskConfig(duration=1.0, rest_s=0.3, env=C_ENGINE)
 TINY = baselines.SACConfig(num_timesteps=400, num_envs=4, batch_size=32, min_replay_size=64,
                            max_replay_size=2_000, num_evals=2, num_eval_envs=2)
 
@@ -94,7 +97,7 @@ def test_pets_learns_from_task_episodes_and_transfers_end_to_end(pets_run):
   assert [r["transitions"] + r["rejected"] for r in rows] == [per_round, 2 * per_round]
   assert all(np.isfinite(r["return_mean"]) for r in rows)
   # the task-a model, untouched, on task b (the paper's transfer test)
-  task_b = tasks.TaskConfig(task="b", duration=2.5, env=EnvConfig(backend="c"))
+  task_b = tasks.TaskConfig(task="b", duration=2.5, env=C_ENGINE)
   out = jax.jit(lambda k: tasks.run_mpvic(tasks.make(task_b), planner, model,
                                           task_b.cost_params(), 2, k))(jax.random.PRNGKey(1))
   assert np.isfinite(np.asarray(out["reward"])).all()

@@ -10,7 +10,7 @@ import pytest
 from mpvic_jax.data import buffer as buffer_lib
 from mpvic_jax.data.checkpoint import Checkpointer, CheckpointError
 from mpvic_jax.model.ensemble import EnsembleConfig, ProbabilisticEnsemble
-from mpvic_jax.sim.env import EnvConfig, ImpedanceEnv, Transition
+from mpvic_jax.sim.env import EnvConfig, ImpedanceEnv, Physics, Transition
 
 
 def make_transitions(start, shape, valid):
@@ -77,7 +77,7 @@ def test_checkpoint_round_trip_is_exact_and_keeps_last_k(tmp_path, run_state):
 def test_checkpoint_round_trips_an_mjx_env_state(tmp_path):
   """A batched MJX env state has zero-size arrays (no actuator state: ``act`` is (N, 0)), which
   orbax alone refuses to save; the explore job checkpoints exactly this state on a GPU."""
-  env = ImpedanceEnv(EnvConfig(num_envs=2, backend="mjx"))
+  env = ImpedanceEnv(EnvConfig(num_envs=2, physics=Physics(backend="mjx")))
   state = jax.jit(env.reset_batch)(jax.random.PRNGKey(3))
   assert any(np.size(leaf) == 0 for leaf in jax.tree.leaves(state))
   with Checkpointer(tmp_path / "ckpt") as ckpt:

@@ -1,7 +1,8 @@
 """The settings-file contract (``rundir``: schema version, upgrades, ``check_out``) on settings
 files stored as older versions of each job wrote them (``legacy/``: version 1, written by the code
 before there was a schema_version, from the runs of the CPU defaults and the robot chain; version
-2, a tiny main job's from the code of ddde1c0)."""
+2, a tiny main job's from the code of ddde1c0; version 6, a robot prior's with its own home and
+joint scaling, from the code of b528343)."""
 
 import dataclasses
 import json
@@ -18,7 +19,7 @@ from mpvic_jax.jobs.explore import ExploreConfig
 from mpvic_jax.jobs.finetune import FinetuneConfig
 from mpvic_jax.jobs.robot_tasks import ROBOT_PLANNER, RobotTaskConfig
 from mpvic_jax.planning.presets import CURIOSITY_PLANNER
-from mpvic_jax.sim.env import DomainRandomisation, EnvConfig, Excitation
+from mpvic_jax.sim.env import Arm, DomainRandomisation, EnvConfig, Excitation, Physics
 
 LEGACY = pathlib.Path(__file__).parent / "legacy"
 
@@ -54,12 +55,29 @@ def test_a_version_2_run_reads_with_its_env_and_model_nested():
   config = ExploreConfig(**rundir.upgrade(old, "explore")["explore"])
   # The tiny run's flags set the robots' count and the C engine; the rest at the defaults, its
   # excitation, tracker and (no) randomisation nested since (versions 5 and 6).
-  assert config.env == EnvConfig(num_envs=4, backend="c") and config.num_envs == 4
+  assert config.env == EnvConfig(num_envs=4, physics=Physics(backend="c")) and config.num_envs == 4
   assert old["env"]["excitation"] is True and config.env.excitation == Excitation()
   assert config.env.randomisation == DomainRandomisation()
   assert config.model.hidden_sizes == (16,) and config.model.batch_size == 8
   assert config.model.max_epochs == 2 and config.model.num_members == 5
   assert config.planner == CURIOSITY_PLANNER and config.rounds == 1
+
+
+def test_a_version_6_robot_prior_reads_with_its_physics_and_arm_nested():
+  """Version 7 nested the physics (timestep, engine) and the arm (name, home): a robot prior of
+  version 6 reads as the same flags give today."""
+  old = stored("explore_config_v6_fr3_home.json")
+  assert old["schema_version"] == 6 and old["explore"]["env"]["physics_dt"] == 0.001
+  upgraded = rundir.upgrade(old, "explore")
+  config = ExploreConfig(**upgraded["explore"])
+  home = (0.0, -0.7, 0.0, -2.3, 0.0, 1.57, 0.785)
+  assert config.env.physics == Physics(dt=0.001, backend="c") and config.env.arm == Arm("fr3", home)
+  flags = ["--robot-prior", "fr3", "--num-envs", "16", "--backend", "c", "--home",
+           *map(str, home), "--dr-joint-scale", "0.8", "1.2"]
+  today = explore_cli.build_configs(explore_cli.parse_args(flags), "curiosity")
+  assert config == today
+  assert rundir.changed_settings(upgraded, {"explore": dataclasses.asdict(today)}) == []
+  assert as_json(dataclasses.asdict(config)) == upgraded["explore"]  # nothing lost, nothing new
 
 
 def test_the_first_runs_settings_get_the_values_those_runs_had():
@@ -81,7 +99,7 @@ def test_an_old_fine_tuning_reads_with_its_planner_and_its_prior():
   assert FinetuneConfig(**upgraded["finetune"]).planner == CURIOSITY_PLANNER
   explore = ExploreConfig(**upgraded["explore"])
   assert as_json(dataclasses.asdict(explore)) == upgraded["explore"]  # nothing lost, nothing new
-  assert explore.env.arm == "fr3" and explore.env.controller == "franky"  # the robot prior's
+  assert explore.env.arm.name == "fr3" and explore.env.controller == "franky"  # the robot prior's
   assert explore.num_envs == 200 and explore.model.hidden_sizes == (128, 128, 128)
   old_first = json.loads(json.dumps(old))
   del old_first["gains_time_constant"]  # saved before it was recorded: franky's 0.1 s

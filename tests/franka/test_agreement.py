@@ -12,7 +12,7 @@ from mpvic_jax.franka import standin  # noqa: E402
 from mpvic_jax.franka.arm import ArmConfig, FrankaArm  # noqa: E402
 from mpvic_jax.jobs import agreement  # noqa: E402
 from mpvic_jax.sim import robot  # noqa: E402
-from mpvic_jax.sim.env import EnvConfig, Excitation, ImpedanceEnv  # noqa: E402
+from mpvic_jax.sim.env import Arm, EnvConfig, Excitation, ImpedanceEnv  # noqa: E402
 
 HOST = "127.0.0.64"
 STEPS = 24
@@ -60,7 +60,7 @@ def test_the_robot_simulation_agrees_with_the_standin(record):
   env = ImpedanceEnv(agreement.robot_config(0.2))
   real = agreement.robot_deltas(env, record)
   ours = agreement.agreement(agreement.simulate(env, record), real)
-  vic = ImpedanceEnv(EnvConfig(arm="panda", home=tuple(robot.FR3_Q_HOME), env_dt=0.2,
+  vic = ImpedanceEnv(EnvConfig(arm=Arm("panda", tuple(robot.FR3_Q_HOME)), env_dt=0.2,
                                excitation=Excitation(enabled=False, target_range=0.0)))
   paper = agreement.agreement(agreement.simulate(vic, record), agreement.robot_deltas(vic, record))
   assert ours["invalid"] == 0 and ours["steps"] == STEPS

@@ -14,7 +14,7 @@ pytest.importorskip("franky_sim")
 from mpvic_jax.franka import runtime, standin  # noqa: E402
 from mpvic_jax.franka.arm import ArmConfig, ForceLimitError, FrankaArm, WorkspaceError, prior_home  # noqa: E402
 from mpvic_jax.sim import robot as sim_robot  # noqa: E402
-from mpvic_jax.sim.env import EnvConfig  # noqa: E402
+from mpvic_jax.sim.env import Arm, EnvConfig  # noqa: E402
 
 HOST = "127.0.0.61"
 FORCE = (0.0, 0.0, -10.0)  # N on the hand, downward
@@ -172,7 +172,7 @@ def test_the_arm_goes_to_the_priors_home(robot):
   ``go_home`` takes the arm, and readings and targets are relative to it after; a Panda prior
   keeps the pose at connection; a home that is not 7 angles is refused before connecting."""
   assert prior_home(EnvConfig()) is None
-  assert prior_home(EnvConfig(arm="fr3")) == tuple(sim_robot.FR3_Q_HOME)
+  assert prior_home(EnvConfig(arm=Arm("fr3"))) == tuple(sim_robot.FR3_Q_HOME)
   arm = robot
   start, start_home = arm.home_joints.copy(), arm.home.copy()
   moved = start + np.array([0.15, 0.0, 0.0, 0.1, 0.0, 0.0, 0.0])

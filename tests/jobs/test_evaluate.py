@@ -1,7 +1,9 @@
 """``python -m mpvic_jax.evaluate`` on the tiny exploration run: outputs agree with each other, and
 a bad model directory gets a clear error before anything is compiled or written."""
 
+import argparse
 import csv
+import dataclasses
 import json
 import shutil
 
@@ -9,6 +11,7 @@ import numpy as np
 import pytest
 
 from mpvic_jax import evaluate as evaluate_cli
+from mpvic_jax import flags
 from mpvic_jax.jobs import evaluate
 from mpvic_jax.planning import presets
 from mpvic_jax.sim.env import EnvConfig
@@ -108,6 +111,19 @@ def test_bad_planner_settings_rejected(field, value):
     evaluate.EvaluateConfig(planner={field: value})
   with pytest.raises(ValueError, match="planner"):
     evaluate.EvaluateConfig(planner="simulation")
+
+
+def test_planner_flags_read_only_the_fields_offered():
+  """A job's own flag named like a planner field it does not offer is not read as one, and the
+  fields offered take their flags' values."""
+  p = argparse.ArgumentParser()
+  defaults = presets.PlannerSettings()
+  flags.add_planner(p, defaults, "the test's", ("cem_preset", "initial_std"))
+  p.add_argument("--apply", default="best")  # the job's own, not the planner's
+  settings = flags.planner_settings(p.parse_args(["--initial-std", "150"]), defaults)
+  assert settings == dataclasses.replace(defaults, initial_std=150.0)
+  with pytest.raises(ValueError, match="add_planner"):
+    flags.planner_settings(argparse.Namespace(apply="best"), defaults)
 
 
 def test_planner_settings_reach_the_cem():

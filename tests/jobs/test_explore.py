@@ -141,7 +141,7 @@ def test_killed_run_resumes_with_nothing_lost_or_duplicated(tmp_path, reference,
     (["--dr-delay", "0.05"], "randomisation.delay=0.05 must be a finite number in [0.0, 0.01]"),
     (["--robot-prior", "fr3", "--stiffness-latency", "0.0005"],
      "tracker.stiffness_latency=0.0005"),
-    (["--arm", "fr3", "--home", "0", "0", "0", "0", "0", "0", "0"], "home=(0.0, 0.0, 0.0, 0.0"),
+    (["--arm", "fr3", "--home", "0", "0", "0", "0", "0", "0", "0"], "arm.home=(0.0, 0.0, 0.0, 0.0"),
     (["--controller", "vic", "--stiffness-rate", "100"], "need controller='franky'"),
 ])
 def test_bad_flags_are_rejected_before_anything_runs(tmp_path, capsys, flags, message):
@@ -219,15 +219,15 @@ def test_robot_prior_sets_the_robot_sides_simulation():
   a flag given beside it still wins."""
   env_config = explore_cli.build_configs(explore_cli.parse_args(TINY + ["--robot-prior", "fr3"]),
                                          "curiosity").env
-  expected = EnvConfig(**{**robot_prior("fr3"), "num_envs": env_config.num_envs,
-                          "backend": env_config.backend})
+  expected = EnvConfig(**{**robot_prior("fr3"), "num_envs": env_config.num_envs}).with_backend(
+      env_config.physics.backend)
   assert env_config == expected
-  assert (env_config.arm, env_config.controller, env_config.control_steps) == ("fr3", "franky",
-                                                                              200)
+  assert (env_config.arm.name, env_config.controller, env_config.control_steps) == (
+      "fr3", "franky", 200)
   faster = explore_cli.build_configs(explore_cli.parse_args(
       TINY + ["--robot-prior", "fr3", "--env-dt", "0.1", "--stiffness-latency", "0"]),
       "curiosity").env
-  assert (faster.env_dt, faster.tracker.stiffness_latency, faster.arm) == (0.1, 0.0, "fr3")
+  assert (faster.env_dt, faster.tracker.stiffness_latency, faster.arm.name) == (0.1, 0.0, "fr3")
 
 
 def test_model_period_is_a_setting_of_the_exploration(capsys):

@@ -16,7 +16,7 @@ import pytest
 
 from mpvic_jax.sim import physics as physics_lib
 from mpvic_jax.sim.controller import external_force_estimate, vic_torque
-from mpvic_jax.sim.env import EnvConfig, Excitation, ImpedanceEnv
+from mpvic_jax.sim.env import EnvConfig, Excitation, ImpedanceEnv, Physics
 
 TARGET = np.array([-0.05, 0.0, -0.05], np.float32)  # beside the cube, below the table top
 K = 1000.0
@@ -25,8 +25,8 @@ K = 1000.0
 @pytest.fixture(scope="module")
 def pressed():
   env = ImpedanceEnv(EnvConfig(scene="push", excitation=Excitation(enabled=False),
-                               sense_contact_force=True, backend="c", solver_iterations=4,
-                               ls_iterations=8))
+                               sense_contact_force=True,
+                               physics=Physics(backend="c", solver_iterations=4, ls_iterations=8)))
   state = env.reset(jax.random.PRNGKey(0)).replace(target=jnp.asarray(TARGET))
 
   def step(s, _):
@@ -85,7 +85,8 @@ def test_pressing_is_steady(pressed):
 
 
 def test_free_space_senses_no_contact_force():
-  env = ImpedanceEnv(EnvConfig(excitation=Excitation(), sense_contact_force=True, backend="c"))
+  env = ImpedanceEnv(EnvConfig(excitation=Excitation(), sense_contact_force=True,
+                               physics=Physics(backend="c")))
   state = env.reset(jax.random.PRNGKey(1))
   state, tr = jax.jit(env.step)(state, jnp.full(3, 800.0))
   plain = ImpedanceEnv(dataclasses.replace(env.config, sense_contact_force=False))
@@ -105,8 +106,8 @@ def test_cup_and_tray_open_upwards_at_home(scene):
 def test_ball_resting_in_the_cup_weighs_m_g():
   """A 0.25 kg ball put into the cup: the sensed force settles at its weight, -m g along z."""
   env = ImpedanceEnv(EnvConfig(scene="cup_drop", excitation=Excitation(enabled=False),
-                               sense_contact_force=True, backend="c", solver_iterations=4,
-                               ls_iterations=8))
+                               sense_contact_force=True,
+                               physics=Physics(backend="c", solver_iterations=4, ls_iterations=8)))
   model = env.mj_model
   ball = model.body("scene/ball1")
   assert abs(model.body_mass[ball.id] - 0.25) < 1e-9

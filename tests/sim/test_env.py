@@ -13,14 +13,14 @@ import numpy as np
 import pytest
 
 from mpvic_jax import platform
-from mpvic_jax.sim.env import EnvConfig, Excitation, FrankyTracker, ImpedanceEnv
+from mpvic_jax.sim.env import EnvConfig, Excitation, FrankyTracker, ImpedanceEnv, Physics
 
 STEPS = 30  # 3 s at 10 Hz
 
 
 @pytest.fixture(scope="module")
 def env():
-  return ImpedanceEnv(EnvConfig(backend="c", excitation=Excitation(enabled=False)))
+  return ImpedanceEnv(EnvConfig(physics=Physics(backend="c"), excitation=Excitation(enabled=False)))
 
 
 @pytest.fixture(scope="module")
@@ -111,7 +111,7 @@ def test_zero_stiffness_under_force_drifts_off_and_is_reset(env, rollout):
 
 
 def test_same_key_same_rollout_bit_for_bit():
-  env = ImpedanceEnv(EnvConfig(backend="c", excitation=Excitation(), num_envs=3))
+  env = ImpedanceEnv(EnvConfig(physics=Physics(backend="c"), excitation=Excitation(), num_envs=3))
   fn = jax.jit(lambda key, k: env.rollout(env.reset_batch(key), k))
   k_seq = jax.random.uniform(jax.random.PRNGKey(1), (5, 3, 3), maxval=3000.0)
   a = jax.tree.map(np.asarray, fn(jax.random.PRNGKey(7), k_seq)[1])
@@ -152,7 +152,8 @@ def test_mjx_and_c_engine_agree():
   """The same step of two different robots simulated by MJX (on the CPU robot by robot, see
   ``ImpedanceEnv.batch_by_map``) and by MuJoCo's C engine (two implementations)."""
   def one_step(backend):
-    e = ImpedanceEnv(EnvConfig(backend=backend, excitation=Excitation(enabled=False)))
+    e = ImpedanceEnv(EnvConfig(physics=Physics(backend=backend),
+                               excitation=Excitation(enabled=False)))
     s = e.reset_batch(jax.random.PRNGKey(0), 2)
     s = s.replace(force=jnp.array([[8.0, -5.0, 3.0], [-12.0, 4.0, 9.0]]),
                   target=jnp.array([[0.03, 0.02, -0.04], [-0.05, 0.06, 0.01]]))
@@ -167,14 +168,16 @@ def test_mjx_and_c_engine_agree():
 
 @pytest.mark.parametrize("field, value", [
     ("stiffness_min", -1.0), ("stiffness_max", float("nan")), ("stiffness_max", float("inf")),
-    ("num_envs", 0), ("num_envs", -4), ("scene", "moon"), ("physics_dt", 0.0),
-    ("physics_dt", 0.005), ("control_dt", -0.01), ("env_dt", 0.105),
-    ("excitation", {"force_range": -1.0}), ("backend", "gpu-please"), ("solver_iterations", 0),
-    ("ls_iterations", 2.5), ("excitation", {"rest_start": 1.5}),
+    ("num_envs", 0), ("num_envs", -4), ("scene", "moon"), ("physics", {"dt": 0.0}),
+    ("physics", {"dt": 0.005}), ("control_dt", -0.01), ("env_dt", 0.105),
+    ("excitation", {"force_range": -1.0}), ("physics", {"backend": "gpu-please"}),
+    ("physics", {"solver_iterations": 0}), ("physics", {"ls_iterations": 2.5}),
+    ("physics", {"platform": "abacus"}), ("physics", 0.002), ("excitation", {"rest_start": 1.5}),
     ("excitation", {"rest_stay": 1.0}), ("excitation", {"rest_stay": -0.1}),
-    ("excitation", {"enabled": 1}), ("excitation", False), ("arm", "ur5"),
-    ("controller", "pid"), ("push_at", "elbow"), ("home", (0.0,) * 6),
-    ("home", (0.0, 0.0, 0.0, 0.0, 0.0, 1.57, 0.0)),  # joint 4 above the Panda's -0.0698
+    ("excitation", {"enabled": 1}), ("excitation", False), ("arm", {"name": "ur5"}),
+    ("controller", "pid"), ("push_at", "elbow"), ("arm", {"home": (0.0,) * 6}),
+    ("arm", {"home": (0.0, 0.0, 0.0, 0.0, 0.0, 1.57, 0.0)}),  # joint 4 above the Panda's -0.0698
+    ("arm", "fr3"),
     ("tracker", {"stiffness_latency": 0.01}),  # the VIC has no tracker
     ("tracker", {"stiffness_rate": 100.0}), ("tracker", 0.01),
 ])
@@ -192,7 +195,8 @@ def test_an_excitation_is_no_bool():
 
 
 @pytest.mark.parametrize("fields, message", [
-    ({"control_dt": 0.01, "physics_dt": 0.002}, "controller='franky' runs at franky's 1 kHz"),
+    ({"control_dt": 0.01, "physics": Physics(dt=0.002)},
+     "controller='franky' runs at franky's 1 kHz"),
     ({"stiffness_latency": 0.2}, "tracker.stiffness_latency=0.2 must be a finite number in"),
     ({"stiffness_latency": 0.0005}, "tracker.stiffness_latency=0.0005 must be a whole multiple"),
     ({"stiffness_rate": 0.0}, "tracker.stiffness_rate=0.0 must be a finite number > 0"),
@@ -201,7 +205,7 @@ def test_an_excitation_is_no_bool():
     ({"joint_limit_margin": -0.1}, "tracker.joint_limit_margin=-0.1"),
 ])
 def test_bad_franky_settings_name_the_field(fields, message):
-  base = {"controller": "franky", "physics_dt": 0.001, "control_dt": 0.001, "env_dt": 0.2}
+  base = {"controller": "franky", "physics": Physics(dt=0.001), "control_dt": 0.001, "env_dt": 0.2}
   tracker = {k: v for k, v in fields.items() if k in FrankyTracker.__dataclass_fields__}
   rest = {k: v for k, v in fields.items() if k not in tracker}
   with pytest.raises(ValueError, match=re.escape(message)):
@@ -220,7 +224,8 @@ def test_quiet_phases_are_exact_rests_of_the_expected_frequency_and_length():
   """rest_start p, rest_stay q: a two-state Markov chain, stationary quiet fraction
   p / (p + 1 - q), mean quiet-phase length 1 / (1 - q); in a phase the arm settles at home."""
   p, q, n, steps = 0.3, 0.8, 16, 60
-  env = ImpedanceEnv(EnvConfig(backend="c", excitation=Excitation(rest_start=p, rest_stay=q)))
+  env = ImpedanceEnv(EnvConfig(physics=Physics(backend="c"),
+                               excitation=Excitation(rest_start=p, rest_stay=q)))
   _, tr = jax.jit(env.rollout)(env.reset_batch(jax.random.PRNGKey(3), n),
                                jnp.full((steps, n, 3), 1500.0))
   force, target, valid = np.asarray(tr.force), np.asarray(tr.target), np.asarray(tr.valid)
@@ -242,7 +247,7 @@ def test_quiet_phases_are_exact_rests_of_the_expected_frequency_and_length():
 
 
 def test_default_excitation_has_no_quiet_steps():
-  env = ImpedanceEnv(EnvConfig(backend="c"))
+  env = ImpedanceEnv(EnvConfig(physics=Physics(backend="c")))
   _, tr = jax.jit(env.rollout)(env.reset_batch(jax.random.PRNGKey(3), 4),
                                jnp.full((5, 4, 3), 500.0))
   assert (np.abs(np.asarray(tr.force)) > 0).all()

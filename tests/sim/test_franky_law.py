@@ -1,13 +1,22 @@
 """franky's tracker law (``sim.franky_law``) against closed forms of its terms, and the FR3 under
 it in the simulation against the physics of a spring: the arm settles at F / K."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from mpvic_jax.sim import franky_law, physics, robot
-from mpvic_jax.sim.env import DomainRandomisation, EnvConfig, Excitation, ImpedanceEnv
+from mpvic_jax.sim.env import (
+  Arm,
+  DomainRandomisation,
+  EnvConfig,
+  Excitation,
+  ImpedanceEnv,
+  Physics,
+)
 from mpvic_jax.sim.env_config import robot_prior
 
 DT = 0.001
@@ -91,9 +100,9 @@ def test_joint_limit_repulsion_matches_frankys_formula(params):
 
 def test_fr3_under_frankys_law_settles_at_force_over_stiffness():
   """Without joint friction, a push F on the hand settles the TCP at F / K along it (a spring)."""
-  config = EnvConfig(arm="fr3", controller="franky", physics_dt=DT, control_dt=DT, env_dt=0.5,
-                     excitation=Excitation(enabled=False), push_at="hand",
-                     randomisation=DomainRandomisation(friction=(0.0, 0.0)), backend="c")
+  config = EnvConfig(arm=Arm("fr3"), controller="franky", physics=Physics(dt=DT, backend="c"),
+                     control_dt=DT, env_dt=0.5, excitation=Excitation(enabled=False),
+                     push_at="hand", randomisation=DomainRandomisation(friction=(0.0, 0.0)))
   env = ImpedanceEnv(config)
   state = env.reset_batch(jax.random.PRNGKey(0), 2)
   state = state.replace(force=jnp.array([[8.0, 0.0, 0.0], [0.0, 0.0, -8.0]]))
@@ -109,7 +118,9 @@ def test_mjx_honours_the_fr3s_joint_friction():
   """One 5 Hz step of the robot prior's simulation (franky's law, FR3 friction, implicitfast) by
   MJX and by MuJoCo's C engine agree far closer than the friction moves the arm."""
   def one_step(backend, **overrides):
-    env = ImpedanceEnv(EnvConfig(**{**robot_prior("fr3"), "backend": backend,
+    prior = robot_prior("fr3")
+    env = ImpedanceEnv(EnvConfig(**{**prior, "physics": dataclasses.replace(prior["physics"],
+                                                                            backend=backend),
                                     "excitation": Excitation(enabled=False), **overrides}))
     state = env.reset_batch(jax.random.PRNGKey(0), 2)
     state = state.replace(force=jnp.array([[8.0, -5.0, 3.0], [-12.0, 4.0, 9.0]]))

@@ -13,7 +13,14 @@ import pytest
 
 from mpvic_jax.sim import physics, robot
 from mpvic_jax.sim.controller import VICParams
-from mpvic_jax.sim.env import DomainRandomisation, EnvConfig, Excitation, ImpedanceEnv
+from mpvic_jax.sim.env import (
+  Arm,
+  DomainRandomisation,
+  EnvConfig,
+  Excitation,
+  ImpedanceEnv,
+  Physics,
+)
 
 DR = DomainRandomisation(link_mass=0.3, damping=(0.0, 0.5), friction=(0.0, 1.5), delay=0.004)
 
@@ -58,7 +65,7 @@ def test_drawn_joints_are_what_mujoco_stepped_by_hand_simulates():
 
 @pytest.fixture(scope="module")
 def dr_env():
-  return ImpedanceEnv(EnvConfig(backend="c", excitation=Excitation(enabled=False),
+  return ImpedanceEnv(EnvConfig(physics=Physics(backend="c"), excitation=Excitation(enabled=False),
                                 randomisation=DR))
 
 
@@ -118,8 +125,8 @@ def test_draws_follow_the_ranges_and_the_seed(dr_env):
   assert 0.0 <= dyn.friction.min() and dyn.friction.max() <= 1.5 and dyn.friction.max() > 1.3
   assert set(dyn.delay.tolist()) == {0, 1, 2}  # 0.004 s = 2 physics steps of 2 ms
   # The draws have a stream of their own: the excitation is the unrandomised env's.
-  plain = ImpedanceEnv(EnvConfig(backend="c", num_envs=4))
-  randomized = ImpedanceEnv(EnvConfig(backend="c", num_envs=4, randomisation=DR))
+  plain = ImpedanceEnv(EnvConfig(physics=Physics(backend="c"), num_envs=4))
+  randomized = ImpedanceEnv(EnvConfig(physics=Physics(backend="c"), num_envs=4, randomisation=DR))
   p, r = plain.reset_batch(jax.random.PRNGKey(5)), randomized.reset_batch(jax.random.PRNGKey(5))
   np.testing.assert_array_equal(p.force, r.force)
   np.testing.assert_array_equal(p.target, r.target)
@@ -130,7 +137,7 @@ def test_force_noise_touches_only_the_recorded_force():
   force off the applied one by zero-mean noise of that standard deviation."""
   runs = []
   for noise in (0.0, 2.0):
-    env = ImpedanceEnv(EnvConfig(backend="c", num_envs=16,
+    env = ImpedanceEnv(EnvConfig(physics=Physics(backend="c"), num_envs=16,
                                   randomisation=DomainRandomisation(force_noise=noise)))
     state = env.reset_batch(jax.random.PRNGKey(1))
     _, tr = jax.jit(env.rollout)(state, jnp.full((10, 16, 3), 800.0))
@@ -146,8 +153,8 @@ def test_relative_draws_payload_and_force_bias():
   joint), payload adds a mass at the hand that the controller does not know (under franky's
   law, without friction: the hand sags by the extra m g / K_z), force_bias offsets only the
   recorded force, by one constant per robot."""
-  base = dict(arm="fr3", controller="franky", physics_dt=0.001, control_dt=0.001, env_dt=0.5,
-              excitation=Excitation(enabled=False), backend="c", num_envs=8)
+  base = dict(arm=Arm("fr3"), controller="franky", physics=Physics(dt=0.001, backend="c"),
+              control_dt=0.001, env_dt=0.5, excitation=Excitation(enabled=False), num_envs=8)
   env = ImpedanceEnv(EnvConfig(**base, randomisation=DomainRandomisation(
       joint_scale=(0.5, 2.0), payload=0.8, force_bias=2.0)))
   state = env.reset_batch(jax.random.PRNGKey(2))
@@ -203,7 +210,7 @@ def test_the_payload_sits_on_every_scenes_end_effector():
   """The unknown payload goes on the end effector's root body in every scene (the hand, the
   pusher of task c's held-out set, the tray), the last of the drawn bodies."""
   for scene, body in (("free_space", "ee/hand"), ("push", "ee/pusher"), ("tray", "ee/tray")):
-    env = ImpedanceEnv(EnvConfig(scene=scene, backend="c", num_envs=2,
+    env = ImpedanceEnv(EnvConfig(scene=scene, physics=Physics(backend="c"), num_envs=2,
                                  randomisation=DomainRandomisation(payload=0.5)))
     nominal = env.mj_model.body(body).mass[0]
     state = env.reset_batch(jax.random.PRNGKey(1))

@@ -7,13 +7,13 @@ import numpy as np
 import pytest
 
 from mpvic_jax.sim import render
-from mpvic_jax.sim.env import EnvConfig, Excitation, ImpedanceEnv
+from mpvic_jax.sim.env import EnvConfig, Excitation, ImpedanceEnv, Physics
 
 
 # The test's own reader starts ffmpeg by fork + exec (write_mp4 silences that warning itself).
 @pytest.mark.filterwarnings("ignore:os.fork:RuntimeWarning")
 def test_rollout_renders_to_mp4(tmp_path):
-  env = ImpedanceEnv(EnvConfig(backend="c", excitation=Excitation(enabled=False)))
+  env = ImpedanceEnv(EnvConfig(physics=Physics(backend="c"), excitation=Excitation(enabled=False)))
   state = env.reset(jax.random.PRNGKey(0)).replace(target=jnp.array([0.1, 0.0, 0.0]))
   qpos = render.record_qpos(env, state, np.full((6, 3), 800.0))
   assert qpos.shape == (7, env.mj_model.nq)
@@ -26,7 +26,7 @@ def test_rollout_renders_to_mp4(tmp_path):
 
 
 def test_nonfinite_qpos_is_refused(tmp_path):
-  env = ImpedanceEnv(EnvConfig(backend="c"))
+  env = ImpedanceEnv(EnvConfig(physics=Physics(backend="c")))
   qpos = np.zeros((2, env.mj_model.nq))
   qpos[1, 0] = np.nan
   try:

@@ -20,14 +20,17 @@ from mpvic_jax import tasks
 from mpvic_jax.jobs import report
 from mpvic_jax.model import analytic
 from mpvic_jax.planning import cem, presets
-from mpvic_jax.sim.env import EnvConfig, Excitation, ImpedanceEnv
+from mpvic_jax.sim.env import EnvConfig, Excitation, ImpedanceEnv, Physics
+
+# The tasks in MuJoCo's C engine (the CPU's fast physics), one robot.
+C_ENGINE = EnvConfig(physics=Physics(backend="c"))
 
 K_CONST = 1500.0
 GAP = 0.0005  # m between the paddle / fingers and the cube / handle at home
 
 
 def _constant_k_episodes(task, trials, duration, key=0):
-  env = tasks.make(tasks.TaskConfig(task=task, duration=duration, env=EnvConfig(backend="c")))
+  env = tasks.make(tasks.TaskConfig(task=task, duration=duration, env=C_ENGINE))
 
   def episode(k):
     def step(state, _):
@@ -58,8 +61,9 @@ MASSES = (0.5, 3.0)  # kg, the cube of two robots in one batch
 def _push_resting_cubes(backend):
   """5 N along +x on the resting cube of two robots (0.5 and 3.0 kg) for one VIC update: 0.5 kg
   slides (a = 10 m/s² - μg), 3 kg sticks (μ m g ≈ 12 N). Returns (env, dof, start, stepped)."""
-  env = ImpedanceEnv(EnvConfig(scene="push", backend=backend, excitation=Excitation(enabled=False),
-                               solver_iterations=4, ls_iterations=8, mass_bodies=("scene/cube",)))
+  env = ImpedanceEnv(EnvConfig(scene="push", excitation=Excitation(enabled=False),
+                               physics=Physics(backend=backend, solver_iterations=4,
+                                               ls_iterations=8), mass_bodies=("scene/cube",)))
   model = env.mj_model
   dof = model.jnt_dofadr[model.body("scene/cube").jntadr[0]]
   start = env.physics.init(env.home_qpos, jnp.zeros(model.nv))
@@ -106,7 +110,7 @@ def test_mass_bodies_survive_a_json_round_trip():
 
 def test_unknown_mass_body_rejected():
   with pytest.raises(ValueError, match="mass_bodies"):
-    ImpedanceEnv(EnvConfig(scene="push", backend="c", mass_bodies=("scene/nothing",)))
+    ImpedanceEnv(dataclasses.replace(C_ENGINE, scene="push", mass_bodies=("scene/nothing",)))
   with pytest.raises(ValueError, match="mass_bodies"):
     EnvConfig(mass_bodies="scene/cube")
 
@@ -143,7 +147,7 @@ def test_observed_contact_force_is_the_steps_mean_estimate(push_episodes):
 
 
 def test_push_at_constant_stiffness_delivers_the_cube_and_friction_scales_with_mass():
-  env = tasks.make(tasks.TaskConfig(task="c", duration=3.5, env=EnvConfig(backend="c")))
+  env = tasks.make(tasks.TaskConfig(task="c", duration=3.5, env=C_ENGINE))
   light_heavy = jnp.array([[0.5], [3.0]])  # two trials: the lightest and the heaviest cube
 
   def episode(state):
@@ -179,7 +183,7 @@ def test_drawer_opens_as_far_as_the_hand_pulls_and_the_handle_only_pulls(drawer_
 @pytest.fixture(scope="module", params=["c", "e"])
 def ideal_mpvic_runs(request):
   """Deep MPVIC with the ideal model on task c or e, 4 s, 2 trials."""
-  config = tasks.TaskConfig(task=request.param, duration=4.0, env=EnvConfig(backend="c"))
+  config = tasks.TaskConfig(task=request.param, duration=4.0, env=C_ENGINE)
   env = tasks.make(config)
   planner = presets.tracking_planner(analytic.IdealImpedanceModel(num_members=5),
                                       env.robot.config, presets.PlannerSettings(),

@@ -19,9 +19,12 @@ from mpvic_jax import tasks
 from mpvic_jax.jobs import report
 from mpvic_jax.model import analytic
 from mpvic_jax.planning import cem, mpc
-from mpvic_jax.sim.env import EnvConfig
+from mpvic_jax.sim.env import EnvConfig, Physics
 
-CONFIG = tasks.TaskConfig(duration=3.0, rest_s=1.0, random_phase=True, env=EnvConfig(backend="c"))
+# The tasks in MuJoCo's C engine (the CPU's fast physics), one robot.
+C_ENGINE = EnvConfig(physics=Physics(backend="c"))
+
+CONFIG = tasks.TaskConfig(duration=3.0, rest_s=1.0, random_phase=True, env=C_ENGINE)
 K_CONST = 1500.0
 
 
@@ -140,7 +143,7 @@ def mpvic_runs():
   runs = {}
   for alpha_r in (0.1, 0.01):
     config = tasks.TaskConfig(duration=4.0, rest_s=1.5, alpha_r=alpha_r,
-                              env=EnvConfig(backend="c"))
+                              env=C_ENGINE)
     env = tasks.make(config)
     out = jax.jit(lambda k, env=env, config=config: tasks.run_mpvic(
         env, planner, None, config.cost_params(), 3, k))(jax.random.PRNGKey(2))
@@ -176,7 +179,7 @@ def test_mpvic_in_chunks_equals_one_call():
   as one call over the episode (to float32 rounding: XLA fuses the two programs differently)."""
   planner = mpc.MPVICPlanner(analytic.IdealImpedanceModel(num_members=5), mpc.tracking_cost,
                              mpc.PlannerConfig(cem=cem.CEMConfig.real_robot(), particles=5))
-  config = tasks.TaskConfig(duration=1.2, rest_s=0.5, env=EnvConfig(backend="c"))
+  config = tasks.TaskConfig(duration=1.2, rest_s=0.5, env=C_ENGINE)
   env, params, key = tasks.make(config), config.cost_params(), jax.random.PRNGKey(5)
   whole = jax.jit(lambda k: tasks.run_mpvic(env, planner, None, params, 2, k))(key)
   carry = tasks.mpvic_start(env, planner, 2, key)
@@ -194,7 +197,7 @@ def test_first_plan_starts_from_the_start_stiffness():
   rest (only α_R costs) the robot preset's first K comes out lower from 0 than from 3 000 N/m."""
   planner = mpc.MPVICPlanner(analytic.IdealImpedanceModel(num_members=5), mpc.tracking_cost,
                              mpc.PlannerConfig(cem=cem.CEMConfig.real_robot(), propagation="mean"))
-  config = tasks.TaskConfig(duration=1.0, env=EnvConfig(backend="c"))
+  config = tasks.TaskConfig(duration=1.0, env=C_ENGINE)
   env, params, key = tasks.make(config), config.cost_params(), jax.random.PRNGKey(5)
   start = jax.jit(lambda k, s: tasks.mpvic_start(env, planner, 2, k, s))
   step = jax.jit(lambda c: tasks.mpvic_steps(env, planner, None, params, c, 1)[1])
@@ -212,7 +215,7 @@ FIRST_MASSES = {"b": (0.1, 0.25), "d": (0.2, 0.4)}  # kg: the first two objects 
 @pytest.fixture(scope="module", params=["b", "d"])
 def drop_runs(request):
   """Deep MPVIC with the ideal model on task b (cup) or d (tray), 6 s (two objects), 2 trials."""
-  config = tasks.TaskConfig(task=request.param, duration=6.0, env=EnvConfig(backend="c"))
+  config = tasks.TaskConfig(task=request.param, duration=6.0, env=C_ENGINE)
   env = tasks.make(config)
   planner = mpc.MPVICPlanner(analytic.IdealImpedanceModel(num_members=5), mpc.tracking_cost,
                              mpc.PlannerConfig(cem=cem.CEMConfig.simulation(), particles=5))
