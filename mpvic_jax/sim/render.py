@@ -50,6 +50,9 @@ def write_mp4(model: mujoco.MjModel, qpos: np.ndarray, path: str | os.PathLike, 
     # imageio starts ffmpeg by fork + exec, which JAX's at-fork hook warns of; the child execs
     # ffmpeg at once and runs no JAX code, so that deadlock cannot happen.
     warnings.filterwarnings("ignore", message=r"os\.fork\(\) was called", category=RuntimeWarning)
+    # Without a display glfw warns twice before MuJoCo raises; the raise (and write_mp4_or_warn's
+    # message) says what is missing, so glfw's own warnings are noise.
+    warnings.filterwarnings("ignore", module="glfw")
     with mujoco.Renderer(model, height, width) as renderer, imageio.get_writer(
         path, fps=fps, codec="libx264", macro_block_size=1, ffmpeg_log_level="error") as writer:
       for frame_qpos in qpos:
@@ -67,7 +70,11 @@ def write_mp4_or_warn(model: mujoco.MjModel, qpos: np.ndarray, path: str | os.Pa
   try:
     write_mp4(model, qpos, path, **kwargs)
   except Exception as err:  # pylint: disable=broad-except
-    print(f"{pathlib.Path(path).name} not written ({type(err).__name__}: {err}); every other "
-          f"output is saved", file=sys.stderr)
+    hint = ""
+    if "OpenGL" in str(err) or "GL" in type(err).__name__:
+      hint = (f"; MUJOCO_GL is {os.environ.get('MUJOCO_GL', 'unset (glfw, needs a display)')}: "
+              "without a display install libEGL (MUJOCO_GL=egl) or OSMesa (MUJOCO_GL=osmesa)")
+    print(f"{pathlib.Path(path).name} not written ({type(err).__name__}: {err}{hint}); every "
+          f"other output is saved", file=sys.stderr)
     return False
   return True

@@ -1,5 +1,9 @@
 """MP4 rendering of a rollout: frames are written, decode again and show the arm moving."""
 
+import os
+import subprocess
+import sys
+
 import imageio.v2 as imageio
 import jax
 import jax.numpy as jnp
@@ -35,4 +39,22 @@ def test_nonfinite_qpos_is_refused(tmp_path):
     assert "non-finite" in str(err)
   else:
     raise AssertionError("expected ValueError")
+  assert not (tmp_path / "x.mp4").exists()
+
+
+def test_a_machine_without_gl_gets_one_clear_line_and_no_glfw_warnings(tmp_path):
+  # The GPU image has no libEGL: MuJoCo falls back to glfw, which has no display there. A fresh
+  # interpreter, since MUJOCO_GL is read when mujoco is imported.
+  script = ("import mujoco, numpy as np\n"
+            "from mpvic_jax.sim import render\n"
+            "m = mujoco.MjModel.from_xml_string('<mujoco><worldbody><body><joint/>"
+            "<geom size=\".1\"/></body></worldbody></mujoco>')\n"
+            f"print(render.write_mp4_or_warn(m, np.zeros((2, m.nq)), r'{tmp_path / 'x.mp4'}'))\n")
+  env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
+  env["MUJOCO_GL"] = "glfw"
+  done = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True,
+                        timeout=120, check=True)
+  assert done.stdout.strip() == "False"
+  assert "GLFWError" not in done.stderr and "Warning" not in done.stderr
+  assert "x.mp4 not written" in done.stderr and "MUJOCO_GL=egl" in done.stderr
   assert not (tmp_path / "x.mp4").exists()
