@@ -188,6 +188,9 @@ def test_planning_precision_applies_to_the_planner_only(reference, tmp_path, cap
   excitation = env.pop("excitation")
   env.update(excitation=excitation.pop("enabled"), **excitation, **env.pop("tracker"))
   env.update({f"dr_{k}": v for k, v in env.pop("randomisation").items()})
+  physics = env.pop("physics")
+  env.update(physics_dt=physics.pop("dt"), **physics)
+  del env["arm"], env["platform"]  # added later: a version-1 run drove the Panda from its home
   for key in [k for k in meta["env"] if k.startswith("dr_")]:
     del meta["env"][key]
   (old / "config.json").write_text(json.dumps(meta))
