@@ -37,7 +37,8 @@ def add_planner(p: argparse.ArgumentParser, defaults: PlannerSettings, who: str,
                 fields: tuple[str, ...] = PLANNER_FIELDS) -> None:
   """The flags of ``PlannerSettings``' ``fields`` at ``defaults``; ``who``: whose planner they
   set, for the help texts (e.g. "the planner's", "MPVIC's and PETS's")."""
-  g = p.add_argument_group(f"{who} planner")
+  g = p.add_argument_group("planner", f"{who[:1].upper()}{who[1:]} settings: the CEM, its sampler "
+                           "at the bounds, its warm start and the model's rollouts.")
   flag = {
       "cem_preset": dict(choices=list(CEM_PRESETS), help=f"{who} CEM settings (the paper's: "
                          "simulation 200/40/0.1/10/5, real robot 64/32/0.5/5/5)"),
