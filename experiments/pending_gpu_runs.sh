@@ -24,6 +24,9 @@
 #      the robot tasks on the gapped stand-in planned with the simulation preset and 'truncate',
 #      which the 2-core CPU cannot plan in time beside the stand-in (docs/journal/robot.md,
 #      "Compliant in every rest on the robot"), against the default planner in the same run.
+#      A robot prior alone serves too (runs/rt/prior: on the CPU its task a reached corr 0.78 /
+#      0.87 with 0 misses at 61-68 ms a plan, "task a taken apart"): the GPU's plans of ~1 ms
+#      show what the plan's latency costs there, and tasks d and e, which miss on the CPU.
 # Measured 2026-12-24 on an H200 (../shared/gpu-results/2026-12-24_h200.md): steps 1, 2 and the
 # main job at the GPU default (9 without DR); 11 and 12 the same day (docs/journal/robot.md, "On
 # one H200"). Still to run: 3-8 and 10. Step 13's wheels (franky-control, franky-sim, websockets,
