@@ -35,6 +35,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from mpvic_jax import tasks
+from mpvic_jax.jobs import heldout
 from mpvic_jax.jobs.explore import EXPLORE_MODEL
 from mpvic_jax.model.dataset import Dataset, model_inputs
 from mpvic_jax.model.ensemble import ProbabilisticEnsemble
@@ -51,20 +52,17 @@ def collect(env: ImpedanceEnv, key, robots: int, steps: int, hold: int, task: bo
   stiffness = jax.random.uniform(k_stiff, (draws, robots, 3), minval=c.stiffness_min,
                                  maxval=c.stiffness_max)
   stiffness = jnp.repeat(stiffness, hold, axis=0)[:steps]
-  if task:
+  if task:  # as the main job's task-a held-out set, under this schedule
     config = tasks.TaskConfig(task="a", duration=steps * c.env_dt, rest_s=0.0, random_phase=True,
                               env=dataclasses.replace(c, num_envs=1))
-    run = jax.jit(lambda ks, keys: tasks.transitions(*tasks.run_stiffness(tasks.make(config), ks,
-                                                                          keys)))
-    tr = run(stiffness, jax.random.split(k_reset, robots))
+    tr = heldout.task_transitions(config, k_reset, stiffness)
   else:
     _, tr = jax.jit(env.rollout)(env.reset_batch(k_reset, robots), stiffness)
-  tr = jax.tree.map(np.asarray, tr)
-  valid = tr.valid[1:] & tr.valid[:-1]  # a divergence reset breaks the K_prev chain
-  pick = lambda a: a[1:][valid]
-  return {"obs": pick(tr.obs), "stiffness": pick(tr.stiffness), "force": pick(tr.force),
-          "target": pick(tr.target), "next_obs": pick(tr.next_obs),
-          "prev_stiffness": tr.stiffness[:-1][valid]}
+    tr = tr._asdict()
+  tr = {field: np.asarray(a) for field, a in tr.items()}
+  valid = tr["valid"][1:] & tr["valid"][:-1]  # a divergence reset breaks the K_prev chain
+  out = {f: tr[f][1:][valid] for f in ("obs", "stiffness", "force", "target", "next_obs")}
+  return {**out, "prev_stiffness": tr["stiffness"][:-1][valid]}
 
 
 def dataset(d: dict, with_prev: bool) -> Dataset:

@@ -54,12 +54,12 @@ def heldout_sets(config: ExploreConfig) -> dict[str, dict[str, np.ndarray]]:
   _, free = jax.jit(free_env.rollout)(free_env.reset_batch(k_free), stiffness(k_kfree))
   out = {"free_space": {f: np.asarray(getattr(free, f)) for f in (*buffer_lib.FIELDS, "valid")}}
   duration, robot = steps * ec.env_dt, dataclasses.replace(ec, num_envs=1)
-  out["task_a"] = _task_transitions(
+  out["task_a"] = task_transitions(
       tasks.TaskConfig(task="a", duration=duration, rest_s=0.0, random_phase=True, env=robot),
       k_task, stiffness(k_ktask))
   if "task_c" in set_names(config.env):
     k_push, k_kpush = jax.random.split(jax.random.fold_in(key, 3))
-    out["task_c"] = _task_transitions(
+    out["task_c"] = task_transitions(
         tasks.TaskConfig(task="c", duration=duration, rest_s=0.0,
                          target_ramp_s=min(1.0, duration), env=robot),
         k_push, stiffness(k_kpush))
@@ -71,8 +71,8 @@ def heldout_sets(config: ExploreConfig) -> dict[str, dict[str, np.ndarray]]:
   return result
 
 
-def _task_transitions(task_config: tasks.TaskConfig, key: jax.Array,
-                      stiffness: jax.Array) -> dict[str, jax.Array]:
+def task_transitions(task_config: tasks.TaskConfig, key: jax.Array,
+                     stiffness: jax.Array) -> dict[str, jax.Array]:
   """(steps, n, ...) transitions of n task episodes under ``stiffness`` (steps, n, 3) N/m (the
   stiffness recorded is the one applied: the task may hold an axis)."""
   task = tasks.make(task_config)
