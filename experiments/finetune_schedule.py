@@ -38,6 +38,7 @@ import numpy as np
 import hidden_gains  # this folder's: the robot prior's transitions with K_prev
 
 from mpvic_jax import flags
+from mpvic_jax._checks import require_positive_int
 from mpvic_jax.data import rundir
 from mpvic_jax.jobs import evaluate as evaluate_lib
 from mpvic_jax.jobs.finetune import warm_start
@@ -58,8 +59,15 @@ def main() -> None:
   planner = PlannerSettings(cem_preset="simulation", start_stiffness=300.0)
   flags.add_planner(parser, planner, "the task planner's")
   args = parser.parse_args()
-  config = evaluate_lib.EvaluateConfig(trials=args.trials, seed=args.seed,
-                                       planner=flags.planner_settings(args, planner))
+  try:  # before the prior is loaded or anything simulated
+    for name in ("steps", "robots"):
+      require_positive_int(name, getattr(args, name))
+    for hold in args.holds:
+      require_positive_int("holds[i]", hold)
+    config = evaluate_lib.EvaluateConfig(trials=args.trials, seed=args.seed,
+                                         planner=flags.planner_settings(args, planner))
+  except ValueError as err:
+    parser.error(str(err))
   ensemble, prior, meta = rundir.load_model(args.prior)
   env = ImpedanceEnv(meta["env_config"].with_backend("c"))
   saved = rundir.read_json(args.prior / rundir.CONFIG_FILE)

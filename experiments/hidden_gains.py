@@ -35,6 +35,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from mpvic_jax import tasks
+from mpvic_jax._checks import require_positive_int
 from mpvic_jax.jobs import heldout
 from mpvic_jax.jobs.explore import EXPLORE_MODEL
 from mpvic_jax.model.dataset import Dataset, model_inputs
@@ -81,6 +82,14 @@ def main() -> None:
   parser.add_argument("--gains-time-constant", type=float, default=None,
                       help="s, the tracker's gains filter (default: the robot prior's)")
   args = parser.parse_args()
+  try:  # before anything is simulated
+    for name in ("robots", "steps", "hold"):
+      require_positive_int(name, getattr(args, name))
+    if args.robots < 2 or args.steps < 2:
+      raise ValueError(f"robots={args.robots} and steps={args.steps} must be >= 2 (two halves; "
+                       f"K_prev needs a step before)")
+  except ValueError as err:
+    parser.error(str(err))
   config = EnvConfig(**robot_prior("fr3")).with_backend("c")
   if args.gains_time_constant is not None:
     config = dataclasses.replace(config, tracker=dataclasses.replace(
