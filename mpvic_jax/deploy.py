@@ -31,7 +31,7 @@ from mpvic_jax import flags
 from mpvic_jax.compilation_cache import enable_compilation_cache
 from mpvic_jax.data import rundir
 from mpvic_jax.data.checkpoint import CheckpointError
-from mpvic_jax.franka import standin
+from mpvic_jax.franka import runtime, standin
 from mpvic_jax.franka.arm import ArmConfig, FrankaArm, prior_home
 from mpvic_jax.franka.stops import ArmStop
 from mpvic_jax.jobs import finetune, robot_check, robot_tasks
@@ -64,6 +64,9 @@ def _add_robot(p) -> None:
                  help="N m: the robot's own joint-torque reflex threshold")
   p.add_argument("--gains-time-constant", type=float, default=ArmConfig.gains_time_constant,
                  help="s: franky's tracker moves K to each new setting with this time constant")
+  p.add_argument("--watchdog-periods", type=float, default=runtime.LoopConfig.watchdog_periods,
+                 help="the loop sending no command for this many periods of --rate stops the arm "
+                      "compliantly")
   p.add_argument("--sim-host", default=SIM_HOST, help="loopback address of the stand-in robot")
   p.add_argument("--standin-gap", default="none", choices=list(standin.GAPS),
                  help="with --robot sim: the stand-in's reality gap (standin.DEFAULT_GAP: a "
@@ -213,6 +216,7 @@ def _finetune(args, argv) -> int:
   try:  # everything that can be checked before the robot moves
     config = finetune.FinetuneConfig(steps=args.steps, round_steps=args.round_steps,
                                      rate=args.rate, exploration=args.exploration, seed=args.seed)
+    runtime.LoopConfig(rate=args.rate, watchdog_periods=args.watchdog_periods)  # validates it
     prior = finetune.load_prior(pathlib.Path(args.prior), config)
     arm_config = _arm_config(args, prior[2]["env_config"])
     settings = {"finetune": dataclasses.asdict(config), "prior": str(pathlib.Path(args.prior)),
@@ -226,7 +230,8 @@ def _finetune(args, argv) -> int:
         _clear_the_way(arm)
       try:
         summary = finetune.finetune(arm, pathlib.Path(args.prior), config, out, resume,
-                                    loaded=prior, robot=robot)
+                                    loaded=prior, robot=robot,
+                                    watchdog_periods=args.watchdog_periods)
       except (Exception, KeyboardInterrupt) as err:  # stops.ArmStop, or franky raised
         return _stopped(err, out, _command(argv, "--resume"))
   except (ConnectionError, ValueError) as err:  # unreachable, or its home outside its limits
@@ -241,6 +246,7 @@ def _run(args, argv) -> int:
     config = robot_tasks.RobotTaskConfig(trials=args.trials, duration=args.duration,
                                          planner=flags.planner_settings(
                                              args, robot_tasks.ROBOT_PLANNER), seed=args.seed)
+    runtime.LoopConfig(rate=args.rate, watchdog_periods=args.watchdog_periods)  # validates it
     loaded = rundir.load_model(model_dir)
     arm_config = _arm_config(args, loaded[2]["env_config"])
     for task in args.task:
@@ -267,7 +273,7 @@ def _run(args, argv) -> int:
           try:
             summary["tasks"][task] = robot_tasks.run_task(
                 arm, robot, model_dir, task, config, args.rate, out, loaded=loaded,
-                before_trial=ready)
+                before_trial=ready, watchdog_periods=args.watchdog_periods)
           except (Exception, KeyboardInterrupt) as err:  # stops.ArmStop, or franky raised
             rundir.write_settings(out / robot_tasks.SUMMARY_FILE, summary)
             return _stopped(err, out, _command(argv, "--resume"))

@@ -185,7 +185,8 @@ def _chooser(config: FinetuneConfig, ensemble, env_config, model, key: jax.Array
 
 def finetune(arm: FrankaArm, prior: pathlib.Path, config: FinetuneConfig, out: pathlib.Path,
              resume: bool = False, log=functools.partial(print, flush=True),
-             loaded=None, robot: standin.Standin | None = None) -> dict:
+             loaded=None, robot: standin.Standin | None = None,
+             watchdog_periods: float = runtime.LoopConfig.watchdog_periods) -> dict:
   """Runs (or resumes) the fine-tuning into ``out`` on the connected ``arm``; returns the
   summary. ``loaded``: ``load_prior(prior, config)``'s result where the caller has it already
   (else it is loaded here). ``robot``: the stand-in, which then applies ``excitation`` over each
@@ -193,7 +194,7 @@ def finetune(arm: FrankaArm, prior: pathlib.Path, config: FinetuneConfig, out: p
   pushes, told what to do and how the rounds cover the force range). A stop of the arm
   (``stops.ArmStop``, Ctrl-C) mid-round keeps that round's steps before it: they are appended and
   checkpointed with the round's progress, the error propagates, and a resume runs the round's
-  remaining steps."""
+  remaining steps. ``watchdog_periods``: ``runtime.LoopConfig``'s."""
   ensemble, model, meta = load_prior(prior, config) if loaded is None else loaded
   env_config = meta["env_config"]
   settings = {"explore": meta["explore"], "finetune": dataclasses.asdict(config),
@@ -229,7 +230,8 @@ def finetune(arm: FrankaArm, prior: pathlib.Path, config: FinetuneConfig, out: p
       # A resumed round's rest draws its own stiffness and forces (the part's key and seed).
       part_key = round_key if not done else jax.random.fold_in(round_key, 1_000_000 + done)
       choose = _chooser(config, ensemble, env_config, state["model"].for_inference(), part_key)
-      loop = runtime.LoopConfig(rate=config.rate, steps=max(config.round_steps - done, 1))
+      loop = runtime.LoopConfig(rate=config.rate, steps=max(config.round_steps - done, 1),
+                                watchdog_periods=watchdog_periods)
       on_start = lambda t0: None  # noqa: E731  (a real arm: the person pushes)
       if robot is not None:
         scenario = excitation(config.rate, round_seed(config, round_) + done,

@@ -171,14 +171,15 @@ def episode_record(transitions: dict, task_config: tasks.TaskConfig,
 def run_task(arm: FrankaArm, robot: standin.Standin | None, model_dir: pathlib.Path, task: str,
              config: RobotTaskConfig, rate: float, out: pathlib.Path, loaded=None,
              log=functools.partial(print, flush=True),
-             before_trial=lambda name, trial: None) -> dict:
+             before_trial=lambda name, trial: None,
+             watchdog_periods: float = runtime.LoopConfig.watchdog_periods) -> dict:
   """Runs every variant of ``task`` on the connected ``arm`` (``robot``: the stand-in's handle,
   or None on a real arm) into ``out``; returns the task's summary (its variants'). ``loaded``:
   ``rundir.load_model(model_dir)`` where the caller has it; ``before_trial(variant, trial)``
   runs after the arm is home, before each trial (on a real arm: a person resets the scene). A
   control exception (a reflex, the force limit) stops the arm and propagates; the variants
   finished are saved, and the stopped variant's trials so far as
-  ``V_stopped_transitions.npz``."""
+  ``V_stopped_transitions.npz``. ``watchdog_periods``: ``runtime.LoopConfig``'s."""
   ensemble, model, meta = rundir.load_model(model_dir) if loaded is None else loaded
   base = task_config(task, meta["env_config"], config, rate)
   model = model.for_inference()
@@ -190,7 +191,7 @@ def run_task(arm: FrankaArm, robot: standin.Standin | None, model_dir: pathlib.P
   log(f"task {task}: the {config.planner.cem_preset} plan compiled in "
       f"{time.perf_counter() - clock:.1f} s")
   out.mkdir(parents=True, exist_ok=True)
-  loop = runtime.LoopConfig(rate=rate, steps=base.steps)
+  loop = runtime.LoopConfig(rate=rate, steps=base.steps, watchdog_periods=watchdog_periods)
   k_start = np.asarray([config.planner.start_stiffness if held is None else held
                         for held in base.fixed_stiffness or (None,) * 3])
   summary, plan_ms, misses = {}, [], 0

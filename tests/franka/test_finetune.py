@@ -25,7 +25,9 @@ from mpvic_jax.franka import runtime, standin  # noqa: E402
 from mpvic_jax.jobs import finetune  # noqa: E402
 
 # The tiny prior (conftest's tiny_run) is a 10 Hz model; a round of 10 steps fills its minibatch.
-RUN = ["finetune", "--robot", "sim", "--rate", "10", "--round-steps", "10"]
+# The watchdog at 10 periods, as in test_robot_tasks (a loaded CI machine; test_faults tests it).
+RUN = ["finetune", "--robot", "sim", "--rate", "10", "--round-steps", "10",
+       "--watchdog-periods", "10"]
 
 
 @pytest.fixture(scope="module")

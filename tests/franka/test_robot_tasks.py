@@ -17,8 +17,10 @@ from flag_args import replaced  # noqa: E402
 from mpvic_jax import deploy  # noqa: E402
 from mpvic_jax.franka import scenes  # noqa: E402
 
-# The tiny prior (conftest's tiny_run) is a 10 Hz model: 10 Hz episodes of 3 s.
-RUN = ["run", "--robot", "sim", "--rate", "10", "--duration", "3"]
+# The tiny prior (conftest's tiny_run) is a 10 Hz model: 10 Hz episodes of 3 s. The watchdog
+# (tested in test_faults) at 10 periods: the other CI worker loading both cores delayed one
+# command 0.31 s, past the default 3 periods of 0.1 s.
+RUN = ["run", "--robot", "sim", "--rate", "10", "--duration", "3", "--watchdog-periods", "10"]
 
 
 @pytest.fixture(scope="module")
@@ -137,6 +139,7 @@ def test_the_force_check_confirms_libfrankas_sign(sign, code, capsys):
     (["--collision-force", "20"], "collision_force=20.0"),
     (["--stiffness-min", "0"], "stiffness_min=0.0"),
     (["--payload", "4"], "payload_mass=4.0"),
+    (["--watchdog-periods", "1"], "watchdog_periods=1.0"),
     (["--model", "/nonexistent/run"], "does not exist"),
 ])
 def test_bad_input_is_refused_before_the_robot_moves(tiny_run, tmp_path, capsys, flags, message):
