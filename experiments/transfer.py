@@ -45,7 +45,7 @@ from mpvic_jax.franka.arm import ArmConfig, FrankaArm
 from mpvic_jax.jobs import finetune
 from mpvic_jax.jobs.benchmarking import device_info, print_table
 from mpvic_jax.jobs.heldout import score
-from mpvic_jax.model.dataset import dataset_from_transitions
+from mpvic_jax.model.dataset import dataset_from_fields
 
 HOLD_STEPS = 5  # the task-like set holds each stiffness this many steps
 
@@ -71,7 +71,7 @@ def heldout_robot_data(prior_meta: dict, steps: int, seed: int, host: str,
                                   lambda k: np.zeros(3), loop,
                                   on_start=lambda t0: robot.episode(scenario, t0,
                                                                     steps * loop.period))
-        held[name] = {f: out[f][out["valid"]] for f in buffer_lib.FIELDS}
+        held[name] = {f: out[f][out["valid"]] for f in (*buffer_lib.FIELDS, buffer_lib.PREV)}
   reader.close()
   return held
 
@@ -126,8 +126,7 @@ def main() -> None:
   for i, (run, finetuned, robot, _) in enumerate(runs):
     name = "" if len(runs) == 1 else f": {run}"
     scratch, fit = ensemble.fit(ensemble.init(jax.random.PRNGKey(7)),
-                                dataset_from_transitions(*(robot[f] for f in buffer_lib.FIELDS),
-                                                         xp=np),
+                                dataset_from_fields(robot, prior.takes_prev_stiffness, xp=np),
                                 jax.random.PRNGKey(8))
     models += [(f"prior fine-tuned{name}", predict, finetuned),
                (f"from scratch{name}", predict, scratch)]
@@ -166,7 +165,8 @@ def learning_curve(ensemble, prior, robot: dict, held: dict, predict, sizes: lis
   for the other."""
   rows = []
   for n in sizes:
-    subset = dataset_from_transitions(*(robot[f][:n] for f in buffer_lib.FIELDS), xp=np)
+    subset = dataset_from_fields({f: v[:n] for f, v in robot.items()},
+                                 prior.takes_prev_stiffness, xp=np)
     for seed in range(seeds):
       warm, warm_fit = ensemble.fit(finetune.warm_start(ensemble, prior), subset,
                                     jax.random.PRNGKey(100 + seed),

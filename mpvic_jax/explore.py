@@ -11,6 +11,7 @@ override them). ``--help`` lists every flag.
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
 import json
 import pathlib
@@ -25,6 +26,7 @@ from mpvic_jax.compilation_cache import enable_compilation_cache
 from mpvic_jax.data import rundir
 from mpvic_jax.jobs import plots
 from mpvic_jax.jobs.explore import EXPLORATIONS, ExploreConfig, check_out, run
+from mpvic_jax.model.dataset import INPUT_DIM, PREV_STIFFNESS_INPUT_DIM
 from mpvic_jax.model.ensemble import ProbabilisticEnsemble
 from mpvic_jax.model.layers import PRECISIONS
 from mpvic_jax.planning.presets import CURIOSITY_FIELDS
@@ -61,6 +63,10 @@ def parse_args(argv):
   p.add_argument("--max-epochs", type=int, default=defaults.model.max_epochs, help="per fit")
   p.add_argument("--batch-size", type=int, default=defaults.model.batch_size,
                  help="training minibatch")
+  p.add_argument("--prev-stiffness-input", action=argparse.BooleanOptionalAction,
+                 default=defaults.model.takes_prev_stiffness,
+                 help="the model also takes the stiffness of the step before (K_prev), the "
+                      "state of franky's gains filter (--controller franky)")
   flags.add_planner(p, defaults.planner, "the exploration planner's", CURIOSITY_FIELDS)
   p.add_argument("--position-bound", type=float, default=defaults.position_bound,
                  help="m: curiosity plans pay for predicted TCP positions beyond this from home "
@@ -165,7 +171,9 @@ def build_configs(args, exploration: str) -> ExploreConfig:
   defaults = ExploreConfig.default_for(platform.backend())
   model = dataclasses.replace(defaults.model, num_members=args.members,
                               hidden_sizes=tuple(args.hidden), max_epochs=args.max_epochs,
-                              batch_size=args.batch_size)
+                              batch_size=args.batch_size,
+                              input_dim=PREV_STIFFNESS_INPUT_DIM if args.prev_stiffness_input
+                              else INPUT_DIM)
   return ExploreConfig(env=env_config(args), model=model, initial_steps=args.initial_steps,
                        round_steps=args.round_steps, rounds=args.rounds, exploration=exploration,
                        planner=flags.planner_settings(args, defaults.planner),

@@ -51,12 +51,14 @@ from mpvic_jax.sim import robot
 class Reading(NamedTuple):
   """The arm as the model sees it: ``time`` s (the robot's clock), ``position`` (3,) m of the TCP
   relative to home, ``velocity`` (3,) m/s, ``force`` (3,) N acting on the hand, ``measure``
-  the stand-in scene's measure (the drawer's opening, m; NaN on a robot)."""
+  the stand-in scene's measure (the drawer's opening, m; NaN on a robot), ``stiffness`` (3,) N/m
+  the impedance session held when it was read (``runtime.run_loop`` sets it; None otherwise)."""
   time: float
   position: np.ndarray
   velocity: np.ndarray
   force: np.ndarray
   measure: float = float("nan")
+  stiffness: np.ndarray | None = None
 
 
 def joint_limits(urdf: str) -> tuple[np.ndarray, np.ndarray] | None:

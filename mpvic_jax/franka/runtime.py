@@ -104,16 +104,21 @@ class PlanChooser:
 
   def reset(self, key: jax.Array, stiffness=None) -> None:
     self._state, self._key = self.planner.init(stiffness), key
+    self._last = np.asarray(self._state.mean[0], np.float32)  # the first plan's K acting now
     self.nonfinite_costs: dict[int, int] = {}  # step -> the plan's non-finite sampled costs
 
   def __call__(self, k: int, reading: Reading) -> np.ndarray:
     obs = np.concatenate([reading.position, reading.velocity]).astype(np.float32)
+    # the stiffness acting now (a K_prev model's first step): the loop's session tells it
+    last = self._last if reading.stiffness is None else np.asarray(reading.stiffness, np.float32)
     stiffness, self._state, info = self._plan(self.model_state, self._state, obs,
                                               np.asarray(reading.force, np.float32),
                                               np.asarray(self.target(k), np.float32),
-                                              self.cost_params, jax.random.fold_in(self._key, k))
+                                              self.cost_params, jax.random.fold_in(self._key, k),
+                                              last)
     self.nonfinite_costs[k] = int(info.nonfinite_costs)
-    return np.asarray(stiffness)  # waits for the plan
+    self._last = np.asarray(stiffness, np.float32)  # waits for the plan
+    return self._last
 
 
 class _Watchdog:
@@ -145,17 +150,18 @@ def run_loop(arm: FrankaArm, session: ImpedanceSession, choose: Choose,
              on_start: Callable[[float], None] = lambda t0: None):
   """Runs the loop (see the module doc); ``on_start(t0)`` is called with the robot time of step
   0, ``START_DELAY`` s ahead, so what it starts (an episode's schedule) is in place at step 0's
-  reading. Returns (transitions: dict of
-  (steps, ...) arrays with the ``Transition`` fields obs, stiffness, force, target, next_obs,
-  valid, and ``time`` s of each step's start (its reading), ``due`` s when it was due (step 0's
-  is ``on_start``'s time; ``time - due`` is how late the reading came), ``next_force`` (3,) N
-  read at its end, ``measure`` (the reading's scene measure at its end); stats: deadline
-  ``misses``, ``plan_ms`` (wall clock of every plan that finished, on time or not),
-  ``nonfinite_plans`` (plans with a non-finite stiffness: the last one kept), ``late_steps``).
+  reading. Returns (transitions: dict of (steps, ...) arrays with the ``Transition`` fields obs,
+  stiffness, force, target, next_obs, valid, prev_stiffness (the session's stiffness at the
+  step's reading), and ``time`` s of each step's start (its reading), ``due`` s when it was due
+  (step 0's is ``on_start``'s time; ``time - due`` is how late the reading came),
+  ``next_force`` (3,) N read at its end, ``measure`` (the reading's scene measure at its end);
+  stats: deadline ``misses``, ``plan_ms`` (wall clock of every plan that finished, on time or
+  not), ``nonfinite_plans`` (plans with a non-finite stiffness: the last one kept),
+  ``late_steps``).
   A stop raises (see the module doc) with what came before attached."""
   period = config.period
-  log = {"readings": [], "stiffness": [], "targets": [], "valid": [], "plan_ms": [],
-         "misses": 0, "nonfinite": 0}
+  log = {"readings": [], "stiffness": [], "prev_stiffness": [], "targets": [], "valid": [],
+         "plan_ms": [], "misses": 0, "nonfinite": 0}
 
   def timed(k, reading):
     clock = time.perf_counter()
@@ -178,7 +184,8 @@ def run_loop(arm: FrankaArm, session: ImpedanceSession, choose: Choose,
       if _readable(arm):
         readings.append(arm.reading())
       else:  # a stalled robot: the last step has no end
-        for field in ("stiffness", "targets", "valid"):  # its start ends the step before
+        # its start ends the step before
+        for field in ("stiffness", "prev_stiffness", "targets", "valid"):
           log[field].pop()
     if log["stiffness"]:
       log["valid"][-1] = False  # the step the stop fell in
@@ -204,7 +211,7 @@ def _steps(arm, session, planner, timed, target, config, start, on_start, log, w
   for k in range(config.steps):
     due = start + k * period
     arm.wait_until(due)
-    reading = arm.reading()
+    reading = arm.reading()._replace(stiffness=np.array(session.stiffness, float))
     log["readings"].append(reading)
     if watchdog.fired is not None:
       raise WatchdogError(f"the loop sent no command from robot time {session.last_command:.2f} "
@@ -230,6 +237,7 @@ def _steps(arm, session, planner, timed, target, config, start, on_start, log, w
                               f"(max_missed_plans={config.max_missed_plans}) by robot time "
                               f"{reading.time:.2f} s; the arm was stopped compliantly")
     goal = np.asarray(target(k), float)
+    log["prev_stiffness"].append(reading.stiffness)
     log["stiffness"].append(session.apply(wanted, goal))
     log["targets"].append(session.target)
     log["valid"].append(reading.time - due < 0.5 * period)
@@ -244,6 +252,7 @@ def _logged(log: dict, readings: list, start: float, period: float):
   valid = np.asarray(log["valid"], bool)
   transitions = {"obs": states[:-1], "next_obs": states[1:],
                  "stiffness": np.stack(log["stiffness"]),
+                 "prev_stiffness": np.stack(log["prev_stiffness"]),
                  "force": np.stack([r.force for r in readings[:-1]]),
                  "target": np.stack(log["targets"]), "time": times[:-1],
                  "due": start + period * np.arange(steps),

@@ -77,7 +77,8 @@ class ExploreConfig:
   Attributes:
     env: the robots' ``EnvConfig`` (its ``num_envs``: parallel robots, ``num_envs`` here).
     model: the PE model's ``EnsembleConfig`` (``EXPLORE_MODEL``; its ``batch_size`` must fit the
-      first fit's training part).
+      first fit's training part; ``input_dim`` 18, K_prev as an input, with controller
+      'franky').
     initial_steps: env steps of random trials before the first fit.
     round_steps: env steps per exploration round.
     rounds: exploration rounds.
@@ -138,6 +139,11 @@ class ExploreConfig:
       if getattr(self, name) % self.chunk_steps:
         raise ValueError(f"{name}={getattr(self, name)} must be a multiple of chunk_steps="
                          f"{self.chunk_steps}")
+    if self.model.takes_prev_stiffness and self.env.controller != "franky":
+      raise ValueError(f"model.input_dim={self.model.input_dim} (K_prev, the stiffness of the "
+                       f"step before, as an input) needs controller='franky', whose gains filter "
+                       f"makes the step depend on it; controller={self.env.controller!r} filters "
+                       f"nothing (input_dim 15)")
     first = self.num_envs * self.initial_steps
     if first - self.model.holdout_size(first) < self.model.batch_size:
       raise ValueError(f"batch_size={self.model.batch_size} must be <= the training part of the "
@@ -217,9 +223,11 @@ class Explorer:
 
     def step(carry, k):
       env_state, plan_state, buf = carry
+      last = (jax.vmap(self.env.previous_stiffness)(env_state, plan_state.mean[:, 0])
+              if self.planner.takes_prev else None)
       stiffness, plan_state, info = self.planner.plan_batch(
           model_state, plan_state, env_state.obs, env_state.force, env_state.target, cost_params, k,
-          devices=self.devices)
+          devices=self.devices, last_stiffness=last)
       env_state, tr = self.env.step_batch(env_state, stiffness)
       return (env_state, plan_state, buffer_lib.append(buf, tr)), (
           jnp.sum(info.nonfinite_costs), tr.stiffness)
@@ -275,7 +283,8 @@ def initial_state(explorer: Explorer) -> ExploreState:
   start = config.planner.start_stiffness
   key_env, key_model, key_loop = jax.random.split(jax.random.PRNGKey(config.seed), 3)
   return ExploreState(
-      model=explorer.ensemble.init(key_model), buffer=buffer_lib.create(config.budget),
+      model=explorer.ensemble.init(key_model), buffer=buffer_lib.create(
+          config.budget, prev_stiffness=config.model.takes_prev_stiffness),
       env=env.reset_batch(key_env, config.num_envs),
       plan=jax.tree.map(lambda a: jnp.broadcast_to(a, (config.num_envs, *a.shape)),
                         explorer.planner.init(None if start is None else jnp.full(3, start))),

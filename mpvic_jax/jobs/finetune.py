@@ -118,8 +118,9 @@ def last_round(out: pathlib.Path):
 
 def _fresh_state(model, config: FinetuneConfig) -> dict[str, Any]:
   """The run's state before its first round (a checkpoint's template): the prior's model, an
-  empty buffer of ``steps`` transitions, the seed's key."""
-  return {"model": model, "buffer": buffer_lib.create(config.steps),
+  empty buffer of ``steps`` transitions (with their K_prev for a model that reads it), the seed's
+  key."""
+  return {"model": model, "buffer": buffer_lib.create(config.steps, model.takes_prev_stiffness),
           "key": jax.random.PRNGKey(config.seed)}
 
 
@@ -131,7 +132,8 @@ def _save(ckpt: Checkpointer, state, meta: dict) -> None:
 
 def _as_transitions(logged: dict) -> Transition:
   """``run_loop``'s transitions as the buffer's ``Transition``."""
-  return Transition(**{f: np.asarray(logged[f], np.float32) for f in buffer_lib.FIELDS},
+  return Transition(**{f: np.asarray(logged[f], np.float32)
+                       for f in (*buffer_lib.FIELDS, buffer_lib.PREV)},
                     valid=logged["valid"], saturation=np.zeros(len(logged["valid"]), np.float32))
 
 

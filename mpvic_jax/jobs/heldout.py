@@ -18,7 +18,7 @@ import numpy as np
 
 from mpvic_jax import tasks
 from mpvic_jax.data import buffer as buffer_lib
-from mpvic_jax.model.dataset import dataset_from_transitions, leading_rows_mean
+from mpvic_jax.model.dataset import dataset_from_fields, leading_rows_mean
 from mpvic_jax.model.ensemble import total_variance
 from mpvic_jax.sim.env import EnvConfig, ImpedanceEnv
 
@@ -39,7 +39,7 @@ def heldout_sets(config: ExploreConfig) -> dict[str, dict[str, np.ndarray]]:
   stiffness: ``free_space`` (the excitation of model learning), ``task_a`` (task a's schedule,
   ``tasks.make``, with a random phase per robot and axis and force from the first step) and
   ``task_c`` (task c pushing from the first step, its 1 s path shortened to fit the set). Each:
-  dict of (n, dim) arrays of FIELDS.
+  dict of (n, dim) arrays of FIELDS and ``prev_stiffness``.
 
   Always simulated by MuJoCo's C engine (``backend='c'``), whatever the run's backend: the
   reference physics in float64, so a seed gives the same held-out sets on every machine, and on
@@ -52,7 +52,8 @@ def heldout_sets(config: ExploreConfig) -> dict[str, dict[str, np.ndarray]]:
                                            maxval=ec.stiffness_max)
   free_env = ImpedanceEnv(dataclasses.replace(ec, num_envs=n))
   _, free = jax.jit(free_env.rollout)(free_env.reset_batch(k_free), stiffness(k_kfree))
-  out = {"free_space": {f: np.asarray(getattr(free, f)) for f in (*buffer_lib.FIELDS, "valid")}}
+  kept = (*buffer_lib.FIELDS, buffer_lib.PREV)
+  out = {"free_space": {f: np.asarray(getattr(free, f)) for f in (*kept, "valid")}}
   duration, robot = steps * ec.env_dt, dataclasses.replace(ec, num_envs=1)
   out["task_a"] = task_transitions(
       tasks.TaskConfig(task="a", duration=duration, rest_s=0.0, random_phase=True, env=robot),
@@ -67,7 +68,7 @@ def heldout_sets(config: ExploreConfig) -> dict[str, dict[str, np.ndarray]]:
   for name, arrays in out.items():
     valid = np.asarray(arrays["valid"]).reshape(-1)
     result[name] = {f: np.asarray(arrays[f]).reshape(valid.size, -1)[valid]
-                    for f in buffer_lib.FIELDS}
+                    for f in kept}
   return result
 
 
@@ -85,8 +86,9 @@ def score(predict, model_state, data: dict[str, np.ndarray], rows: int | None = 
   units: MSE of the ensemble-mean Δs (position m², velocity
   (m/s)²) and the mean Gaussian NLL (nats per transition) of the moment-matched mixture. The
   n transitions are padded to ``rows`` (default n; the padding is not scored), so sets of
-  different sizes can share one compiled program."""
-  ds = dataset_from_transitions(*(data[f] for f in buffer_lib.FIELDS), xp=np)
+  different sizes can share one compiled program. A model of 18 inputs
+  (``EnsembleState.takes_prev_stiffness``) reads K_prev from ``data``'s prev_stiffness."""
+  ds = dataset_from_fields(data, model_state.takes_prev_stiffness, xp=np)
   n = len(ds.inputs)
   rows = n if rows is None else rows
   if rows < n:

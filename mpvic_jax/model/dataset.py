@@ -2,7 +2,10 @@
 
 A transition ``(s, K, f, s_r, s')`` becomes the input ``x = [s (6), K (3), f (3), s_r (3)]``
 (15) and the target ``Δs = s' - s`` (6): TCP position m and velocity m/s relative to home,
-stiffness N/m, sensed force N, target m.
+stiffness N/m, sensed force N, target m. A model of a controller that filters its gains (franky's
+tracker: K moves to each new setting with a time constant) also takes the stiffness commanded in
+the step before, ``K_prev`` (3): ``x = [s, K, f, s_r, K_prev]`` (18), the filter's hidden state
+(``PREV_STIFFNESS_INPUT_DIM``; docs/journal/robot.md, "The filtered stiffness, a hidden state").
 """
 
 from __future__ import annotations
@@ -20,18 +23,41 @@ class Dataset(NamedTuple):
   targets: jax.Array
 
 
-def model_inputs(obs, stiffness, force, target, xp=jnp) -> jax.Array:
-  """Concatenates (..., 6), (..., 3), (..., 3), (..., 3) into the model input (..., 15).
-  ``xp``: the array module (``numpy`` builds it on the host, compiling nothing)."""
-  return xp.concatenate([obs, stiffness, force, target], axis=-1)
+INPUT_DIM = 15  # [s, K, f, s_r]
+PREV_STIFFNESS_INPUT_DIM = 18  # [s, K, f, s_r, K_prev]
 
 
-def dataset_from_transitions(obs, stiffness, force, target, next_obs, xp=jnp) -> Dataset:
+def model_inputs(obs, stiffness, force, target, xp=jnp, prev_stiffness=None) -> jax.Array:
+  """Concatenates (..., 6), (..., 3), (..., 3), (..., 3) into the model input (..., 15), and
+  ``prev_stiffness`` (..., 3) N/m where given into (..., 18). ``xp``: the array module
+  (``numpy`` builds it on the host, compiling nothing)."""
+  parts = [obs, stiffness, force, target]
+  return xp.concatenate(parts if prev_stiffness is None else parts + [prev_stiffness], axis=-1)
+
+
+def dataset_from_transitions(obs, stiffness, force, target, next_obs, xp=jnp,
+                             prev_stiffness=None) -> Dataset:
   """A ``Dataset`` from transition arrays of shape (n, ...) (e.g. ``env.Transition`` fields);
-  ``xp`` as in ``model_inputs``."""
+  ``xp`` and ``prev_stiffness`` as in ``model_inputs``."""
   obs, stiffness, force, target, next_obs = (xp.asarray(a, xp.float32) for a in
                                              (obs, stiffness, force, target, next_obs))
-  return Dataset(model_inputs(obs, stiffness, force, target, xp), next_obs - obs)
+  if prev_stiffness is not None:
+    prev_stiffness = xp.asarray(prev_stiffness, xp.float32)
+  return Dataset(model_inputs(obs, stiffness, force, target, xp, prev_stiffness), next_obs - obs)
+
+
+def dataset_from_fields(fields, prev_stiffness: bool = False, xp=jnp) -> Dataset:
+  """``dataset_from_transitions`` of a mapping with the transition fields obs, stiffness, force,
+  target, next_obs (n, ...) and, with ``prev_stiffness`` (a model of ``PREV_STIFFNESS_INPUT_DIM``
+  inputs), prev_stiffness (n, 3); a mapping without it (a file from before it was kept) is a
+  ``ValueError``."""
+  if prev_stiffness and "prev_stiffness" not in fields:
+    raise ValueError("these transitions have no prev_stiffness (kept since schema version 8), "
+                     "which a model of 18 inputs needs; collect them again")
+  return dataset_from_transitions(*(fields[f] for f in
+                                    ("obs", "stiffness", "force", "target", "next_obs")),
+                                  xp=xp, prev_stiffness=fields["prev_stiffness"]
+                                  if prev_stiffness else None)
 
 
 @flax.struct.dataclass

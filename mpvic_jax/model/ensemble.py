@@ -28,7 +28,13 @@ from mpvic_jax import platform as platform_lib
 from mpvic_jax import sharding
 from mpvic_jax._checks import require_float, require_positive_int
 from mpvic_jax.model import fused_mlp
-from mpvic_jax.model.dataset import Dataset, Normaliser, leading_rows_mean
+from mpvic_jax.model.dataset import (
+  INPUT_DIM,
+  PREV_STIFFNESS_INPUT_DIM,
+  Dataset,
+  Normaliser,
+  leading_rows_mean,
+)
 from mpvic_jax.model.layers import EnsembleMLP, bounded_output, check_precision
 from mpvic_jax.model.training import Trainer
 
@@ -40,7 +46,8 @@ class EnsembleConfig:
   Attributes:
     num_members: B, ensemble members (>= 2 for an epistemic variance).
     hidden_sizes: widths of the hidden layers (SiLU after each).
-    input_dim, output_dim: widths of x and Δs.
+    input_dim, output_dim: widths of x and Δs; input_dim 18 adds K_prev, the stiffness
+      commanded in the step before, to x (``dataset.model_inputs``).
     batch_size: minibatch per member and step: small enough for hundreds of Adam steps per
       epoch at the paper's scale (enough updates for early stopping to act on), large enough
       for each layer's B x batch_size matmul to keep a GPU busy (docs/journal/speed.md).
@@ -62,7 +69,7 @@ class EnsembleConfig:
   """
   num_members: int = 5
   hidden_sizes: tuple[int, ...] = (256, 256, 256)
-  input_dim: int = 15
+  input_dim: int = INPUT_DIM
   output_dim: int = 6
   batch_size: int = 256
   learning_rate: float = 1e-3
@@ -78,6 +85,9 @@ class EnsembleConfig:
   def __post_init__(self):
     for name in ("num_members", "input_dim", "output_dim", "batch_size", "max_epochs", "patience"):
       require_positive_int(name, getattr(self, name))
+    if self.input_dim not in (INPUT_DIM, PREV_STIFFNESS_INPUT_DIM):
+      raise ValueError(f"input_dim={self.input_dim} must be {INPUT_DIM} ([s, K, f, s_r]) or "
+                       f"{PREV_STIFFNESS_INPUT_DIM} (and K_prev, the stiffness of the step before)")
     if self.num_members < 2:
       raise ValueError(f"num_members={self.num_members} must be >= 2 (eq. (6) needs B - 1 > 0)")
     if isinstance(self.hidden_sizes, list):  # as read back from a run's config.json
@@ -95,6 +105,12 @@ class EnsembleConfig:
     platform_lib.check_platform(self.platform)
     if self.matmul_precision == "bf16-fused":
       fused_mlp.check_hidden_sizes(self.hidden_sizes, self.input_dim, 2 * self.output_dim)
+
+  @property
+  def takes_prev_stiffness(self) -> bool:
+    """Whether the input ends with K_prev, the stiffness commanded in the step before
+    (``dataset.model_inputs``)."""
+    return self.input_dim == PREV_STIFFNESS_INPUT_DIM
 
   def holdout_size(self, n: int) -> int:
     """Rows ``fit`` holds out of n transitions: ceil(holdout_fraction * n), at least 1."""
@@ -124,6 +140,12 @@ class EnsembleState:
   steps: jax.Array
   skipped_steps: jax.Array
   epochs: jax.Array
+
+  @property
+  def takes_prev_stiffness(self) -> bool:
+    """Whether its model reads K_prev (18 inputs, ``EnsembleConfig.takes_prev_stiffness``): what
+    the data for it must hold, told by its normaliser's width."""
+    return self.normaliser.input_mean.shape[-1] == PREV_STIFFNESS_INPUT_DIM
 
   def for_inference(self) -> "EnsembleState":
     """This state without the optimiser's (``opt_state=None``): all that ``predict`` and the
@@ -182,7 +204,13 @@ class ProbabilisticEnsemble(Trainer):
   def _check_width(self, x: jax.Array) -> None:
     if x.ndim < 1 or x.shape[-1] != self.config.input_dim:
       raise ValueError(f"model input has shape {x.shape}; its last axis must be input_dim="
-                       f"{self.config.input_dim} ([s (6), K (3), f (3), s_r (3)])")
+                       f"{self.config.input_dim} ([s (6), K (3), f (3), s_r (3)"
+                       f"{', K_prev (3)' if self.config.takes_prev_stiffness else ''}])")
+
+  @property
+  def takes_prev_stiffness(self) -> bool:
+    """``EnsembleConfig.takes_prev_stiffness`` (what the planner asks a model)."""
+    return self.config.takes_prev_stiffness
 
   @property
   def fused(self) -> bool:

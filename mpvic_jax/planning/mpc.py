@@ -28,7 +28,10 @@ on z only::
 
 A model is any object with ``num_members`` and ``predict(model_params, x, per_member)`` returning
 per-member (mean, var) of Δs like ``ProbabilisticEnsemble.predict``
-(``analytic.IdealImpedanceModel`` is one with a known closed form).
+(``analytic.IdealImpedanceModel`` is one with a known closed form). A model whose
+``takes_prev_stiffness`` is true also reads K_prev, the stiffness of the step before
+(``dataset.model_inputs``): each rollout step gets the sequence's previous step, its first step
+the stiffness acting now (``plan``'s ``last_stiffness``).
 """
 
 from __future__ import annotations
@@ -238,6 +241,7 @@ class MPVICPlanner:
                          f" = {total} must be divisible by the model's {b} members for 'ts_inf'")
     if cost_fn is exploration_cost and config.propagation != "mean":
       raise ValueError("exploration_cost needs propagation='mean'")
+    self.takes_prev = bool(getattr(model, "takes_prev_stiffness", False))
     devices = list(particle_devices or [])
     self.particle_devices = devices if len(devices) > 1 else None  # one device: nothing to split
     if self.particle_devices is not None:
@@ -286,33 +290,47 @@ class MPVICPlanner:
     population = c.cem.population if population is None else population
     return (c.cem.horizon, b, population * c.particles // b, 6)
 
+  def _last(self, last_stiffness):
+    """The stiffness acting now (3,) float32, which a K_prev model's first step reads; None for
+    a model that reads none."""
+    if not self.takes_prev:
+      return None
+    if last_stiffness is None:
+      raise ValueError("this model takes K_prev (input_dim 18): pass last_stiffness, the "
+                       "stiffness (3,) N/m acting now")
+    return jnp.asarray(last_stiffness, jnp.float32)
+
   def sequence_costs(self, model_params, obs, force, target, cost_params, actions, key=None,
-                     noise=None):
+                     noise=None, last_stiffness=None):
     """Costs (population,) of ``actions`` (population, H, 3) from state ``obs`` (6,);
     force / target (3,) held or (H, 3) per step. TS-inf draws its particles' noise from ``key``
-    unless given it as ``noise`` (``noise_shape()`` standard normals); 'mean' needs neither."""
+    unless given it as ``noise`` (``noise_shape()`` standard normals); 'mean' needs neither.
+    ``last_stiffness`` (3,) N/m: the stiffness acting now (a K_prev model's; else ignored)."""
     force, target = self._horizon_inputs(force, target)
+    last = self._last(last_stiffness)
     # Split rollouts: the sequences and their costs whole on every device, so that the CEM's
     # sampling and refit run whole on each (left to itself XLA partitions the elite ranking too:
     # ~7 small collectives an iteration, not one gather of the costs).
     actions = self._split(actions, None)
     if self.config.propagation == "mean":
-      costs = self._costs_mean(model_params, obs, force, target, cost_params, actions)
+      costs = self._costs_mean(model_params, obs, force, target, cost_params, actions, last)
     else:
       if noise is None:
         if key is None:
           raise ValueError("sequence_costs with propagation='ts_inf' needs a key or the noise")
         noise = cem.standard_normal(key, self.noise_shape(actions.shape[0]))
-      costs = self._costs_ts_inf(model_params, obs, force, target, cost_params, actions, noise)
+      costs = self._costs_ts_inf(model_params, obs, force, target, cost_params, actions, noise,
+                                 last)
     return self._split(costs, None)
 
-  def _costs_mean(self, model_params, obs, force, target, cost_params, actions):
+  def _costs_mean(self, model_params, obs, force, target, cost_params, actions, last=None):
     pop = actions.shape[0]
 
     def step(carry, inputs):
-      (state, total), (k, h) = carry, inputs
+      (state, total), (k, prev, h) = carry, inputs
       x = model_inputs(state, k, jnp.broadcast_to(force[h], (pop, 3)),
-                       jnp.broadcast_to(target[h], (pop, 3)))
+                       jnp.broadcast_to(target[h], (pop, 3)),
+                       prev_stiffness=prev if last is not None else None)
       means, _ = self.model.predict(model_params, x)  # (B, pop, 6)
       next_state = state + jnp.mean(means, axis=0)
       epistemic = epistemic_variance(means) if self.model.num_members > 1 else jnp.zeros_like(state)
@@ -322,11 +340,17 @@ class MPVICPlanner:
     start = (self._split(jnp.broadcast_to(obs, (pop, 6)), 0), jnp.zeros(pop))
     # the sequences split as the scan's per-step inputs: a split of the closed-over actions
     # inside the step reached back into the CEM's refit (its ranking partitioned)
-    per_step = (self._split(jnp.swapaxes(actions, 0, 1), 1), jnp.arange(self.config.cem.horizon))
+    if last is None:
+      prevs = jnp.zeros((pop, actions.shape[1], 0))  # a scan input that carries nothing
+    else:  # the sequence's previous step; the stiffness acting now first
+      prevs = jnp.concatenate([jnp.broadcast_to(last, (pop, 1, 3)), actions[:, :-1]], axis=1)
+    per_step = (self._split(jnp.swapaxes(actions, 0, 1), 1),
+                self._split(jnp.swapaxes(prevs, 0, 1), 1), jnp.arange(self.config.cem.horizon))
     (_, total), _ = jax.lax.scan(step, start, per_step, unroll=self.config.cem.unroll_loops)
     return total
 
-  def _costs_ts_inf(self, model_params, obs, force, target, cost_params, actions, noise):
+  def _costs_ts_inf(self, model_params, obs, force, target, cost_params, actions, noise,
+                    last=None):
     pop, p, b = actions.shape[0], self.config.particles, self.model.num_members
     h, _, n, _ = self.noise_shape(pop)
     balanced = p % b == 0  # P/B particles of every member per sequence
@@ -341,8 +365,11 @@ class MPVICPlanner:
       k = jnp.moveaxis(jnp.tile(actions, (p, 1, 1)).reshape(b, n, h, 3), 2, 0)  # (H, B, n, 3)
     noise = self._split(noise, 2)
     start, k = self._split(jnp.broadcast_to(obs, (b, n, 6)), 1), self._split(k, 2)
+    prev = None
+    if last is not None:  # each particle's previous step; the stiffness acting now first
+      prev = jnp.concatenate([jnp.broadcast_to(last, (1, b, n, 3)), k[:-1]], axis=0)
     states = self.rollout_ts_inf(model_params, start, k, force[:, None, None],
-                                 target[:, None, None], noise)
+                                 target[:, None, None], noise, prev)
     before = jnp.concatenate([start[None], states[:-1]], axis=0)
 
     def step_cost(before, after, k, force, target, step):
@@ -353,33 +380,39 @@ class MPVICPlanner:
       return jnp.sum(total.reshape(b, pop, p // b), axis=(0, 2)) / p
     return jnp.sum(total.reshape(p, pop), axis=0) / p
 
-  def rollout_ts_inf(self, model_params, obs, stiffness, force, target, noise):
+  def rollout_ts_inf(self, model_params, obs, stiffness, force, target, noise,
+                     prev_stiffness=None):
     """TS-inf propagation: member b carries its particles obs[b] (B, n, 6) for H steps, the next
     state sampled from its Gaussian: s' = s + μ_b + sqrt(var_b) ε.
 
     Args:
       stiffness: (H, B, n, 3) per step; force, target: the same or broadcastable to it (e.g.
-        (H, 1, 1, 3), one per step for all particles); noise: (H, B, n, 6) standard normal ε.
+        (H, 1, 1, 3), one per step for all particles); noise: (H, B, n, 6) standard normal ε;
+      prev_stiffness: (H, B, n, 3) K_prev per step (a K_prev model's), or None.
     Returns:
       (H, B, n, 6) the state after each step. A model with a fused rollout (``fused``, e.g. a
-      'bf16-fused' ``ProbabilisticEnsemble`` on a GPU) runs it as one kernel.
+      'bf16-fused' ``ProbabilisticEnsemble`` on a GPU) runs it as one kernel (a K_prev model
+      steps through its fused ``predict`` instead: the kernel's rollout builds 15 inputs).
     """
-    if getattr(self.model, "fused", False):
+    if getattr(self.model, "fused", False) and prev_stiffness is None:
       return self.model.fused_rollout(model_params, obs, stiffness, force, target, noise)
+    if prev_stiffness is None:
+      prev_stiffness = jnp.zeros((stiffness.shape[0], 0))  # a scan input that carries nothing
 
     def step(state, inputs):
-      k, f, t, eps = inputs
+      k, f, t, eps, prev = inputs
       f, t = jnp.broadcast_to(f, k.shape), jnp.broadcast_to(t, k.shape)
-      mean, var = self.model.predict(model_params, model_inputs(state, k, f, t), per_member=True)
+      x = model_inputs(state, k, f, t, prev_stiffness=prev if prev.shape[-1] else None)
+      mean, var = self.model.predict(model_params, x, per_member=True)
       state = state + mean + jnp.sqrt(var) * eps
       return state, state
 
-    _, states = jax.lax.scan(step, obs, (stiffness, force, target, noise),
+    _, states = jax.lax.scan(step, obs, (stiffness, force, target, noise, prev_stiffness),
                              unroll=self.config.cem.unroll_loops)
     return states
 
   def plan(self, model_params, plan_state: PlanState, obs, force, target, cost_params,
-           key) -> tuple[jax.Array, PlanState, PlanInfo]:
+           key, last_stiffness=None) -> tuple[jax.Array, PlanState, PlanInfo]:
     """One MPC step for one robot.
 
     Args:
@@ -388,6 +421,8 @@ class MPVICPlanner:
       obs: (6,) current state; force: (3,) sensed force or (H, 3); target: (3,) or (H, 3).
       cost_params: pytree passed to the cost.
       key: PRNG key.
+      last_stiffness: (3,) N/m acting now (what the robot was last given): a K_prev model's
+        first rollout step reads it (required then; ignored by other models).
     Returns:
       (stiffness (3,) N/m to apply now, next PlanState (warm start), PlanInfo).
     """
@@ -400,11 +435,12 @@ class MPVICPlanner:
       key, key_noise = jax.random.split(key)
       noise = cem.standard_normal(key_noise, (c.iterations,) + self.noise_shape())
       cost = lambda actions, noise: self.sequence_costs(model_params, obs, force, target,
-                                                        cost_params, actions, noise=noise)
+                                                        cost_params, actions, noise=noise,
+                                                        last_stiffness=last_stiffness)
     else:
       noise = None
       cost = lambda actions, k: self.sequence_costs(model_params, obs, force, target, cost_params,
-                                                    actions, k)
+                                                    actions, k, last_stiffness=last_stiffness)
     refined, info = cem.optimise(c, start, cost, key, noise)
     next_state = PlanState(cem.shift(c, refined).mean)
     chosen = refined.mean[0] if self.config.apply == "mean" else info.best_actions[0]
@@ -412,8 +448,9 @@ class MPVICPlanner:
                                                  info.elite_cost, refined.mean)
 
   def plan_batch(self, model_params, plan_state, obs, force, target, cost_params, key,
-                 devices: list | None = None):
-    """``plan`` for N robots: plan_state/obs/force/target with a leading N axis, one model and
+                 devices: list | None = None, last_stiffness=None):
+    """``plan`` for N robots: plan_state/obs/force/target (and last_stiffness, where given)
+    with a leading N axis, one model and
     cost_params for all; key is split per robot. ``devices`` (static): split the robots over
     these JAX devices, each planning its own share (``sharding.map_batch``; N divisible by their
     count; the arrays best already split so, ``sharding.split_batch``): the numbers of one
@@ -424,7 +461,11 @@ class MPVICPlanner:
                          "already splits each plan over its particle_devices")
       sharding.check_divisible(obs.shape[0], len(devices), "robots (obs.shape[0])")
     keys = jax.random.split(key, obs.shape[0])
-    plan_all = jax.vmap(self.plan, in_axes=(None, 0, 0, 0, 0, None, 0))
+    args = (model_params, plan_state, obs, force, target, cost_params, keys)
+    batched = (False, True, True, True, True, False, True)
+    if last_stiffness is not None:
+      args, batched = (*args, last_stiffness), (*batched, True)
+    plan_all = jax.vmap(self.plan, in_axes=tuple(0 if b else None for b in batched))
     if devices is not None:
-      plan_all = sharding.map_batch(plan_all, devices, (False, True, True, True, True, False, True))
-    return plan_all(model_params, plan_state, obs, force, target, cost_params, keys)
+      plan_all = sharding.map_batch(plan_all, devices, batched)
+    return plan_all(*args)

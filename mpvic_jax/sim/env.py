@@ -101,6 +101,8 @@ class Transition(NamedTuple):
 
   ``valid`` is False when the robot diverged during the step (``next_obs`` is then the reset
   state's and must not be learnt from). ``saturation`` is the largest |tau_raw| / tau_max seen.
+  ``prev_stiffness`` (3,) N/m: the stiffness the controller was given before the step
+  (``ImpedanceEnv.previous_stiffness``), a model input of gain-filtering controllers.
   """
   obs: jax.Array
   stiffness: jax.Array
@@ -109,6 +111,7 @@ class Transition(NamedTuple):
   next_obs: jax.Array
   valid: jax.Array
   saturation: jax.Array
+  prev_stiffness: jax.Array
 
 
 class ImpedanceEnv:
@@ -360,8 +363,15 @@ class ImpedanceEnv:
         nonfinite_stiffness=state.nonfinite_stiffness + nonfinite.astype(jnp.int32))
     transition = Transition(obs=state.obs, stiffness=stiffness, force=force,
                             target=state.target, next_obs=new_state.obs, valid=healthy,
-                            saturation=jnp.max(saturation))
+                            saturation=jnp.max(saturation),
+                            prev_stiffness=self.previous_stiffness(state, stiffness))
     return new_state, transition
+
+  def previous_stiffness(self, state: EnvState, stiffness: jax.Array) -> jax.Array:
+    """(3,) N/m, the stiffness ``state``'s controller was last given: franky's tracker's setting
+    (its gains filter moves K toward it, so the step's K depends on it); the VIC filters
+    nothing, so ``stiffness`` (the step's own) stands for it."""
+    return state.law.set_stiffness if self.config.controller == "franky" else stiffness
 
   # --- batched helpers --------------------------------------------------------------------------
   def reset_batch(self, key: jax.Array, num_envs: int | None = None) -> EnvState:

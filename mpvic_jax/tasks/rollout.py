@@ -40,13 +40,18 @@ def rollout(task_env: TaskEnv, act: Act, states: State, controls, steps: int):
   """``steps`` (static) steps of every trial (leading axis of ``states`` and ``controls``).
 
   Returns (states, controls, dict of (steps, trials, ...) arrays: ``step_record`` after each
-  step). Chunks give the same numbers as one call over all steps."""
+  step, and ``prev_stiffness`` (3,) N/m, the stiffness the controller held before it). Chunks
+  give the same numbers as one call over all steps."""
   def trial(state, control):
     def step(carry, _):
       state, control = carry
       stiffness, control, nonfinite = act(state, control)
+      before = state
       state = task_env.step_stiffness(state, stiffness)
-      return (state, control), step_record(task_env, state, nonfinite)
+      record = step_record(task_env, state, nonfinite)
+      applied = jnp.stack([record[f"stiffness_{a}"] for a in "xyz"], axis=-1)
+      prev = task_env.robot.previous_stiffness(before.pipeline_state, applied)
+      return (state, control), {**record, "prev_stiffness": prev}
 
     (state, control), out = jax.lax.scan(step, (state, control), None, length=steps)
     return state, control, out
@@ -64,7 +69,8 @@ def transitions(starts: jax.Array, out: dict[str, jax.Array]) -> Transition:
   stiffness = jnp.stack([out[f"stiffness_{a}"] for a in "xyz"], axis=-1)
   return Transition(obs=before[..., :6], stiffness=stiffness, force=before[..., 6:9],
                     target=before[..., 9:12], next_obs=after[..., :6],
-                    valid=out["diverged"] == 0, saturation=jnp.zeros(out["diverged"].shape))
+                    valid=out["diverged"] == 0, saturation=jnp.zeros(out["diverged"].shape),
+                    prev_stiffness=out["prev_stiffness"])
 
 
 class MPVICCarry(NamedTuple):
@@ -110,8 +116,10 @@ def mpvic_steps(task_env: TaskEnv, planner: mpc.MPVICPlanner, model_state, cost_
     plan_state, plan_key = control
     key = jax.random.fold_in(plan_key, state.info["task"].t)
     obs, force, target = state.obs[:6], state.obs[6:9], state.obs[9:12]
+    # what the arm holds now: a K_prev model's first rollout step (a VIC holds no K: any will do)
+    last = task_env.robot.previous_stiffness(state.pipeline_state, plan_state.mean[0])
     stiffness, plan_state, info = planner.plan(model_state, plan_state, obs, force, target,
-                                               cost_params, key)
+                                               cost_params, key, last)
     return stiffness, (plan_state, plan_key), info.nonfinite_costs
 
   states, (plan_states, _), out = rollout(task_env, act, carry.state,

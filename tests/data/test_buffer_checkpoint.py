@@ -17,8 +17,9 @@ def make_transitions(start, shape, valid):
   """Transitions whose every field encodes its serial number (start, start + 1, ...)."""
   count = int(np.prod(shape))
   serial = (start + np.arange(count, dtype=np.float32)).reshape(*shape, 1)
+  dims = {**buffer_lib.FIELDS, buffer_lib.PREV: 3}
   fields = {name: np.broadcast_to(serial + 0.1 * i, (*shape, dim)).copy()
-            for i, (name, dim) in enumerate(buffer_lib.FIELDS.items())}
+            for i, (name, dim) in enumerate(dims.items())}
   return Transition(**fields, valid=np.asarray(valid, bool).reshape(shape),
                     saturation=np.zeros(shape, np.float32))
 
@@ -42,6 +43,20 @@ def test_append_keeps_valid_rows_and_wraps_around():
     buffer_lib.to_dataset(buffer_lib.create(3))
   with pytest.raises(ValueError, match="capacity"):
     buffer_lib.create(0)
+
+
+def test_a_buffer_for_a_k_prev_model_keeps_it_as_the_last_three_inputs():
+  """``create(prev_stiffness=True)`` keeps each transition's K_prev (field 5, +0.5) and the
+  dataset's inputs end with it (18); a plain buffer keeps none (15 inputs, no leaf for it)."""
+  transitions = make_transitions(0, (2, 3), np.ones((2, 3)))
+  buf = jax.jit(buffer_lib.append)(buffer_lib.create(8, prev_stiffness=True), transitions)
+  data = buffer_lib.to_dataset(buf)
+  assert data.inputs.shape == (6, 18)
+  np.testing.assert_allclose(data.inputs[:, 15:], np.arange(6)[:, None] + 0.5 + np.zeros(3),
+                             atol=1e-6)
+  plain = buffer_lib.create(8)
+  assert plain.prev_stiffness is None and len(jax.tree.leaves(plain)) == 9
+  assert buffer_lib.to_dataset(buffer_lib.append(plain, transitions)).inputs.shape == (6, 15)
 
 
 @pytest.fixture

@@ -143,6 +143,8 @@ def test_killed_run_resumes_with_nothing_lost_or_duplicated(tmp_path, reference,
      "tracker.stiffness_latency=0.0005"),
     (["--arm", "fr3", "--home", "0", "0", "0", "0", "0", "0", "0"], "arm.home=(0.0, 0.0, 0.0, 0.0"),
     (["--controller", "vic", "--stiffness-rate", "100"], "need controller='franky'"),
+    (["--prev-stiffness-input"], "model.input_dim=18 (K_prev, the stiffness of the step before, "
+                                 "as an input) needs controller='franky'"),
 ])
 def test_bad_flags_are_rejected_before_anything_runs(tmp_path, capsys, flags, message):
   out = tmp_path / "never"

@@ -289,7 +289,9 @@ def test_fused_precision_needs_power_of_two_widths():
     with pytest.raises(ValueError, match=r"hidden_sizes=.*power of two in \[16, 256\]"):
       EnsembleConfig(matmul_precision="bf16-fused", hidden_sizes=widths)
   with pytest.raises(ValueError, match=r"input_dim=300: the fused kernel takes at most 256"):
-    EnsembleConfig(matmul_precision="bf16-fused", input_dim=300)
+    fused_mlp.check_hidden_sizes((16,), input_dim=300)
+  with pytest.raises(ValueError, match=r"input_dim=16 must be 15 .* or 18 \(and K_prev"):
+    EnsembleConfig(input_dim=16)
   with pytest.raises(ValueError, match=r"output width \(2 x output_dim\)=260"):
     EnsembleConfig(matmul_precision="bf16-fused", output_dim=130)
 

@@ -390,3 +390,37 @@ def test_compliance_weight_fades_with_the_work_held_against_the_force():
     cost = float(mpc.tracking_cost(mpc.TrackingCostParams(work_scale=w), step))
     np.testing.assert_allclose(cost, 0.1 * (lam2[0] / (1 + (0.08 / w) ** 2) + lam2[1] + lam2[2]),
                                rtol=1e-6)
+
+
+class _PrevEcho:
+  """A K_prev model (18 inputs) whose every member predicts Δx = 1e-3 K_prev_x, nothing else,
+  with no variance: a rollout's summed Δx is then 1e-3 (last_x + the sequence's steps 0..H-2)."""
+  num_members = 2
+  takes_prev_stiffness = True
+
+  def predict(self, params, x, per_member=False):
+    assert x.shape[-1] == 18
+    mean = jnp.zeros(x.shape[:-1] + (6,)).at[..., 0].set(1e-3 * x[..., 15])
+    if not per_member:
+      mean = jnp.broadcast_to(mean, (self.num_members, *mean.shape))
+    return mean, jnp.zeros_like(mean)
+
+
+@pytest.mark.parametrize("propagation", ["mean", "ts_inf"])
+def test_a_k_prev_model_reads_the_sequences_previous_step_and_the_stiffness_acting_now(
+    propagation):
+  """Each rollout step's K_prev is the sequence's step before, the first the ``last_stiffness``
+  given: the cost (summed Δx) is the closed form above, for both propagations."""
+  config = mpc.PlannerConfig(cem=cem.CEMConfig(horizon=4, population=6, elites=2, iterations=1),
+                             particles=2, propagation=propagation)
+  planner = mpc.MPVICPlanner(_PrevEcho(), lambda params, step: step.next_obs[..., 0]
+                             - step.obs[..., 0], config)
+  actions = jax.random.uniform(jax.random.PRNGKey(0), (6, 4, 3), minval=100.0, maxval=3000.0)
+  last = jnp.array([700.0, 10.0, 20.0])
+  costs = planner.sequence_costs(None, jnp.zeros(6), jnp.zeros(3), jnp.zeros(3), None, actions,
+                                 key=jax.random.PRNGKey(1), last_stiffness=last)
+  expected = 1e-3 * (last[0] + jnp.sum(actions[:, :3, 0], axis=1))
+  np.testing.assert_allclose(costs, expected, rtol=1e-5)
+  with pytest.raises(ValueError, match="pass last_stiffness"):
+    planner.plan(None, planner.init(), jnp.zeros(6), jnp.zeros(3), jnp.zeros(3), None,
+                 jax.random.PRNGKey(2))

@@ -112,6 +112,9 @@ def test_fr3_under_frankys_law_settles_at_force_over_stiffness():
   assert final[0, 0] == pytest.approx(8.0 / 800.0, rel=0.03)
   assert final[1, 2] == pytest.approx(-8.0 / 1600.0, rel=0.03)
   assert bool(tr.valid.all())
+  # K_prev, what the tracker was given before each step: its reset setting, then the step's own
+  np.testing.assert_allclose(tr.prev_stiffness[0], np.full((2, 3), env.mid_stiffness))
+  np.testing.assert_allclose(tr.prev_stiffness[1:], tr.stiffness[:-1])
 
 
 def test_mjx_honours_the_fr3s_joint_friction():
