@@ -78,7 +78,7 @@ def main() -> None:
     data = hidden_gains.collect(env, k_data, args.robots, -(-args.steps // args.robots) + 1,
                                 hold, task=False)
     model, metrics = ensemble.fit(warm_start(ensemble, prior),
-                                  hidden_gains.dataset(data, with_prev=False), k_fit)
+                                  hidden_gains.dataset(data, prior.takes_prev_stiffness), k_fit)
     out = args.out / f"hold{hold}"
     shutil.rmtree(out, ignore_errors=True)
     out.mkdir(parents=True)

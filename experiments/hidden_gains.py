@@ -38,7 +38,7 @@ from mpvic_jax import tasks
 from mpvic_jax._checks import require_positive_int
 from mpvic_jax.jobs import heldout
 from mpvic_jax.jobs.explore import EXPLORE_MODEL
-from mpvic_jax.model.dataset import Dataset, model_inputs
+from mpvic_jax.model.dataset import Dataset, dataset_from_fields
 from mpvic_jax.model.ensemble import ProbabilisticEnsemble
 from mpvic_jax.sim.env import EnvConfig, ImpedanceEnv
 from mpvic_jax.sim.env_config import robot_prior
@@ -67,10 +67,8 @@ def collect(env: ImpedanceEnv, key, robots: int, steps: int, hold: int, task: bo
 
 
 def dataset(d: dict, with_prev: bool) -> Dataset:
-  x = model_inputs(d["obs"], d["stiffness"], d["force"], d["target"], xp=np)
-  if with_prev:
-    x = np.concatenate([x, d["prev_stiffness"]], axis=-1)
-  return Dataset(jnp.asarray(x, jnp.float32), jnp.asarray(d["next_obs"] - d["obs"], jnp.float32))
+  """The model's dataset of ``collect``'s transitions, with K_prev as the last 3 inputs or not."""
+  return dataset_from_fields(d, with_prev, xp=np)
 
 
 def main() -> None:

@@ -6,7 +6,9 @@ The command line of ``jobs.explore``: flags -> ``ExploreConfig`` and ``EnvConfig
 ``--resume`` continues a killed run from its last complete stage. ``--robot-prior fr3`` explores
 a prior for ``mpvic_jax.deploy``: the FR3 under franky's tracker, as the robot side runs it
 (``env_config.robot_prior``; its settings are the defaults of the flags they set, which still
-override them). ``--help`` lists every flag.
+override them), its model reading K_prev, the state of franky's gains filter
+(``--prev-stiffness-input``; docs/journal/robot.md, "K_prev as a model input"). ``--help`` lists
+every flag.
 """
 
 from __future__ import annotations
@@ -66,7 +68,8 @@ def parse_args(argv):
   p.add_argument("--prev-stiffness-input", action=argparse.BooleanOptionalAction,
                  default=defaults.model.takes_prev_stiffness,
                  help="the model also takes the stiffness of the step before (K_prev), the "
-                      "state of franky's gains filter (--controller franky)")
+                      "state of franky's gains filter (--controller franky; on with "
+                      "--robot-prior)")
   flags.add_planner(p, defaults.planner, "the exploration planner's", CURIOSITY_FIELDS)
   p.add_argument("--position-bound", type=float, default=defaults.position_bound,
                  help="m: curiosity plans pay for predicted TCP positions beyond this from home "
@@ -144,7 +147,8 @@ def parse_args(argv):
                  help="continue the run in --out from its last complete stage")
   preset, _ = p.parse_known_args(argv)
   if preset.robot_prior:  # its settings become the defaults of the flags they set
-    p.set_defaults(**_prior_flags(env_config_lib.robot_prior(preset.robot_prior)))
+    p.set_defaults(**_prior_flags(env_config_lib.robot_prior(preset.robot_prior)),
+                   prev_stiffness_input=True)
   return p.parse_args(argv)
 
 

@@ -72,8 +72,9 @@ def test_a_version_6_robot_prior_reads_with_its_physics_and_arm_nested():
   config = ExploreConfig(**upgraded["explore"])
   home = (0.0, -0.7, 0.0, -2.3, 0.0, 1.57, 0.785)
   assert config.env.physics == Physics(dt=0.001, backend="c") and config.env.arm == Arm("fr3", home)
+  # (its model, from before K_prev was an input, reads 15 inputs: today's flag says so)
   flags = ["--robot-prior", "fr3", "--num-envs", "16", "--backend", "c", "--home",
-           *map(str, home), "--dr-joint-scale", "0.8", "1.2"]
+           *map(str, home), "--dr-joint-scale", "0.8", "1.2", "--no-prev-stiffness-input"]
   today = explore_cli.build_configs(explore_cli.parse_args(flags), "curiosity")
   assert config == today
   assert rundir.changed_settings(upgraded, {"explore": dataclasses.asdict(today)}) == []

@@ -121,7 +121,10 @@ def test_loop_logs_transitions_of_the_robot_period(robot):
   arm.go_home()  # between sessions the stand-in's arm floats under the push (a real one holds)
   schedule = [800.0] * 5 + [2000.0] * 5
 
+  held = []
+
   def choose(k, reading):
+    held.append(reading.stiffness)
     if k == 3:
       arm.wait_until(reading.time + 0.3)
     return np.full(3, schedule[k])
@@ -136,6 +139,11 @@ def test_loop_logs_transitions_of_the_robot_period(robot):
   assert len(stats["plan_ms"]) == 9  # step 4 planned nothing
   np.testing.assert_allclose(out["stiffness"][:5, 2], 800.0)  # the late plan's K never acts
   np.testing.assert_allclose(out["stiffness"][5:, 2], 2000.0)
+  # K_prev: the session's stiffness at each reading (the start's, then the step before's), what
+  # the planner is told acts now
+  np.testing.assert_allclose(out["prev_stiffness"], np.vstack([[800.0] * 3, out["stiffness"][:-1]]))
+  planned = [k for k in range(10) if k != 4]  # step 4 planned nothing
+  np.testing.assert_allclose(np.stack(held), out["prev_stiffness"][planned])
   np.testing.assert_allclose(out["force"], np.broadcast_to(FORCE, (10, 3)))
   assert out["next_obs"][-1, 2] > out["next_obs"][4, 2]  # stiffer: less deflection
 

@@ -233,6 +233,11 @@ def test_robot_prior_sets_the_robot_sides_simulation():
       TINY + ["--robot-prior", "fr3", "--env-dt", "0.1", "--stiffness-latency", "0"]),
       "curiosity").env
   assert (faster.env_dt, faster.tracker.stiffness_latency, faster.arm.name) == (0.1, 0.0, "fr3")
+  # its model reads K_prev (franky's gains filter), unless told not to
+  model = lambda extra: explore_cli.build_configs(explore_cli.parse_args(  # noqa: E731
+      TINY + ["--robot-prior", "fr3", *extra]), "curiosity").model
+  assert model([]).input_dim == 18 and model(["--no-prev-stiffness-input"]).input_dim == 15
+  assert explore_cli.build_configs(explore_cli.parse_args(TINY), "curiosity").model.input_dim == 15
 
 
 def test_model_period_is_a_setting_of_the_exploration(capsys):
