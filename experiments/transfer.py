@@ -58,7 +58,7 @@ def heldout_robot_data(prior_meta: dict, steps: int, seed: int, host: str,
   rng = np.random.default_rng(seed)
   held = {}
   reader = standin.SceneReader()
-  sets = {"excitation": (finetune.excitation(loop.rate, seed, env.force_range), 1),
+  sets = {"excitation": (finetune.excitation(loop.rate, seed, env.excitation.force_range), 1),
           "task-like": (standin.Scenario("sinusoid", hold=loop.period, start=0.0, seed=seed + 1),
                         HOLD_STEPS)}
   with standin.running(host, standin.Scenario(), reader.address, gap=gap) as robot:
