@@ -71,7 +71,7 @@ def heldout_robot_data(prior_meta: dict, steps: int, seed: int, host: str,
                                   lambda k: np.zeros(3), loop,
                                   on_start=lambda t0: robot.episode(scenario, t0,
                                                                     steps * loop.period))
-        held[name] = {f: out[f][out["valid"]] for f in (*buffer_lib.FIELDS, buffer_lib.PREV)}
+        held[name] = {f: out[f][out["valid"]] for f in buffer_lib.ALL_FIELDS}
   reader.close()
   return held
 

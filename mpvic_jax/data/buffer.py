@@ -19,6 +19,7 @@ from mpvic_jax.model.dataset import Dataset, dataset_from_fields
 
 FIELDS = {"obs": 6, "stiffness": 3, "force": 3, "target": 3, "next_obs": 6}
 PREV = "prev_stiffness"  # (3,) N/m, kept only for a model that takes it (``create``)
+ALL_FIELDS = (*FIELDS, PREV)  # every field of a transition that data files keep
 
 
 @flax.struct.dataclass
@@ -53,7 +54,7 @@ class TransitionBuffer:
   @property
   def fields(self) -> tuple[str, ...]:
     """The transition fields it keeps: ``FIELDS``, and ``PREV`` where it keeps that."""
-    return (*FIELDS, PREV) if self.prev_stiffness is not None else tuple(FIELDS)
+    return ALL_FIELDS if self.prev_stiffness is not None else tuple(FIELDS)
 
 
 def create(capacity: int, prev_stiffness: bool = False) -> TransitionBuffer:

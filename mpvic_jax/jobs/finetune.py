@@ -132,8 +132,7 @@ def _save(ckpt: Checkpointer, state, meta: dict) -> None:
 
 def _as_transitions(logged: dict) -> Transition:
   """``run_loop``'s transitions as the buffer's ``Transition``."""
-  return Transition(**{f: np.asarray(logged[f], np.float32)
-                       for f in (*buffer_lib.FIELDS, buffer_lib.PREV)},
+  return Transition(**{f: np.asarray(logged[f], np.float32) for f in buffer_lib.ALL_FIELDS},
                     valid=logged["valid"], saturation=np.zeros(len(logged["valid"]), np.float32))
 
 

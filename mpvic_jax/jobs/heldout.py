@@ -52,8 +52,8 @@ def heldout_sets(config: ExploreConfig) -> dict[str, dict[str, np.ndarray]]:
                                            maxval=ec.stiffness_max)
   free_env = ImpedanceEnv(dataclasses.replace(ec, num_envs=n))
   _, free = jax.jit(free_env.rollout)(free_env.reset_batch(k_free), stiffness(k_kfree))
-  kept = (*buffer_lib.FIELDS, buffer_lib.PREV)
-  out = {"free_space": {f: np.asarray(getattr(free, f)) for f in (*kept, "valid")}}
+  out = {"free_space": {f: np.asarray(getattr(free, f))
+                        for f in (*buffer_lib.ALL_FIELDS, "valid")}}
   duration, robot = steps * ec.env_dt, dataclasses.replace(ec, num_envs=1)
   out["task_a"] = task_transitions(
       tasks.TaskConfig(task="a", duration=duration, rest_s=0.0, random_phase=True, env=robot),
@@ -68,7 +68,7 @@ def heldout_sets(config: ExploreConfig) -> dict[str, dict[str, np.ndarray]]:
   for name, arrays in out.items():
     valid = np.asarray(arrays["valid"]).reshape(-1)
     result[name] = {f: np.asarray(arrays[f]).reshape(valid.size, -1)[valid]
-                    for f in kept}
+                    for f in buffer_lib.ALL_FIELDS}
   return result
 
 
