@@ -47,6 +47,9 @@ from mpvic_jax.franka.stops import (  # noqa: F401  (re-exported: the causes of 
 )
 from mpvic_jax.sim import robot
 
+GRAVITY = 9.81  # m/s²
+LOAD_HINT_FORCE = 1.0  # N down at rest: more is worth a note (load_hint)
+
 
 class Reading(NamedTuple):
   """The arm as the model sees it: ``time`` s (the robot's clock), ``position`` (3,) m of the TCP
@@ -174,6 +177,21 @@ class FrankaArm:
                        f"{self.config.payload_mass} kg) is not the one carried")
     self.force_offset = offset
     return offset
+
+  def load_hint(self, offset) -> str | None:
+    """A note for the person when ``offset`` (3,) N, ``calibrate_force``'s, pulls the hand down
+    by more than ``LOAD_HINT_FORCE``: the reading of a tool heavier than the load told to the
+    robot (or a sensor's offset). Its weight, not carried by the gravity compensation, sags the
+    arm by m g / K, which the offset cannot remove; None otherwise."""
+    down = -float(offset[2])
+    if down <= LOAD_HINT_FORCE:
+      return None
+    told = self.config.payload_mass
+    return (f"note: at rest the wrist force pulls the hand down by {down:.2f} N: a tool "
+            f"{down / GRAVITY:.2f} kg heavier than the one told to the robot (--payload "
+            f"{told:g} kg) would read so. Its weight sags the arm by m g / K (a few mm at 500 "
+            f"N/m), which the fine-tuned model learns to hold with a stiffer z; if the hand "
+            f"carries a tool, pass its mass and centre of mass (--payload, --payload-com)")
 
   def go_home(self, speed: float = 0.1) -> None:
     """Moves the joints to ``home_joints`` (franky's ``JointMotion`` at ``speed`` of the robot's

@@ -73,7 +73,8 @@ class Gap:
 
   Attributes:
     payload: kg carried at the hand's centre of mass, unknown to franky-sim's gravity
-      compensation (its URDF), as an unannounced tool.
+      compensation (its URDF), as an unannounced tool: it sags the arm and the wrist-force
+      reading carries its weight, less the load told to the robot (``ArmConfig.payload_mass``).
     friction_scale, damping_scale: the arm joints' dry friction and viscous damping times these.
     force_bias: (3,) N added to every wrist-force reading (an uncalibrated sensor).
     force_noise: N, standard deviation of Gaussian noise on each reading, per axis.

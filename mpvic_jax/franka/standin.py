@@ -8,7 +8,9 @@ on the real arm) and adds the scene's objects (``scenes``: task d's tray and box
 drawer). Its robot state reports the wrist force where a real Franka does
 (``standin_state.ReportedState``: ``O_F_ext_hat_K``, libfranka's frame and sign): the applied
 force plus the objects' contact force on the hand (low-passed with a 20 ms time constant, as a
-force sensor's filter would), with the gap's bias and noise. What a real arm does not report goes
+force sensor's filter would) and the weight of the gap's payload less the load told to the robot
+(``set_load``: a real arm's estimate is its joint torques less its model's, so an unannounced
+tool reads as its weight), with the gap's bias and noise. What a real arm does not report goes
 to ``report`` on the loopback address, one UDP datagram per 1 ms tick (``SceneReader``): the
 robot's time, the force actually on the hand (the stand-in's ground truth, for tests and
 experiments) and the scene's measure (the drawer's opening, m). Times are the robot's clock
@@ -127,7 +129,7 @@ def serve(host: str, scenario: Scenario, report: tuple[str, int] | None = None,
   control.setblocking(False)
   forces, drops, record = _Forces(scenario), [], None
   with MujocoSimulator(enable_visualization=False) as sim:
-    sim.add_robot()
+    arm = sim.add_robot()
     scenes.add(sim, scene)
     with franky_sim.SimulationServer(sim, hostname_candidates=[host]) as server:
       model, data = sim.model, sim.data
@@ -180,7 +182,9 @@ def serve(host: str, scenario: Scenario, report: tuple[str, int] | None = None,
           record["next"] += 1.0 / RECORD_FPS
           if t >= record["until"]:
             record = _save(record)
-        sensed = force + contact + bias
+        # The payload's weight, less the load told to the robot (franky-sim's set_load, which
+        # its gravity compensation carries): what a real arm's torque-based estimate reads.
+        sensed = force + contact + bias + (gap.payload - arm.m_load) * model.opt.gravity
         if gap.force_noise:
           sensed = sensed + noise.normal(0.0, gap.force_noise, 3)
         reported.force = sensed  # the next state's O_F_ext_hat_K

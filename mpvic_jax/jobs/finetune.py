@@ -223,7 +223,8 @@ def finetune(arm: FrankaArm, prior: pathlib.Path, config: FinetuneConfig, out: p
   with arm.impedance(np.full(3, k_mid)) as session:
     if coach is not None:
       log("hands off the arm: its force offset is measured at rest")
-    arm.calibrate_force()
+    if (hint := arm.load_hint(arm.calibrate_force())) is not None:
+      log(hint)
     for round_ in range(len(rows), config.rounds):
       before = partial if partial and partial["round"] == round_ else {}  # its steps so far
       done = before.get("steps", 0)

@@ -31,6 +31,8 @@ def check_force_sign(arm: FrankaArm, push, seconds: float = 2.0, min_force: floa
     session.hold(np.full(3, STIFFNESS))
     arm.wait_until(arm.time() + 0.5)  # K settled
     offset = arm.calibrate_force()
+    if (hint := arm.load_hint(offset)) is not None:
+      log(hint)
     t0 = arm.time() + 0.1
     push(t0)
     arm.wait_until(t0 + 0.5 * seconds)  # the push under way

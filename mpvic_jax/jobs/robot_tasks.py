@@ -215,7 +215,10 @@ def run_task(arm: FrankaArm, robot: standin.Standin | None, model_dir: pathlib.P
         start = lambda t0: robot.episode(scenario, t0, variant.duration, drops,  # noqa: E731
                                          record=record)
       with arm.impedance(k_start) as session:
-        arm.calibrate_force()  # at rest, the scene reset, before the episode's force begins
+        offset = arm.calibrate_force()  # at rest, the scene reset, before the episode's force
+        hint = arm.load_hint(offset) if v == trial == 0 else None  # once a task
+        if hint is not None:
+          log(hint)
         try:
           transitions, stats = runtime.run_loop(arm, session, chooser, chooser.target, loop,
                                                 on_start=start)

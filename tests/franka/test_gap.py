@@ -1,6 +1,7 @@
 """The stand-in's reality gap (``standin.Gap``) against its physics: an unannounced payload sags
-the hand by m g / K (and none once told to the robot), the robot state's force carries the bias
-and noise asked for (removed by the offset measured at rest), and bad gap settings are refused
+the hand by m g / K and its weight reads in the wrist force, as a real arm's torque-based
+estimate shows it (neither once told to the robot), the robot state's force carries the bias and
+noise asked for (removed by the offset measured at rest), and bad gap settings are refused
 before the stand-in starts."""
 
 import time
@@ -40,8 +41,9 @@ def settled(arm, seconds=2.0, count=200):
 
 def test_payload_sags_the_hand_and_the_robot_state_reads_bias_and_noise():
   """The force in the robot's own state (O_F_ext_hat_K, libfranka's sign) carries the bias and
-  noise asked for; the offset measured at rest removes the bias; the payload told to the robot
-  (set_load) takes the sag away."""
+  noise asked for and the unannounced payload's weight; the offset measured at rest removes both
+  (and the arm notes the load); the payload told to the robot (set_load) takes the sag and the
+  weight's reading away."""
   reader = standin.SceneReader()
   with standin.running(HOST, standin.Scenario(), reader.address, gap=GAP):
     arm = FrankaArm(ArmConfig(address=HOST), scene_reader=reader)
@@ -49,13 +51,18 @@ def test_payload_sags_the_hand_and_the_robot_state_reads_bias_and_noise():
     arm.close()  # one client at a time
     told = FrankaArm(ArmConfig(address=HOST, payload_mass=GAP.payload), scene_reader=reader)
     assert told.robot.state.m_load == pytest.approx(GAP.payload)
-    told_sag = settled(told, count=1)[0]
+    told_sag, _, told_offset, _ = settled(told, count=1)
+    hints = arm.load_hint(offset), told.load_hint(told_offset)
   reader.close()
+  weight = np.array([0.0, 0.0, -GAP.payload * 9.81])  # N on the hand
   assert len(forces) >= 100
-  np.testing.assert_allclose(forces.mean(axis=0), GAP.force_bias, atol=0.1)
+  np.testing.assert_allclose(forces.mean(axis=0), GAP.force_bias + weight, atol=0.1)
   np.testing.assert_allclose(forces.std(axis=0), GAP.force_noise, rtol=0.3)
-  np.testing.assert_allclose(offset, GAP.force_bias, atol=0.15)  # a 0.3 s mean of the noise
+  np.testing.assert_allclose(offset, GAP.force_bias + weight, atol=0.15)  # 0.3 s of the noise
+  np.testing.assert_allclose(told_offset, GAP.force_bias, atol=0.15)
   assert np.abs(calibrated).max() < 4 * GAP.force_noise
+  assert "0.45 kg heavier" in hints[0] and "--payload 0 kg" in hints[0]  # (4.4 N down) / g
+  assert hints[1] is None  # the bias's 0.5 N up and no weight
   # Frictionless joints: the spring alone holds the 0.5 kg, 4.9 mm below home (the FR3's URDF
   # gravity model differs from its MJCF by a fraction of a newton at the hand).
   assert sag == pytest.approx(-0.5 * 9.81 / K, rel=0.2)
