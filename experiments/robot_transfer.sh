@@ -9,7 +9,9 @@
 # fine-tuned on STEPS robot steps (the paper: 10 000), the transfer table (prior alone /
 # fine-tuned / from scratch, on held-out robot data of the fine-tuning's kind and of another:
 # task-like forces, stiffness held over several steps) with its data-efficiency curve, and tasks
-# a, d, e on the stand-in with the fine-tuned model. Each step's output is appended to
+# a, d, e on the stand-in with the fine-tuned model. TOOL: arm flags for the fine-tuning, its
+# held-out data and the tasks, e.g. TOOL="--payload 0.3 --payload-com -0.0071 0.0071 0.03" tells
+# the robot the default gap's tool (results in OUT/GAP-told). Each step's output is appended to
 # OUT/all.log. On 2 CPU cores (2026-12-24): the robot priors 5 min each, the VIC prior 3 min,
 # each fine-tuning ~15-25 min for 10 000 steps, each transfer with its curve ~3 min, the tasks
 # ~3 min: ~1 h 15 min in all.
@@ -18,6 +20,7 @@ set -euo pipefail
 OUT=${1:-runs/robot_transfer}
 STEPS=${2:-10000}
 GAPS=${GAPS:-none default}
+TOOL=${TOOL:-}
 PRIOR_FLAGS=${PRIOR_FLAGS:---num-envs 200 --initial-steps 50 --round-steps 50 --rounds 4}
 mkdir -p "$OUT"
 log() { echo "== $* ($(date -u))" | tee -a "$OUT/all.log"; }
@@ -34,18 +37,19 @@ log "the Panda-VIC prior: python -m mpvic_jax.explore --env-dt 0.2 $PRIOR_FLAGS"
 # the data-efficiency curve at 5%, 10%, 20%, 50% and all of the robot steps (at least 500 each)
 CURVE=$(python3 -c "print(*sorted({max(500, int($STEPS * f)) for f in (0.05, 0.1, 0.2, 0.5, 1)}))")
 for GAP in $GAPS; do
-  log "gap $GAP: fine-tuning, $STEPS stand-in steps"
+  RUN="$OUT/$GAP${TOOL:+-told}"
+  log "gap $GAP: fine-tuning, $STEPS stand-in steps $TOOL"
   resume=""
-  [ -f "$OUT/$GAP/finetuned/config.json" ] && resume="--resume"
-  [ -d "$OUT/$GAP/finetuned/model" ] || python -m mpvic_jax.deploy finetune --robot sim \
-    --standin-gap "$GAP" --prior "$OUT/prior" --steps "$STEPS" --round-steps 500 \
-    --out "$OUT/$GAP/finetuned" $resume 2>&1 | tee -a "$OUT/all.log"
+  [ -f "$RUN/finetuned/config.json" ] && resume="--resume"
+  [ -d "$RUN/finetuned/model" ] || python -m mpvic_jax.deploy finetune --robot sim \
+    --standin-gap "$GAP" $TOOL --prior "$OUT/prior" --steps "$STEPS" --round-steps 500 \
+    --out "$RUN/finetuned" $resume 2>&1 | tee -a "$OUT/all.log"
   log "gap $GAP: transfer"
-  python experiments/transfer.py --prior "$OUT/prior" --finetuned "$OUT/$GAP/finetuned" \
+  python experiments/transfer.py --prior "$OUT/prior" --finetuned "$RUN/finetuned" \
     --steps 300 --standin-gap "$GAP" --other-priors "$OUT/prior_vic" "$OUT/prior_dr" \
     --curve $CURVE 2>&1 \
     | tee -a "$OUT/all.log"
   log "gap $GAP: tasks a, d, e on the stand-in"
-  python -m mpvic_jax.deploy run --robot sim --standin-gap "$GAP" --model "$OUT/$GAP/finetuned" \
-    --task a d e --trials 3 --out "$OUT/$GAP/tasks" 2>&1 | tee -a "$OUT/all.log"
+  python -m mpvic_jax.deploy run --robot sim --standin-gap "$GAP" $TOOL --model "$RUN/finetuned" \
+    --task a d e --trials 3 --out "$RUN/tasks" 2>&1 | tee -a "$OUT/all.log"
 done

@@ -8,7 +8,8 @@ excitation) with another seed (``--seed``); and ``task-like``, of another kind: 
 profile (a 10 N sine at 0.2 Hz plus uniform noise in +-5 N per step) under a uniformly random
 stiffness held for ``HOLD_STEPS`` steps at a time. ``--standin-gap default`` collects them on the
 stand-in with its reality gap (``standin.DEFAULT_GAP``; the fine-tuning runs should have been
-collected with the same). Errors in physical units (``jobs.heldout.score``: MSE of the
+collected with the same), telling the robot the tool the fine-tuning told it (its config.json's
+``payload_mass`` / ``payload_com``). Errors in physical units (``jobs.heldout.score``: MSE of the
 ensemble-mean Δs, position m², velocity (m/s)², and the mixture's NLL).
 
   python experiments/transfer.py --prior PRIOR_RUN --finetuned FINETUNE_RUN [RUN ...]
@@ -51,8 +52,10 @@ HOLD_STEPS = 5  # the task-like set holds each stiffness this many steps
 
 
 def heldout_robot_data(prior_meta: dict, steps: int, seed: int, host: str,
-                       gap: standin.Gap) -> dict[str, dict]:
-  """The two held-out sets (see the module doc), each a dict of the buffer's fields."""
+                       gap: standin.Gap, payload: tuple[float, tuple] = (0.0, (0.0, 0.0, 0.05))
+                       ) -> dict[str, dict]:
+  """The two held-out sets (see the module doc), each a dict of the buffer's fields;
+  ``payload``: (kg, centre of mass m) told to the robot, as the fine-tuning told it."""
   env = prior_meta["env_config"]
   loop = runtime.LoopConfig(rate=1.0 / env.env_dt, steps=steps)
   rng = np.random.default_rng(seed)
@@ -62,7 +65,8 @@ def heldout_robot_data(prior_meta: dict, steps: int, seed: int, host: str,
           "task-like": (standin.Scenario("sinusoid", hold=loop.period, start=0.0, seed=seed + 1),
                         HOLD_STEPS)}
   with standin.running(host, standin.Scenario(), reader.address, gap=gap) as robot:
-    arm = FrankaArm(ArmConfig(address=host), scene_reader=reader)
+    arm = FrankaArm(ArmConfig(address=host, payload_mass=payload[0], payload_com=payload[1]),
+                    scene_reader=reader)
     with arm.impedance(np.full(3, 1500.0)) as session:
       arm.calibrate_force()  # the force offset at rest, as the fine-tuning measures it
       for name, (scenario, hold) in sets.items():
@@ -121,8 +125,14 @@ def main() -> None:
     if not c.batch_size <= n - c.holdout_size(n) or n > len(runs[0][2]["obs"]):
       p.error(f"--curve {n} must leave a minibatch ({c.batch_size}) after the holdout and be at "
               f"most the {len(runs[0][2]['obs'])} robot transitions of {runs[0][0]}")
+  # the tool the fine-tuning told the robot (config.json; none in runs before it was kept)
+  told = {(ft.get("payload_mass", 0.0), tuple(ft.get("payload_com", (0.0, 0.0, 0.05))))
+          for ft in (json.loads((pathlib.Path(run) / rundir.CONFIG_FILE).read_text())
+                     for run in args.finetuned)}
+  if len(told) > 1:
+    p.error(f"--finetuned runs told the robot different payloads {sorted(told)}: one at a time")
   held = heldout_robot_data(meta, args.steps, args.seed, args.host,
-                            standin.GAPS[args.standin_gap])
+                            standin.GAPS[args.standin_gap], told.pop())
   for i, (run, finetuned, robot, _) in enumerate(runs):
     name = "" if len(runs) == 1 else f": {run}"
     scratch, fit = ensemble.fit(ensemble.init(jax.random.PRNGKey(7)),

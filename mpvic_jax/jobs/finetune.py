@@ -200,7 +200,11 @@ def finetune(arm: FrankaArm, prior: pathlib.Path, config: FinetuneConfig, out: p
   env_config = meta["env_config"]
   settings = {"explore": meta["explore"], "finetune": dataclasses.asdict(config),
               "prior": str(prior), "robot": arm.config.address,
-              "gains_time_constant": arm.config.gains_time_constant}
+              "gains_time_constant": arm.config.gains_time_constant,
+              # the tool told to the robot: the model learned the arm carrying what this
+              # tells (an untold tool's sag is in its data), so its tasks should tell the same
+              "payload_mass": arm.config.payload_mass,
+              "payload_com": list(arm.config.payload_com)}
   if not resume:
     rundir.write_settings(out / rundir.CONFIG_FILE, settings)
   state = _fresh_state(model, config)
