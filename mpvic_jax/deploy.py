@@ -249,6 +249,8 @@ def _run(args, argv) -> int:
     runtime.LoopConfig(rate=args.rate, watchdog_periods=args.watchdog_periods)  # validates it
     loaded = rundir.load_model(model_dir)
     arm_config = _arm_config(args, loaded[2]["env_config"])
+    if (note := robot_tasks.tool_note(loaded[2], arm_config.payload_mass)) is not None:
+      print(note, flush=True)
     for task in args.task:
       robot_tasks.task_config(task, loaded[2]["env_config"], config, args.rate)
     summary = {"model": str(model_dir), "robot": args.robot, "rate": args.rate,

@@ -22,7 +22,7 @@ from flag_args import replaced  # noqa: E402
 from mpvic_jax import deploy  # noqa: E402
 from mpvic_jax.data import rundir  # noqa: E402
 from mpvic_jax.franka import runtime, standin  # noqa: E402
-from mpvic_jax.jobs import finetune  # noqa: E402
+from mpvic_jax.jobs import finetune, robot_tasks  # noqa: E402
 
 # The tiny prior (conftest's tiny_run) is a 10 Hz model; a round of 10 steps fills its minibatch.
 # The watchdog at 10 periods, as in test_robot_tasks (a loaded CI machine; test_faults tests it).
@@ -50,6 +50,12 @@ def test_rounds_of_robot_steps_and_fits(finetuned, tiny_run):
   _, model, meta = rundir.load_model(finetuned)  # what evaluate reads
   _, prior, _ = rundir.load_model(tiny_run)
   assert meta["finetune"]["steps"] == 20 and meta["robot"] == "127.0.0.91"
+  # the tool told to the robot is kept; a task run telling another is noted
+  assert meta["payload_mass"] == 0.0 and meta["payload_com"] == [0.0, 0.0, 0.05]
+  assert robot_tasks.tool_note(meta, 0.0) is None
+  assert robot_tasks.tool_note(rundir.load_model(tiny_run)[2], 0.5) is None  # a prior's
+  note = robot_tasks.tool_note(meta, 0.5)
+  assert "tells 0.5 kg" in note and note.endswith("--payload 0 --payload-com 0 0 0.05")
   assert int(model.steps) > int(prior.steps)  # trained on from the prior's weights
   assert int(model.epochs) > int(prior.epochs)
   for field in ("input_mean", "input_std", "target_mean", "target_std"):  # the prior's scale kept
