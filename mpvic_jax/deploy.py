@@ -48,10 +48,13 @@ def _add_robot(p) -> None:
                  help="N/m per axis, the floor (at least 10: franky's damping is 2 sqrt(K))")
   p.add_argument("--stiffness-max", type=float, default=ArmConfig.stiffness_max,
                  help="N/m per axis, at most the robot's 3000")
-  p.add_argument("--payload", type=float, default=ArmConfig.payload_mass,
-                 help="kg the hand carries (a tool, a tray), told to the robot")
-  p.add_argument("--payload-com", type=float, nargs=3, default=ArmConfig.payload_com,
-                 help="m, the payload's centre of mass in the flange frame")
+  p.add_argument("--payload", type=float, default=None,
+                 help=f"kg the hand carries (a tool, a tray), told to the robot (None: "
+                      f"{ArmConfig.payload_mass:g}; with `run`, the tool the model's fine-tuning "
+                      f"told)")
+  p.add_argument("--payload-com", type=float, nargs=3, default=None,
+                 help=f"m, the payload's centre of mass in the flange frame (None: "
+                      f"{' '.join(f'{v:g}' for v in ArmConfig.payload_com)}, or the model's)")
   p.add_argument("--force-sign", type=float, default=ArmConfig.force_sign, choices=(1.0, -1.0),
                  help="the force on the hand is this times O_F_ext_hat_K (`deploy check` says)")
   p.add_argument("--realtime", action="store_true",
@@ -134,14 +137,17 @@ def _connected(args, arm_config: ArmConfig, scenario: standin.Scenario, scene: s
     yield FrankaArm(arm_config, scene_reader=reader), robot
 
 
-def _arm_config(args, env_config=None) -> ArmConfig:
+def _arm_config(args, env_config=None, told=None) -> ArmConfig:
   """The ``ArmConfig`` of the flags (validated: ValueError names a field), its home the prior's
-  (``arm.prior_home`` of the model's ``env_config``)."""
+  (``arm.prior_home`` of the model's ``env_config``); ``told``: (kg, centre of mass) of the tool
+  a fine-tuned model's robot was told, the payload where the flags give none."""
   sim = args.robot == "sim"
   home = None if env_config is None else prior_home(env_config)
+  mass, com = told or (ArmConfig.payload_mass, ArmConfig.payload_com)
   return ArmConfig(address=args.sim_host if sim else args.robot,
                    stiffness_min=args.stiffness_min, stiffness_max=args.stiffness_max,
-                   payload_mass=args.payload, payload_com=tuple(args.payload_com),
+                   payload_mass=mass if args.payload is None else args.payload,
+                   payload_com=tuple(com if args.payload_com is None else args.payload_com),
                    force_sign=args.force_sign, realtime=args.realtime,
                    force_limit=args.force_limit, collision_force=args.collision_force,
                    collision_torque=args.collision_torque,
@@ -248,7 +254,11 @@ def _run(args, argv) -> int:
                                              args, robot_tasks.ROBOT_PLANNER), seed=args.seed)
     runtime.LoopConfig(rate=args.rate, watchdog_periods=args.watchdog_periods)  # validates it
     loaded = rundir.load_model(model_dir)
-    arm_config = _arm_config(args, loaded[2]["env_config"])
+    told = robot_tasks.told_tool(loaded[2])
+    arm_config = _arm_config(args, loaded[2]["env_config"], told)
+    if args.payload is None and told and told[0] > 0:
+      print(f"telling the robot the {told[0]:g} kg tool the model was fine-tuned with "
+            f"(--payload 0: none)", flush=True)
     if (note := robot_tasks.tool_note(loaded[2], arm_config.payload_mass)) is not None:
       print(note, flush=True)
     for task in args.task:

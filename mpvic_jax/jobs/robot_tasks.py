@@ -107,16 +107,24 @@ def check_out(out: pathlib.Path, summary: dict, resume: bool) -> dict:
   return summary
 
 
+def told_tool(meta: dict) -> tuple[float, tuple] | None:
+  """(kg, centre of mass (3,) m) of the tool told to the robot a fine-tuned model
+  (``rundir.load_model``'s ``meta``) learned on; None for a prior or a run before it was kept."""
+  if "payload_mass" not in meta:
+    return None
+  return float(meta["payload_mass"]), tuple(float(v) for v in meta["payload_com"])
+
+
 def tool_note(meta: dict, payload_mass: float) -> str | None:
   """A note when a fine-tuned model (``rundir.load_model``'s ``meta``) learned the arm with
   another tool told to the robot than ``payload_mass`` kg: an untold tool's sag is in its data,
   so it plans for a load the arm may no longer carry (None: the same, or not a fine-tuning)."""
-  told = meta.get("payload_mass")
-  if told is None or abs(told - payload_mass) < 1e-6:
+  told = told_tool(meta)
+  if told is None or abs(told[0] - payload_mass) < 1e-6:
     return None
-  return (f"note: the model was fine-tuned with a {told:g} kg tool told to the robot; this run "
+  return (f"note: the model was fine-tuned with a {told[0]:g} kg tool told to the robot; this run "
           f"tells {payload_mass:g} kg (--payload): if the hand carries the same tool, pass "
-          f"--payload {told:g} --payload-com {' '.join(f'{v:g}' for v in meta['payload_com'])}")
+          f"--payload {told[0]:g} --payload-com {' '.join(f'{v:g}' for v in told[1])}")
 
 
 def check_task(task: str) -> RobotTask:

@@ -56,6 +56,15 @@ def test_rounds_of_robot_steps_and_fits(finetuned, tiny_run):
   assert robot_tasks.tool_note(rundir.load_model(tiny_run)[2], 0.5) is None  # a prior's
   note = robot_tasks.tool_note(meta, 0.5)
   assert "tells 0.5 kg" in note and note.endswith("--payload 0 --payload-com 0 0 0.05")
+  # deploy run tells the robot the model's tool unless --payload says otherwise
+  told = (0.3, (-0.01, 0.0, 0.03))
+  run = ["run", "--robot", "sim", "--model", str(finetuned), "--out", "x"]
+  config = deploy._arm_config(deploy.parse_args(run), told=told)
+  assert (config.payload_mass, config.payload_com) == told
+  config = deploy._arm_config(deploy.parse_args(run + ["--payload", "0"]), told=told)
+  assert (config.payload_mass, config.payload_com) == (0.0, told[1])
+  config = deploy._arm_config(deploy.parse_args(run))  # a prior: the ArmConfig defaults
+  assert (config.payload_mass, config.payload_com) == (0.0, (0.0, 0.0, 0.05))
   assert int(model.steps) > int(prior.steps)  # trained on from the prior's weights
   assert int(model.epochs) > int(prior.epochs)
   for field in ("input_mean", "input_std", "target_mean", "target_std"):  # the prior's scale kept
