@@ -43,7 +43,7 @@ from mpvic_jax.data import buffer as buffer_lib
 from mpvic_jax.data import rundir
 from mpvic_jax.franka import runtime, standin
 from mpvic_jax.franka.arm import ArmConfig, FrankaArm
-from mpvic_jax.jobs import finetune
+from mpvic_jax.jobs import finetune, robot_tasks
 from mpvic_jax.jobs.benchmarking import device_info, print_table
 from mpvic_jax.jobs.heldout import score
 from mpvic_jax.model.dataset import dataset_from_fields
@@ -52,10 +52,11 @@ HOLD_STEPS = 5  # the task-like set holds each stiffness this many steps
 
 
 def heldout_robot_data(prior_meta: dict, steps: int, seed: int, host: str,
-                       gap: standin.Gap, payload: tuple[float, tuple] = (0.0, (0.0, 0.0, 0.05))
+                       gap: standin.Gap, told: tuple[float, tuple] | None = None
                        ) -> dict[str, dict]:
   """The two held-out sets (see the module doc), each a dict of the buffer's fields;
-  ``payload``: (kg, centre of mass m) told to the robot, as the fine-tuning told it."""
+  ``told``: (kg, centre of mass m) of the tool told to the robot, as the fine-tuning told it
+  (``robot_tasks.told_tool``; None: ``ArmConfig``'s)."""
   env = prior_meta["env_config"]
   loop = runtime.LoopConfig(rate=1.0 / env.env_dt, steps=steps)
   rng = np.random.default_rng(seed)
@@ -65,8 +66,8 @@ def heldout_robot_data(prior_meta: dict, steps: int, seed: int, host: str,
           "task-like": (standin.Scenario("sinusoid", hold=loop.period, start=0.0, seed=seed + 1),
                         HOLD_STEPS)}
   with standin.running(host, standin.Scenario(), reader.address, gap=gap) as robot:
-    arm = FrankaArm(ArmConfig(address=host, payload_mass=payload[0], payload_com=payload[1]),
-                    scene_reader=reader)
+    tool = {} if told is None else {"payload_mass": told[0], "payload_com": told[1]}
+    arm = FrankaArm(ArmConfig(address=host, **tool), scene_reader=reader)
     with arm.impedance(np.full(3, 1500.0)) as session:
       arm.calibrate_force()  # the force offset at rest, as the fine-tuning measures it
       for name, (scenario, hold) in sets.items():
@@ -81,16 +82,17 @@ def heldout_robot_data(prior_meta: dict, steps: int, seed: int, host: str,
 
 
 def _finetuned(run: str):
-  """(model state, robot transitions, finetune settings) of a fine-tuning run (without model/:
-  its last round's checkpoint)."""
+  """(model state, robot transitions, finetune settings, the tool told to the robot or None)
+  of a fine-tuning run (without model/: its last round's checkpoint)."""
   ft_dir = pathlib.Path(run)
   ft_meta = json.loads((ft_dir / rundir.CONFIG_FILE).read_text())
+  settings, told = ft_meta.get("finetune"), robot_tasks.told_tool(ft_meta)
   if (ft_dir / rundir.MODEL_DIR).exists():
     _, model, _ = rundir.load_model(ft_dir)
-    return model, dict(np.load(ft_dir / "transitions.npz")), ft_meta.get("finetune")
+    return model, dict(np.load(ft_dir / "transitions.npz")), settings, told
   _, model, robot, rounds = finetune.last_round(ft_dir)  # a run still going (or stopped)
   print(f"{ft_dir} has no model/ yet: its checkpoint after round {rounds}")
-  return model, robot, ft_meta.get("finetune")
+  return model, robot, settings, told
 
 
 def main() -> None:
@@ -125,15 +127,13 @@ def main() -> None:
     if not c.batch_size <= n - c.holdout_size(n) or n > len(runs[0][2]["obs"]):
       p.error(f"--curve {n} must leave a minibatch ({c.batch_size}) after the holdout and be at "
               f"most the {len(runs[0][2]['obs'])} robot transitions of {runs[0][0]}")
-  # the tool the fine-tuning told the robot (config.json; none in runs before it was kept)
-  told = {(ft.get("payload_mass", 0.0), tuple(ft.get("payload_com", (0.0, 0.0, 0.05))))
-          for ft in (json.loads((pathlib.Path(run) / rundir.CONFIG_FILE).read_text())
-                     for run in args.finetuned)}
+  # the tool each fine-tuning told the robot (none kept before it was: ArmConfig's)
+  told = {run[4] or (ArmConfig.payload_mass, ArmConfig.payload_com) for run in runs}
   if len(told) > 1:
     p.error(f"--finetuned runs told the robot different payloads {sorted(told)}: one at a time")
   held = heldout_robot_data(meta, args.steps, args.seed, args.host,
                             standin.GAPS[args.standin_gap], told.pop())
-  for i, (run, finetuned, robot, _) in enumerate(runs):
+  for i, (run, finetuned, robot, _, _) in enumerate(runs):
     name = "" if len(runs) == 1 else f": {run}"
     scratch, fit = ensemble.fit(ensemble.init(jax.random.PRNGKey(7)),
                                 dataset_from_fields(robot, prior.takes_prev_stiffness, xp=np),
@@ -163,7 +163,7 @@ def main() -> None:
                     "other_priors": args.other_priors, "standin_gap": args.standin_gap,
                     "heldout": {k: len(v["obs"]) for k, v in held.items()},
                     "finetuned": [{"run": run, "robot_transitions": len(robot["obs"]),
-                                   "finetune": settings} for run, _, robot, settings in runs],
+                                   "finetune": settings} for run, _, robot, settings, _ in runs],
                     "rows": rows, "curve": curve}))
 
 
