@@ -63,18 +63,33 @@ def write_mp4(model: mujoco.MjModel, qpos: np.ndarray, path: str | os.PathLike, 
   return path
 
 
+# Why this process cannot render, once a renderer failed for want of OpenGL: MuJoCo aborts the
+# whole process (a C++ abort, not an exception) when a second renderer is made after glfw failed
+# without a display, which would lose what a job writes after its first video.
+_no_gl: str | None = None
+
+
 def write_mp4_or_warn(model: mujoco.MjModel, qpos: np.ndarray, path: str | os.PathLike,
                       **kwargs) -> bool:
   """``write_mp4`` for jobs whose other outputs matter more: on a machine without GL or ffmpeg
-  (or for a diverged rollout) it prints why no video was written and returns False."""
+  (or for a diverged rollout) it prints why no video was written and returns False. After one
+  OpenGL failure it tries no more renderers in this process (a second one would abort it)."""
+  global _no_gl  # pylint: disable=global-statement
+  name = pathlib.Path(path).name
+  if _no_gl is not None:
+    print(f"{name} not written (no OpenGL in this process: {_no_gl}); every other output is "
+          f"saved", file=sys.stderr)
+    return False
   try:
     write_mp4(model, qpos, path, **kwargs)
   except Exception as err:  # pylint: disable=broad-except
     hint = ""
     if "OpenGL" in str(err) or "GL" in type(err).__name__:
-      hint = (f"; MUJOCO_GL is {os.environ.get('MUJOCO_GL', 'unset (glfw, needs a display)')}: "
-              "without a display install libEGL (MUJOCO_GL=egl) or OSMesa (MUJOCO_GL=osmesa)")
-    print(f"{pathlib.Path(path).name} not written ({type(err).__name__}: {err}{hint}); every "
-          f"other output is saved", file=sys.stderr)
+      gl = os.environ.get("MUJOCO_GL", "unset (glfw, needs a display)")
+      _no_gl = f"MUJOCO_GL is {gl}"
+      hint = (f"; MUJOCO_GL is {gl}: without a display install libEGL (MUJOCO_GL=egl) or OSMesa "
+              "(MUJOCO_GL=osmesa)")
+    print(f"{name} not written ({type(err).__name__}: {err}{hint}); every other output is "
+          f"saved", file=sys.stderr)
     return False
   return True

@@ -42,19 +42,25 @@ def test_nonfinite_qpos_is_refused(tmp_path):
   assert not (tmp_path / "x.mp4").exists()
 
 
-def test_a_machine_without_gl_gets_one_clear_line_and_no_glfw_warnings(tmp_path):
+def test_a_machine_without_gl_gets_one_clear_line_per_video_and_survives(tmp_path):
   # The GPU image has no libEGL: MuJoCo falls back to glfw, which has no display there. A fresh
-  # interpreter, since MUJOCO_GL is read when mujoco is imported.
+  # interpreter, since MUJOCO_GL is read when mujoco is imported. Two videos, as a job of two
+  # variants writes: a second renderer after glfw's failure aborts the process (exit 134) unless
+  # write_mp4_or_warn stops trying.
   script = ("import mujoco, numpy as np\n"
             "from mpvic_jax.sim import render\n"
             "m = mujoco.MjModel.from_xml_string('<mujoco><worldbody><body><joint/>"
             "<geom size=\".1\"/></body></worldbody></mujoco>')\n"
-            f"print(render.write_mp4_or_warn(m, np.zeros((2, m.nq)), r'{tmp_path / 'x.mp4'}'))\n")
+            f"print(render.write_mp4_or_warn(m, np.zeros((2, m.nq)), r'{tmp_path / 'x.mp4'}'))\n"
+            f"print(render.write_mp4_or_warn(m, np.zeros((2, m.nq)), r'{tmp_path / 'y.mp4'}'))\n"
+            "print('survived')\n")
   env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
   env["MUJOCO_GL"] = "glfw"
   done = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True,
-                        timeout=120, check=True)
-  assert done.stdout.strip() == "False"
+                        timeout=120)
+  assert done.returncode == 0, done.stderr[-2000:]
+  assert done.stdout.split() == ["False", "False", "survived"]
   assert "GLFWError" not in done.stderr and "Warning" not in done.stderr
   assert "x.mp4 not written" in done.stderr and "MUJOCO_GL=egl" in done.stderr
-  assert not (tmp_path / "x.mp4").exists()
+  assert "y.mp4 not written (no OpenGL in this process: MUJOCO_GL is glfw)" in done.stderr
+  assert not (tmp_path / "x.mp4").exists() and not (tmp_path / "y.mp4").exists()
