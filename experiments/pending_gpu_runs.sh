@@ -29,15 +29,13 @@
 #      show what the plan's latency costs there, and tasks d and e, which miss on the CPU.
 # Measured 2026-12-24 on an H200 (../shared/gpu-results/2026-12-24_h200.md): steps 1, 2 and the
 # main job at the GPU default (9 without DR); 11 and 12 the same day (docs/journal/robot.md, "On
-# one H200"). Still to run: 3-8 and 10. Step 13's wheels (franky-control, franky-sim, websockets,
-# pin, libpinocchio, coal, cmeel, cmeel-boost, cmeel-urdfdom: 73 MB as downloaded) fit beside
-# the others only trimmed: `zip -d W '*/include/*'` on cmeel-boost and libpinocchio (C++
-# headers), `zip -d franky_sim*.whl '*.dae'` (MuJoCo loads the .obj meshes), mujoco-studio,
-# pyopengl, flask and flask-cors left out (`import mujoco` loads none of them where MUJOCO_GL is
-# unset): 61 MB with a model (its run directory's model/ and config.json only), under the 64 MiB
-# a call carries (with pyopengl and flask it was refused). cmeel's packages need
-# PYTHONPATH=/tmp/site:/tmp/site/cmeel.prefix/lib/python3.12/site-packages (pip --target skips
-# their .pth). Tried 2026-12-24 18:45-19:05: no machine started.
+# one H200"). Still to run: 3-8 and 10. Step 13 ran in part on 2026-12-25 (task a with the
+# robot priors, docs/journal/robot.md, "On one H200: the stand-in's tasks"). Its robot packages:
+# `bash experiments/robot_site_for_gpu.sh` packs franky-control, franky-sim and their C++
+# libraries for Python 3.12 into one ~27 MB tarball (the wheels alone, trimmed, lacked eigenpy,
+# libcoal, assimp and four more; whole they are over 64 MiB); carry it with .whl/ (mujoco,
+# mujoco-mjx, brax: 19 MB) and a model's model/ and config.json, and put its two folders on
+# PYTHONPATH and LD_LIBRARY_PATH as that script's header says.
 # ~9 min on one H100. MODEL: a run directory of the GPU-sized model (5 x 3 x 256), e.g. from
 # `python -m mpvic_jax.explore --hidden 256 256 256 --out MODEL` on a CPU (~3 min on 2 cores).
 # The device image lacks mujoco, mujoco-mjx and brax: carry their wheels and install them first
