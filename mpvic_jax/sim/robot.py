@@ -143,12 +143,15 @@ def check_scene_name(scene: str) -> None:
 
 def build_spec(scene: str = "free_space", end_effector: str | None = None,
                physics_dt: float = 0.002, solver_iterations: int = 4,
-               ls_iterations: int = 8, arm: str = "panda") -> mujoco.MjSpec:
+               ls_iterations: int = 8, arm: str = "panda",
+               world_offset: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> mujoco.MjSpec:
   """Composes arm + end effector + world into one MjSpec (not yet compiled).
 
   Args:
     scene: a key of ``SCENES``.
     arm: a key of ``ARMS``.
+    world_offset: m, where the world's frame sits (``load_model`` moves a scene's objects with
+      the arm's home TCP).
     end_effector: overrides the scene's end effector (one of ``END_EFFECTORS``).
     physics_dt: MuJoCo timestep in seconds.
     solver_iterations, ls_iterations: MuJoCo's constraint-solver and line-search iterations.
@@ -168,7 +171,9 @@ def build_spec(scene: str = "free_space", end_effector: str | None = None,
   ee = mujoco.MjSpec.from_file(str(MJCF_DIR / f"ee_{ee_name}.xml"))
   spec.site("attachment_site").attach_body(ee.body(ee_name), prefix="ee/")
   world = mujoco.MjSpec.from_file(str(MJCF_DIR / SCENES[scene].world_file))
-  spec.attach(world, frame=spec.worldbody.add_frame(), prefix="scene/")
+  frame = (spec.worldbody.add_frame(pos=list(world_offset)) if any(world_offset)
+           else spec.worldbody.add_frame())
+  spec.attach(world, frame=frame, prefix="scene/")
 
   spec.modelname = f"{arm}_{scene}"
   spec.option.timestep = physics_dt
@@ -185,20 +190,66 @@ def build_spec(scene: str = "free_space", end_effector: str | None = None,
   return spec
 
 
+def scene_home(scene: str, arm: str) -> tuple[float, ...]:
+  """The arm's home (7,) rad in ``scene`` by default: the scene's posture where it asks one (the
+  cup and the tray need the flange up, ``Q_FLANGE_UP``), else the arm's own home (the Panda's
+  ``Q_HOME``, the FR3's franky default)."""
+  spec = SCENES[scene]
+  if arm == "panda" or spec.arm_home != tuple(Q_HOME):
+    return spec.arm_home
+  return tuple(ARMS[arm].home)
+
+
+# A TCP turned by more than this from the Panda's in a scene cannot hold that scene's objects.
+_MAX_TCP_TURN = np.deg2rad(5.0)
+
+
+@functools.lru_cache(maxsize=32)
+def _world_offset(scene: str, end_effector: str | None, arm: str,
+                  home: tuple[float, ...]) -> tuple[float, float, float]:
+  """m, the shift of ``scene``'s world that puts its objects where they sit for the Panda at the
+  scene's home, relative to ``arm``'s TCP at ``home`` (zero for the Panda at that home, and in
+  free space, which holds nothing). The scenes' files place their objects for the Panda; another
+  arm's or home's TCP elsewhere would miss them (the FR3's home TCP is 25 cm further out).
+  ValueError where the TCP at ``home`` is turned from the Panda's there."""
+  reference = SCENES[scene].arm_home
+  if scene == "free_space" or (arm == "panda" and np.allclose(home, reference, atol=0.0)):
+    return (0.0, 0.0, 0.0)
+
+  def tcp(arm_name, q):
+    model = build_spec(scene, end_effector, arm=arm_name).compile()
+    qpos = model.qpos0.copy()
+    qpos[:N_JOINTS] = q
+    return tcp_pose(model, qpos)
+
+  (p_ref, r_ref), (p_arm, r_arm) = tcp("panda", reference), tcp(arm, home)
+  turn = np.arccos(np.clip((np.trace(r_ref.T @ r_arm) - 1.0) / 2.0, -1.0, 1.0))
+  if turn > _MAX_TCP_TURN:
+    raise ValueError(f"home={home!r}: the {arm}'s TCP there is turned {np.rad2deg(turn):.0f} deg "
+                     f"from the Panda's at scene {scene!r}'s home {reference!r} (at most "
+                     f"{np.rad2deg(_MAX_TCP_TURN):.0f} deg), so it cannot hold that scene's "
+                     f"objects: give a home with the TCP oriented as there")
+  return tuple(float(d) for d in p_arm - p_ref)
+
+
 @functools.lru_cache(maxsize=32)
 def load_model(scene: str = "free_space", end_effector: str | None = None,
                physics_dt: float = 0.002, solver_iterations: int = 4,
                ls_iterations: int = 8, arm: str = "panda",
                home: tuple[float, ...] | None = None) -> mujoco.MjModel:
   """Compiled MjModel of a scene (cached; treat it as read-only), with a keyframe ``home``: the
-  arm at ``home`` (7,) rad (None: the scene's home posture for the Panda, the arm's own home for
-  another arm), everything else at qpos0."""
+  arm at ``home`` (7,) rad (None: ``scene_home``), everything else at qpos0. The scene's objects
+  sit relative to the TCP at that home as they do for the Panda at the scene's own home
+  (``_world_offset``)."""
+  check_scene_name(scene)
   check_arm_name(arm)
   check_home(arm, home)
-  spec = build_spec(scene, end_effector, physics_dt, solver_iterations, ls_iterations, arm)
-  qpos = spec.compile().qpos0.copy()
   if home is None:
-    home = SCENES[scene].arm_home if arm == "panda" else ARMS[arm].home
+    home = scene_home(scene, arm)
+  offset = _world_offset(scene, end_effector, arm, tuple(float(q) for q in home))
+  spec = build_spec(scene, end_effector, physics_dt, solver_iterations, ls_iterations, arm,
+                    offset)
+  qpos = spec.compile().qpos0.copy()
   qpos[:N_JOINTS] = home
   spec.add_key(name="home", qpos=qpos.tolist())
   model = spec.compile()

@@ -113,3 +113,36 @@ def test_a_home_outside_the_arms_limits_is_refused():
     robot.load_model(arm="fr3", home=(0.0, 0.0, 0.0, -0.1, 0.0, 1.57, 0.785))  # joint 4 > -0.1518
   with pytest.raises(ValueError, match="arm='ur5' is unknown"):
     robot.load_model(arm="ur5")
+
+
+def _from_tcp(model, body):
+  """(3,) m, a world body's position relative to the TCP, both at the model's home."""
+  data = mujoco.MjData(model)
+  data.qpos[:] = robot.home_qpos(model)
+  mujoco.mj_kinematics(model, data)
+  return data.xpos[model.body(body).id] - data.site(robot.TCP_SITE).xpos
+
+
+@pytest.mark.parametrize("scene,body", [("drawer", "scene/drawer"), ("push", "scene/cube"),
+                                        ("cup_drop", "scene/ball0"), ("tray", "scene/box0")])
+def test_another_arms_scene_objects_sit_at_its_tcp_as_at_the_pandas(scene, body):
+  # The scene files place their objects for the Panda's home TCP; the FR3's home TCP is 25 cm
+  # further out, where the drawer's handle and the cube would be out of reach.
+  panda, fr3 = robot.load_model(scene), robot.load_model(scene, arm="fr3")
+  np.testing.assert_allclose(_from_tcp(fr3, body), _from_tcp(panda, body), atol=1e-9)
+  # The FR3 holds the cup and the tray flange up, as the Panda does; elsewhere its own home.
+  expected = robot.Q_FLANGE_UP if scene in ("cup_drop", "tray") else robot.FR3_Q_HOME
+  np.testing.assert_allclose(robot.home_qpos(fr3)[:7], expected)
+
+
+def test_the_pandas_scenes_do_not_move():
+  # The drawer's handle where scene_drawer.xml puts it: cabinet (0.51439, 0, 0.505) + (-0.23, 0, 0).
+  data = mujoco.MjData(model := robot.load_model("drawer"))
+  mujoco.mj_kinematics(model, data)
+  np.testing.assert_allclose(data.site("scene/handle_site").xpos, [0.28439, 0.0, 0.505], atol=1e-12)
+
+
+def test_a_home_whose_tcp_cannot_hold_the_scene_is_refused():
+  # The FR3's own home holds the hand down: the cup would be upside down.
+  with pytest.raises(ValueError, match="turned 180 deg from the Panda's at scene 'cup_drop'"):
+    robot.load_model("cup_drop", arm="fr3", home=tuple(robot.FR3_Q_HOME))
