@@ -27,10 +27,14 @@ log() { echo "== $* ($(date -u))" | tee -a "$OUT/all.log"; }
 log "robot prior: python -m mpvic_jax.explore --robot-prior fr3 $PRIOR_FLAGS"
 [ -d "$OUT/prior/model" ] || python -m mpvic_jax.explore --robot-prior fr3 $PRIOR_FLAGS \
   --out "$OUT/prior" 2>&1 | tee -a "$OUT/all.log"
-DR="--dr-joint-scale 0.7 1.8 --dr-payload 0.5 --dr-force-bias 1.5 --dr-force-noise 0.5"
+# DR: the randomised prior's flags. With the tool told (TOOL) only the joints: a randomised
+# payload is then a tool the prior expects and the robot does not carry (2x worse, measured).
+DR_UNTOLD="--dr-joint-scale 0.7 1.8 --dr-payload 0.5 --dr-force-bias 1.5 --dr-force-noise 0.5"
+DR=${DR:-$([ -n "$TOOL" ] && echo "--dr-joint-scale 0.7 1.8" || echo "$DR_UNTOLD")}
+PRIOR_DR="$OUT/prior_dr${TOOL:+_joints}"
 log "domain-randomised robot prior: python -m mpvic_jax.explore --robot-prior fr3 $PRIOR_FLAGS $DR"
-[ -d "$OUT/prior_dr/model" ] || python -m mpvic_jax.explore --robot-prior fr3 $PRIOR_FLAGS $DR \
-  --out "$OUT/prior_dr" 2>&1 | tee -a "$OUT/all.log"
+[ -d "$PRIOR_DR/model" ] || python -m mpvic_jax.explore --robot-prior fr3 $PRIOR_FLAGS $DR \
+  --out "$PRIOR_DR" 2>&1 | tee -a "$OUT/all.log"
 log "the Panda-VIC prior: python -m mpvic_jax.explore --env-dt 0.2 $PRIOR_FLAGS"
 [ -d "$OUT/prior_vic/model" ] || python -m mpvic_jax.explore --env-dt 0.2 $PRIOR_FLAGS \
   --out "$OUT/prior_vic" 2>&1 | tee -a "$OUT/all.log"
@@ -46,7 +50,7 @@ for GAP in $GAPS; do
     --out "$RUN/finetuned" $resume 2>&1 | tee -a "$OUT/all.log"
   log "gap $GAP: transfer"
   python experiments/transfer.py --prior "$OUT/prior" --finetuned "$RUN/finetuned" \
-    --steps 300 --standin-gap "$GAP" --other-priors "$OUT/prior_vic" "$OUT/prior_dr" \
+    --steps 300 --standin-gap "$GAP" --other-priors "$OUT/prior_vic" "$PRIOR_DR" \
     --curve $CURVE 2>&1 \
     | tee -a "$OUT/all.log"
   log "gap $GAP: tasks a, d, e on the stand-in"
