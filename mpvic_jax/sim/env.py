@@ -137,7 +137,8 @@ class ImpedanceEnv:
     links = ([self.mj_model.body(name).id for name in robot.LINK_BODIES]
              if config.randomisation.link_mass else [])
     # The payload sits on the end effector's root body (the hand, cup, tray or pusher): every
-    # scene has one, so the held-out sets of another scene draw it too.
+    # scene has one, so the held-out sets of another scene draw it too. push_at='hand' pushes
+    # there too: the hand's centre of mass, or the cup's, tray's or pusher's in their scenes.
     ee_root = next(i for i in range(self.mj_model.nbody)
                    if self.mj_model.body(i).name.startswith("ee/"))
     links += [ee_root] if config.randomisation.payload else []
@@ -145,8 +146,8 @@ class ImpedanceEnv:
                                             sense_constraints=config.sense_contact_force,
                                             mass_bodies=tuple(mass_bodies + links),
                                             joint_params=config.randomizes_joints,
-                                            push_body=(self.mj_model.body("ee/hand").id
-                                                       if config.push_at == "hand" else None))
+                                            push_body=(ee_root if config.push_at == "hand"
+                                                       else None))
     self.default_body_mass = jnp.asarray(self.mj_model.body_mass[mass_bodies], jnp.float32)
     n = robot.N_JOINTS
     self.nominal_dynamics = Dynamics(

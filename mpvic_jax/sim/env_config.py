@@ -221,7 +221,8 @@ class EnvConfig:
       Cartesian impedance tracker, ``franky_law``, as the robot runs it: needs
       control_dt = physics.dt = 0.001, franky's 1 kHz).
     push_at: where the applied force acts: 'tcp' (the paper's) or 'hand' (the hand body's
-      centre of mass, where the stand-in pushes).
+      centre of mass, where the stand-in pushes; the end effector's root body in a scene with
+      a cup, tray or pusher).
     tracker: franky's tracker settings as the robot side sets them (``FrankyTracker``;
       'franky' only).
   """

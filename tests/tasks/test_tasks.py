@@ -20,6 +20,7 @@ from mpvic_jax.jobs import report
 from mpvic_jax.model import analytic
 from mpvic_jax.planning import cem, mpc
 from mpvic_jax.sim.env import EnvConfig, Physics
+from mpvic_jax.sim.env_config import robot_prior
 
 # The tasks in MuJoCo's C engine (the CPU's fast physics), one robot.
 C_ENGINE = EnvConfig(physics=Physics(backend="c"))
@@ -275,3 +276,13 @@ def test_bad_task_config_rejected(field, value, match):
 
 def test_work_scale_inf_is_the_constant_r_cost():
   assert tasks.TaskConfig(task="c", work_scale=float("inf")).cost_work_scale == float("inf")
+
+
+@pytest.mark.parametrize("task,end_effector", [("a", "hand"), ("b", "cup"), ("c", "pusher"),
+                                               ("d", "tray"), ("e", "hand")])
+def test_a_robot_priors_tasks_push_at_their_end_effector(task, end_effector):
+  # A robot prior pushes at the hand's centre of mass, as the stand-in does; in the cup, pusher
+  # and tray scenes there is no hand, and the push acts on the end effector in its place.
+  env = tasks.make(tasks.TaskConfig(task=task, env=EnvConfig(**robot_prior("fr3"))))
+  physics = env.robot.physics
+  assert env.robot.mj_model.body(physics.push_body).name == f"ee/{end_effector}"
