@@ -171,9 +171,7 @@ def build_spec(scene: str = "free_space", end_effector: str | None = None,
   ee = mujoco.MjSpec.from_file(str(MJCF_DIR / f"ee_{ee_name}.xml"))
   spec.site("attachment_site").attach_body(ee.body(ee_name), prefix="ee/")
   world = mujoco.MjSpec.from_file(str(MJCF_DIR / SCENES[scene].world_file))
-  frame = (spec.worldbody.add_frame(pos=list(world_offset)) if any(world_offset)
-           else spec.worldbody.add_frame())
-  spec.attach(world, frame=frame, prefix="scene/")
+  spec.attach(world, frame=spec.worldbody.add_frame(pos=list(world_offset)), prefix="scene/")
 
   spec.modelname = f"{arm}_{scene}"
   spec.option.timestep = physics_dt
