@@ -39,9 +39,10 @@ class ArmState(NamedTuple):
     bias: (7,) MuJoCo qfrc_bias of the arm dofs (Coriolis, centrifugal and gravity), N m.
     tcp_pos: (3,) TCP position in the world, m.
     tcp_rot: (3, 3) TCP orientation (columns = TCP axes in world coordinates).
-    tau_constraint: (7,) MuJoCo qfrc_constraint of the arm dofs, N m: what contacts, equality
-      constraints and joint limits exert on the arm (the joint-torque view of an external force,
-      as the Panda's own estimate; zeros where the backend was not asked to sense it).
+    tau_constraint: (7,) N m, what contacts and equality constraints exert on the arm dofs
+      (MuJoCo's qfrc_constraint less the joints' dry friction and limits: the joint-torque view
+      of an external force, as a Franka's own estimate; zeros where the backend was not asked
+      to sense it; ``physics.sensed_constraint_torque``).
     push_jacobian: (3, 7) linear Jacobian of the point where an applied force acts (the hand
       body's centre of mass, ``physics.make_physics(push_body=...)``); None where the force
       acts at the TCP (``jacobian[:3]``).

@@ -47,6 +47,35 @@ with contextlib.redirect_stdout(io.StringIO()) as _printed:
 sys.stdout.write("".join(line for line in _printed.getvalue().splitlines(True)
                          if "import warp" not in line and "import mujoco_warp" not in line))
 
+# The constraint rows a wrist-force estimate reads: contacts and equality constraints. Left out:
+# the joints' dry friction (``frictionloss`` is a constraint in MuJoCo) and limits, which a
+# Franka's link-side torque sensors do not see as an external force.
+_SENSED_ROWS = np.array([int(mujoco.mjtConstraint.mjCNSTR_EQUALITY),
+                         int(mujoco.mjtConstraint.mjCNSTR_CONTACT_FRICTIONLESS),
+                         int(mujoco.mjtConstraint.mjCNSTR_CONTACT_PYRAMIDAL),
+                         int(mujoco.mjtConstraint.mjCNSTR_CONTACT_ELLIPTIC)])
+
+
+def sensed_constraint_torque(model: mujoco.MjModel, data: mujoco.MjData) -> np.ndarray:
+  """(nv,) N m: ``qfrc_constraint`` less its friction-loss and limit rows (``_SENSED_ROWS``),
+  after ``mj_forward``. Exactly ``qfrc_constraint`` where no such row is active."""
+  other = ~np.isin(data.efc_type, _SENSED_ROWS)
+  if not other.any():
+    return data.qfrc_constraint.copy()
+  left_out = np.zeros(model.nv)
+  mujoco.mj_mulJacTVec(model, data, left_out, np.where(other, data.efc_force, 0.0))
+  return data.qfrc_constraint - left_out
+
+
+def _sensed_constraint_torque_mjx(data: mjx.Data) -> jax.Array:
+  """MJX's ``sensed_constraint_torque`` (its rows padded to a fixed count carry no force)."""
+  impl = data._impl  # pylint: disable=protected-access  (MJX's home of the efc_* fields)
+  other = ~jnp.isin(impl.efc_type, jnp.asarray(_SENSED_ROWS))
+  left_out = jnp.matmul(impl.efc_J.T, jnp.where(other, impl.efc_force, 0.0),
+                        precision=jax.lax.Precision.HIGHEST)
+  return data.qfrc_constraint - left_out
+
+
 BACKENDS = ("auto", "mjx", "c")
 
 
@@ -182,7 +211,7 @@ class MjxPhysics:
         bias=data.qfrc_bias[:n],
         tcp_pos=data.site_xpos[self._tcp_site],
         tcp_rot=data.site_xmat[self._tcp_site].reshape(3, 3),
-        tau_constraint=data.qfrc_constraint[:n], push_jacobian=push)
+        tau_constraint=_sensed_constraint_torque_mjx(data)[:n], push_jacobian=push)
 
   def advance(self, data: mjx.Data, ctrl: jax.Array, qfrc: jax.Array,
               mass: jax.Array | None = None, joints: Joints | None = None) -> mjx.Data:
@@ -395,7 +424,7 @@ class CPhysics:
         mujoco.mj_setState(model, d, out[i], _FULLPHYSICS)
         d.ctrl[:], d.qfrc_applied[:] = control[i, -1, :m.nu], control[i, -1, m.nu:]
         mujoco.mj_forward(model, d)
-        tau[i] = d.qfrc_constraint[:robot.N_JOINTS]
+        tau[i] = sensed_constraint_torque(model, d)[:robot.N_JOINTS]
     packed = np.concatenate([out, tau], axis=1).astype(np.float32)
     return packed.reshape(batch + (self.nstate + robot.N_JOINTS,))
 

@@ -119,18 +119,24 @@ def test_fr3_under_frankys_law_settles_at_force_over_stiffness():
 
 def test_mjx_honours_the_fr3s_joint_friction():
   """One 5 Hz step of the robot prior's simulation (franky's law, FR3 friction, implicitfast) by
-  MJX and by MuJoCo's C engine agree far closer than the friction moves the arm."""
+  MJX and by MuJoCo's C engine agree far closer than the friction moves the arm. Sensing the
+  contact force, both read the push alone: the joints' dry friction (a constraint in MuJoCo) is
+  no external force, as a Franka's link-side torque sensors do not see it."""
+  push = jnp.array([[8.0, -5.0, 3.0], [-12.0, 4.0, 9.0]])
+
   def one_step(backend, **overrides):
     prior = robot_prior("fr3")
     env = ImpedanceEnv(EnvConfig(**{**prior, "physics": dataclasses.replace(prior["physics"],
                                                                             backend=backend),
-                                    "excitation": Excitation(enabled=False), **overrides}))
-    state = env.reset_batch(jax.random.PRNGKey(0), 2)
-    state = state.replace(force=jnp.array([[8.0, -5.0, 3.0], [-12.0, 4.0, 9.0]]))
+                                    "excitation": Excitation(enabled=False),
+                                    "sense_contact_force": True, **overrides}))
+    state = env.reset_batch(jax.random.PRNGKey(0), 2).replace(force=push)
     _, tr = jax.jit(env.step_batch)(state, jnp.array([[300.0, 900.0, 1500.0],
                                                       [2500.0, 100.0, 700.0]]))
-    return np.asarray(tr.next_obs[:, :3])
-  c, m, frictionless = one_step("c"), one_step("mjx"), one_step(
-      "c", randomisation=DomainRandomisation(friction=(0.0, 0.0)))
+    return np.asarray(tr.next_obs[:, :3]), np.asarray(tr.force)
+  (c, c_force), (m, m_force) = one_step("c"), one_step("mjx")
+  frictionless, _ = one_step("c", randomisation=DomainRandomisation(friction=(0.0, 0.0)))
   assert np.abs(frictionless - c).max() > 2e-3  # the friction matters: mm
   np.testing.assert_allclose(m, c, atol=2e-4)
+  np.testing.assert_allclose(c_force, push, atol=1e-3)
+  np.testing.assert_allclose(m_force, push, atol=1e-3)
