@@ -123,18 +123,20 @@ class PlanChooser:
 
 class _Watchdog:
   """Softens and stops the session's arm when its last command is more than ``limit`` s of the
-  robot's clock old (checked every quarter of it, on a thread of its own); ``fired``: the
-  robot time it did."""
+  robot's clock old (checked every quarter of it, on a thread of its own), counting from robot
+  time ``since`` (the loop's start: the time before it, e.g. measuring the force offset, is no
+  silence of the loop's); ``fired``: the robot time it did, ``last``: the last command's then."""
 
-  def __init__(self, arm: FrankaArm, session: ImpedanceSession, limit: float):
+  def __init__(self, arm: FrankaArm, session: ImpedanceSession, limit: float, since: float):
     self.fired: float | None = None
+    self.last = since
     self._stop = threading.Event()
 
     def watch():
       while not self._stop.wait(limit / 4):
-        now = arm.time()
-        if now - session.last_command > limit:
-          self.fired = now
+        now, last = arm.time(), max(session.last_command, since)
+        if now - last > limit:
+          self.fired, self.last = now, last
           session.soften()
           return
     self._thread = threading.Thread(target=watch, daemon=True)
@@ -170,7 +172,7 @@ def run_loop(arm: FrankaArm, session: ImpedanceSession, choose: Choose,
     return result
 
   start = arm.time() + START_DELAY
-  watchdog = _Watchdog(arm, session, config.watchdog_periods * period)
+  watchdog = _Watchdog(arm, session, config.watchdog_periods * period, since=start)
   try:
     with concurrent.futures.ThreadPoolExecutor(max_workers=1) as planner:
       _steps(arm, session, planner, timed, target, config, start, on_start, log, watchdog)
@@ -214,7 +216,7 @@ def _steps(arm, session, planner, timed, target, config, start, on_start, log, w
     reading = arm.reading()._replace(stiffness=np.array(session.stiffness, float))
     log["readings"].append(reading)
     if watchdog.fired is not None:
-      raise WatchdogError(f"the loop sent no command from robot time {session.last_command:.2f} "
+      raise WatchdogError(f"the loop sent no command from robot time {watchdog.last:.2f} "
                           f"s to {watchdog.fired:.2f} s, over watchdog_periods="
                           f"{config.watchdog_periods:g} periods of {period:g} s; the watchdog "
                           f"stopped the arm compliantly")

@@ -106,6 +106,24 @@ def test_a_hung_planner_stops_after_its_missed_plans(robot):
   assert err.stats["misses"] == 3
 
 
+def test_the_watchdog_counts_from_the_loops_start(robot):
+  """A session held 1 s (past the watchdog's 3 periods, 0.6 s) with no command before the loop,
+  as while the force offset is measured, and a first plan of 0.15 s (within its period): the
+  loop runs its steps, the watchdog quiet."""
+  _, arm = robot
+
+  def choose(k, reading):
+    if k == 0:
+      time.sleep(0.15)
+    return K
+  arm.robot.recover_from_errors()
+  arm.go_home()
+  with arm.impedance(K) as session:
+    arm.wait_until(arm.time() + 1.0)
+    transitions, _ = runtime.run_loop(arm, session, choose, lambda k: np.zeros(3), LOOP)
+  assert len(transitions["obs"]) == LOOP.steps  # every step, no stop (misses: a loaded host's)
+
+
 def test_a_hung_loop_is_stopped_by_the_watchdog(robot):
   """The loop blocks 1.5 s in a step (its target); the watchdog softens and stops the arm after
   3 periods (0.6 s) without a command; the loop then raises."""
