@@ -30,7 +30,9 @@
 # Measured 2026-12-24 on an H200 (../shared/gpu-results/2026-12-24_h200.md): steps 1, 2 and the
 # main job at the GPU default (9 without DR); 11 and 12 the same day (docs/journal/robot.md, "On
 # one H200"). Still to run: 3-8 and 10. Step 13 ran in part on 2026-12-25 (task a with the
-# robot priors, docs/journal/robot.md, "On one H200: the stand-in's tasks"). Its robot packages:
+# robot priors, docs/journal/robot.md, "On one H200: the stand-in's tasks"; then a d e with a
+# target-range prior's 10 000-step model, "The simulation's wrist force read the FR3's joint
+# friction"). Its robot packages:
 # `bash experiments/robot_site_for_gpu.sh` packs franky-control, franky-sim and their C++
 # libraries for Python 3.12 into one ~27 MB tarball (the wheels alone, trimmed, lacked eigenpy,
 # libcoal, assimp and four more; whole they are over 64 MiB); carry it with .whl/ (mujoco,
