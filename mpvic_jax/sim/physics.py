@@ -57,8 +57,9 @@ _SENSED_ROWS = np.array([int(mujoco.mjtConstraint.mjCNSTR_EQUALITY),
 
 
 def sensed_constraint_torque(model: mujoco.MjModel, data: mujoco.MjData) -> np.ndarray:
-  """(nv,) N m: ``qfrc_constraint`` less its friction-loss and limit rows (``_SENSED_ROWS``),
-  after ``mj_forward``. Exactly ``qfrc_constraint`` where no such row is active."""
+  """(nv,) N m, after ``mj_forward``: the part of ``qfrc_constraint`` from the rows in
+  ``_SENSED_ROWS`` (``qfrc_constraint`` less its friction-loss and limit rows; exactly
+  ``qfrc_constraint`` where no such row is active)."""
   other = ~np.isin(data.efc_type, _SENSED_ROWS)
   if not other.any():
     return data.qfrc_constraint.copy()
