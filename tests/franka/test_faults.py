@@ -81,18 +81,6 @@ def test_a_reflex_mid_loop_stops_and_names_the_robots_errors(robot):
   assert not arm.robot.has_errors
 
 
-def test_a_stalled_robot_state_stops_the_loop(robot):
-  sim, arm = robot
-
-  def choose(k, reading):
-    if k == 3:
-      sim.fault("stall", 1.0)
-    return K
-
-  err = stopped_loop(arm, choose, error=StaleStateError, match=r"stale_limit=0.25 s")
-  check_kept(err, 4)
-
-
 def test_a_hung_planner_stops_after_its_missed_plans(robot):
   _, arm = robot
 
@@ -138,3 +126,16 @@ def test_a_hung_loop_is_stopped_by_the_watchdog(robot):
                      match=r"no command .* watchdog_periods=3 periods")
   check_kept(err, 4)
   arm.go_home()
+
+
+# Last in the module: a stall long under a loaded host can end the connection the tests share.
+def test_a_stalled_robot_state_stops_the_loop(robot):
+  sim, arm = robot
+
+  def choose(k, reading):
+    if k == 3:
+      sim.fault("stall", 1.0)
+    return K
+
+  err = stopped_loop(arm, choose, error=StaleStateError, match=r"stale_limit=0.25 s")
+  check_kept(err, 4)
