@@ -167,6 +167,11 @@ def evaluate(model_dir: pathlib.Path, task_names: list[str], config: EvaluateCon
       if "drawer_opening_mean_m" in result:
         print(f"  drawer open {100 * result['drawer_opening_mean_m']:.2f} ± "
               f"{100 * result['drawer_opening_std_m']:.2f} cm", flush=True)
+      if result["diverged"]:
+        steps, trials = np.nonzero(np.asarray(out["diverged"]))
+        print(f"  diverged in trial(s) {sorted(set(trials.tolist()))}, first at t = "
+              f"{(steps.min() + 1) * task_config.env.env_dt:.1f} s (the arm past its limits or "
+              f"an object launched by a contact blow-up): the robot was reset there", flush=True)
       summary["variants"][name] = result
       if not sharding.is_primary():  # several hosts: process 0 writes the files
         continue

@@ -11,7 +11,8 @@ per axis are drawn after every step, for the next one.
 
 All functions act on one robot; batch them with ``jax.vmap`` (``reset_batch``/``step_batch`` do) and
 loop over time with ``rollout`` (a ``lax.scan``). A robot whose state becomes non-finite or leaves
-its joint limits is reset, flagged in the transition and counted in ``EnvState.diverged``.
+its joint limits, or whose scene launches an object past ``OBJECT_SPEED_LIMIT`` (a contact blow-up),
+is reset, flagged in the transition and counted in ``EnvState.diverged``.
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ from typing import Any, NamedTuple
 import flax.struct
 import jax
 import jax.numpy as jnp
+import mujoco
 
 from mpvic_jax import platform as platform_lib
 from mpvic_jax._checks import require_positive_int
@@ -30,6 +32,7 @@ from mpvic_jax.sim.controller import ArmState, VICParams, external_force_estimat
 from mpvic_jax.sim.env_config import (  # noqa: F401
   CONTROLLERS,
   JOINT_LIMIT_MARGIN,
+  OBJECT_SPEED_LIMIT,
   PUSH_POINTS,
   VELOCITY_LIMIT_FACTOR,
   Arm,
@@ -114,6 +117,21 @@ class Transition(NamedTuple):
   prev_stiffness: jax.Array
 
 
+def linear_dofs(mj_model) -> list[int]:
+  """The velocity indices of the scene's linear motion beyond the arm's joints: each free body's
+  three translational DOFs and each slide joint's (the hand's fingers, a drawer)."""
+  dofs = []
+  for j in range(mj_model.njnt):
+    adr, kind = int(mj_model.jnt_dofadr[j]), int(mj_model.jnt_type[j])
+    if adr < robot.N_JOINTS:
+      continue
+    if kind == mujoco.mjtJoint.mjJNT_FREE:
+      dofs += [adr, adr + 1, adr + 2]
+    elif kind == mujoco.mjtJoint.mjJNT_SLIDE:
+      dofs.append(adr)
+  return dofs
+
+
 class ImpedanceEnv:
   """The impedance-controlled arm as pure functions. Construct once per config (compiles
   nothing)."""
@@ -171,6 +189,7 @@ class ImpedanceEnv:
     self._q_lo = jnp.asarray(arm_spec.q_min - JOINT_LIMIT_MARGIN, jnp.float32)
     self._q_hi = jnp.asarray(arm_spec.q_max + JOINT_LIMIT_MARGIN, jnp.float32)
     self._qd_max = jnp.asarray(arm_spec.qd_max * VELOCITY_LIMIT_FACTOR, jnp.float32)
+    self._linear_dofs = jnp.asarray(linear_dofs(self.mj_model), jnp.int32)
     self.franky_params = franky_law.FrankyParams.default(
         *arm_spec.repulsion_limits, arm_spec.tau_max, config.tracker.rotational_stiffness,
         config.tracker.gains_time_constant, config.tracker.joint_limit_margin)
@@ -348,7 +367,8 @@ class ImpedanceEnv:
     q = qpos[:robot.N_JOINTS]
     healthy = (jnp.all(jnp.isfinite(qpos)) & jnp.all(jnp.isfinite(qvel))
                & jnp.all((q >= self._q_lo) & (q <= self._q_hi))
-               & jnp.all(jnp.abs(qvel[:robot.N_JOINTS]) <= self._qd_max))
+               & jnp.all(jnp.abs(qvel[:robot.N_JOINTS]) <= self._qd_max)
+               & jnp.all(jnp.abs(qvel[self._linear_dofs]) <= OBJECT_SPEED_LIMIT))
 
     key, k_cmd, k_reset = jax.random.split(state.key, 3)
     stepped = state.replace(physics=phys, arm=arm, obs=self._observe(arm), key=key,

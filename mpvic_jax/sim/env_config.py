@@ -12,6 +12,9 @@ from mpvic_jax.sim import physics as physics_lib
 # A state counts as diverged beyond these margins (joint limits are soft constraints in MuJoCo).
 JOINT_LIMIT_MARGIN = 0.1  # rad
 VELOCITY_LIMIT_FACTOR = 3.0  # x the arm's qd_max
+# m/s: a scene object (a free body's or a slide joint's linear speed) faster than this has been
+# launched by a contact blow-up; 3 s of free fall, 30x what the hand pushes or drops objects at.
+OBJECT_SPEED_LIMIT = 30.0
 CONTROLLERS = ("vic", "franky")
 TICK = 0.001  # s, franky's control period (and franky-sim's physics step)
 # The model's period on the paper's robot (5 Hz), and the robot loop's plan time at it (deploy

@@ -20,6 +20,7 @@ from mpvic_jax import tasks
 from mpvic_jax.jobs import report
 from mpvic_jax.model import analytic
 from mpvic_jax.planning import cem, presets
+from mpvic_jax.sim import env as env_lib
 from mpvic_jax.sim.env import EnvConfig, Excitation, ImpedanceEnv, Physics
 
 # The tasks in MuJoCo's C engine (the CPU's fast physics), one robot.
@@ -100,6 +101,34 @@ def test_a_robots_body_mass_is_what_a_model_with_that_mass_simulates():
     mujoco.mj_getState(edited, data, expected, full)
     np.testing.assert_allclose(np.asarray(stepped.state[i], np.float64), expected, rtol=1e-5,
                                atol=1e-5)
+
+
+@pytest.mark.parametrize("speed, healthy", [(40.0, False), (5.0, True)])
+def test_a_launched_object_counts_as_diverged(speed, healthy):
+  """A cube flying up at 40 m/s (a contact blow-up's speed; 39 m/s after the step, past
+  OBJECT_SPEED_LIMIT) resets the robot and is counted; at 5 m/s (a free flight) it is not."""
+  env = ImpedanceEnv(dataclasses.replace(C_ENGINE, scene="push",
+                                         excitation=Excitation(enabled=False)))
+  model = env.mj_model
+  dof = int(model.jnt_dofadr[model.body("scene/cube").jntadr[0]])
+  assert env_lib.linear_dofs(model) == [dof, dof + 1, dof + 2]  # the pusher has no fingers
+  state = env.reset(jax.random.PRNGKey(0))
+  qvel = jnp.zeros(model.nv).at[dof + 2].set(speed)
+  state = state.replace(physics=env.physics.init(env.home_qpos, qvel))
+  after, transition = jax.jit(env.step)(state, jnp.full(3, 800.0))
+  assert bool(transition.valid) is healthy
+  assert int(after.diverged) == (0 if healthy else 1)
+  cube_z = float(env.physics.qpos(after.physics)[int(model.jnt_qposadr[model.body(
+      "scene/cube").jntadr[0]]) + 2])
+  if healthy:  # ballistic: z0 + v t - g t² / 2 over the 0.1 s step (mm; no contact up there)
+    assert cube_z == pytest.approx(0.49 + speed * 0.1 - 9.81 * 0.1 ** 2 / 2, abs=2e-3)
+  else:  # reset: the cube back on the table
+    assert cube_z == pytest.approx(0.49, abs=2e-3)
+
+
+def test_the_drawers_slide_is_a_linear_dof():
+  model = ImpedanceEnv(dataclasses.replace(C_ENGINE, scene="drawer")).mj_model
+  assert env_lib.linear_dofs(model) == [int(model.jnt_dofadr[model.joint("scene/drawer_slide").id])]
 
 
 def test_mass_bodies_survive_a_json_round_trip():
