@@ -124,7 +124,8 @@ def parse_args(argv):
 @contextlib.contextmanager
 def _connected(args, arm_config: ArmConfig, scenario: standin.Scenario, scene: str = "none"):
   """The arm of ``arm_config`` (``_arm_config``; with ``--robot sim``, the stand-in started for
-  it) and the stand-in's handle (None on a real arm). Raises ``ConnectionError`` for an
+  it) and the stand-in's handle (None on a real arm); the connection is dropped when the block
+  ends, before the stand-in stops. Raises ``ConnectionError`` for an
   unreachable robot, ``ValueError`` for home joints outside its limits."""
   with contextlib.ExitStack() as stack:
     reader, robot = None, None
@@ -134,7 +135,11 @@ def _connected(args, arm_config: ArmConfig, scenario: standin.Scenario, scene: s
       robot = stack.enter_context(standin.running(arm_config.address, scenario, reader.address,
                                                   scene=scene,
                                                   gap=standin.GAPS[args.standin_gap]))
-    yield FrankaArm(arm_config, scene_reader=reader), robot
+    arm = FrankaArm(arm_config, scene_reader=reader)
+    try:
+      yield arm, robot
+    finally:
+      arm.close()
 
 
 def _arm_config(args, env_config=None, told=None) -> ArmConfig:

@@ -4,6 +4,7 @@ estimate shows it (neither once told to the robot), the robot state's force carr
 noise asked for (removed by the offset measured at rest), and bad gap settings are refused
 before the stand-in starts."""
 
+import re
 import time
 
 import numpy as np
@@ -61,7 +62,10 @@ def test_payload_sags_the_hand_and_the_robot_state_reads_bias_and_noise():
   np.testing.assert_allclose(offset, GAP.force_bias + weight, atol=0.15)  # 0.3 s of the noise
   np.testing.assert_allclose(told_offset, GAP.force_bias, atol=0.15)
   assert np.abs(calibrated).max() < 4 * GAP.force_noise
-  assert "0.45 kg heavier" in hints[0] and "--payload 0 kg" in hints[0]  # (4.4 N down) / g
+  # (4.4 N down) / g, within the offset's 0.15 N of noise and the hint's rounding to 0.01 kg
+  heavier = re.search(r"a tool ([0-9.]+) kg heavier", hints[0])
+  assert heavier and float(heavier[1]) == pytest.approx(4.405 / 9.81, abs=0.02), hints[0]
+  assert "--payload 0 kg" in hints[0]
   assert hints[1] is None  # the bias's 0.5 N up and no weight
   # Frictionless joints: the spring alone holds the 0.5 kg, 4.9 mm below home (the FR3's URDF
   # gravity model differs from its MJCF by a fraction of a newton at the hand).

@@ -18,6 +18,7 @@ from mpvic_jax.franka import standin  # noqa: E402
 
 HOST = "127.0.0.64"
 ORPHAN_HOST = "127.0.0.65"
+RT_HOST = "127.0.0.67"
 ROOT = pathlib.Path(__file__).resolve().parents[2]
 
 
@@ -93,3 +94,26 @@ def test_the_standin_stops_when_its_parent_dies():
   if not exited(pid):
     os.kill(pid, signal.SIGKILL)
     pytest.fail("the stand-in robot outlived its parent by 10 s")
+
+
+def test_a_standin_started_from_a_real_time_thread_runs_on_the_ordinary_scheduler():
+  """libfranka puts the thread of a synchronous motion on SCHED_FIFO 99 where it can, and a
+  process started from that thread inherits its policy: such a stand-in took the CPU from the
+  client's planner (task a after task e in one `deploy run`: plans 2-3x slower, 10 missed in a
+  row). Every thread of the stand-in runs on the ordinary scheduler; the caller's policy is
+  restored."""
+  if not hasattr(os, "sched_setscheduler"):
+    pytest.skip("no POSIX scheduling policies here")
+  try:
+    os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))
+  except PermissionError:
+    pytest.skip("no privilege for a real-time policy here")
+  try:
+    with standin.running(RT_HOST) as robot:
+      restored = os.sched_getscheduler(0)
+      tasks = pathlib.Path(f"/proc/{robot.proc.pid}/task").iterdir()
+      policies = {int(t.name): os.sched_getscheduler(int(t.name)) for t in tasks}
+  finally:
+    os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+  assert restored == os.SCHED_FIFO
+  assert len(policies) > 1 and set(policies.values()) == {os.SCHED_OTHER}, policies
