@@ -31,6 +31,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from mpvic_jax.franka import scheduling
 from mpvic_jax.franka.arm_config import (  # noqa: F401  (re-exported: the arm's settings)
   PAYLOAD_LIMIT,
   ROBOT_STIFFNESS_LIMIT,
@@ -103,12 +104,13 @@ class FrankaArm:
     self.control_error = ""  # what franky's control thread stored in the last motion
     realtime = franky.RealtimeConfig.Enforce if config.realtime else franky.RealtimeConfig.Ignore
     try:
-      self.robot = franky.Robot(config.address, realtime_config=realtime,
-                                default_force_threshold=config.collision_force,
-                                default_torque_threshold=config.collision_torque)
-      self.robot.recover_from_errors()  # a reflex of the last run: the resume starts here
-      if config.payload_mass > 0:
-        self.robot.set_load(config.payload_mass, list(config.payload_com), [0.0] * 9)
+      with scheduling.kept_policy():  # libfranka's connection leaves this thread in real time
+        self.robot = franky.Robot(config.address, realtime_config=realtime,
+                                  default_force_threshold=config.collision_force,
+                                  default_torque_threshold=config.collision_torque)
+        self.robot.recover_from_errors()  # a reflex of the last run: the resume starts here
+        if config.payload_mass > 0:
+          self.robot.set_load(config.payload_mass, list(config.payload_com), [0.0] * 9)
       pose = self.robot.current_pose.end_effector_pose
     except Exception as err:  # libfranka raises its own types for an unreachable robot
       raise ConnectionError(f"cannot reach the robot at address={config.address!r} "

@@ -51,7 +51,7 @@ import time
 
 import numpy as np
 
-from mpvic_jax.franka import scenes, standin_state
+from mpvic_jax.franka import scenes, scheduling, standin_state
 from mpvic_jax.franka.scenario import DEFAULT_GAP, GAPS, SCENARIOS, Gap, Scenario, gap_args  # noqa: F401  (re-exported: the stand-in's settings)
 
 READING = struct.Struct("<5d")  # robot time s, the force on the hand fx, fy, fz N, the measure
@@ -244,26 +244,6 @@ class Standin:
 
 
 @contextlib.contextmanager
-def _ordinary_scheduling():
-  """The calling thread on the ordinary scheduler (SCHED_OTHER) while the block runs, its policy
-  restored after (where it may be). libfranka puts the thread of a synchronous motion (``go_home``)
-  on SCHED_FIFO 99 where it can, and a process started from it inherits that: a stand-in so
-  started took the CPU from its client's planner on a small host and ran its clock faster, where
-  a real robot is another machine (docs/journal/robot.md, "A stand-in started after a motion").
-  Linux only; elsewhere nothing to do."""
-  if not hasattr(os, "sched_getscheduler") or os.sched_getscheduler(0) == os.SCHED_OTHER:
-    yield
-    return
-  policy, param = os.sched_getscheduler(0), os.sched_getparam(0)
-  os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))  # lowering needs no privilege
-  try:
-    yield
-  finally:
-    with contextlib.suppress(PermissionError):  # left ordinary: only a motion needs real time
-      os.sched_setscheduler(0, policy, param)
-
-
-@contextlib.contextmanager
 def running(host: str, scenario: Scenario = Scenario(), report: tuple[str, int] | None = None,
             scene: str = "none", gap: Gap = Gap()):
   """The stand-in robot at ``host`` in a process of its own while the block runs (yields its
@@ -276,7 +256,7 @@ def running(host: str, scenario: Scenario = Scenario(), report: tuple[str, int] 
           "--seed", str(scenario.seed), "--scene", scene, *gap_args(gap)]
   if report is not None:
     args += ["--report", f"{report[0]}:{report[1]}"]
-  with _ordinary_scheduling():
+  with scheduling.kept_policy(ordinary=True):  # not the real time libfranka may have left us in
     proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
   line = proc.stdout.readline()
   if "ready" not in line:

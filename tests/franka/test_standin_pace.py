@@ -14,7 +14,10 @@ import pytest
 pytest.importorskip("franky")
 pytest.importorskip("franky_sim")
 
+import franky  # noqa: E402
+
 from mpvic_jax.franka import standin  # noqa: E402
+from mpvic_jax.franka.arm import ArmConfig, FrankaArm  # noqa: E402
 
 HOST = "127.0.0.64"
 ORPHAN_HOST = "127.0.0.65"
@@ -117,3 +120,25 @@ def test_a_standin_started_from_a_real_time_thread_runs_on_the_ordinary_schedule
     os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
   assert restored == os.SCHED_FIFO
   assert len(policies) > 1 and set(policies.values()) == {os.SCHED_OTHER}, policies
+
+
+def test_connecting_keeps_the_callers_scheduling_policy():
+  """libfranka's connection puts the calling thread on SCHED_FIFO 99 where it may and leaves it
+  there (the planner on that thread then ran in real time, and a stand-in started from it too);
+  ``FrankaArm`` keeps the caller's policy."""
+  if not hasattr(os, "sched_getscheduler"):
+    pytest.skip("no POSIX scheduling policies here")
+  policy = lambda: (os.sched_getscheduler(0), os.sched_getparam(0))  # noqa: E731
+  before = policy()
+  with standin.running(RT_HOST):
+    arm = FrankaArm(ArmConfig(address=RT_HOST))
+    kept = policy()
+    arm.close()
+    del arm  # one client at a time
+    raw = franky.Robot(RT_HOST, realtime_config=franky.RealtimeConfig.Ignore)  # for contrast
+    raised = policy() != before
+    del raw
+    os.sched_setscheduler(0, *before)
+  if not raised:
+    pytest.skip("libfranka may not raise this thread's policy here (no privilege)")
+  assert kept == before
