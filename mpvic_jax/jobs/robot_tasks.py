@@ -59,8 +59,9 @@ ROBOT_TASKS = {"a": RobotTask("none", sinusoid=True), "d": RobotTask("tray"),
 # The robot tasks' planner, where it differs from the simulated tasks': the paper's robot preset;
 # PETS's 'cap' (with that preset's sigma restarting at a quarter of the range each plan,
 # 'truncate' holds K near 650 N/m at rest even with the ideal model: docs/journal/robot.md, "Why
-# it was stiff at rest"); from 300 N/m, compliant as in the paper ("a very low initial stiffness"), as
-# the preset's five iterations come down from the middle of the bounds over several steps.
+# it was stiff at rest"); from 300 N/m, compliant as in the paper ("a very low initial
+# stiffness"), as the preset's five iterations come down from the middle of the bounds over
+# several steps.
 ROBOT_PLANNER = PlannerSettings(cem_preset="real_robot", bound_handling="cap",
                                 start_stiffness=300.0)
 
