@@ -100,7 +100,7 @@ def test_the_standin_stops_when_its_parent_dies():
 
 
 def test_a_standin_started_from_a_real_time_thread_runs_on_the_ordinary_scheduler():
-  """libfranka puts the thread of a synchronous motion on SCHED_FIFO 99 where it can, and a
+  """libfranka's connection puts the calling thread on SCHED_FIFO 99 where it can, and a
   process started from that thread inherits its policy: such a stand-in took the CPU from the
   client's planner (task a after task e in one `deploy run`: plans 2-3x slower, 10 missed in a
   row). Every thread of the stand-in runs on the ordinary scheduler; the caller's policy is
